@@ -1,0 +1,1 @@
+"""Robot configurations and small data shipped with mjca (read through importlib.resources)."""

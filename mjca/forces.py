@@ -1,0 +1,352 @@
+"""Repulsive forces at the skeleton joints, SPEC sections 5-6 (the paper's eqs. (5)-(11)).
+
+An obstacle point O with closest skeleton point P on segment k (SPEC 4) repels the robot with
+
+    F(O) = v(d_e(O)) u(O),   u(O) = (P - O) / |P - O|                      (5)
+    v(d) = V_max / (1 + exp((2 d / rho - 1) alpha)),  v(d) = 0 for d >= rho   (6)
+
+so the force points from the obstacle to the robot. Forces act only at the joints J_0 ... J_n
+of the skeleton, never at P: a force at P on segment A -> B is split as F_A = (1 - sigma) F and
+F_B = sigma F (7). Each segment k has its own dangerous set S_k (points with d_e < rho for that
+segment). Its magnitude at A and B is set by the nearest point O_min of S_k alone; the direction
+is that of the split forces summed over all of S_k (11), or u(O_min) in the nearest-only mode
+(9)-(10). A joint shared by two segments merges their contributions with (8).
+
+Choices where the SPEC is silent (all vectors in the base frame, metres and newtons):
+
+- An obstacle point lying exactly on a segment's axis (|P - O| = 0) has no defined direction.
+  Its direction u(O) is taken as the zero vector: it adds nothing to a direction sum, but it
+  still counts in S_k and, being the nearest possible point (d_e = -R_k), sets the magnitude.
+  In the "all" mode the direction then comes from the other points of S_k; if there are none
+  (or in the "nearest" mode with such an O_min) the segment contributes zero force. Nothing is
+  NaN. Such a point lies inside the robot's own envelope and is normally removed by the
+  self-filter (SPEC 3) before it gets here.
+- O_min is the point of S_k with the smallest d_e for segment k, the first index on ties.
+- A contribution counts as "zero" in the merge (8) when its norm is exactly 0 (a segment with
+  S_k empty, or sigma_min = 0 at B, or 1 - sigma_min = 0 at A); the general formula gives the
+  same result there anyway, so the merge is continuous as one contribution fades out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjca.distance import check_points, check_skeleton, project_onto_segments
+
+__all__ = [
+    "DEFAULT_V_MAX",
+    "DEFAULT_RHO",
+    "DEFAULT_ALPHA",
+    "SQUEEZE_TOLERANCE",
+    "DIRECTION_TOLERANCE",
+    "MODES",
+    "repulsion_magnitude",
+    "split_force",
+    "merge_forces",
+    "JointForces",
+    "joint_forces",
+]
+
+DEFAULT_V_MAX = 60.0
+"""V_max of eq. (6), N (the paper's experiments)."""
+DEFAULT_RHO = 0.30
+"""rho of eq. (6), the dangerous distance threshold, m."""
+DEFAULT_ALPHA = 6.0
+"""alpha of eq. (6), the shape factor, dimensionless."""
+SQUEEZE_TOLERANCE = 1e-9
+"""|F1 + F2| below this (N) at a shared joint means the joint is squeezed (SPEC 6)."""
+DIRECTION_TOLERANCE = 1e-12
+"""A direction sum of eq. (11) with a smaller norm gives a zero contribution (SPEC 6)."""
+MODES = ("all", "nearest")
+"""Direction modes of ``joint_forces``: all points of S_k (11) or the nearest only (9)-(10)."""
+
+# exp() overflows float64 above about 709.78; any exponent beyond this gives v = 0 to
+# within float64 anyway (V_max / e^700 underflows relative to V_max).
+_MAX_EXPONENT = 700.0
+
+
+def _check_parameters(v_max: float, rho: float, alpha: float) -> tuple[float, float, float]:
+    """Validate the parameters of eq. (6) and return them as floats."""
+    values = {}
+    for name, value in (("v_max", v_max), ("rho", rho), ("alpha", alpha)):
+        try:
+            f = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a finite number, got {value!r}") from None
+        if not math.isfinite(f):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+        values[name] = f
+    if values["v_max"] < 0.0:
+        raise ValueError(f"v_max must be >= 0, got {v_max!r}")
+    if values["rho"] <= 0.0:
+        raise ValueError(f"rho must be > 0, got {rho!r}")
+    if values["alpha"] <= 0.0:
+        raise ValueError(f"alpha must be > 0, got {alpha!r}")
+    return values["v_max"], values["rho"], values["alpha"]
+
+
+def _magnitude(d: np.ndarray, v_max: float, rho: float, alpha: float) -> np.ndarray:
+    """Eq. (6) on an already validated float array (no checks)."""
+    exponent = np.minimum((2.0 * d / rho - 1.0) * alpha, _MAX_EXPONENT)
+    v = v_max / (1.0 + np.exp(exponent))
+    return np.where(d < rho, v, 0.0)
+
+
+def repulsion_magnitude(
+    d,
+    v_max: float = DEFAULT_V_MAX,
+    rho: float = DEFAULT_RHO,
+    alpha: float = DEFAULT_ALPHA,
+):
+    """Magnitude v(d) of the repulsive force, eq. (6).
+
+    v(d) = V_max / (1 + exp((2 d / rho - 1) alpha)) for d < rho, and exactly 0 for d >= rho.
+    So v(0) = V_max / (1 + e^-alpha) (about 0.9975 V_max with alpha = 6), v(rho / 2) = V_max / 2,
+    and v just below rho is V_max / (1 + e^alpha) (about 0.0025 V_max); the small jump to 0 at
+    rho is the paper's. Negative d (inside the envelope) gives values between v(0) and V_max.
+
+    Args:
+        d: envelope distance(s) d_e, m; a scalar or an array of any shape. +inf gives 0,
+            -inf gives V_max; NaN is rejected.
+        v_max: V_max >= 0, N.
+        rho: dangerous distance threshold > 0, m.
+        alpha: shape factor > 0.
+
+    Returns:
+        v with the shape of ``d``, N; a Python float when ``d`` is a scalar.
+
+    Raises:
+        ValueError: a parameter out of range or non-finite, or NaN in ``d``.
+    """
+    v_max, rho, alpha = _check_parameters(v_max, rho, alpha)
+    arr = np.asarray(d, dtype=np.float64)
+    if np.isnan(arr).any():
+        raise ValueError(f"d must not contain NaN, got {np.count_nonzero(np.isnan(arr))} NaN value(s)")
+    v = _magnitude(arr, v_max, rho, alpha)
+    if arr.ndim == 0:
+        return float(v)
+    return v
+
+
+def split_force(force, sigma) -> tuple[np.ndarray, np.ndarray]:
+    """Split a force at P on segment A -> B onto the segment's end joints, eq. (7).
+
+    F_A = (1 - sigma) F and F_B = sigma F, i.e. the shares |P - B| / L and |A - P| / L of a
+    segment of length L, so F_A + F_B = F.
+
+    Args:
+        force: (..., 3) force(s) F at P, base frame, N.
+        sigma: (...) position(s) of P along the segment, in [0, 1] (0 at A, 1 at B);
+            broadcast against ``force[..., 0]``.
+
+    Returns:
+        (F_A, F_B), each (..., 3), base frame, N.
+
+    Raises:
+        ValueError: ``force`` not (..., 3) or non-finite, ``sigma`` outside [0, 1] or NaN.
+    """
+    f = np.asarray(force, dtype=np.float64)
+    if f.ndim < 1 or f.shape[-1] != 3:
+        raise ValueError(f"force must have shape (..., 3), got {f.shape}")
+    if not np.isfinite(f).all():
+        raise ValueError("force must be finite")
+    s = np.asarray(sigma, dtype=np.float64)
+    if np.isnan(s).any() or (s < 0.0).any() or (s > 1.0).any():
+        raise ValueError(f"sigma must lie in [0, 1], got {s.tolist()}")
+    s = s[..., None]
+    return (1.0 - s) * f, s * f
+
+
+def merge_forces(f_before, f_after) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the two contributions at a shared joint, eq. (8).
+
+    F = (F1 + F2) / |F1 + F2| * max(|F1|, |F2|), with F1 from the segment before the joint
+    (nearer the base) and F2 from the segment after it. Where one contribution is zero the
+    other is kept as it is. Where both are nonzero and |F1 + F2| < 1e-9 N the joint is squeezed
+    between obstacles: the contribution of larger magnitude is kept (``f_before`` on a tie)
+    and the joint is flagged. The result is never NaN, and |F| = max(|F1|, |F2|) always.
+
+    Args:
+        f_before: (..., 3) F1, base frame, N.
+        f_after: (..., 3) F2, base frame, N (same shape).
+
+    Returns:
+        (force, squeezed): force (..., 3), base frame, N; squeezed (...) bool. For a single
+        pair of (3,) vectors, squeezed is a NumPy bool scalar.
+
+    Raises:
+        ValueError: shapes differ or are not (..., 3), or non-finite values.
+    """
+    f1 = np.asarray(f_before, dtype=np.float64)
+    f2 = np.asarray(f_after, dtype=np.float64)
+    for name, f in (("f_before", f1), ("f_after", f2)):
+        if f.ndim < 1 or f.shape[-1] != 3:
+            raise ValueError(f"{name} must have shape (..., 3), got {f.shape}")
+        if not np.isfinite(f).all():
+            raise ValueError(f"{name} must be finite")
+    if f1.shape != f2.shape:
+        raise ValueError(f"f_before and f_after must have the same shape, got {f1.shape} and {f2.shape}")
+    total = f1 + f2
+    n1 = np.linalg.norm(f1, axis=-1)
+    n2 = np.linalg.norm(f2, axis=-1)
+    nt = np.linalg.norm(total, axis=-1)
+    zero1 = n1 == 0.0
+    zero2 = n2 == 0.0
+    squeezed = ~zero1 & ~zero2 & (nt < SQUEEZE_TOLERANCE)
+    safe = np.where(nt >= SQUEEZE_TOLERANCE, nt, 1.0)
+    merged = total / safe[..., None] * np.maximum(n1, n2)[..., None]
+    larger = np.where((n1 >= n2)[..., None], f1, f2)
+    out = np.where(squeezed[..., None], larger, merged)
+    out = np.where(zero1[..., None], f2, out)
+    out = np.where((zero2 & ~zero1)[..., None], f1, out)
+    return out, squeezed
+
+
+@dataclass(frozen=True)
+class JointForces:
+    """The repulsive forces of one frame at the skeleton joints (SPEC 6).
+
+    Attributes (n segments, n+1 joints; base frame, N and m; arrays are read-only):
+        forces: (n+1, 3) force at each joint J_0 ... J_n after the merge (8), N.
+        squeezed: (n+1,) bool, True where a shared joint's contributions cancelled (SPEC 6).
+        segment_forces: (n, 2, 3) contribution of segment k at its joints (A = J_k, B = J_{k+1}),
+            before the merge, N. Zero for a segment with S_k empty.
+        dangerous_counts: (n,) int, number of points in S_k.
+        nearest_index: (n,) int, index of O_min of S_k in the input points, -1 when S_k is empty.
+        nearest_distance: (n,) d_e(O_min) for segment k, m; inf when S_k is empty.
+        nearest_sigma: (n,) sigma(O_min) for segment k; NaN when S_k is empty.
+        mode: the direction mode used, "all" or "nearest".
+    """
+
+    forces: np.ndarray
+    squeezed: np.ndarray
+    segment_forces: np.ndarray
+    dangerous_counts: np.ndarray
+    nearest_index: np.ndarray
+    nearest_distance: np.ndarray
+    nearest_sigma: np.ndarray
+    mode: str
+
+    @property
+    def magnitudes(self) -> np.ndarray:
+        """(n+1,) |force| at each joint, N."""
+        return np.linalg.norm(self.forces, axis=1)
+
+
+def _unit_or_zero(vectors: np.ndarray, tolerance: float) -> np.ndarray:
+    """Normalise (..., 3) vectors; those with norm <= tolerance become zero."""
+    norm = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    ok = norm > tolerance
+    return np.where(ok, vectors / np.where(ok, norm, 1.0), 0.0)
+
+
+def _read_only(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.setflags(write=False)
+
+
+def joint_forces(
+    points_base: np.ndarray,
+    skeleton_points: np.ndarray,
+    radii: np.ndarray,
+    *,
+    v_max: float = DEFAULT_V_MAX,
+    rho: float = DEFAULT_RHO,
+    alpha: float = DEFAULT_ALPHA,
+    mode: str = "all",
+) -> JointForces:
+    """Repulsive forces at the skeleton joints from an obstacle cloud, SPEC 6 (eqs. (7)-(11)).
+
+    For each segment k from A = J_k to B = J_{k+1}, S_k is the set of points with
+    d_e < rho for that segment (its own P and R_k, whether or not another segment is nearer).
+    With O_min the point of S_k of smallest d_e (first index on ties), sigma_min = sigma(O_min)
+    and v_min = v(d_e(O_min)) of eq. (6), the segment contributes
+
+        F^k_A = (1 - sigma_min) v_min * s_A / |s_A|,   F^k_B = sigma_min v_min * s_B / |s_B|
+
+    with, in the "all" mode (11), s_A = sum over S_k of (1 - sigma) v u and s_B = sum of
+    sigma v u, and in the "nearest" mode (9)-(10), s_A = s_B = u(O_min). Here
+    u(O) = (P - O) / |P - O| points from the obstacle to the robot. A sum with |s| < 1e-12 gives
+    a zero contribution, so does S_k empty. The magnitudes do not depend on how many points
+    S_k holds. A point on the axis (|P - O| = 0) has u = 0 (see the module docstring).
+    The end joints J_0 and J_n keep their single contribution; each inner joint merges the
+    contributions of its two segments with eq. (8) (``merge_forces``).
+
+    Args:
+        points_base: (N, 3) obstacle points S_all, base frame, m. N = 0 gives zero forces.
+        skeleton_points: (n+1, 3) joints J_0 ... J_n, base frame, m (n >= 1).
+        radii: (n,) envelope radius R_k >= 0 of each segment, m.
+        v_max: V_max >= 0 of eq. (6), N.
+        rho: dangerous distance threshold > 0, m.
+        alpha: shape factor > 0 of eq. (6).
+        mode: "all" (eq. (11), the default) or "nearest" (eqs. (9)-(10)).
+
+    Returns:
+        A ``JointForces``; ``forces`` is (n+1, 3), base frame, N.
+
+    Raises:
+        ValueError: wrong shapes, non-finite points, negative radii, parameters out of range,
+            or an unknown mode; the message names the argument.
+    """
+    v_max, rho, alpha = _check_parameters(v_max, rho, alpha)
+    if not isinstance(mode, str) or mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    points = check_points(points_base, "points_base")
+    joints, r = check_skeleton(skeleton_points, radii)
+    n = r.shape[0]
+
+    if points.shape[0] == 0:
+        segment = np.zeros((n, 2, 3))
+        counts = np.zeros(n, dtype=np.int64)
+        index = np.full(n, -1, dtype=np.int64)
+        dist = np.full(n, np.inf)
+        sig = np.full(n, np.nan)
+    else:
+        proj = project_onto_segments(points, joints, r)
+        sigma = proj.sigma  # (N, n)
+        d_e = proj.envelope_distance  # (N, n)
+        # u(O) = (P - O) / |P - O|, zero where O lies on the axis.
+        offset = proj.closest - points[:, None, :]  # (N, n, 3)
+        on_axis = proj.axis_distance == 0.0
+        u = np.where(
+            on_axis[..., None], 0.0, offset / np.where(on_axis, 1.0, proj.axis_distance)[..., None]
+        )
+        dangerous = d_e < rho  # (N, n): membership of S_k
+        counts = dangerous.sum(axis=0).astype(np.int64)
+        has = counts > 0
+        v = np.where(dangerous, _magnitude(d_e, v_max, rho, alpha), 0.0)  # (N, n)
+
+        masked = np.where(dangerous, d_e, np.inf)
+        i_min = np.argmin(masked, axis=0)  # (n,), first index on ties
+        cols = np.arange(n)
+        sig_min = sigma[i_min, cols]
+        v_min = v[i_min, cols]
+
+        if mode == "all":
+            s_a = np.einsum("pk,pkc->kc", (1.0 - sigma) * v, u)
+            s_b = np.einsum("pk,pkc->kc", sigma * v, u)
+        else:
+            s_a = s_b = u[i_min, cols]
+        dir_a = _unit_or_zero(s_a, DIRECTION_TOLERANCE)
+        dir_b = _unit_or_zero(s_b, DIRECTION_TOLERANCE)
+        mag_a = np.where(has, (1.0 - sig_min) * v_min, 0.0)
+        mag_b = np.where(has, sig_min * v_min, 0.0)
+        segment = np.stack([mag_a[:, None] * dir_a, mag_b[:, None] * dir_b], axis=1)
+
+        index = np.where(has, i_min, -1).astype(np.int64)
+        dist = np.where(has, d_e[i_min, cols], np.inf)
+        sig = np.where(has, sig_min, np.nan)
+
+    forces = np.zeros((n + 1, 3))
+    squeezed = np.zeros(n + 1, dtype=bool)
+    forces[0] = segment[0, 0]
+    forces[n] = segment[n - 1, 1]
+    if n > 1:
+        merged, flag = merge_forces(segment[:-1, 1], segment[1:, 0])
+        forces[1:n] = merged
+        squeezed[1:n] = flag
+    _read_only(forces, squeezed, segment, counts, index, dist, sig)
+    return JointForces(forces, squeezed, segment, counts, index, dist, sig, mode)

@@ -1,0 +1,163 @@
+"""Every tunable number of the frame pipeline (SPEC 1-6), one dataclass, TOML in and out.
+
+Defaults are the paper's where it gives one (voxel 2 cm, m = 20, k = 3, V_max = 60 N,
+rho = 0.30 m, alpha = 6) and mjca's documented choices elsewhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["PipelineParams", "load_toml_table", "dataclass_from_table", "to_toml"]
+
+
+def load_toml_table(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file into a dict; ``ValueError`` naming the file when missing or invalid."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"parameter file {str(path)!r} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+
+
+def dataclass_from_table(cls, table: dict[str, Any], where: str):
+    """Build dataclass ``cls`` from a TOML table, rejecting unknown keys by name."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ValueError(f"{where}: unknown parameter(s) {unknown}; known: {sorted(names)}")
+    values = {}
+    for key, value in table.items():
+        default = names[key].default
+        if isinstance(value, list):
+            value = tuple(value)
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        values[key] = value
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def to_toml(obj) -> str:
+    """A flat dataclass of numbers, strings, bools and tuples as TOML text (None is left out)."""
+    lines = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if value is None:
+            continue
+        lines.append(f"{f.name} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def _finite(name: str, value: float, *, positive: bool = False, nonnegative: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if nonnegative and value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class PipelineParams:
+    """Parameters of one depth frame's processing, SPEC 1-6 (SI units: m, s, N).
+
+    Flying pixels (mjca's addition, before deprojection): ``flying_pixels`` on/off and the
+    thresholds of ``mjca.flying_pixel_mask``.
+    Crop (SPEC 2.0): the workspace box ``crop_lower`` .. ``crop_upper`` in the base frame.
+    Voxel grid (SPEC 2.1): ``voxel_size``; ``voxel_anchor`` = "crop" anchors the grid at
+    ``crop_lower`` so it stays put in the base frame (static obstacles keep still), "cloud" is
+    Open3D's own grid at the cloud's minimum bound.
+    Outliers (SPEC 2.2): m = ``outlier_neighbors``, k = ``outlier_std_ratio``;
+    ``outlier_two_sided`` selects the paper's two-sided rule (default: Open3D's one-sided).
+    Self-filter (SPEC 3): ``padding`` (None: the robot configuration's),
+    ``max_state_age``: the largest gap between an image and a joint state used for it.
+    Forces (SPEC 5-6): ``v_max`` (N), ``rho`` (m), ``alpha``, ``force_mode`` ("all" or
+    "nearest").
+    """
+
+    flying_pixels: bool = True
+    flying_abs_threshold: float = 0.02
+    flying_rel_threshold: float = 0.03
+    flying_max_fraction: float = 0.5
+    crop_lower: tuple[float, float, float] = (-1.2, -1.2, 0.03)
+    crop_upper: tuple[float, float, float] = (1.2, 1.2, 1.6)
+    voxel_size: float = 0.02
+    voxel_anchor: str = "crop"
+    outlier_neighbors: int = 20
+    outlier_std_ratio: float = 3.0
+    outlier_two_sided: bool = False
+    padding: float | None = None
+    max_state_age: float = 0.05
+    v_max: float = 60.0
+    rho: float = 0.30
+    alpha: float = 6.0
+    force_mode: str = "all"
+
+    def __post_init__(self) -> None:
+        for name in ("flying_abs_threshold", "flying_rel_threshold", "outlier_std_ratio", "max_state_age", "v_max"):
+            _finite(name, getattr(self, name), nonnegative=True)
+        for name in ("voxel_size", "rho", "alpha"):
+            _finite(name, getattr(self, name), positive=True)
+        _finite("flying_max_fraction", self.flying_max_fraction, nonnegative=True)
+        if self.flying_max_fraction > 1:
+            raise ValueError(f"flying_max_fraction must be in [0, 1], got {self.flying_max_fraction!r}")
+        if self.padding is not None:
+            _finite("padding", self.padding, nonnegative=True)
+        if isinstance(self.outlier_neighbors, bool) or not isinstance(self.outlier_neighbors, int) or self.outlier_neighbors < 1:
+            raise ValueError(f"outlier_neighbors must be an integer >= 1, got {self.outlier_neighbors!r}")
+        for name in ("crop_lower", "crop_upper"):
+            value = tuple(getattr(self, name))
+            if len(value) != 3:
+                raise ValueError(f"{name} must have 3 values (x, y, z in m), got {value!r}")
+            for v in value:
+                _finite(name, v)
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+        if not all(lo < hi for lo, hi in zip(self.crop_lower, self.crop_upper)):
+            raise ValueError(f"crop_lower must be below crop_upper, got {self.crop_lower} and {self.crop_upper}")
+        if self.voxel_anchor not in ("crop", "cloud"):
+            raise ValueError(f"voxel_anchor must be 'crop' or 'cloud', got {self.voxel_anchor!r}")
+        if self.force_mode not in ("all", "nearest"):
+            raise ValueError(f"force_mode must be 'all' or 'nearest', got {self.force_mode!r}")
+        for name in ("flying_pixels", "outlier_two_sided"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "PipelineParams":
+        """Load from a TOML file of ``name = value`` lines (a ``[pipeline]`` table also works)."""
+        table = load_toml_table(path)
+        table = table.get("pipeline", table)
+        return dataclass_from_table(cls, table, str(path))
+
+    def to_toml(self) -> str:
+        return to_toml(self)
+
+    def replace(self, **changes) -> "PipelineParams":
+        return dataclasses.replace(self, **changes)

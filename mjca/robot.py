@@ -1,0 +1,414 @@
+"""Robot model: URDF + TOML configuration -> kinematics, Jacobians, skeleton, envelopes.
+
+Pinocchio does kinematics and dynamics on a reduced model whose configuration is exactly the
+configuration file's arm joints, in its order (the other joints, e.g. fingers, are locked at
+the values it gives: Pinocchio ignores URDF ``<mimic>`` tags, so a mimicking joint is set
+there too). yourdfpy and trimesh load the collision geometry used as self-filter envelopes.
+
+The configuration format is documented in ``data/robots/README.md``.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import sys
+from dataclasses import dataclass, field
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["RobotConfig", "Robot", "bundled_robots", "find_package_file"]
+
+
+def bundled_robots() -> list[str]:
+    """Names of the robot configurations shipped in ``data/robots/``."""
+    folder = resources.files("mjca.data") / "robots"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def find_package_file(distribution: str, path: str) -> Path:
+    """The installed file of Python distribution ``distribution`` whose path ends with ``path``.
+
+    Found through the distribution's RECORD, never a hard-coded site-packages path, so it works
+    for any install location (venv, user site, system).
+    """
+    try:
+        dist = importlib.metadata.distribution(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        raise ValueError(f"urdf.package: Python distribution {distribution!r} is not installed") from None
+    wanted = path.strip("/").replace("\\", "/")
+    matches = [f for f in (dist.files or []) if str(f).replace("\\", "/").endswith(wanted)]
+    if not matches:
+        raise ValueError(f"urdf.path: no file ending in {path!r} in distribution {distribution!r}")
+    return Path(dist.locate_file(min(matches, key=lambda f: len(str(f))))).resolve()
+
+
+def resolve_package_uri(uri: str, urdf_path: Path) -> Path:
+    """Resolve a URDF mesh reference (``package://NAME/rest``, ``file://``, or a relative path).
+
+    ``package://NAME/rest``: the folder named NAME nearest above the URDF (the layout of a ROS
+    package and of example-robot-data), so no ROS_PACKAGE_PATH is needed.
+    """
+    if uri.startswith("file://"):
+        return Path(uri[len("file://") :])
+    if uri.startswith("package://"):
+        name, _, rest = uri[len("package://") :].partition("/")
+        for folder in urdf_path.parents:
+            if folder.name == name:
+                return folder / rest
+            candidate = folder / name
+            if candidate.is_dir():
+                return candidate / rest
+        raise ValueError(f"{urdf_path}: cannot resolve {uri!r}: no folder {name!r} above the URDF")
+    path = Path(uri)
+    return path if path.is_absolute() else urdf_path.parent / path
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The parsed contents of a robot configuration TOML (see ``data/robots/README.md``).
+
+    Attributes:
+        name: robot name.
+        urdf_path: absolute path of the URDF.
+        arm_joints: names of the controlled joints, in the order of q.
+        fixed_joints: values of the other movable joints (m or rad).
+        skeleton_frames: the n+1 URDF frames whose origins are J_0 ... J_n; the last one is
+            the end-effector (tool tip).
+        radii: (n,) envelope radius of each segment, m.
+        padding: self-filter inflation, m.
+        mesh_links: links whose collision geometry is a self-filter envelope too.
+        home: optional (n_q,) configuration, rad.
+        source: the TOML file it came from.
+    """
+
+    name: str
+    urdf_path: Path
+    arm_joints: tuple[str, ...]
+    fixed_joints: dict[str, float]
+    skeleton_frames: tuple[str, ...]
+    radii: tuple[float, ...]
+    padding: float
+    mesh_links: tuple[str, ...]
+    home: tuple[float, ...] | None = None
+    source: Path | None = None
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "RobotConfig":
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"robot configuration {str(path)!r} does not exist")
+        try:
+            raw = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        return cls.from_dict(raw, path)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any], source: Path) -> "RobotConfig":
+        where = str(source)
+
+        def need(table: dict, key: str, prefix: str = "") -> Any:
+            if key not in table:
+                raise ValueError(f"{where}: missing key {prefix + key!r}")
+            return table[key]
+
+        urdf = need(raw, "urdf")
+        if not isinstance(urdf, dict):
+            raise ValueError(f"{where}: 'urdf' must be a table with 'path' (and optional 'package')")
+        urdf_rel = str(need(urdf, "path", "urdf."))
+        if "package" in urdf:
+            urdf_path = find_package_file(str(urdf["package"]), urdf_rel)
+        else:
+            urdf_path = (source.parent / urdf_rel).resolve()
+        if not urdf_path.is_file():
+            raise ValueError(f"{where}: urdf.path {str(urdf_path)!r} does not exist")
+        skeleton = need(raw, "skeleton")
+        frames = tuple(str(f) for f in need(skeleton, "frames", "skeleton."))
+        radii = tuple(float(r) for r in need(skeleton, "radii", "skeleton."))
+        if len(frames) < 2:
+            raise ValueError(f"{where}: skeleton.frames needs at least 2 frames, got {list(frames)}")
+        if len(radii) != len(frames) - 1:
+            raise ValueError(
+                f"{where}: skeleton.radii needs {len(frames) - 1} values (one per segment), got {list(radii)}"
+            )
+        if any(not math.isfinite(r) or r < 0 for r in radii):
+            raise ValueError(f"{where}: skeleton.radii must be finite and >= 0, got {list(radii)}")
+        envelopes = raw.get("envelopes", {})
+        padding = float(envelopes.get("padding", 0.03))
+        if not math.isfinite(padding) or padding < 0:
+            raise ValueError(f"{where}: envelopes.padding must be >= 0 (m), got {padding!r}")
+        home = raw.get("home")
+        return cls(
+            name=str(raw.get("name", source.stem)),
+            urdf_path=urdf_path,
+            arm_joints=tuple(str(j) for j in need(raw, "arm_joints")),
+            fixed_joints={str(k): float(v) for k, v in raw.get("fixed_joints", {}).items()},
+            skeleton_frames=frames,
+            radii=radii,
+            padding=padding,
+            mesh_links=tuple(str(s) for s in envelopes.get("mesh_links", [])),
+            home=None if home is None else tuple(float(v) for v in home),
+            source=source,
+        )
+
+
+class Robot:
+    """A robot arm for collision avoidance: Pinocchio kinematics plus envelopes.
+
+    Build it with ``Robot.load("panda")`` (a bundled configuration) or
+    ``Robot.load("path/to/robot.toml")``. q is always the (n_q,) vector of
+    ``joint_names``, in rad (m for prismatic joints). All poses and points are in the base
+    frame (the URDF root).
+
+    Attributes:
+        config: the ``RobotConfig``.
+        model: the reduced Pinocchio model (nq = n_q).
+        joint_names: the arm joints, in the order of q.
+        radii: (n,) envelope radii of the skeleton segments, m.
+        padding: self-filter padding, m.
+        lower, upper: (n_q,) position limits from the URDF.
+        velocity_limits: (n_q,) velocity limits from the URDF, rad/s.
+        cache: a dict where later stages keep heavy objects derived from this robot
+            (e.g. the self-filter's ray-casting scenes) so they are built once.
+    """
+
+    def __init__(self, config: RobotConfig):
+        import pinocchio as pin
+
+        self._pin = pin
+        self.config = config
+        full = pin.buildModelFromUrdf(str(config.urdf_path))
+        where = str(config.source or config.urdf_path)
+        movable = [full.names[i] for i in range(1, full.njoints)]
+        for name in config.arm_joints:
+            if not full.existJointName(name):
+                raise ValueError(f"{where}: arm joint {name!r} is not in the URDF (joints: {movable})")
+            joint = full.joints[full.getJointId(name)]
+            if joint.nq != 1:
+                raise ValueError(f"{where}: arm joint {name!r} must be revolute or prismatic (nq = 1)")
+        if len(set(config.arm_joints)) != len(config.arm_joints):
+            raise ValueError(f"{where}: arm_joints lists a joint twice: {list(config.arm_joints)}")
+        for name in config.fixed_joints:
+            if not full.existJointName(name):
+                raise ValueError(f"{where}: fixed joint {name!r} is not in the URDF (joints: {movable})")
+        q_ref = pin.neutral(full)
+        lock = []
+        for jid in range(1, full.njoints):
+            name = full.names[jid]
+            if name in config.arm_joints:
+                continue
+            joint = full.joints[jid]
+            if joint.nq == 1:
+                q_ref[joint.idx_q] = config.fixed_joints.get(name, 0.0)
+            lock.append(jid)
+        model = pin.buildReducedModel(full, lock, q_ref) if lock else full
+        reduced_order = [model.names[i] for i in range(1, model.njoints)]
+        # Pinocchio orders joints by the tree; q follows the configuration's order.
+        self._perm = np.array([reduced_order.index(n) for n in config.arm_joints])
+        self.model = model
+        self._data = model.createData()
+        self.joint_names: tuple[str, ...] = config.arm_joints
+        frames = {f.name for f in model.frames}
+        for name in config.skeleton_frames:
+            if name not in frames:
+                raise ValueError(f"{where}: skeleton frame {name!r} is not a URDF link or joint")
+        self._skeleton_ids = [model.getFrameId(n) for n in config.skeleton_frames]
+        self.radii = np.array(config.radii, dtype=np.float64)
+        self.padding = float(config.padding)
+        self.lower = np.asarray(model.lowerPositionLimit)[self._perm].copy()
+        self.upper = np.asarray(model.upperPositionLimit)[self._perm].copy()
+        self.velocity_limits = np.asarray(model.velocityLimit)[self._perm].copy()
+        self.cache: dict[str, Any] = {}
+        self._link_names = {f.name for f in model.frames if f.type == pin.FrameType.BODY}
+        for link in config.mesh_links:
+            if link not in self._link_names:
+                raise ValueError(f"{where}: envelopes.mesh_links names {link!r}, not a URDF link")
+
+    @classmethod
+    def load(cls, name_or_path: str | Path = "panda") -> "Robot":
+        """Load a bundled configuration by name (see ``bundled_robots()``) or a TOML path."""
+        text = str(name_or_path)
+        if text in bundled_robots():
+            with resources.as_file(resources.files("mjca.data") / "robots" / f"{text}.toml") as p:
+                return cls(RobotConfig.from_toml(p))
+        path = Path(text)
+        if not path.is_file():
+            raise ValueError(
+                f"robot {text!r} is neither a bundled configuration ({', '.join(bundled_robots())}) "
+                "nor an existing TOML file"
+            )
+        return cls(RobotConfig.from_toml(path))
+
+    # -- configuration ---------------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        return self.config.name
+
+    @property
+    def nq(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def skeleton_frames(self) -> tuple[str, ...]:
+        return self.config.skeleton_frames
+
+    @property
+    def home(self) -> np.ndarray:
+        """(n_q,) the configuration's home position, or the middle of the limits, rad."""
+        if self.config.home is not None:
+            return self.check_q(self.config.home, "home")
+        return 0.5 * (self.lower + self.upper)
+
+    def check_q(self, q: np.ndarray, name: str = "q") -> np.ndarray:
+        """Validate a configuration: (n_q,) finite values. Returns float64."""
+        arr = np.asarray(q, dtype=np.float64)
+        if arr.shape != (self.nq,):
+            raise ValueError(
+                f"{name} must have {self.nq} values ({', '.join(self.joint_names)}), got shape {arr.shape}"
+            )
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+        return arr
+
+    def _pin_q(self, q: np.ndarray) -> np.ndarray:
+        out = np.empty(self.nq)
+        out[self._perm] = q
+        return out
+
+    def _pin_cols(self, matrix: np.ndarray) -> np.ndarray:
+        """Reorder Pinocchio's velocity columns into the configuration's joint order."""
+        return matrix[..., self._perm]
+
+    def _forward(self, q: np.ndarray) -> None:
+        pin = self._pin
+        pin.forwardKinematics(self.model, self._data, self._pin_q(self.check_q(q)))
+        pin.updateFramePlacements(self.model, self._data)
+
+    def full_configuration(self, q: np.ndarray) -> dict[str, float]:
+        """Every movable URDF joint's value for arm configuration q (arm joints plus fixed ones)."""
+        q = self.check_q(q)
+        values = dict(self.config.fixed_joints)
+        values.update(zip(self.joint_names, q.tolist()))
+        return values
+
+    # -- kinematics ------------------------------------------------------------------------
+
+    def skeleton_points(self, q: np.ndarray) -> np.ndarray:
+        """(n+1, 3) skeleton points J_0 ... J_n (frame origins), base frame, m."""
+        self._forward(q)
+        return np.array([self._data.oMf[i].translation for i in self._skeleton_ids])
+
+    def end_effector(self, q: np.ndarray) -> np.ndarray:
+        """(3,) the end-effector point (the last skeleton point), base frame, m."""
+        return self.skeleton_points(q)[-1]
+
+    def frame_pose(self, q: np.ndarray, frame: str) -> np.ndarray:
+        """(4, 4) T_base_frame of a URDF link or joint frame at configuration q."""
+        if not self.model.existFrame(frame):
+            raise ValueError(f"frame {frame!r} is not in robot {self.name!r}")
+        self._forward(q)
+        return self._data.oMf[self.model.getFrameId(frame)].homogeneous.copy()
+
+    def link_poses(self, q: np.ndarray, links: list[str] | None = None) -> dict[str, np.ndarray]:
+        """T_base_link (4, 4) of each named link (default: every link) at configuration q."""
+        names = sorted(self._link_names) if links is None else list(links)
+        for name in names:
+            if name not in self._link_names:
+                raise ValueError(f"link {name!r} is not in robot {self.name!r}")
+        self._forward(q)
+        model, data = self.model, self._data
+        return {n: data.oMf[model.getFrameId(n, self._pin.FrameType.BODY)].homogeneous.copy() for n in names}
+
+    def skeleton_jacobians(self, q: np.ndarray) -> np.ndarray:
+        """(n+1, 3, n_q) position Jacobians of the skeleton points (LOCAL_WORLD_ALIGNED), m/rad.
+
+        Column j is d J_i / d q_j in the base frame, q in the configuration's joint order.
+        """
+        pin = self._pin
+        qp = self._pin_q(self.check_q(q))
+        pin.computeJointJacobians(self.model, self._data, qp)
+        pin.updateFramePlacements(self.model, self._data)
+        out = np.empty((len(self._skeleton_ids), 3, self.nq))
+        for k, fid in enumerate(self._skeleton_ids):
+            jac = pin.getFrameJacobian(self.model, self._data, fid, pin.LOCAL_WORLD_ALIGNED)
+            out[k] = self._pin_cols(jac[:3])
+        return out
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """(n_q, n_q) joint-space inertia M(q) (Pinocchio's CRBA), symmetric, in q's order."""
+        pin = self._pin
+        m = pin.crba(self.model, self._data, self._pin_q(self.check_q(q)))
+        m = np.triu(m) + np.triu(m, 1).T
+        return m[np.ix_(self._perm, self._perm)]
+
+    # -- geometry --------------------------------------------------------------------------
+
+    @cached_property
+    def urdf(self):
+        """The yourdfpy URDF (collision meshes loaded lazily by ``collision_meshes``)."""
+        import yourdfpy
+
+        path = self.config.urdf_path
+        return yourdfpy.URDF.load(
+            str(path),
+            build_scene_graph=True,
+            load_meshes=False,
+            load_collision_meshes=False,
+            filename_handler=lambda uri: str(resolve_package_uri(uri, path)),
+        )
+
+    @cached_property
+    def collision_meshes(self) -> dict[str, list]:
+        """Each envelope link's collision geometry, in the link's frame, m.
+
+        A list of ``trimesh.Trimesh`` per link, one per URDF ``<collision>`` element: the parts
+        stay apart because each is closed on its own, while their union need not be (inside
+        tests by ray parity would fail where two parts overlap).
+        """
+        return {link: self._link_collision_mesh(link) for link in self.config.mesh_links}
+
+    def _link_collision_mesh(self, link_name: str):
+        import trimesh
+
+        link = self.urdf.link_map[link_name]
+        parts = []
+        for collision in link.collisions:
+            geometry = collision.geometry
+            if geometry.mesh is not None:
+                filename = resolve_package_uri(geometry.mesh.filename, self.config.urdf_path)
+                if not filename.is_file():
+                    raise ValueError(f"{self.config.urdf_path}: collision mesh {str(filename)!r} does not exist")
+                mesh = trimesh.load(str(filename), force="mesh")
+                if geometry.mesh.scale is not None:
+                    mesh.apply_scale(geometry.mesh.scale)
+            elif geometry.box is not None:
+                mesh = trimesh.creation.box(extents=geometry.box.size)
+            elif geometry.cylinder is not None:
+                mesh = trimesh.creation.cylinder(radius=geometry.cylinder.radius, height=geometry.cylinder.length)
+            elif geometry.sphere is not None:
+                mesh = trimesh.creation.icosphere(subdivisions=3, radius=geometry.sphere.radius)
+            else:
+                continue
+            if collision.origin is not None:
+                mesh.apply_transform(collision.origin)
+            parts.append(mesh)
+        if not parts:
+            raise ValueError(f"{self.config.urdf_path}: link {link_name!r} has no collision geometry")
+        return parts
+
+    def __repr__(self) -> str:
+        return (
+            f"Robot({self.name!r}, {self.nq} arm joints, skeleton {list(self.skeleton_frames)}, "
+            f"radii {self.radii.tolist()})"
+        )

@@ -1,0 +1,133 @@
+"""Self-filter, SPEC section 3: remove the robot's own points from the cloud.
+
+A point is the robot's own when it lies inside a skeleton capsule inflated by the padding
+(|O - P| <= R_k + padding) or within the padding of (or inside) a posed collision mesh of one
+of the configuration's envelope links. What is left is the obstacle space S_all.
+
+The collision geometry is kept per URDF ``<collision>`` part, each in its link's frame, in an
+Open3D ``RaycastingScene`` built once per robot; each frame, the points near a part (inside
+its bounding sphere plus the padding) are moved into the link frame and queried for their
+signed distance, so no mesh is re-posed or rebuilt per frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from .distance import check_points, project_onto_segments
+from .robot import Robot
+
+__all__ = ["EnvelopePart", "SelfFilter", "remove_robot"]
+
+
+@dataclass(frozen=True)
+class EnvelopePart:
+    """One closed collision part of a link, ready for signed-distance queries.
+
+    Attributes:
+        link: the URDF link whose frame the part is in.
+        scene: Open3D ``RaycastingScene`` holding the part's triangles (link frame, m).
+        center_link: (3,) bounding-sphere centre, link frame, m. radius: its radius, m.
+    """
+
+    link: str
+    scene: o3d.t.geometry.RaycastingScene
+    center_link: np.ndarray
+    radius: float
+
+
+def _envelope_parts(robot: Robot) -> list[EnvelopePart]:
+    parts = robot.cache.get("selffilter.parts")
+    if parts is None:
+        parts = []
+        for link, meshes in robot.collision_meshes.items():
+            for mesh in meshes:
+                scene = o3d.t.geometry.RaycastingScene()
+                scene.add_triangles(
+                    o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                    o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)),
+                )
+                vertices = np.asarray(mesh.vertices)
+                center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+                radius = float(np.linalg.norm(vertices - center, axis=1).max())
+                parts.append(EnvelopePart(link, scene, center, radius))
+        robot.cache["selffilter.parts"] = parts
+    return parts
+
+
+class SelfFilter:
+    """Removes a robot's own points; build once, call per frame.
+
+    Args:
+        robot: the ``Robot``; its envelope links' collision parts are loaded on first use
+            and cached in ``robot.cache``.
+        padding: inflation, m (None: the robot configuration's padding).
+    """
+
+    def __init__(self, robot: Robot, padding: float | None = None):
+        self.robot = robot
+        self.padding = robot.padding if padding is None else float(padding)
+        if not np.isfinite(self.padding) or self.padding < 0:
+            raise ValueError(f"padding must be >= 0 (m), got {padding!r}")
+        self.parts = _envelope_parts(robot)
+        self._links = sorted({p.link for p in self.parts})
+
+    def robot_mask(self, points_base: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(N,) True for the points that belong to the robot at configuration q.
+
+        Args:
+            points_base: (N, 3) points, base frame, m.
+            q: (n_q,) arm configuration, rad.
+        """
+        points = check_points(points_base, "points_base")
+        q = self.robot.check_q(q)
+        inside = np.zeros(points.shape[0], dtype=bool)
+        if points.shape[0] == 0:
+            return inside
+        skeleton = self.robot.skeleton_points(q)
+        proj = project_onto_segments(points, skeleton, self.robot.radii)
+        inside |= (proj.envelope_distance <= self.padding).any(axis=1)
+        if not self.parts:
+            return inside
+        poses = self.robot.link_poses(q, self._links)
+        for part in self.parts:
+            T = poses[part.link]
+            rotation, translation = T[:3, :3], T[:3, 3]
+            center_base = rotation @ part.center_link + translation
+            reach = part.radius + self.padding
+            offset = points - center_base
+            near = np.flatnonzero(~inside & (np.einsum("ij,ij->i", offset, offset) <= reach * reach))
+            if near.size == 0:
+                continue
+            p_link = (points[near] - translation) @ rotation
+            signed = part.scene.compute_signed_distance(
+                o3d.core.Tensor(p_link.astype(np.float32))
+            ).numpy()
+            inside[near[signed <= self.padding]] = True
+        return inside
+
+    def __call__(self, points_base: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(kept_points (M, 3), keep_mask (N,)): the obstacle space S_all and which points it kept."""
+        points = check_points(points_base, "points_base")
+        keep = ~self.robot_mask(points, q)
+        return points[keep], keep
+
+
+def remove_robot(
+    points_base: np.ndarray, robot: Robot, q: np.ndarray, padding: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Remove the robot's own points (SPEC 3).
+
+    Args:
+        points_base: (N, 3) points, base frame, m.
+        robot: the ``Robot``. q: (n_q,) its configuration at the points' timestamp, rad.
+        padding: inflation of every envelope, m (None: the configuration's padding).
+
+    Returns:
+        (kept_points, keep_mask): the (M, 3) obstacle points and the (N,) bool mask of the
+        points kept (``~keep_mask`` were removed as the robot's own).
+    """
+    return SelfFilter(robot, padding)(points_base, q)

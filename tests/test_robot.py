@@ -1,0 +1,128 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mjca
+from mjca.robot import RobotConfig, find_package_file
+
+
+def random_q(robot, rng):
+    return rng.uniform(robot.lower, robot.upper)
+
+
+def test_bundled_panda(panda):
+    assert "panda" in mjca.bundled_robots()
+    assert panda.nq == 7 and panda.joint_names[0] == "panda_joint1"
+    assert panda.skeleton_frames[-1] == "panda_hand_tcp"
+    assert panda.radii.shape == (len(panda.skeleton_frames) - 1,)
+    np.testing.assert_allclose(panda.velocity_limits, [2.175] * 4 + [2.61] * 3)
+    assert panda.lower[3] == pytest.approx(-3.0718) and panda.upper[5] == pytest.approx(3.7525)
+    assert "site-packages" in str(panda.config.urdf_path) or panda.config.urdf_path.is_file()
+
+
+def test_pinocchio_matches_yourdfpy_on_every_link(panda, rng):
+    urdf = panda.urdf
+    base = urdf.base_link
+    for _ in range(100):
+        q = random_q(panda, rng)
+        cfg = panda.full_configuration(q)
+        urdf.update_cfg({name: cfg[name] for name in urdf.actuated_joint_names})
+        poses = panda.link_poses(q)
+        for link, T in poses.items():
+            expected = urdf.get_transform(link, base)
+            np.testing.assert_allclose(T, expected, atol=1e-9, err_msg=link)
+
+
+def test_skeleton_points_are_frame_origins(panda, rng):
+    urdf = panda.urdf
+    q = random_q(panda, rng)
+    cfg = panda.full_configuration(q)
+    urdf.update_cfg({name: cfg[name] for name in urdf.actuated_joint_names})
+    expected = np.array([urdf.get_transform(f, urdf.base_link)[:3, 3] for f in panda.skeleton_frames])
+    np.testing.assert_allclose(panda.skeleton_points(q), expected, atol=1e-9)
+
+
+def test_skeleton_jacobians_against_finite_differences(panda, rng):
+    q = random_q(panda, rng)
+    jac = panda.skeleton_jacobians(q)
+    h = 1e-6
+    for i in range(panda.nq):
+        dq = np.zeros(panda.nq)
+        dq[i] = h
+        fd = (panda.skeleton_points(q + dq) - panda.skeleton_points(q - dq)) / (2 * h)
+        np.testing.assert_allclose(jac[:, :, i], fd, atol=1e-7)
+
+
+def test_mass_matrix_is_symmetric_positive_definite(panda, rng):
+    m = panda.mass_matrix(random_q(panda, rng))
+    np.testing.assert_allclose(m, m.T)
+    assert np.linalg.eigvalsh(m).min() > 0
+
+
+def test_collision_meshes_are_closed(panda):
+    meshes = panda.collision_meshes
+    assert {"panda_link0", "panda_hand", "panda_leftfinger", "panda_rightfinger"} <= set(meshes)
+    assert all(part.is_watertight for parts in meshes.values() for part in parts)
+
+
+def test_find_package_file():
+    path = find_package_file("example-robot-data", "panda_description/urdf/panda.urdf")
+    assert path.is_file() and path.name == "panda.urdf"
+    with pytest.raises(ValueError, match="not installed"):
+        find_package_file("no-such-distribution-xyz", "a.urdf")
+
+
+def write_config(tmp_path: Path, **changes) -> Path:
+    src = Path(mjca.robot.__file__).parent / "data"  # not used: the bundled file is read via resources
+    from importlib import resources
+
+    text = (resources.files("mjca.data") / "robots" / "panda.toml").read_text()
+    for old, new in changes.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "old, new, match",
+    [
+        ('"panda_joint7"]', '"panda_joint77"]', "panda_joint77"),
+        ('"panda_hand_tcp"]', '"panda_tool"]', "panda_tool"),
+        ('path = "robots/panda_description/urdf/panda.urdf"', 'path = "robots/none.urdf"', "none.urdf"),
+        ('package = "example-robot-data"', 'package = "example-robot-data"\nunused = 1', None),
+        ('radii = [0.10, 0.10, 0.09]', "radii = [0.10, 0.10]", "radii"),
+        ('radii = [0.10, 0.10, 0.09]', "radii = [0.10, -0.10, 0.09]", "radii"),
+        ('padding = 0.03', "padding = -0.01", "padding"),
+        ('panda_finger_joint1 = 0.04', "panda_fingers = 0.04", "panda_fingers"),
+        ('"panda_rightfinger"]', '"panda_thumb"]', "panda_thumb"),
+    ],
+)
+def test_bad_configurations(tmp_path, old, new, match):
+    path = write_config(tmp_path, **{old: new})
+    if match is None:
+        assert mjca.Robot.load(path).nq == 7
+        return
+    with pytest.raises(ValueError, match=match):
+        mjca.Robot.load(path)
+
+
+def test_urdf_relative_to_the_toml(tmp_path, panda):
+    path = write_config(tmp_path, **{
+        'package = "example-robot-data"\n': "",
+        'path = "robots/panda_description/urdf/panda.urdf"': f'path = "{panda.config.urdf_path}"',
+    })
+    assert mjca.Robot.load(path).nq == 7
+
+
+def test_missing_paths_and_bad_q(panda, tmp_path):
+    with pytest.raises(ValueError, match="nope.toml"):
+        mjca.Robot.load(tmp_path / "nope.toml")
+    with pytest.raises(ValueError, match="q must have 7 values"):
+        panda.skeleton_points(np.zeros(6))
+    with pytest.raises(ValueError, match="finite"):
+        panda.skeleton_points(np.array([0, 0, 0, np.nan, 0, 0, 0]))
+    with pytest.raises(ValueError, match="panda_nope"):
+        panda.frame_pose(np.zeros(7), "panda_nope")
