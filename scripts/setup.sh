@@ -6,7 +6,8 @@ cd "$(dirname "$0")/.."
 VENV="${VENV:-.venv}"
 PYTHON="${PYTHON:-python3}"
 
-# Open3D loads libusb-1.0 at import time (Debian: libusb-1.0-0).
+# Open3D loads libusb-1.0 at import time (Debian: libusb-1.0-0). ldconfig lives in sbin.
+export PATH="$PATH:/usr/sbin:/sbin"
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
     echo "mjca setup: installing libusb-1.0-0 (needed by Open3D) with apt-get" >&2
