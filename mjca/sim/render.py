@@ -42,12 +42,20 @@ class DepthRenderer:
         self._z_per_range = 1.0 / np.linalg.norm(directions, axis=1)
         self._directions_camera = directions * self._z_per_range[:, None]
 
-    def render(self, meshes_base: list[trimesh.Trimesh], T_base_camera: np.ndarray) -> np.ndarray:
-        """(H, W) float32 z-depth in m of the meshes seen from T_base_camera; 0 where nothing is hit.
+    def render(
+        self, meshes_base: list[trimesh.Trimesh], T_base_camera: np.ndarray, *, with_incidence: bool = False
+    ):
+        """Render the z-depth of the meshes seen from T_base_camera.
 
         Args:
             meshes_base: triangle meshes in the base frame, m.
             T_base_camera: (4, 4) pose of the optical camera frame in the base frame.
+            with_incidence: also return each pixel's |cos| of the angle between its ray and
+                the surface normal it hit (1 head-on, 0 grazing; 0 where nothing is hit).
+
+        Returns:
+            (H, W) float32 depth, m, 0 where nothing is hit; and with ``with_incidence`` the
+            (H, W) float32 cosines too.
         """
         T = check_transform(T_base_camera, "T_base_camera")
         scene = o3d.t.geometry.RaycastingScene()
@@ -59,6 +67,13 @@ class DepthRenderer:
         origins = np.broadcast_to(T[:3, 3], self._directions_camera.shape)
         directions = self._directions_camera @ T[:3, :3].T
         rays = o3d.core.Tensor(np.hstack([origins, directions]).astype(np.float32))
-        t_hit = scene.cast_rays(rays)["t_hit"].numpy().astype(np.float64)
-        depth = np.where(np.isfinite(t_hit), t_hit * self._z_per_range, 0.0)
-        return depth.reshape(self.intrinsics.height, self.intrinsics.width).astype(np.float32)
+        hits = scene.cast_rays(rays)
+        t_hit = hits["t_hit"].numpy().astype(np.float64)
+        hit = np.isfinite(t_hit)
+        shape = (self.intrinsics.height, self.intrinsics.width)
+        depth = np.where(hit, t_hit * self._z_per_range, 0.0).reshape(shape).astype(np.float32)
+        if not with_incidence:
+            return depth
+        normals = hits["primitive_normals"].numpy()
+        cosine = np.abs(np.einsum("ij,ij->i", normals, directions))
+        return depth, np.where(hit, cosine, 0.0).reshape(shape).astype(np.float32)

@@ -1,0 +1,75 @@
+"""A Kinect V2 (time-of-flight) depth noise model for rendered frames.
+
+Where the numbers come from:
+- Axial noise: Fankhauser et al., "Kinect v2 for Mobile Robot Navigation: Evaluation and
+  Modeling" (ICAR 2015) fit the standard deviation of a Kinect V2 pixel's depth, in mm, as
+  sigma_z(z, theta) = 1.5 - 0.5 z + 0.3 z^2 + 0.1 z^1.5 theta^2 / (pi/2 - theta)^2, z in m and
+  theta the angle of incidence (about 1.3 mm at 1 m head-on, 4.3 mm at 4 m). A floor of 0.5 mm
+  keeps it positive below their fitted range.
+- Flying (mixed) pixels: a ToF pixel straddling a depth edge integrates both surfaces and
+  reports a depth in between. Here each pixel next to a jump of more than ``edge_jump`` (m)
+  towards a 4-neighbour becomes, with probability ``flying_probability``, a mix
+  a d + (1 - a) d_neighbour with a ~ U(0.1, 0.9) (Fankhauser et al. and Lachat et al. 2015
+  report such mixed pixels along every silhouette).
+- Invalid pixels: the sensor returns 0 where the return is too weak: at grazing incidence
+  (beyond ``max_incidence_deg``, 80 degrees by default, where Fankhauser's fit diverges) and as
+  random drop-outs (``dropout_probability``, 0.3 %).
+- Quantisation: the driver publishes uint16 millimetres; ``to_millimetres`` rounds.
+Lateral noise (about one pixel) is not modelled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["KinectV2Noise", "to_millimetres"]
+
+
+def to_millimetres(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 mm from float m: rounded, 0 where invalid or out of the uint16 range."""
+    z = np.asarray(depth_m, dtype=np.float64)
+    mm = np.round(np.where(np.isfinite(z) & (z > 0), z, 0.0) * 1000.0)
+    return np.where(mm <= 65535, mm, 0).astype(np.uint16)
+
+
+@dataclass(frozen=True)
+class KinectV2Noise:
+    """Kinect V2 noise; ``apply`` turns an exact rendered depth image into a noisy one."""
+
+    flying_probability: float = 0.5
+    edge_jump: float = 0.05
+    dropout_probability: float = 0.003
+    max_incidence_deg: float = 80.0
+
+    def axial_sigma(self, depth_m: np.ndarray, cos_incidence: np.ndarray) -> np.ndarray:
+        """(H, W) standard deviation of the depth, m (Fankhauser et al. 2015)."""
+        z = np.asarray(depth_m, dtype=np.float64)
+        theta = np.arccos(np.clip(cos_incidence, 0.0, 1.0))
+        theta = np.minimum(theta, np.deg2rad(self.max_incidence_deg))
+        sigma_mm = 1.5 - 0.5 * z + 0.3 * z**2 + 0.1 * z**1.5 * theta**2 / (np.pi / 2 - theta) ** 2
+        return np.maximum(sigma_mm, 0.5) * 1e-3
+
+    def apply(self, depth_m: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(H, W) float64 noisy depth, m (0 = invalid), from exact depth and incidence cosines."""
+        z = np.asarray(depth_m, dtype=np.float64)
+        hit = z > 0
+        noisy = np.where(hit, z + rng.standard_normal(z.shape) * self.axial_sigma(z, cos_incidence), 0.0)
+        # mixed pixels: mix with the 4-neighbour across the largest jump
+        best_jump = np.zeros_like(z)
+        partner = np.zeros_like(z)
+        padded = np.pad(z, 1, mode="edge")
+        h, w = z.shape
+        for dv, du in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            neighbour = padded[1 + dv : 1 + dv + h, 1 + du : 1 + du + w]
+            jump = np.where(neighbour > 0, np.abs(neighbour - z), 0.0)
+            better = jump > best_jump
+            best_jump = np.where(better, jump, best_jump)
+            partner = np.where(better, neighbour, partner)
+        flying = hit & (best_jump > self.edge_jump) & (rng.random(z.shape) < self.flying_probability)
+        mix = rng.uniform(0.1, 0.9, z.shape)
+        noisy = np.where(flying, mix * noisy + (1.0 - mix) * partner, noisy)
+        grazing = cos_incidence < np.cos(np.deg2rad(self.max_incidence_deg))
+        dropped = rng.random(z.shape) < self.dropout_probability
+        return np.where(hit & ~grazing & ~dropped, noisy, 0.0)

@@ -1,0 +1,101 @@
+import numpy as np
+import pytest
+import trimesh
+
+import mjca
+from mjca.sim.noise import KinectV2Noise, to_millimetres
+from mjca.sim.render import DepthRenderer
+from mjca.sim.scenario import ObstacleSpec
+from mjca.sim.truth import envelope_clearance, point_box_distance, segment_box_distance, segment_segment_distance
+
+
+def test_renderer_against_ray_sphere_intersection():
+    intr = mjca.CameraIntrinsics.kinect_v2()
+    T = mjca.look_at((1.5, 0.2, 0.8), (0.3, 0.0, 0.4))
+    center, radius = np.array([0.35, 0.05, 0.45]), 0.12
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=radius).apply_translation(center)
+    depth, cosine = DepthRenderer(intr).render([sphere], T, with_incidence=True)
+    # closed form through integer pixel centres: ray d = ((u - cx)/fx, (v - cy)/fy, 1), z = t
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
+    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
+    c_cam = T[:3, :3].T @ (center - T[:3, 3])
+    a = (d * d).sum(-1)
+    b = -2 * (d @ c_cam)
+    c = c_cam @ c_cam - radius**2
+    disc = b * b - 4 * a * c
+    hit = disc > 0
+    t = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0)
+    inner = disc > 0.05 * disc.max()  # away from the silhouette, where facets decide hit or miss
+    assert inner.sum() > 500
+    np.testing.assert_allclose(depth[inner], t[inner], atol=2e-4)
+    assert (depth[disc < -1e-3] == 0).all()
+    # head-on at the sphere's centre pixel
+    assert cosine[inner].max() > 0.99
+
+
+def test_renderer_points_land_on_the_surface():
+    intr = mjca.CameraIntrinsics(512, 424, 365.5, 365.5, 254.9, 205.4, distortion=(0.09, -0.27, 0.001, -0.0005, 0.09))
+    T = mjca.look_at((1.5, 0.0, 0.5), (0.0, 0.0, 0.5))
+    box = trimesh.creation.box(extents=(0.02, 2.0, 2.0))  # a wall at x = 0 (+- 1 cm)
+    depth = DepthRenderer(intr).render([box], T)
+    p = mjca.transform_points(T, mjca.depth_to_points(depth.astype(np.float64), intr))
+    np.testing.assert_allclose(p[:, 0], 0.01, atol=1e-5)
+
+
+def test_noise_model(rng):
+    z = np.full((100, 100), 2.0)
+    z[:, 50:] = 3.0
+    cosine = np.ones_like(z)
+    noise = KinectV2Noise()
+    noisy = noise.apply(z, cosine, rng)
+    interior = noisy[:, 5:45]
+    interior = interior[interior > 0]
+    sigma = 1.5 - 0.5 * 2 + 0.3 * 4  # Fankhauser et al. at 2 m, head-on: 1.7 mm
+    assert np.std(interior - 2.0) == pytest.approx(sigma * 1e-3, rel=0.1)
+    edge = noisy[:, 49:51]
+    mixed = (edge > 2.05) & (edge < 2.95)
+    assert 0.2 < mixed.mean() < 0.8  # flying pixels at the depth edge, about half of them
+    assert 0.0005 < (noisy == 0).mean() < 0.01  # drop-outs
+    grazing = noise.apply(z, np.full_like(z, 0.1), rng)
+    assert (grazing == 0).all()
+    mm = to_millimetres(np.array([[0.0, 1.2344, np.nan, 70.0]]))
+    assert mm.dtype == np.uint16 and mm.tolist() == [[0, 1234, 0, 0]]
+
+
+def test_segment_segment_distance_against_sampling(rng):
+    s = np.linspace(0, 1, 2001)
+    for _ in range(20):
+        p0, p1, q0, q1 = rng.uniform(-1, 1, (4, 3))
+        if rng.random() < 0.2:
+            q1 = q0.copy()
+        a = p0 + s[:, None] * (p1 - p0)
+        b = q0 + s[:, None] * (q1 - q0)
+        brute = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min()
+        assert segment_segment_distance(p0, p1, q0, q1) == pytest.approx(brute, abs=2e-6)
+    # parallel segments
+    assert segment_segment_distance(np.zeros(3), np.array([1.0, 0, 0]), np.array([0.5, 0.3, 0]), np.array([2.0, 0.3, 0])) == pytest.approx(0.3)
+
+
+def test_box_distances_against_sampling(rng):
+    center, size = np.array([0.1, -0.2, 0.3]), np.array([0.2, 0.1, 0.4])
+    assert point_box_distance(np.array([0.1, -0.2, 0.3]), center, size)[0] == pytest.approx(-0.05)
+    assert point_box_distance(np.array([0.5, -0.2, 0.3]), center, size)[0] == pytest.approx(0.3)
+    s = np.linspace(0, 1, 20001)
+    for _ in range(10):
+        a, b = rng.uniform(-1, 1, (2, 3))
+        brute = point_box_distance(a + s[:, None] * (b - a), center, size).min()
+        assert segment_box_distance(a, b, center, size) == pytest.approx(brute, abs=1e-6)
+
+
+def test_envelope_clearance_of_shapes():
+    skeleton = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    radii = np.array([0.1])
+    path = np.array([[0.0, 0.5, 0.6, 0.0]])
+    sphere = ObstacleSpec("sphere", path, radius=0.05)
+    assert envelope_clearance(sphere, 0.0, skeleton, radii) == pytest.approx((0.6 - 0.1 - 0.05, 0))
+    capsule = ObstacleSpec("capsule", path, radius=0.05, length=0.4, axis=np.array([0.0, 1.0, 0.0]))
+    assert envelope_clearance(capsule, 0.0, skeleton, radii)[0] == pytest.approx(0.4 - 0.1 - 0.05)
+    box = ObstacleSpec("box", path, size=np.array([0.2, 0.2, 0.2]))
+    assert envelope_clearance(box, 0.0, skeleton, radii)[0] == pytest.approx(0.5 - 0.1, abs=1e-9)
+    moving = ObstacleSpec("sphere", np.array([[0.0, 0.5, 1.0, 0.0], [1.0, 0.5, 0.2, 0.0]]), radius=0.05)
+    assert moving.center(-1.0)[1] == 1.0 and moving.center(0.5)[1] == pytest.approx(0.6) and moving.center(9.0)[1] == 0.2
