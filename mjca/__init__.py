@@ -9,10 +9,27 @@ The stages of the method, one module each (see ``../shared/SPEC.md``)::
     distance    point-to-skeleton distance (SPEC 4)
     forces      repulsive forces at the skeleton joints (SPEC 5-6)
     pipeline    one depth frame + q -> obstacles, distance, forces (SPEC 1-6)
+    control     forces -> smooth joint velocity commands (SPEC 7)
+
+Around them: ``mjca.io`` (MCAP recordings in and out), ``mjca.sim`` (rendered Kinect
+sessions in closed loop), ``mjca.evaluate`` and ``mjca.plot``.
 """
 
 from .camera import CameraIntrinsics, depth_to_points, flying_pixel_mask
 from .cloud import crop_mask, mean_neighbor_distances, statistical_outlier_mask, voxel_downsample
+from .control import (
+    STATES,
+    Command,
+    ControlParams,
+    Controller,
+    HoldTask,
+    PolygonTask,
+    SavitzkyGolay,
+    TrajectoryTask,
+    limit_joint_velocity,
+    repulsive_torque,
+    savgol_coefficients,
+)
 from .distance import DistanceResult, skeleton_distance
 from .forces import JointForces, joint_forces, merge_forces, repulsion_magnitude, split_force
 from .params import PipelineParams
@@ -24,6 +41,17 @@ from .transforms import look_at, transform_points
 __version__ = "0.1.0"
 
 __all__ = [
+    "STATES",
+    "Command",
+    "ControlParams",
+    "Controller",
+    "HoldTask",
+    "PolygonTask",
+    "SavitzkyGolay",
+    "TrajectoryTask",
+    "limit_joint_velocity",
+    "repulsive_torque",
+    "savgol_coefficients",
     "CameraIntrinsics",
     "DistanceResult",
     "FrameResult",
