@@ -217,8 +217,8 @@ def flying_pixel_mask(
     depth: np.ndarray,
     intrinsics: CameraIntrinsics | None = None,
     *,
-    abs_threshold: float = 0.02,
-    rel_threshold: float = 0.03,
+    abs_threshold: float = 0.015,
+    rel_threshold: float = 0.015,
     max_fraction: float = 0.5,
 ) -> np.ndarray:
     """Image-space filter for flying (mixed) pixels at depth discontinuities; True = keep.
@@ -230,6 +230,13 @@ def flying_pixel_mask(
     by more than ``max(abs_threshold, rel_threshold * depth)``, or when it has no valid
     neighbour at all. A pixel on an edge's true side has at most 3 of 8 neighbours across the
     edge and stays; a mixed pixel differs from both sides and goes.
+
+    The defaults, max(1.5 cm, 1.5 %), were measured on rendered Kinect V2 frames of a hand in
+    front of the Panda (``mjca.sim``): with max(2 cm, 3 %) a pixel mixed 90:10 between the arm
+    and a hand 40 cm in front of it stays (it is 4 cm off the arm, within 3 % of 1.8 m) and
+    becomes a phantom obstacle 3-6 cm from the arm, beyond the self-filter's padding; at
+    1.5 cm / 1.5 % no phantom was left in 24 frames and no more good pixels were lost
+    (5.4 % of a noise-free frame, nearly all on the far floor at grazing incidence).
 
     Args:
         depth: (H, W) ``uint16`` mm or float m.

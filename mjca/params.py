@@ -103,8 +103,8 @@ class PipelineParams:
     """
 
     flying_pixels: bool = True
-    flying_abs_threshold: float = 0.02
-    flying_rel_threshold: float = 0.03
+    flying_abs_threshold: float = 0.015
+    flying_rel_threshold: float = 0.015
     flying_max_fraction: float = 0.5
     crop_lower: tuple[float, float, float] = (-1.2, -1.2, 0.03)
     crop_upper: tuple[float, float, float] = (1.2, 1.2, 1.6)

@@ -1,0 +1,323 @@
+"""The closed loop: a rendered Kinect session driving the same Pipeline and Controller a real
+robot would use, recorded like a real capture, with the ground truth beside it.
+
+Timing: control at ``control_rate`` (500 Hz), camera at ``camera.rate`` (30 Hz). A frame is
+taken at the control tick nearest to each camera time; its result reaches the controller
+``camera.delay`` s later (default one camera period: acquisition plus processing). The arm is
+a velocity-controlled robot whose joint velocity follows the command with a first-order lag
+of time constant ``velocity_lag`` (20 ms), integrated at the control rate and held inside its
+position limits. Everything random (noise) comes from one generator seeded by the scenario.
+
+The recording holds:
+- the inputs in ROS 2 conventions, as kinect2_bridge and a robot driver record them:
+  ``/kinect2/sd/image_depth`` (``sensor_msgs/msg/Image``, 16UC1 mm), ``/kinect2/sd/camera_info``,
+  ``/joint_states`` at every control tick, ``/tf_static`` (base to camera);
+- the pipeline's and controller's outputs (``/mjca/...``, see ``mjca.io.output``);
+- the ground truth: ``/sim/obstacles`` (``foxglove.SceneUpdate``, at the camera rate) and
+  ``/sim/clearance`` (JSON, every control step).
+The loop perceives exactly the uint16 frame it records, at the joint state it records, so
+``mjca filter`` on the recording reproduces the loop's forces.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import trimesh
+
+from ..camera import CameraIntrinsics
+from ..control import ControlParams, Controller, HoldTask, PolygonTask
+from ..params import dataclass_from_table
+from ..pipeline import Pipeline
+from ..robot import Robot
+from ..transforms import look_at
+from .noise import KinectV2Noise, to_millimetres
+from .render import DepthRenderer, robot_meshes_base
+from .scenario import ObstacleSpec, Scenario
+from .truth import envelope_clearance, mesh_clearance
+
+__all__ = ["SimulationSummary", "ClosedLoop", "simulate", "CLEARANCE_SCHEMA", "SIM_TOPICS"]
+
+SIM_TOPICS = {
+    "depth": "/kinect2/sd/image_depth",
+    "camera_info": "/kinect2/sd/camera_info",
+    "joints": "/joint_states",
+    "tf_static": "/tf_static",
+    "obstacles": "/sim/obstacles",
+    "clearance": "/sim/clearance",
+}
+CAMERA_FRAME = "kinect2_ir_optical_frame"
+
+#: ``/sim/clearance``: the ground truth at every control step.
+CLEARANCE_SCHEMA = {
+    "title": "mjca.SimClearance",
+    "description": "Ground truth of a simulated session at one control step",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        },
+        "clearance_m": {"type": "number", "description": "Obstacle surfaces to envelope capsules, m; null without obstacles"},
+        "nearest_obstacle": {"type": "integer", "description": "Index of the nearest obstacle, -1 without obstacles"},
+        "mesh_clearance_m": {"type": "number", "description": "Obstacle surfaces to collision meshes, m (null when far)"},
+        "collision": {"type": "boolean", "description": "An obstacle touches the robot's collision meshes"},
+        "static_clearance_m": {"type": "number", "description": "Clearance to a robot that stayed at q0, m"},
+        "ee_error_m": {"type": "number", "description": "End-effector to the task's desired point, m"},
+        "end_effector": {"type": "array", "items": {"type": "number"}},
+        "task": {"type": "string", "description": "hold or polygon"},
+        "state": {"type": "string", "description": "The controller's state"},
+    },
+}
+
+# Mesh clearance is computed where the capsules are this close (m); farther, no contact.
+_MESH_CHECK_DISTANCE = 0.25
+
+
+@dataclass(frozen=True)
+class SimulationSummary:
+    """What a finished (or interrupted) simulation wrote."""
+
+    path: Path
+    frames: int
+    steps: int
+    complete: bool
+    min_clearance_m: float
+    collision: bool
+    avoid_entries: int
+
+
+def _static_meshes(scenario: Scenario) -> list[trimesh.Trimesh]:
+    meshes = []
+    if scenario.floor:
+        floor = trimesh.creation.box(extents=(8.0, 8.0, 0.02))
+        floor.apply_translation((0.0, 0.0, -0.01))
+        meshes.append(floor)
+    if scenario.walls:
+        for extents, center in (((0.05, 6.0, 3.0), (-1.6, 0.0, 1.5)),
+                                ((6.0, 0.05, 3.0), (0.0, 2.2, 1.5)),
+                                ((6.0, 0.05, 3.0), (0.0, -2.2, 1.5))):
+            wall = trimesh.creation.box(extents=extents)
+            wall.apply_translation(center)
+            meshes.append(wall)
+    return meshes
+
+
+class ClosedLoop:
+    """One scenario's simulated robot, camera and controller, stepped at the control rate.
+
+    Args:
+        scenario: the parsed ``Scenario``.
+        robot: optional pre-loaded robot (must be the scenario's).
+    """
+
+    def __init__(self, scenario: Scenario, robot: Robot | None = None):
+        self.scenario = scenario
+        self.robot = robot or Robot.load(scenario.robot)
+        robot = self.robot
+        self.q0 = robot.home if scenario.q0 is None else robot.check_q(scenario.q0, "robot.q0")
+        self.intrinsics = CameraIntrinsics.kinect_v2()
+        self.T_base_camera = look_at(scenario.camera.position, scenario.camera.look_at)
+        self.pipeline_params = scenario.pipeline
+        self.pipeline = Pipeline(robot, self.intrinsics, self.T_base_camera, scenario.pipeline)
+        where = f"{scenario.source or scenario.name}: [control]"
+        control = dict(scenario.control)
+        control.setdefault("control_rate", scenario.control_rate)
+        control.setdefault("rho", scenario.pipeline.rho)
+        self.control_params = dataclass_from_table(ControlParams, control, where)
+        if scenario.task.type == "hold":
+            self.task = HoldTask(robot.end_effector(self.q0))
+        else:
+            t = scenario.task
+            self.task = PolygonTask(t.center, t.radius, t.sides, t.normal, t.period)
+        self.controller = Controller(robot, self.task, self.control_params)
+        self.renderer = DepthRenderer(self.intrinsics)
+        self.noise = KinectV2Noise() if scenario.camera.noise == "kinect_v2" else None
+        self.rng = np.random.default_rng(scenario.seed)
+        self.static_meshes = _static_meshes(scenario)
+        self.skeleton0 = robot.skeleton_points(self.q0)
+        self.dt = 1.0 / self.control_rate
+
+    @property
+    def control_rate(self) -> float:
+        return self.control_params.control_rate
+
+    def render(self, q: np.ndarray, t: float) -> np.ndarray:
+        """(H, W) uint16 mm depth of the scene at (q, t), noise applied."""
+        meshes = robot_meshes_base(self.robot, q) + self.static_meshes
+        meshes += [o.mesh(t) for o in self.scenario.obstacles]
+        depth, cosine = self.renderer.render(meshes, self.T_base_camera, with_incidence=True)
+        if self.noise is not None:
+            depth = self.noise.apply(depth, cosine, self.rng)
+        return to_millimetres(depth)
+
+    def clearance(self, q: np.ndarray, t: float) -> tuple[float, int, float | None, float]:
+        """(clearance, nearest obstacle, mesh clearance or None, static clearance) at (q, t), m."""
+        skeleton = self.robot.skeleton_points(q)
+        best, nearest, static = math.inf, -1, math.inf
+        for i, obstacle in enumerate(self.scenario.obstacles):
+            c, _ = envelope_clearance(obstacle, t, skeleton, self.robot.radii)
+            if c < best:
+                best, nearest = c, i
+            static = min(static, envelope_clearance(obstacle, t, self.skeleton0, self.robot.radii)[0])
+        mesh = None
+        if nearest >= 0 and best < _MESH_CHECK_DISTANCE:
+            mesh = min(
+                mesh_clearance(o, t, self.robot, q)
+                for o in self.scenario.obstacles
+                if envelope_clearance(o, t, skeleton, self.robot.radii)[0] < _MESH_CHECK_DISTANCE
+            )
+        return best, nearest, mesh, static
+
+
+def _obstacle_scene(obstacles: tuple[ObstacleSpec, ...], t: float, frame_id: str):
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from scipy.spatial.transform import Rotation
+
+    update = SceneUpdate()
+    sec, nsec = divmod(int(round(t * 1e9)), 1_000_000_000)
+    for i, obstacle in enumerate(obstacles):
+        entity = update.entities.add()
+        entity.timestamp.seconds, entity.timestamp.nanos = sec, nsec
+        entity.frame_id = frame_id
+        entity.id = obstacle.name or f"obstacle_{i}"
+        c = obstacle.center(t)
+
+        def pose(p, target, position, orientation=(0.0, 0.0, 0.0, 1.0)):
+            p.position.x, p.position.y, p.position.z = (float(v) for v in position)
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = (float(v) for v in orientation)
+
+        color = (0.9, 0.4, 0.1, 0.6)
+        if obstacle.shape == "box":
+            cube = entity.cubes.add()
+            pose(cube.pose, None, c)
+            cube.size.x, cube.size.y, cube.size.z = (float(v) for v in obstacle.size)
+            cube.color.r, cube.color.g, cube.color.b, cube.color.a = color
+            continue
+        ends = [c] if obstacle.shape == "sphere" else list(obstacle.segment(t))
+        for end in ends:
+            sphere = entity.spheres.add()
+            pose(sphere.pose, None, end)
+            sphere.size.x = sphere.size.y = sphere.size.z = 2.0 * obstacle.radius
+            sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = color
+        if obstacle.shape == "capsule":
+            cylinder = entity.cylinders.add()
+            rotation, _ = Rotation.align_vectors([obstacle.axis], [[0.0, 0.0, 1.0]])
+            pose(cylinder.pose, None, c, rotation.as_quat())
+            cylinder.size.x = cylinder.size.y = 2.0 * obstacle.radius
+            cylinder.size.z = obstacle.length
+            cylinder.bottom_scale = cylinder.top_scale = 1.0
+            cylinder.color.r, cylinder.color.g, cylinder.color.b, cylinder.color.a = color
+    return update
+
+
+def simulate(
+    scenario: Scenario,
+    out_path: str | Path,
+    *,
+    robot: Robot | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> SimulationSummary:
+    """Run a scenario in closed loop and record it to ``out_path`` (an MCAP file).
+
+    The file is written atomically; an interrupt (KeyboardInterrupt) or error closes the
+    steps finished so far into a valid MCAP (metadata ``complete = false``) and propagates.
+
+    Args:
+        scenario: the ``Scenario``. out_path: the output MCAP. robot: optional pre-loaded robot.
+        progress: called with the fraction done (0..1) about ten times a simulated second.
+    """
+    from ..io.output import SessionWriter, check_output_path
+    from ..io.ros2_write import ROS2_SCHEMAS, Ros2Encoder
+
+    out_path = check_output_path(out_path)
+    loop = ClosedLoop(scenario, robot)
+    robot, controller, pipeline = loop.robot, loop.controller, loop.pipeline
+    base = robot.urdf.base_link
+    dt = loop.dt
+    n_steps = int(round(scenario.duration / dt))
+    period = scenario.camera.period
+    frame_ticks = {int(round(k * period / dt)) for k in range(int(scenario.duration / period) + 1)}
+    delay_ticks = max(0, int(round(scenario.camera.delay / dt)))
+    encoder = Ros2Encoder()
+    names = robot.joint_names
+    lag = scenario.velocity_lag
+    blend = 1.0 - math.exp(-dt / lag) if lag > 0 else 1.0
+    q = loop.q0.copy()
+    qd = np.zeros(robot.nq)
+    pending: list[tuple[int, object]] = []
+    min_clearance, collision, frames, steps = math.inf, False, 0, 0
+    state = "stopped"
+    metadata = {
+        "scenario": scenario.name,
+        "scenario_file": str(scenario.source or ""),
+        "seed": str(scenario.seed),
+        "rho": repr(scenario.pipeline.rho),
+        "simulated": "true",
+    }
+
+    def raw(writer, topic, type_name, data, t):
+        ns = int(round(t * 1e9))
+        writer.write_raw(topic, type_name, "ros2msg", ROS2_SCHEMAS[type_name].encode(), "cdr", data, ns, ns)
+
+    with SessionWriter(
+        out_path,
+        robot,
+        camera_frame=CAMERA_FRAME,
+        T_base_camera=loop.T_base_camera,
+        params=scenario.pipeline,
+        control_params=loop.control_params,
+        input_file=str(scenario.source or scenario.name),
+        metadata=metadata,
+    ) as writer:
+        raw(writer, SIM_TOPICS["tf_static"], "tf2_msgs/msg/TFMessage",
+            encoder.tf_message(0.0, [(base, CAMERA_FRAME, loop.T_base_camera)]), 0.0)
+        for i in range(n_steps + 1):
+            t = i * dt
+            if i in frame_ticks:
+                depth = loop.render(q, t)
+                raw(writer, SIM_TOPICS["camera_info"], "sensor_msgs/msg/CameraInfo",
+                    encoder.camera_info(t, CAMERA_FRAME, loop.intrinsics), t)
+                raw(writer, SIM_TOPICS["depth"], "sensor_msgs/msg/Image", encoder.depth_image(t, CAMERA_FRAME, depth), t)
+                result = pipeline.process(depth, q, t)
+                writer.write_frame(result, state)
+                writer.write_proto(SIM_TOPICS["obstacles"], _obstacle_scene(scenario.obstacles, t, base), t)
+                pending.append((i + delay_ticks, result))
+                frames += 1
+            while pending and pending[0][0] <= i:
+                controller.update(pending.pop(0)[1])
+            raw(writer, SIM_TOPICS["joints"], "sensor_msgs/msg/JointState", encoder.joint_state(t, names, q, qd), t)
+            command = controller.step(t, q, q_stamp=t)
+            state = command.state
+            writer.write_command(t, names, command.qd, state)
+            clearance, nearest, mesh, static = loop.clearance(q, t)
+            touching = mesh is not None and mesh <= 0.0
+            collision |= touching
+            min_clearance = min(min_clearance, clearance)
+            ee = robot.end_effector(q)
+            error = float(np.linalg.norm(ee - loop.task.desired(command.task_time)))
+            writer.write_json(SIM_TOPICS["clearance"], "mjca.SimClearance", CLEARANCE_SCHEMA, {
+                "timestamp": {"sec": int(round(t * 1e9)) // 1_000_000_000, "nsec": int(round(t * 1e9)) % 1_000_000_000},
+                "clearance_m": clearance if math.isfinite(clearance) else None,
+                "nearest_obstacle": nearest,
+                "mesh_clearance_m": mesh,
+                "collision": bool(touching),
+                "static_clearance_m": static if math.isfinite(static) else None,
+                "ee_error_m": error,
+                "end_effector": ee.tolist(),
+                "task": scenario.task.type,
+                "state": state,
+            }, t)
+            steps += 1
+            # the arm: first-order velocity lag, integrated, inside its position limits
+            qd += blend * (command.qd - qd)
+            q_next = np.clip(q + qd * dt, robot.lower, robot.upper)
+            qd = np.where(q_next == q + qd * dt, qd, (q_next - q) / dt)
+            q = q_next
+            if progress is not None and i % max(1, int(0.1 / dt)) == 0:
+                progress(i / max(1, n_steps))
+    return SimulationSummary(out_path, frames, steps, True, min_clearance, collision, controller.avoid_entries)
