@@ -15,11 +15,14 @@ attractive force and the measured joint state into a joint velocity command::
 
 The admittance design (SPEC 7 leaves k and D to the implementer):
 
-- Virtual inertia M_v = M(q) / k with k = ``inertia_scale`` = 1: the Panda's own CRBA
-  inertia. The end-effector's inverse operational-space inertia J_ee M^-1 J_ee^T of the Panda
-  has eigenvalues between about 0.15 and 1.1 kg^-1 near its home posture, so the paper's
-  V_max = 60 N asks 9-66 m/s^2 of the end-effector before the acceleration limit: the arm reacts well within one
-  camera frame (33 ms) without a larger k.
+- Virtual inertia M_v = M(q) / k with k = ``inertia_scale`` = 8, chosen by the experiments
+  (SPEC 8). The end-effector's inverse operational-space inertia J_ee M^-1 J_ee^T of the Panda
+  has eigenvalues between about 0.15 and 1.1 kg^-1 near its home posture; with the Panda's own
+  inertia (k = 1) the paper's V_max = 60 N, tuned on the lighter TCR-7, pushed the arm away from
+  a hand approaching at 0.32 m/s too slowly: the closest true clearance in ``exp1`` was 0.099 m
+  at k = 1, 0.143 m at k = 3, 0.157 m at k = 5 and 0.169 m at k = 8 (first hand; the
+  acceleration, jerk and velocity limits did not bind). k scales the attraction too, so the
+  return after an avoidance is faster; with the dampings below every loop stays overdamped.
 - Damping D = d M_v(q) (mass-proportional), d = ``joint_damping`` = 30 1/s. With a constant
   D the Panda's wrist (inertia about 0.006 kg m^2) would decay 400 times faster than the
   shoulder (2.4 kg m^2), and no constant D damps both without making the explicit 2 ms
@@ -28,9 +31,9 @@ The admittance design (SPEC 7 leaves k and D to the implementer):
 - Attraction V_att = 30 N, rho_att = 0.03 m (stiffness V_att / rho_att = 1000 N/m near the
   target), Cartesian damping D_x = 30 N s/m. Along an eigen-direction of J_ee M^-1 J_ee^T
   (eigenvalue lam, about 0.15-1.1 1/kg for the Panda) the end-effector's loop near the target
-  is s^2 + (d + k lam D_x) s + k lam V_att / rho_att: natural frequency 12-33 rad/s, damping
-  ratio 1.4-0.95, well damped in every direction. Far from the target the force saturates at
-  V_att (approach speed 0.13-0.5 m/s, less where the velocity limit binds).
+  is s^2 + (d + k lam D_x) s + k lam V_att / rho_att: natural frequency 35-94 rad/s (k = 8), damping
+  ratio 0.95-1.6, well damped in every direction. Far from the target the force saturates at
+  V_att (the approach speed is then bounded by the velocity limit).
 - Velocity feed-forward (task state): qd_ff = J_ee^+ v_des (damped pseudo-inverse), and both
   dampings act on the velocity error, so a target moving at constant speed is followed with no
   steady-state lag; only a polygon's corners (steps of the desired velocity, taken at the
@@ -186,7 +189,7 @@ class ControlParams:
     clear_time: float = 0.1
     return_tolerance: float = 0.001
     return_speed_tolerance: float = 0.01
-    inertia_scale: float = 1.0
+    inertia_scale: float = 8.0
     joint_damping: float = 30.0
     v_att: float = 30.0
     rho_att: float = 0.03
