@@ -177,7 +177,9 @@ class ControlParams:
         acceleration_limit: the largest |qdd| of any joint, rad/s^2 (7.5: the Panda's
             smallest joint limit). The whole vector is scaled, keeping its direction.
         velocity_scale: fraction of the URDF velocity limits allowed (the whole vector is
-            scaled, keeping its direction).
+            scaled, keeping its direction). 0.9, by ``exp2``: whole-body avoidance of an
+            obstacle at the forearm saturated joint 3 at 0.5 (closest clearance 0.103 m at
+            k = 8); at 0.9 it reached 0.155 m.
         position_margin: within this distance of a position limit, rad, the velocity towards
             the limit is scaled down linearly, to zero at the limit.
     """
@@ -201,7 +203,7 @@ class ControlParams:
     savgol_order: int = 2
     jerk_limit: float = 1000.0
     acceleration_limit: float = 7.5
-    velocity_scale: float = 0.5
+    velocity_scale: float = 0.9
     position_margin: float = 0.1
 
     def __post_init__(self) -> None:
