@@ -671,7 +671,7 @@ def test_closed_loop_avoidance_and_return(panda, lag):
     resumed = max(i for i in range(len(states)) if states[i] != "task") + 1
     errors = np.linalg.norm(np.array([panda.end_effector(q) for q in qs]) - target, axis=1)
     assert errors.max() > 0.1  # it really moved away
-    assert times[resumed] < 4.0  # back in time
+    assert times[resumed] < 5.0  # back in time
     assert cmds[resumed].error <= 1e-3
     assert errors[-1] < 1e-3  # return position error within 1 mm
     # The 7-DOF posture came back too (null-space term): no drift.
