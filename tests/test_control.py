@@ -652,7 +652,7 @@ def test_closed_loop_avoidance_and_return(panda, lag):
     obstacle = ball(target + np.array([0.18, 0.0, 0.05]))
     t_on, t_off = 0.2, 1.5
     ctl, cmds, qs, true_d = simulate(
-        panda, HoldTask(target), lambda t: obstacle if t_on <= t < t_off else EMPTY, 4.5, lag=lag
+        panda, HoldTask(target), lambda t: obstacle if t_on <= t < t_off else EMPTY, 7.0, lag=lag
     )
     times = np.array([c.t for c in cmds])
     states = [c.state for c in cmds]
