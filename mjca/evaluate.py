@@ -5,6 +5,9 @@ Reads an MCAP written by mjca (``mjca filter`` or ``mjca simulate``): the JSON c
 ground truth (a simulation), ``/sim/clearance`` (per control step: ``clearance_m``,
 ``collision``, ``static_clearance_m``, ``ee_error_m``, ``task``, ``state``). Times are in
 seconds from the file's first message.
+
+``iter_frames`` streams the per-frame records (``mjca replay`` without ``--plot``) with bounded
+memory; ``evaluate_file`` holds the JSON channels it reads.
 """
 
 from __future__ import annotations
@@ -13,11 +16,19 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
-__all__ = ["SessionFigures", "evaluate_file", "read_json_topic", "read_metadata", "TRUTH_KEYS"]
+__all__ = [
+    "FrameRecord",
+    "SessionFigures",
+    "TRUTH_KEYS",
+    "evaluate_file",
+    "iter_frames",
+    "read_json_topic",
+    "read_metadata",
+]
 
 #: The ground-truth figures (null for a real capture).
 TRUTH_KEYS = (
@@ -33,14 +44,27 @@ TRUTH_KEYS = (
 
 
 def _open_reader(path: Path):
+    """(file handle, mcap reader); ``ValueError`` naming the file where it is not an MCAP."""
     from mcap.reader import make_reader
 
-    handle = open(path, "rb")
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
     try:
+        handle = open(path, "rb")
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be opened ({exc.strerror or exc})") from None
+    try:
+        if handle.read(8) != b"\x89MCAP0\r\n":
+            raise ValueError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+        handle.seek(0)
         return handle, make_reader(handle)
-    except Exception:
+    except ValueError:
         handle.close()
         raise
+    except Exception as exc:
+        handle.close()
+        raise ValueError(f"{path}: cannot read MCAP: {exc}") from None
 
 
 def read_json_topic(path: str | Path, topic: str) -> tuple[np.ndarray, list[dict[str, Any]]]:
@@ -64,29 +88,108 @@ def read_json_topic(path: str | Path, topic: str) -> tuple[np.ndarray, list[dict
 
 
 def read_metadata(path: str | Path, name: str = "mjca") -> dict[str, str]:
-    """The file's metadata record ``name`` (empty when absent)."""
+    """The file's metadata record ``name`` (empty when absent, or unreadable in a cut file)."""
     path = Path(path)
     handle, reader = _open_reader(path)
     try:
         for record in reader.iter_metadata():
             if record.name == name:
                 return dict(record.metadata)
+    except Exception:  # no summary (a cut file): its metadata, written last, is lost anyway
+        return {}
     finally:
         handle.close()
     return {}
 
 
-def _first_log_time(path: Path) -> float | None:
+def _first_last_log_time(path: Path) -> tuple[float | None, float | None]:
     handle, reader = _open_reader(path)
     try:
         summary = reader.get_summary()
         if summary is not None and summary.statistics is not None and summary.statistics.message_count:
-            return summary.statistics.message_start_time * 1e-9
-        for _s, _c, message in reader.iter_messages(log_time_order=True):
-            return message.log_time * 1e-9
+            return summary.statistics.message_start_time * 1e-9, summary.statistics.message_end_time * 1e-9
+        first = last = None
+        for _s, _c, message in reader.iter_messages(log_time_order=False):
+            t = message.log_time * 1e-9
+            first = t if first is None else min(first, t)
+            last = t if last is None else max(last, t)
+        return first, last
+    except Exception:
+        return None, None
     finally:
         handle.close()
-    return None
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One frame of an mjca output, from ``/mjca/distance`` and ``/mjca/joint_forces``.
+
+    Attributes:
+        t: s from the first frame. stamp: the frame's stamp, s.
+        min_distance_m: None without obstacle points. segment_frames: the nearest segment's
+        two skeleton frames (empty without points). obstacle_count: points in S_all.
+        state: the controller's state (None without one). max_force_n: the largest joint
+        force, N (None where the file has no joint forces for the frame).
+    """
+
+    t: float
+    stamp: float
+    min_distance_m: float | None
+    segment_frames: tuple[str, ...]
+    obstacle_count: int
+    state: str | None
+    max_force_n: float | None
+
+
+def iter_frames(path: str | Path) -> Iterator[FrameRecord]:
+    """The frames of an mjca output in log-time order, streamed (bounded memory)."""
+    from mcap.exceptions import McapError
+
+    path = Path(path)
+    handle, reader = _open_reader(path)
+    topics = ["/mjca/distance", "/mjca/joint_forces"]
+    t0: float | None = None
+    group_time: int | None = None
+    group: dict[str, dict] = {}
+
+    def record(group: dict[str, dict], ns: int) -> FrameRecord | None:
+        nonlocal t0
+        d = group.get("/mjca/distance")
+        if d is None:
+            return None
+        stamp = ns * 1e-9
+        t0 = stamp if t0 is None else t0
+        forces = group.get("/mjca/joint_forces")
+        magnitudes = None if forces is None else forces.get("magnitudes")
+        return FrameRecord(
+            t=stamp - t0,
+            stamp=stamp,
+            min_distance_m=d.get("min_distance_m"),
+            segment_frames=tuple(d.get("segment_frames") or ()),
+            obstacle_count=int(d.get("obstacle_count") or 0),
+            state=d.get("state"),
+            max_force_n=float(max(magnitudes)) if magnitudes else (0.0 if forces is not None else None),
+        )
+
+    try:
+        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+            if channel.message_encoding != "json":
+                raise ValueError(f"{path}: topic {channel.topic} is not JSON ({channel.message_encoding})")
+            if group_time is not None and message.log_time != group_time:
+                done = record(group, group_time)
+                if done is not None:
+                    yield done
+                group = {}
+            group_time = message.log_time
+            group[channel.topic] = json.loads(message.data)
+        if group_time is not None:
+            done = record(group, group_time)
+            if done is not None:
+                yield done
+    except McapError as exc:
+        raise ValueError(f"{path}: cannot read MCAP: {exc}") from None
+    finally:
+        handle.close()
 
 
 def _none_if_inf(value: float | None) -> float | None:
@@ -107,8 +210,11 @@ class SessionFigures:
     frames: int
     frames_skipped: dict[str, int] = field(default_factory=dict)
     complete: bool | None = None
+    robot: str | None = None
+    duration_s: float | None = None
     min_distance_m: float | None = None
     min_distance_time_s: float | None = None
+    min_distance_segment: list[str] | None = None
     time_in_state_s: dict[str, float] = field(default_factory=dict)
     min_clearance_m: float | None = None
     min_clearance_time_s: float | None = None
@@ -147,14 +253,20 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
     meta = read_metadata(path)
-    start = _first_log_time(path)
+    start, end = _first_last_log_time(path)
     times, distance = read_json_topic(path, "/mjca/distance")
-    skipped = json.loads(meta.get("frames_skipped", "{}")) if meta else {}
+    try:
+        skipped = json.loads(meta.get("frames_skipped", "{}")) if meta else {}
+        skipped = {str(k): int(v) for k, v in skipped.items()}
+    except (ValueError, TypeError, AttributeError):
+        raise ValueError(f"{path}: metadata frames_skipped is not a JSON object of counts") from None
     figures = SessionFigures(
         file=str(path),
         frames=len(distance),
-        frames_skipped={str(k): int(v) for k, v in skipped.items()},
+        frames_skipped=skipped,
         complete=None if "complete" not in meta else meta["complete"] == "true",
+        robot=meta.get("robot") or None,
+        duration_s=None if start is None or end is None else float(end - start),
     )
     if rho is None:
         rho = float(meta.get("rho", 0.30))
@@ -165,6 +277,7 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
             i = int(np.argmin(d))
             figures.min_distance_m = float(d[i])
             figures.min_distance_time_s = float(times[i] - t0)
+            figures.min_distance_segment = list(distance[i].get("segment_frames") or []) or None
         figures.time_in_state_s = _time_in_state(times, [m.get("state") for m in distance])
     truth_times, truth = read_json_topic(path, "/sim/clearance")
     if not truth:

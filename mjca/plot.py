@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import read_json_topic
+from .evaluate import read_json_topic, read_metadata
 
-__all__ = ["SessionSeries", "read_series", "plot_session", "LIMIT_M"]
+__all__ = ["SessionSeries", "read_series", "plot_session", "default_plot_dir", "LIMIT_M"]
 
 #: The paper's safety limit drawn on Fig. 9, m.
 LIMIT_M = 0.150
@@ -62,8 +62,31 @@ def read_series(path: str | Path) -> SessionSeries:
     return SessionSeries(path)
 
 
-def plot_session(path: str | Path, out_dir: str | Path, *, rho: float = 0.30, show: bool = False) -> list[Path]:
-    """Write the session's figures as PNGs into ``out_dir`` (created); returns their paths.
+def default_plot_dir(path: str | Path) -> Path:
+    """``<stem>-plots/`` beside the file: ``session.mjca.mcap`` -> ``session.mjca-plots/``."""
+    path = Path(path)
+    stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.stem
+    return path.with_name(f"{stem}-plots")
+
+
+def _file_rho(path: Path) -> float:
+    meta = read_metadata(path)
+    for key in ("rho", "pipeline.rho"):
+        try:
+            value = float(meta[key])
+        except (KeyError, ValueError):
+            continue
+        if value > 0 and np.isfinite(value):
+            return value
+    return 0.30
+
+
+def plot_session(
+    path: str | Path, out_dir: str | Path | None = None, *, rho: float | None = None, show: bool = False
+) -> list[Path]:
+    """Write the session's figures as PNGs into ``out_dir`` (created; default
+    ``default_plot_dir(path)``); returns their paths. ``rho``: the safe distance drawn, m
+    (default: the file's metadata ``rho``, else 0.30).
 
     distance.png: closest distance over time with rho and the 150 mm limit (red dashed), the
     true clearance too where the file has it (Fig. 9). trajectory.png: the end-effector's path
@@ -77,7 +100,9 @@ def plot_session(path: str | Path, out_dir: str | Path, *, rho: float = 0.30, sh
     import matplotlib.pyplot as plt
 
     series = SessionSeries(path)
-    out = Path(out_dir)
+    if rho is None:
+        rho = _file_rho(Path(path))
+    out = default_plot_dir(path) if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
 

@@ -1,25 +1,60 @@
+import json
 import re
 
 from click.testing import CliRunner
 
 from mjca_cli.main import main
 
+TINY = """
+name = "tiny"
+duration = 0.3
+seed = 0
+[robot]
+config = "panda"
+[camera]
+position = [1.8, 0.0, 0.9]
+look_at = [0.4, 0.0, 0.4]
+noise = "none"
+[task]
+type = "hold"
+[[obstacles]]
+shape = "sphere"
+radius = 0.05
+path = [[0.0, 0.46, 0.35, 0.45]]
+"""
 
-def test_demo_prints_the_distance():
-    result = CliRunner().invoke(main, ["demo", "--gap", "0.15"])
-    assert result.exit_code == 0, result.output
-    found = re.search(r"minimum distance ([0-9.]+) m \(true ([0-9.]+) m\)", result.output)
-    assert found, result.output
-    assert abs(float(found.group(1)) - float(found.group(2))) < 0.01
-    assert abs(float(found.group(2)) - 0.15) < 1e-9
+
+def test_simulate_writes_a_session_that_evaluate_scores(tmp_path):
+    scenario = tmp_path / "tiny.toml"
+    scenario.write_text(TINY)
+    runner = CliRunner()
+    with runner.isolated_filesystem(temp_dir=tmp_path) as cwd:
+        result = runner.invoke(main, ["simulate", str(scenario)])
+        assert result.exit_code == 0, result.output
+        assert "tiny.mcap: 10 frames, 151 control steps" in result.output
+        found = re.search(r"closest true clearance ([0-9.]+) m", result.output)
+        # a 5 cm sphere 0.35 m beside the hand, whose capsule has radius 0.09
+        assert found and abs(float(found.group(1)) - (0.35 - 0.09 - 0.05)) < 0.01
+        scored = runner.invoke(main, ["evaluate", "tiny.mcap", "--json"])
+        assert scored.exit_code == 0, scored.output
+        figures = json.loads(scored.output)
+        assert figures["frames"] == 10 and figures["collision"] is False
 
 
-def test_demo_bad_robot_exits_with_a_message():
-    result = CliRunner().invoke(main, ["demo", "--robot", "no_such_robot"])
-    assert result.exit_code == 1
-    assert "no_such_robot" in result.output
+def test_simulate_bad_scenario_exits_2(tmp_path):
+    result = CliRunner().invoke(main, ["simulate", "no_such_scenario"])
+    assert result.exit_code == 2
+    assert "no_such_scenario" in result.output
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.replace('shape = "sphere"', 'shape = "cone"'))
+    result = CliRunner().invoke(main, ["simulate", str(bad), "-o", str(tmp_path / "x.mcap")])
+    assert result.exit_code == 2 and "shape" in result.output
+    result = CliRunner().invoke(main, ["simulate", "exp1", "-o", str(tmp_path / "missing" / "x.mcap")])
+    assert result.exit_code == 2 and "missing" in result.output
 
 
 def test_help_lists_commands():
     result = CliRunner().invoke(main, ["--help"])
-    assert result.exit_code == 0 and "demo" in result.output
+    assert result.exit_code == 0
+    for command in ("demo", "simulate", "filter", "replay", "evaluate", "info"):
+        assert command in result.output

@@ -651,6 +651,18 @@ class SessionWriter:
 
     # -- frames ----------------------------------------------------------------------------
 
+    def update_metadata(self, values: Mapping[str, str]) -> None:
+        """Add or replace metadata key/values (strings) of the record written at ``close()``,
+        e.g. counts known only at the end. ``complete``, ``frames`` and ``commands`` are the
+        writer's own and cannot be set."""
+        self._check_open()
+        for key, value in dict(values).items():
+            if not isinstance(key, str) or not isinstance(value, str):
+                raise ValueError(f"metadata must map strings to strings, got {key!r}: {value!r}")
+            if key in ("complete", "frames", "commands"):
+                raise ValueError(f"metadata key {key!r} is set by the writer at close")
+        self._metadata.update(values)
+
     def write_frame(self, result, state: str | None = None) -> None:
         """Write one ``FrameResult`` (and the controller's state at its stamp, if any).
 

@@ -466,6 +466,12 @@ class Recording:
             )
         return out
 
+    @property
+    def camera_frame(self) -> str:
+        """The depth images' header frame_id (the camera's optical frame, without a leading
+        '/'), from the first depth message; "" where it is empty."""
+        return strip_frame(self._peek_image(self._require("depth")).frame_id)
+
     def topic(self, name: str) -> TopicInfo:
         for t in self.topics:
             if t.name == name:

@@ -60,3 +60,84 @@ def demo_frame(robot: Robot, gap: float = 0.12, obstacle_radius: float = 0.05) -
     proj = project_onto_segments(center[None, :], skeleton, robot.radii)
     true_distance = float(proj.envelope_distance.min() - obstacle_radius)
     return DemoFrame(depth_mm, intrinsics, T_base_camera, q, center, obstacle_radius, true_distance)
+
+
+#: The paper's figures for its two experiments (SPEC 8), SI units.
+PAPER_FIGURES = {
+    "exp1": {"min_clearance_m": 0.192, "min_clearance_time_s": 0.73, "return_error_m": 0.001603},
+    "exp2": {"min_clearance_m": 0.165, "min_clearance_time_s": 1.15, "max_tracking_error_m": 0.002589},
+}
+
+
+@dataclass(frozen=True)
+class DemoRun:
+    """One scenario of ``run_demo``.
+
+    Attributes:
+        scenario: its name. simulated: the closed loop's recording. filtered: what
+            ``mjca filter`` made of that recording. plots: the PNGs of the closed loop.
+        figures: ``evaluate_file`` of the closed loop's recording (ground truth included).
+        replay_difference_m: the largest |difference| between the per-frame minimum distances
+            of the filtered file and of the closed loop (0 when filter reproduces the loop).
+    """
+
+    scenario: str
+    simulated: "Path"
+    filtered: "Path"
+    plots: list
+    figures: dict
+    replay_difference_m: float
+
+
+def run_demo(out_dir, scenarios=("exp1", "exp2"), *, progress=None) -> list[DemoRun]:
+    """Simulate each scenario, filter its recording as a real one, evaluate and plot it.
+
+    Writes ``<out_dir>/<name>.mcap`` (the closed loop's recording), ``<name>.mjca.mcap`` (what
+    ``mjca filter`` makes of it) and ``<name>-plots/``. ``progress(stage, fraction)`` is called
+    with stage "simulate <name>" or "filter <name>".
+    """
+    from pathlib import Path
+
+    from ..evaluate import evaluate_file, read_json_topic
+    from ..plot import plot_session
+    from ..session import filter_recording
+    from .loop import simulate
+    from .scenario import load_scenario
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for name in scenarios:
+        scenario = load_scenario(name)
+        simulated = out / f"{scenario.name}.mcap"
+        filtered = out / f"{scenario.name}.mjca.mcap"
+        stage = f"simulate {scenario.name}"
+        simulate(scenario, simulated, progress=None if progress is None else (lambda f, s=stage: progress(s, f)))
+        stage = f"filter {scenario.name}"
+        filter_recording(
+            simulated, filtered, robot=scenario.robot, params=scenario.pipeline, robot_meshes="none",
+            progress=None if progress is None else (lambda done, total, s=stage: progress(s, done / max(total, 1))),
+        )
+        figures = evaluate_file(simulated).to_dict()
+        plots = plot_session(simulated, out / f"{scenario.name}-plots")
+        runs.append(DemoRun(scenario.name, simulated, filtered, plots, figures, _replay_difference(simulated, filtered)))
+    return runs
+
+
+def _replay_difference(simulated, filtered) -> float:
+    """max |d_filtered - d_loop| over the frames both hold (matched by log time), m."""
+    from ..evaluate import read_json_topic
+
+    t_loop, loop = read_json_topic(simulated, "/mjca/distance")
+    t_filt, filt = read_json_topic(filtered, "/mjca/distance")
+    by_time = {round(t, 6): m["min_distance_m"] for t, m in zip(t_loop, loop)}
+    worst = 0.0
+    for t, m in zip(t_filt, filt):
+        a, b = by_time.get(round(t, 6), "missing"), m["min_distance_m"]
+        if a == "missing":
+            continue
+        if (a is None) != (b is None):
+            return float("inf")
+        if a is not None:
+            worst = max(worst, abs(a - b))
+    return worst

@@ -51,6 +51,8 @@ SIM_TOPICS = {
     "clearance": "/sim/clearance",
 }
 CAMERA_FRAME = "kinect2_ir_optical_frame"
+#: The recording's clock at scenario time 0, s: ROS treats a zero stamp as unset.
+SIM_EPOCH = 1.0
 
 #: ``/sim/clearance``: the ground truth at every control step.
 CLEARANCE_SCHEMA = {
@@ -136,7 +138,7 @@ class ClosedLoop:
             self.task = PolygonTask(t.center, t.radius, t.sides, t.normal, t.period)
         self.controller = Controller(robot, self.task, self.control_params)
         self.renderer = DepthRenderer(self.intrinsics)
-        self.noise = KinectV2Noise() if scenario.camera.noise == "kinect_v2" else None
+        self.noise = KinectV2Noise.heavy(scenario.camera.noise_scale) if scenario.camera.noise == "kinect_v2" else None
         self.rng = np.random.default_rng(scenario.seed)
         self.static_meshes = _static_meshes(scenario)
         self.skeleton0 = robot.skeleton_points(self.q0)
@@ -174,12 +176,13 @@ class ClosedLoop:
         return best, nearest, mesh, static
 
 
-def _obstacle_scene(obstacles: tuple[ObstacleSpec, ...], t: float, frame_id: str):
+def _obstacle_scene(obstacles: tuple[ObstacleSpec, ...], t: float, stamp: float, frame_id: str):
+    """``foxglove.SceneUpdate`` of the obstacles' shapes at scenario time t, stamped ``stamp``."""
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
     from scipy.spatial.transform import Rotation
 
     update = SceneUpdate()
-    sec, nsec = divmod(int(round(t * 1e9)), 1_000_000_000)
+    sec, nsec = divmod(int(round(stamp * 1e9)), 1_000_000_000)
     for i, obstacle in enumerate(obstacles):
         entity = update.entities.add()
         entity.timestamp.seconds, entity.timestamp.nanos = sec, nsec
@@ -187,27 +190,27 @@ def _obstacle_scene(obstacles: tuple[ObstacleSpec, ...], t: float, frame_id: str
         entity.id = obstacle.name or f"obstacle_{i}"
         c = obstacle.center(t)
 
-        def pose(p, target, position, orientation=(0.0, 0.0, 0.0, 1.0)):
+        def pose(p, position, orientation=(0.0, 0.0, 0.0, 1.0)):
             p.position.x, p.position.y, p.position.z = (float(v) for v in position)
             p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = (float(v) for v in orientation)
 
         color = (0.9, 0.4, 0.1, 0.6)
         if obstacle.shape == "box":
             cube = entity.cubes.add()
-            pose(cube.pose, None, c)
+            pose(cube.pose, c)
             cube.size.x, cube.size.y, cube.size.z = (float(v) for v in obstacle.size)
             cube.color.r, cube.color.g, cube.color.b, cube.color.a = color
             continue
         ends = [c] if obstacle.shape == "sphere" else list(obstacle.segment(t))
         for end in ends:
             sphere = entity.spheres.add()
-            pose(sphere.pose, None, end)
+            pose(sphere.pose, end)
             sphere.size.x = sphere.size.y = sphere.size.z = 2.0 * obstacle.radius
             sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = color
         if obstacle.shape == "capsule":
             cylinder = entity.cylinders.add()
             rotation, _ = Rotation.align_vectors([obstacle.axis], [[0.0, 0.0, 1.0]])
-            pose(cylinder.pose, None, c, rotation.as_quat())
+            pose(cylinder.pose, c, rotation.as_quat())
             cylinder.size.x = cylinder.size.y = 2.0 * obstacle.radius
             cylinder.size.z = obstacle.length
             cylinder.bottom_scale = cylinder.top_scale = 1.0
@@ -275,33 +278,37 @@ def simulate(
         metadata=metadata,
     ) as writer:
         raw(writer, SIM_TOPICS["tf_static"], "tf2_msgs/msg/TFMessage",
-            encoder.tf_message(0.0, [(base, CAMERA_FRAME, loop.T_base_camera)]), 0.0)
+            encoder.tf_message(SIM_EPOCH, [(base, CAMERA_FRAME, loop.T_base_camera)]), SIM_EPOCH)
         for i in range(n_steps + 1):
-            t = i * dt
+            t = i * dt  # scenario time: the obstacles' paths
+            stamp = SIM_EPOCH + t  # recording and controller time
             if i in frame_ticks:
                 depth = loop.render(q, t)
                 raw(writer, SIM_TOPICS["camera_info"], "sensor_msgs/msg/CameraInfo",
-                    encoder.camera_info(t, CAMERA_FRAME, loop.intrinsics), t)
-                raw(writer, SIM_TOPICS["depth"], "sensor_msgs/msg/Image", encoder.depth_image(t, CAMERA_FRAME, depth), t)
-                result = pipeline.process(depth, q, t)
+                    encoder.camera_info(stamp, CAMERA_FRAME, loop.intrinsics), stamp)
+                raw(writer, SIM_TOPICS["depth"], "sensor_msgs/msg/Image",
+                    encoder.depth_image(stamp, CAMERA_FRAME, depth), stamp)
+                result = pipeline.process(depth, q, stamp)
                 writer.write_frame(result, state)
-                writer.write_proto(SIM_TOPICS["obstacles"], _obstacle_scene(scenario.obstacles, t, base), t)
+                writer.write_proto(SIM_TOPICS["obstacles"], _obstacle_scene(scenario.obstacles, t, stamp, base), stamp)
                 pending.append((i + delay_ticks, result))
                 frames += 1
             while pending and pending[0][0] <= i:
                 controller.update(pending.pop(0)[1])
-            raw(writer, SIM_TOPICS["joints"], "sensor_msgs/msg/JointState", encoder.joint_state(t, names, q, qd), t)
-            command = controller.step(t, q, q_stamp=t)
+            raw(writer, SIM_TOPICS["joints"], "sensor_msgs/msg/JointState",
+                encoder.joint_state(stamp, names, q, qd), stamp)
+            command = controller.step(stamp, q, q_stamp=stamp)
             state = command.state
-            writer.write_command(t, names, command.qd, state)
+            writer.write_command(stamp, names, command.qd, state)
             clearance, nearest, mesh, static = loop.clearance(q, t)
             touching = mesh is not None and mesh <= 0.0
             collision |= touching
             min_clearance = min(min_clearance, clearance)
             ee = robot.end_effector(q)
             error = float(np.linalg.norm(ee - loop.task.desired(command.task_time)))
+            sec, nsec = divmod(int(round(stamp * 1e9)), 1_000_000_000)
             writer.write_json(SIM_TOPICS["clearance"], "mjca.SimClearance", CLEARANCE_SCHEMA, {
-                "timestamp": {"sec": int(round(t * 1e9)) // 1_000_000_000, "nsec": int(round(t * 1e9)) % 1_000_000_000},
+                "timestamp": {"sec": sec, "nsec": nsec},
                 "clearance_m": clearance if math.isfinite(clearance) else None,
                 "nearest_obstacle": nearest,
                 "mesh_clearance_m": mesh,
@@ -311,12 +318,13 @@ def simulate(
                 "end_effector": ee.tolist(),
                 "task": scenario.task.type,
                 "state": state,
-            }, t)
+            }, stamp)
             steps += 1
             # the arm: first-order velocity lag, integrated, inside its position limits
             qd += blend * (command.qd - qd)
-            q_next = np.clip(q + qd * dt, robot.lower, robot.upper)
-            qd = np.where(q_next == q + qd * dt, qd, (q_next - q) / dt)
+            q_free = q + qd * dt
+            q_next = np.clip(q_free, robot.lower, robot.upper)
+            qd = np.where(q_next == q_free, qd, (q_next - q) / dt)
             q = q_next
             if progress is not None and i % max(1, int(0.1 / dt)) == 0:
                 progress(i / max(1, n_steps))

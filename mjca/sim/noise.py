@@ -42,6 +42,19 @@ class KinectV2Noise:
     edge_jump: float = 0.05
     dropout_probability: float = 0.003
     max_incidence_deg: float = 80.0
+    scale: float = 1.0
+
+    @classmethod
+    def heavy(cls, scale: float) -> "KinectV2Noise":
+        """Noise ``scale`` times worse: axial sigma and drop-outs times scale, mixed pixels
+        at min(1, 0.5 scale) of the edges (a dirty lens, sunlight, a worn sensor)."""
+        if not scale > 0:
+            raise ValueError(f"noise scale must be > 0, got {scale!r}")
+        return cls(
+            flying_probability=min(1.0, 0.5 * scale),
+            dropout_probability=min(0.5, 0.003 * scale),
+            scale=float(scale),
+        )
 
     def axial_sigma(self, depth_m: np.ndarray, cos_incidence: np.ndarray) -> np.ndarray:
         """(H, W) standard deviation of the depth, m (Fankhauser et al. 2015)."""
@@ -49,7 +62,7 @@ class KinectV2Noise:
         theta = np.arccos(np.clip(cos_incidence, 0.0, 1.0))
         theta = np.minimum(theta, np.deg2rad(self.max_incidence_deg))
         sigma_mm = 1.5 - 0.5 * z + 0.3 * z**2 + 0.1 * z**1.5 * theta**2 / (np.pi / 2 - theta) ** 2
-        return np.maximum(sigma_mm, 0.5) * 1e-3
+        return self.scale * np.maximum(sigma_mm, 0.5) * 1e-3
 
     def apply(self, depth_m: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(H, W) float64 noisy depth, m (0 = invalid), from exact depth and incidence cosines."""

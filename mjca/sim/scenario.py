@@ -20,7 +20,7 @@ The format (SPEC 9 gives the semantics)::
     path = [[0.0, 0.45, 0.0, 1.1], [1.5, 0.45, 0.0, 0.62]]   # [t, x, y, z], base frame
 
 Optional keys mjca adds: ``[camera]`` ``latency`` (s, default one camera period), ``rate``
-(Hz, 30); ``[scene]`` ``floor`` (true), ``walls`` (false: a room's back and side walls);
+(Hz, 30), ``noise_scale`` (1: the Kinect V2 noise model as measured; 3: three times worse); ``[scene]`` ``floor`` (true), ``walls`` (false: a room's back and side walls);
 ``[sim]`` ``control_rate`` (Hz, 500), ``velocity_lag`` (s, the arm's first-order lag, 0.02);
 ``[pipeline]`` and ``[control]`` tables with any ``PipelineParams`` / ``ControlParams`` field.
 An obstacle's ``name`` is optional.
@@ -169,6 +169,7 @@ class CameraSpec:
     noise: str = "kinect_v2"
     rate: float = 30.0
     latency: float | None = None
+    noise_scale: float = 1.0
 
     @property
     def period(self) -> float:
@@ -242,6 +243,7 @@ class Scenario:
             noise=noise,
             rate=_number(cam, "rate", f"{where}: camera", 30.0),
             latency=None if "latency" not in cam else _number(cam, "latency", f"{where}: camera", positive=False),
+            noise_scale=_number(cam, "noise_scale", f"{where}: camera", 1.0),
         )
         task_raw = raw.get("task", {"type": "hold"})
         kind = task_raw.get("type", "hold")

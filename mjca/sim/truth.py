@@ -107,13 +107,14 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
 
     Sphere: exact (the mesh's signed distance at the centre minus the radius). Capsule: the
     axis sampled at ``samples`` points (error below (length / samples)^2 / 8r). Box: the
-    box's surface sampled on a 5 mm grid and the meshes' vertices tested inside the box.
+    box's surface sampled on a 1 cm grid and the meshes' vertices tested inside the box.
+    Parts whose bounding sphere is farther than the best clearance so far are not queried.
     """
     parts = _envelope_parts(robot)
     poses = robot.link_poses(q, sorted({p.link for p in parts}))
     if obstacle.shape == "box":
         half = 0.5 * obstacle.size
-        grids = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / 0.005)) + 1)) for h in half]
+        grids = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / 0.01)) + 1)) for h in half]
         faces = []
         for axis in range(3):
             others = [grids[j] for j in range(3) if j != axis]
@@ -135,6 +136,9 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
     best = np.inf
     for part in parts:
         T = poses[part.link]
+        center = T[:3, :3] @ part.center_link + T[:3, 3]
+        if np.linalg.norm(probes - center, axis=1).min() - part.radius - radius > best:
+            continue
         p_link = (probes - T[:3, 3]) @ T[:3, :3]
         signed = part.scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32))).numpy()
         best = min(best, float(signed.min()) - radius)

@@ -1,0 +1,154 @@
+"""``mjca simulate`` and ``mjca demo``: closed-loop simulated Kinect sessions."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import click
+
+from .recordings import BadInput, ProcessingFailure
+
+_SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
+
+SCENARIO is a bundled name (exp1, exp2, squeeze, elbow, fast, noisy) or the path of a scenario
+TOML file. The robot, a Kinect V2 (rendered with noise), the pipeline and the controller run
+together: control at 500 Hz, camera at 30 Hz, each frame seen one camera period after it was
+taken. The recording holds the inputs as a real capture would (16UC1 depth, CameraInfo,
+JointState, /tf_static), mjca's outputs (/mjca/...) and the ground truth (/sim/obstacles,
+/sim/clearance), so that `mjca filter`, `replay` and `evaluate` take it like a real session.
+
+\b
+Examples:
+  mjca simulate exp1                 # -> ./exp1.mcap
+  mjca simulate my_scene.toml -o runs/scene.mcap
+  mjca evaluate exp1.mcap --json
+"""
+
+
+def _progress_bar(label: str):
+    return click.progressbar(length=1000, label=label, file=sys.stderr) if sys.stderr.isatty() else None
+
+
+@click.command("simulate", help=_SIMULATE_HELP)
+@click.argument("scenario")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None, show_default=False,
+              help="Output MCAP.  [default: <scenario name>.mcap in the current folder]")
+def simulate_command(scenario: str, output: Path | None) -> None:
+    from mjca.io.output import OutputPathError
+    from mjca.sim.loop import simulate
+    from mjca.sim.scenario import load_scenario
+
+    try:
+        spec = load_scenario(scenario)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"
+    bar = _progress_bar(f"simulating {spec.name}")
+    done = [0]
+
+    def progress(fraction: float) -> None:
+        if bar is not None:
+            step = int(1000 * fraction) - done[0]
+            if step > 0:
+                bar.update(step)
+                done[0] += step
+
+    try:
+        if bar is not None:
+            bar.__enter__()
+        summary = simulate(spec, out, progress=progress)
+    except (OutputPathError, ValueError) as exc:
+        raise BadInput(str(exc)) from None
+    except KeyboardInterrupt:
+        click.echo(f"\ninterrupted: the steps simulated so far are in {out} (complete = false)", err=True)
+        sys.exit(130)
+    except Exception as exc:  # noqa: BLE001 -- report, keep what was written
+        raise ProcessingFailure(f"simulation of {spec.name} failed: {exc}") from None
+    finally:
+        if bar is not None:
+            bar.__exit__(None, None, None)
+    clearance = "none" if not math.isfinite(summary.min_clearance_m) else f"{summary.min_clearance_m:.3f} m"
+    click.echo(f"{out}: {summary.frames} frames, {summary.steps} control steps; closest true clearance "
+               f"{clearance}, collision {'yes' if summary.collision else 'no'}, "
+               f"{summary.avoid_entries} avoidance entr{'y' if summary.avoid_entries == 1 else 'ies'}")
+
+
+def _metric(value, unit: str = "m", scale: float = 1.0, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return f"{value * scale:.{digits}f} {unit}".strip()
+
+
+@click.command("demo")
+@click.option("-o", "--output", "out_dir", type=click.Path(path_type=Path), default=Path("mjca-demo"),
+              help="Folder for the recordings, filtered files and plots.")
+@click.option("--scenario", "scenarios", multiple=True, default=("exp1", "exp2"),
+              help="Scenario(s) to run (repeat the option for several).")
+def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
+    """Reproduce the paper's two experiments in simulation and print their figures.
+
+    For each scenario (default: exp1 and exp2, SPEC 8): simulate it in closed loop, filter the
+    recording as a real one, evaluate it against the ground truth and plot it (Fig. 9 and
+    Fig. 10 style) into the output folder, then print the figures beside the paper's.
+    """
+    from mjca.sim.demo import PAPER_FIGURES, run_demo
+
+    current = {"stage": None, "bar": None, "done": 0}
+
+    def progress(stage: str, fraction: float) -> None:
+        if not sys.stderr.isatty():
+            if stage != current["stage"]:
+                click.echo(f"{stage} ...", err=True)
+                current["stage"] = stage
+            return
+        if stage != current["stage"]:
+            if current["bar"] is not None:
+                current["bar"].__exit__(None, None, None)
+            current.update(stage=stage, bar=click.progressbar(length=1000, label=stage, file=sys.stderr), done=0)
+            current["bar"].__enter__()
+        step = int(1000 * fraction) - current["done"]
+        if step > 0:
+            current["bar"].update(step)
+            current["done"] += step
+
+    try:
+        runs = run_demo(out_dir, scenarios, progress=progress)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    except KeyboardInterrupt:
+        click.echo(f"\ninterrupted: what was finished is in {out_dir}/ (complete = false)", err=True)
+        sys.exit(130)
+    finally:
+        if current["bar"] is not None:
+            current["bar"].__exit__(None, None, None)
+    rows = [("figure", *[r.scenario for r in runs])]
+
+    def row(label, key, unit="m", scale=1.0, digits=3, paper=True):
+        cells = []
+        for r in runs:
+            cell = _metric(r.figures.get(key), unit, scale, digits)
+            ref = PAPER_FIGURES.get(r.scenario, {}).get(key)
+            if paper and ref is not None:
+                cell += f" (paper {ref * scale:.{digits}f})"
+            cells.append(cell)
+        rows.append((label, *cells))
+
+    row("closest true clearance", "min_clearance_m")
+    row("  at", "min_clearance_time_s", "s", digits=2, paper=False)
+    row("static clearance (robot held still)", "static_clearance_m")
+    row("collision", "collision", paper=False)
+    row("return error (hold)", "return_error_m", "mm", 1000.0, 3)
+    row("max tracking error in task", "max_tracking_error_m", "mm", 1000.0, 3)
+    row("perception error p95", "perception_error_p95_m", "mm", 1000.0, 1)
+    rows.append(("avoidance entries", *[str(r.figures.get("avoid_entries")) for r in runs]))
+    rows.append(("filter replay |d difference|", *[_metric(r.replay_difference_m, "m", 1.0, 9) for r in runs]))
+    widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
+    for k, r in enumerate(rows):
+        click.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip())
+        if k == 0:
+            click.echo("  ".join("-" * w for w in widths))
+    click.echo(f"\nrecordings, filtered files and plots in {out_dir}/ (open the .mcap files in Foxglove)")

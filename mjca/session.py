@@ -1,0 +1,545 @@
+"""Recorded sessions: a recording in, the pipeline's and controller's results out (``mjca filter``).
+
+``FilterSession`` reads a ROS 2 or Foxglove recording (``mjca.io.recording``) frame by frame,
+runs the ``Pipeline`` on every depth frame at its joint state, runs the ``Controller``
+open-loop over the frames, and writes the results with a ``SessionWriter``
+(``mjca.io.output``): the Foxglove topics, the JSON channels, and every ``/sim/...`` topic of
+the recording copied through byte for byte. ``filter_recording`` is the one-call form.
+
+Choices:
+- **Open loop**: the recorded joint states are the truth; the commands are what the controller
+  would have sent, not what moved the arm. The task is to hold the end-effector point of the
+  first processed frame (``HoldTask.from_configuration``); a recording carries no task.
+- **Control steps**: the controller runs on a grid at its ``control_rate`` anchored at the
+  first frame's stamp. For each frame k at stamp t_k, first the grid steps strictly between
+  the previous step and t_k, at least half a period from both (at most the last ``watchdog_timeout / dt + 2`` of them, so that a
+  long gap costs no more; the first then sees the gap and stops, as a live controller would)
+  run with what a live controller knows then: frame k-1's forces (held) and joint state
+  (stamped t_{k-1}). Then ``update`` with frame k's result and one step at exactly t_k with
+  frame k's q. No step uses a frame before its stamp. ``commands="step"`` (default) writes
+  every step's command to ``/mjca/joint_command``, ``"frame"`` only the step at each frame.
+  The frame's ``/mjca/distance`` state is the state of its own step.
+- **Stamps**: a frame whose stamp is not after the previous processed frame's (out of order,
+  or repeated) is skipped and counted (``stamp_out_of_order``): the controller's time cannot
+  go back. The reader's own count of backwards header stamps per topic is reported too.
+- **Size**: a depth frame whose size differs from the intrinsics' is bad input
+  (``RecordingError``), not a skip: every frame after it would differ too.
+- **Streaming**: frames and passthrough messages are read in two concurrent passes and
+  interleaved by log time; nothing is kept per frame, so memory stays bounded.
+
+Bad input (a recording that cannot be read, a missing topic or calibration, unknown joint
+names, an output path that cannot be written) raises a ``ValueError`` naming the file, topic
+or field (``RecordingError``, ``OutputPathError``) from the constructor, before anything is
+written. Once ``run`` writes, an exception (``KeyboardInterrupt`` included) closes the frames
+done so far into a valid MCAP whose metadata says ``complete = "false"``, and propagates;
+``FilterSession.summary`` then says what was kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from .camera import CameraIntrinsics
+from .control import ControlParams, Controller, HoldTask
+from .io import RecordingError, SessionWriter, check_output_path, load_camera_pose, load_intrinsics, open_recording
+from .io.output import OutputPathError
+from .params import PipelineParams, dataclass_from_table, load_toml_table
+from .pipeline import Pipeline
+from .robot import Robot
+
+__all__ = [
+    "COMMAND_MODES",
+    "OUTPUT_SUFFIX",
+    "PASSTHROUGH_PREFIX",
+    "FilterSession",
+    "SessionSummary",
+    "default_output_path",
+    "filter_recording",
+    "load_config",
+    "session_params",
+]
+
+#: What ``mjca filter`` appends to the recording's stem for its default output.
+OUTPUT_SUFFIX = ".mjca.mcap"
+#: Topics under this prefix are ground truth, copied through unchanged.
+PASSTHROUGH_PREFIX = "/sim/"
+#: ``commands``: every control step's command, or the one at each frame.
+COMMAND_MODES = ("step", "frame")
+#: The skip reason of a frame whose stamp is not after the previous frame's.
+OUT_OF_ORDER = "stamp_out_of_order"
+
+Progress = Callable[[int, int], None]
+
+
+# ----------------------------------------------------------------------------- paths and parameters
+
+
+def default_output_path(recording: str | os.PathLike) -> Path:
+    """The output beside the recording: ``session.mcap`` -> ``session.mjca.mcap``; a rosbag2
+    folder ``session/`` (or its ``metadata.yaml``) -> ``session.mjca.mcap`` beside the folder."""
+    path = Path(os.fspath(recording)).expanduser().absolute()
+    if path.name == "metadata.yaml" and path.is_file():
+        path = path.parent
+    if path.is_dir():
+        return path.parent / f"{path.name}{OUTPUT_SUFFIX}"
+    stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.stem
+    return path.with_name(f"{stem}{OUTPUT_SUFFIX}")
+
+
+def load_config(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(pipeline table, control table) of a TOML configuration file.
+
+    The file holds ``[pipeline]`` (``PipelineParams`` names) and/or ``[control]``
+    (``ControlParams`` names) tables, or flat ``name = value`` lines, each name going to the
+    dataclass that has it (``rho``, which both have, to both). Unknown names are a
+    ``ValueError`` naming the file and the name.
+    """
+    table = load_toml_table(path)
+    where = str(path)
+    if "pipeline" in table or "control" in table:
+        others = sorted(k for k in table if k not in ("pipeline", "control"))
+        if others:
+            raise ValueError(f"{where}: unknown keys beside [pipeline] and [control]: {', '.join(others)}")
+        pipeline, control = table.get("pipeline", {}), table.get("control", {})
+        for name, value in (("pipeline", pipeline), ("control", control)):
+            if not isinstance(value, dict):
+                raise ValueError(f"{where}: {name} must be a table ([{name}])")
+        return dict(pipeline), dict(control)
+    pipeline_names = {f.name for f in dataclasses.fields(PipelineParams)}
+    control_names = {f.name for f in dataclasses.fields(ControlParams)}
+    unknown = sorted(set(table) - pipeline_names - control_names)
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown parameter(s) {', '.join(unknown)} (not a PipelineParams or ControlParams name)"
+        )
+    pipeline = {k: v for k, v in table.items() if k in pipeline_names}
+    control = {k: v for k, v in table.items() if k in control_names}
+    return pipeline, control
+
+
+def session_params(
+    config: str | os.PathLike | None = None,
+    pipeline: Mapping[str, Any] | None = None,
+    control: Mapping[str, Any] | None = None,
+) -> tuple[PipelineParams, ControlParams]:
+    """The parameters of a session: defaults, then the ``config`` file, then the overrides
+    (``None`` values are ignored), each level winning over the one before.
+
+    The controller's ``rho`` is the pipeline's (SPEC 7) unless the config's control part or
+    the control overrides give one; a ``rho`` pipeline override sets both.
+    """
+    pipe_table, control_table = load_config(config) if config is not None else ({}, {})
+    where = str(config) if config is not None else "parameters"
+    overrides = {k: v for k, v in (pipeline or {}).items() if v is not None}
+    pipe_table.update(overrides)
+    control_table.update({k: v for k, v in (control or {}).items() if v is not None})
+    params = dataclass_from_table(PipelineParams, pipe_table, where)
+    if "rho" in overrides:
+        control_table["rho"] = params.rho
+    control_table.setdefault("rho", params.rho)
+    control_params = dataclass_from_table(ControlParams, control_table, where)
+    return params, control_params
+
+
+# ----------------------------------------------------------------------------- the summary
+
+
+@dataclass
+class SessionSummary:
+    """What a ``FilterSession`` read and wrote (so far, while it runs or after an interrupt).
+
+    Attributes:
+        input, output: the recording and the output file.
+        robot: the robot's name. topics: role -> the topic used (depth, camera_info, joints).
+        depth_messages: messages on the depth topic (readable ones, for a truncated file).
+        frames_read: depth messages read. frames: frames processed and written.
+        frames_skipped: reason -> count (the reader's ``zero_stamp``, ``no_joint_state``,
+            ``bad_image``, ``empty_depth``, and ``stamp_out_of_order``).
+        commands: joint velocity commands written. passthrough: ``/sim/...`` messages copied.
+        stamps_backwards: topic -> header stamps earlier than the topic's previous one.
+        joint_states_ignored: joint-state messages without the robot's joints, malformed or
+            stamped 0. depth_mm_converted: 32FC1 frames found in mm and converted.
+        truncated: the recording did not read to its end (salvaged). messages_recovered:
+            messages readable in it.
+        min_distance_m: the smallest per-frame minimum distance (None: no obstacle point).
+        complete: the output holds the whole session (False after an interrupt or error;
+            None before ``run`` ends).
+        elapsed_s: wall time of ``run``. processing_s: time in the pipeline, s.
+        warnings: one line each (truncation, skips, stamps out of order, ...).
+    """
+
+    input: str
+    output: str
+    robot: str
+    topics: dict[str, str | None] = field(default_factory=dict)
+    depth_messages: int = 0
+    frames_read: int = 0
+    frames: int = 0
+    frames_skipped: dict[str, int] = field(default_factory=dict)
+    commands: int = 0
+    passthrough: int = 0
+    stamps_backwards: dict[str, int] = field(default_factory=dict)
+    joint_states_ignored: int = 0
+    depth_mm_converted: int = 0
+    truncated: bool = False
+    messages_recovered: int = 0
+    min_distance_m: float | None = None
+    complete: bool | None = None
+    elapsed_s: float = 0.0
+    processing_s: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def skipped(self) -> int:
+        return sum(self.frames_skipped.values())
+
+    @property
+    def frames_per_second(self) -> float | None:
+        """Frames written per second of ``run``'s wall time."""
+        return self.frames / self.elapsed_s if self.elapsed_s > 0 else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _counts(counts: Mapping[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+
+
+# ----------------------------------------------------------------------------- the session
+
+
+class FilterSession:
+    """One recording through the pipeline and the controller into an output MCAP.
+
+    Build it (everything is checked, nothing written), then ``run()`` it once.
+
+    Args:
+        recording: an ``.mcap`` file or a rosbag2 folder.
+        output: the output MCAP (default ``default_output_path(recording)``); it must not be
+            the recording, and its folder must exist and be writable.
+        robot: a ``Robot``, or a bundled name or robot TOML path (default "panda").
+        params: ``PipelineParams`` (``params.max_state_age`` is the joint-state
+            synchronisation's limit). control_params: ``ControlParams`` (default: the
+            defaults with the pipeline's rho).
+        depth_topic, camera_info_topic, joints_topic: topic overrides (None: found by type).
+        intrinsics: ``CameraIntrinsics``, or a TOML path (``load_intrinsics``); None: from
+            the CameraInfo topic.
+        camera_pose: (4, 4) T_base_camera, or a TOML path (``load_camera_pose``); None: from
+            TF.
+        commands: "step" (every control step's command) or "frame" (one per frame).
+        robot_meshes: the robot's models in the output: "visual", "collision" or "none".
+        passthrough_prefix: topics copied through unchanged (default "/sim/").
+    """
+
+    def __init__(
+        self,
+        recording: str | os.PathLike,
+        output: str | os.PathLike | None = None,
+        *,
+        robot: Robot | str | os.PathLike = "panda",
+        params: PipelineParams | None = None,
+        control_params: ControlParams | None = None,
+        depth_topic: str | None = None,
+        camera_info_topic: str | None = None,
+        joints_topic: str | None = None,
+        intrinsics: CameraIntrinsics | str | os.PathLike | None = None,
+        camera_pose: np.ndarray | str | os.PathLike | None = None,
+        commands: str = "step",
+        robot_meshes: str = "visual",
+        passthrough_prefix: str = PASSTHROUGH_PREFIX,
+    ):
+        if commands not in COMMAND_MODES:
+            raise ValueError(f"commands must be one of {', '.join(COMMAND_MODES)}, got {commands!r}")
+        if robot_meshes not in ("visual", "collision", "none"):
+            raise ValueError(f"robot_meshes must be 'visual', 'collision' or 'none', got {robot_meshes!r}")
+        self.params = params if params is not None else PipelineParams()
+        if not isinstance(self.params, PipelineParams):
+            raise ValueError(f"params must be a PipelineParams, got {type(self.params).__name__}")
+        if control_params is None:
+            control_params = ControlParams(rho=self.params.rho)
+        if not isinstance(control_params, ControlParams):
+            raise ValueError(f"control_params must be a ControlParams, got {type(control_params).__name__}")
+        self.control_params = control_params
+        self.commands = commands
+        self.robot_meshes = robot_meshes
+        self.passthrough_prefix = str(passthrough_prefix)
+
+        self.recording_path = Path(os.fspath(recording))
+        self.output_path = check_output_path(default_output_path(recording) if output is None else output)
+        self.robot = robot if isinstance(robot, Robot) else Robot.load(robot)
+        self._check_not_input()
+
+        if intrinsics is not None and not isinstance(intrinsics, CameraIntrinsics):
+            intrinsics = load_intrinsics(intrinsics)
+        if camera_pose is not None and isinstance(camera_pose, (str, os.PathLike)):
+            camera_pose = load_camera_pose(camera_pose)
+        self.recording = open_recording(
+            self.recording_path, depth_topic=depth_topic, camera_info_topic=camera_info_topic,
+            joints_topic=joints_topic,
+        )
+        rec = self.recording
+        self.intrinsics = rec.intrinsics(intrinsics)
+        self.intrinsics_source = (
+            "given" if intrinsics is not None else f"camera info topic {rec.roles['camera_info']}"
+        )
+        self.T_base_camera = rec.camera_pose(self.robot.urdf.base_link, camera_pose)
+        self.camera_pose_source = "given" if camera_pose is not None else "tf"
+        self.camera_frame = rec.camera_frame or "camera"
+        # Checks the joint-state topic and the robot's joint names now; reads nothing yet.
+        self._frames = rec.frames(self.robot.joint_names, self.params.max_state_age)
+        self.passthrough_topics = sorted(
+            t.name for t in rec.topics if t.name.startswith(self.passthrough_prefix) and t.count > 0
+        )
+        self.pipeline = Pipeline(self.robot, self.intrinsics, self.T_base_camera, self.params)
+        depth = rec.roles["depth"]
+        self.summary = SessionSummary(
+            input=str(self.recording_path),
+            output=str(self.output_path),
+            robot=self.robot.name,
+            topics={
+                "depth": depth,
+                "camera_info": None if intrinsics is not None else rec.roles["camera_info"],
+                "joints": rec.roles["joints"],
+            },
+            depth_messages=rec.topic(depth).count,
+            truncated=rec.truncated,
+            messages_recovered=rec.messages_recovered,
+        )
+        self._ran = False
+
+    def _check_not_input(self) -> None:
+        out = self.output_path
+        candidates = [self.recording_path]
+        if self.recording_path.is_dir():
+            candidates += list(self.recording_path.glob("*"))
+        for path in candidates:
+            try:
+                same = out.exists() and path.exists() and os.path.samefile(out, path)
+            except OSError:
+                same = False
+            if same or out == path.expanduser().absolute():
+                raise OutputPathError(f"output {str(out)!r} is the input recording {str(path)!r}: choose another")
+
+    # -- running ------------------------------------------------------------------------------
+
+    def run(self, progress: Progress | None = None) -> SessionSummary:
+        """Process every frame and write the output; returns the summary.
+
+        Args:
+            progress: called as ``progress(done, total)`` after each frame: depth messages
+                read so far and on the depth topic. An exception it raises (e.g.
+                ``KeyboardInterrupt``) stops the session like any other: the output keeps the
+                frames written so far (``complete = "false"``).
+        """
+        if self._ran:
+            raise RuntimeError("a FilterSession runs once")
+        self._ran = True
+        rec, robot, summary = self.recording, self.robot, self.summary
+        stats = rec.stats
+        total = summary.depth_messages
+        names = robot.joint_names
+        every_step = self.commands == "step"
+        dt_ns = max(1, round(1e9 / self.control_params.control_rate))
+        max_gap_steps = math.ceil(self.control_params.watchdog_timeout * 1e9 / dt_ns) + 2
+        started = time.perf_counter()
+
+        passthrough = rec.iter_messages(self.passthrough_topics) if self.passthrough_topics else iter(())
+        next_raw: list = [None]
+
+        def copy_through(writer: SessionWriter, until_ns: int | None) -> None:
+            while next_raw[0] is not None and (until_ns is None or next_raw[0].log_time <= until_ns):
+                writer.write_raw_message(next_raw[0])
+                summary.passthrough += 1
+                next_raw[0] = next(passthrough, None)
+
+        controller: Controller | None = None
+        grid0_ns: int | None = None
+        last_step_ns: int | None = None
+        last_stamp: float | None = None
+        previous = None  # the previous frame: (q, stamp)
+        skipped_here: dict[str, int] = {}
+        min_distance = math.inf
+
+        try:
+            writer = SessionWriter(
+                self.output_path,
+                robot,
+                camera_frame=self.camera_frame,
+                T_base_camera=self.T_base_camera,
+                params=self.params,
+                control_params=self.control_params,
+                input_file=str(self.recording_path.expanduser().absolute()),
+                metadata=self._static_metadata(),
+                robot_meshes=self.robot_meshes,
+            )
+        except BaseException:
+            self._frames.close()
+            if hasattr(passthrough, "close"):
+                passthrough.close()
+            summary.complete = False
+            summary.elapsed_s = time.perf_counter() - started
+            raise
+        try:
+            with writer:
+                try:
+                    next_raw[0] = next(passthrough, None)
+                    for frame in self._frames:
+                        stamp_ns, stamp = frame.stamp_ns, frame.stamp
+                        if last_step_ns is not None and (stamp_ns <= last_step_ns or stamp <= last_stamp):
+                            skipped_here[OUT_OF_ORDER] = skipped_here.get(OUT_OF_ORDER, 0) + 1
+                        else:
+                            if frame.depth.shape != (self.intrinsics.height, self.intrinsics.width):
+                                raise RecordingError(
+                                    f"{rec.path}: depth topic {summary.topics['depth']!r}: frame {frame.index} is "
+                                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}, the intrinsics "
+                                    f"({self.intrinsics_source}) are for "
+                                    f"{self.intrinsics.width}x{self.intrinsics.height}"
+                                )
+                            copy_through(writer, frame.log_time_ns)
+                            tick = time.perf_counter()
+                            result = self.pipeline.process(frame.depth, frame.q, stamp)
+                            summary.processing_s += time.perf_counter() - tick
+                            if controller is None:
+                                controller = Controller(
+                                    robot, HoldTask.from_configuration(robot, frame.q), self.control_params
+                                )
+                                grid0_ns = stamp_ns
+                            else:
+                                # grid steps strictly before this frame, with what was known then
+                                first = (last_step_ns + dt_ns // 2 - grid0_ns) // dt_ns + 1
+                                last = (stamp_ns - dt_ns // 2 - grid0_ns) // dt_ns
+                                first = max(first, last - max_gap_steps + 1)
+                                q_prev, stamp_prev = previous
+                                for i in range(first, last + 1):
+                                    t_ns = grid0_ns + i * dt_ns
+                                    command = controller.step(t_ns / 1e9, q_prev, stamp_prev)
+                                    last_step_ns = t_ns
+                                    if every_step:
+                                        writer.write_command(t_ns / 1e9, names, command.qd, command.state)
+                                        summary.commands += 1
+                            controller.update(result)
+                            command = controller.step(stamp, frame.q, stamp)
+                            last_step_ns, last_stamp = stamp_ns, stamp
+                            previous = (frame.q, stamp)
+                            writer.write_frame(result, command.state)
+                            writer.write_command(stamp, names, command.qd, command.state)
+                            summary.commands += 1
+                            summary.frames += 1
+                            if math.isfinite(result.distance.distance):
+                                min_distance = min(min_distance, float(result.distance.distance))
+                                summary.min_distance_m = min_distance
+                        summary.frames_read = stats.frames_read
+                        if progress is not None:
+                            progress(stats.frames_read, total)
+                    copy_through(writer, None)
+                    summary.frames_read = stats.frames_read
+                    if progress is not None:
+                        progress(stats.frames_read, max(total, stats.frames_read))
+                finally:
+                    self._frames.close()
+                    if hasattr(passthrough, "close"):
+                        passthrough.close()
+                    self._collect(stats, skipped_here)
+                    if not writer.closed:
+                        writer.update_metadata(self._final_metadata())
+            summary.complete = writer.complete
+        except BaseException:
+            summary.complete = False
+            raise
+        finally:
+            summary.elapsed_s = time.perf_counter() - started
+        return summary
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _collect(self, stats, skipped_here: Mapping[str, int]) -> None:
+        s = self.summary
+        skipped = dict(stats.skipped)
+        for reason, count in skipped_here.items():
+            skipped[reason] = skipped.get(reason, 0) + count
+        s.frames_skipped = skipped
+        s.frames_read = stats.frames_read
+        s.stamps_backwards = dict(stats.stamps_backwards)
+        s.joint_states_ignored = stats.joint_states_ignored
+        s.depth_mm_converted = stats.depth_mm_converted
+        s.truncated = bool(stats.truncated or s.truncated)
+        s.messages_recovered = stats.messages_recovered or s.messages_recovered
+        warnings: list[str] = []
+        if s.truncated:
+            warnings.append(
+                f"{self.recording_path}: truncated recording salvaged: {s.messages_recovered} messages "
+                "were readable; frames after the cut are lost"
+            )
+            warnings.extend(w for w in stats.warnings if w not in warnings)
+        if skipped:
+            warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)})")
+        if s.stamps_backwards:
+            warnings.append(f"header stamps going backwards: {_counts(s.stamps_backwards)}")
+        if stats.log_time_disorder:
+            warnings.append(f"{stats.log_time_disorder} messages too far out of log-time order in an unindexed file")
+        if s.depth_mm_converted:
+            warnings.append(f"{s.depth_mm_converted} 32FC1 depth frames were in mm and were converted to m")
+        if s.joint_states_ignored:
+            warnings.append(
+                f"{s.joint_states_ignored} joint-state messages ignored (without all of the robot's joints, "
+                "malformed or stamped 0)"
+            )
+        if self.control_params.rho != self.params.rho:
+            warnings.append(
+                f"the controller's rho ({self.control_params.rho} m) differs from the pipeline's "
+                f"({self.params.rho} m)"
+            )
+        s.warnings = warnings
+
+    def _static_metadata(self) -> dict[str, str]:
+        t = self.summary.topics
+        return {
+            "rho": repr(self.params.rho),
+            "max_state_age": repr(self.params.max_state_age),
+            "depth_topic": t["depth"] or "",
+            "camera_info_topic": t["camera_info"] or "",
+            "joints_topic": t["joints"] or "",
+            "intrinsics": json.dumps(
+                {f.name: getattr(self.intrinsics, f.name) for f in dataclasses.fields(self.intrinsics)}
+            ),
+            "intrinsics_source": self.intrinsics_source,
+            "T_base_camera": json.dumps(np.asarray(self.T_base_camera).tolist()),
+            "camera_pose_source": self.camera_pose_source,
+            "command_output": self.commands,
+            "task": "hold (the end-effector point of the first frame)",
+            "open_loop": "true",
+        }
+
+    def _final_metadata(self) -> dict[str, str]:
+        s = self.summary
+        return {
+            "frames_skipped": json.dumps(s.frames_skipped, sort_keys=True),
+            "frames_read": str(s.frames_read),
+            "stamps_backwards": json.dumps(s.stamps_backwards, sort_keys=True),
+            "truncated_input": "true" if s.truncated else "false",
+            "messages_recovered": str(s.messages_recovered),
+            "passthrough_messages": str(s.passthrough),
+            "warnings": json.dumps(s.warnings),
+        }
+
+
+def filter_recording(
+    recording: str | os.PathLike,
+    output: str | os.PathLike | None = None,
+    *,
+    progress: Progress | None = None,
+    **options: Any,
+) -> SessionSummary:
+    """``FilterSession(recording, output, **options).run(progress)``: a recording through the
+    pipeline and the controller into an MCAP; returns the ``SessionSummary``."""
+    return FilterSession(recording, output, **options).run(progress)

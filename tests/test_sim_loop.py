@@ -1,0 +1,116 @@
+"""The closed loop: a short scenario in CI, replay equality, and the paper's experiments."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mjca.evaluate import evaluate_file, read_json_topic, read_metadata
+from mjca.session import filter_recording
+from mjca.sim.loop import SIM_TOPICS, simulate
+from mjca.sim.scenario import Scenario, bundled_scenarios, load_scenario
+
+SHORT = {
+    "name": "short",
+    "duration": 1.2,
+    "seed": 7,
+    "robot": {"config": "panda", "q0": [0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785]},
+    "camera": {"position": [1.8, 0.0, 0.9], "look_at": [0.4, 0.0, 0.4], "noise": "kinect_v2"},
+    "task": {"type": "hold"},
+    "obstacles": [
+        {"shape": "sphere", "radius": 0.05, "path": [[0.0, 0.46, 0.6, 0.45], [0.8, 0.46, 0.2, 0.45]]},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "short.mcap"
+    summary = simulate(Scenario.from_dict(SHORT), out)
+    return out, summary
+
+
+def test_short_scenario_records_inputs_outputs_and_truth(short_run):
+    out, summary = short_run
+    assert summary.frames == 37 and summary.steps == 601  # 30 Hz frames on 500 Hz ticks, 1.2 s
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        summary_record = make_reader(f).get_summary()
+    topics = {c.topic: summary_record.schemas[c.schema_id].name for c in summary_record.channels.values()}
+    assert topics[SIM_TOPICS["depth"]] == "sensor_msgs/msg/Image"
+    assert topics[SIM_TOPICS["camera_info"]] == "sensor_msgs/msg/CameraInfo"
+    assert topics[SIM_TOPICS["joints"]] == "sensor_msgs/msg/JointState"
+    assert topics[SIM_TOPICS["tf_static"]] == "tf2_msgs/msg/TFMessage"
+    assert topics[SIM_TOPICS["obstacles"]] == "foxglove.SceneUpdate"
+    assert topics["/mjca/obstacles"] == "foxglove.PointCloud"
+    _, truth = read_json_topic(out, SIM_TOPICS["clearance"])
+    assert len(truth) == summary.steps
+    # the sphere comes within rho of the hand: the controller must have entered avoidance
+    figures = evaluate_file(out)
+    assert figures.avoid_entries >= 1 and figures.collision is False
+    assert figures.min_clearance_m == pytest.approx(summary.min_clearance_m)
+    assert read_metadata(out)["complete"] == "true"
+
+
+def test_filter_on_the_recording_reproduces_the_loops_forces(short_run, tmp_path):
+    out, summary = short_run
+    filtered = tmp_path / "short.mjca.mcap"
+    result = filter_recording(out, filtered, robot_meshes="none")
+    assert result.frames == summary.frames
+    t_loop, loop = read_json_topic(out, "/mjca/joint_forces")
+    t_filt, filt = read_json_topic(filtered, "/mjca/joint_forces")
+    np.testing.assert_array_equal(t_loop, t_filt)
+    forces = lambda msgs: np.array([[[f["x"], f["y"], f["z"]] for f in m["forces"]] for m in msgs])  # noqa: E731
+    assert np.abs(forces(loop)).max() > 1.0  # something to compare
+    np.testing.assert_allclose(forces(filt), forces(loop), rtol=0, atol=1e-9)
+    # the ground truth is copied through unchanged
+    _, truth_in = read_json_topic(out, SIM_TOPICS["clearance"])
+    _, truth_out = read_json_topic(filtered, SIM_TOPICS["clearance"])
+    assert truth_in == truth_out
+
+
+def test_bundled_scenarios_parse():
+    names = bundled_scenarios()
+    assert {"exp1", "exp2", "squeeze", "elbow", "fast", "noisy"} <= set(names)
+    for name in names:
+        scenario = load_scenario(name)
+        assert scenario.duration > 0 and scenario.obstacles
+
+
+@pytest.mark.parametrize(
+    "table, match",
+    [
+        ({"obstacles": [{"shape": "cone", "path": [[0, 0, 0, 0]]}]}, "shape"),
+        ({"obstacles": [{"shape": "sphere", "path": [[0, 0, 0, 0]]}]}, "radius"),
+        ({"obstacles": [{"shape": "sphere", "radius": 0.1, "path": [[1, 0, 0, 0], [0, 0, 0, 0]]}]}, "increase"),
+        ({"task": {"type": "circle"}}, "task.type"),
+        ({"camera": {"position": [1, 0], "look_at": [0, 0, 0]}}, "camera.position"),
+        ({"duration": -1.0}, "duration"),
+        ({"colour": "red"}, "colour"),
+    ],
+)
+def test_bad_scenarios(table, match):
+    raw = json.loads(json.dumps(SHORT))
+    raw.update(table)
+    with pytest.raises(ValueError, match=match):
+        Scenario.from_dict(raw)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["exp1", "exp2"])
+def test_paper_experiments_meet_their_goals(name, tmp_path):
+    """SPEC 8: both hard (a still robot would be hit); clearance >= 0.15 m, no collision;
+    exp1 return error <= 1.6 mm, exp2 tracking error <= 2.6 mm, one entry per approach."""
+    out = tmp_path / f"{name}.mcap"
+    simulate(load_scenario(name), out)
+    f = evaluate_file(out)
+    assert f.static_clearance_m <= 0
+    assert f.collision is False
+    assert f.min_clearance_m >= 0.15
+    if name == "exp1":
+        assert f.return_error_m <= 0.0016
+        assert f.avoid_entries == 2  # two hands, one entry each
+    else:
+        assert f.max_tracking_error_m <= 0.0026
+        assert f.avoid_entries == 1
