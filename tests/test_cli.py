@@ -24,21 +24,22 @@ path = [[0.0, 0.46, 0.35, 0.45]]
 """
 
 
-def test_simulate_writes_a_session_that_evaluate_scores(tmp_path):
+def test_simulate_writes_a_session_that_evaluate_scores(tmp_path, monkeypatch):
     scenario = tmp_path / "tiny.toml"
     scenario.write_text(TINY)
+    monkeypatch.chdir(tmp_path)
     runner = CliRunner()
-    with runner.isolated_filesystem(temp_dir=tmp_path) as cwd:
-        result = runner.invoke(main, ["simulate", str(scenario)])
-        assert result.exit_code == 0, result.output
-        assert "tiny.mcap: 10 frames, 151 control steps" in result.output
-        found = re.search(r"closest true clearance ([0-9.]+) m", result.output)
-        # a 5 cm sphere 0.35 m beside the hand, whose capsule has radius 0.09
-        assert found and abs(float(found.group(1)) - (0.35 - 0.09 - 0.05)) < 0.01
-        scored = runner.invoke(main, ["evaluate", "tiny.mcap", "--json"])
-        assert scored.exit_code == 0, scored.output
-        figures = json.loads(scored.output)
-        assert figures["frames"] == 10 and figures["collision"] is False
+    result = runner.invoke(main, ["simulate", str(scenario)])  # -> ./tiny.mcap
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "tiny.mcap").is_file()
+    assert "tiny.mcap: 10 frames, 151 control steps" in result.output
+    found = re.search(r"closest true clearance ([0-9.]+) m", result.output)
+    # a 5 cm sphere 0.35 m beside the hand, whose capsule has radius 0.09
+    assert found and abs(float(found.group(1)) - (0.35 - 0.09 - 0.05)) < 0.01
+    scored = runner.invoke(main, ["evaluate", "tiny.mcap", "--json"])
+    assert scored.exit_code == 0, scored.output
+    figures = json.loads(scored.output)
+    assert figures["frames"] == 10 and figures["collision"] is False
 
 
 def test_simulate_bad_scenario_exits_2(tmp_path):
