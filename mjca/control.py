@@ -780,8 +780,10 @@ class Controller:
         return t - self._clear_since >= p.clear_time
 
     def _pinv(self, jac: np.ndarray) -> np.ndarray:
-        mu2 = self.params.pinv_damping**2
-        return jac.T @ np.linalg.solve(jac @ jac.T + mu2 * np.eye(jac.shape[0]), np.eye(jac.shape[0]))
+        # J^T (J J^T + mu^2 I)^-1 = ((J J^T + mu^2 I)^-1 J)^T: the matrix is symmetric.
+        gram = jac @ jac.T
+        gram.flat[:: gram.shape[0] + 1] += self.params.pinv_damping**2
+        return np.linalg.solve(gram, jac).T
 
     def _control(self, t: float, q: np.ndarray, h: float) -> Command | None:
         p = self.params
@@ -789,10 +791,9 @@ class Controller:
         nq = robot.nq
         if self._q_posture is None:
             self._q_posture = q.copy()
-        jacobians = robot.skeleton_jacobians(q)  # (n+1, 3, nq)
+        skeleton, jacobians, mass = robot.dynamics(q)  # (n+1, 3), (n+1, 3, nq), (nq, nq)
         j_ee = jacobians[-1]
-        ee = robot.end_effector(q)
-        mass = robot.mass_matrix(q)
+        ee = skeleton[-1]
         v_ee = j_ee @ self._qd
 
         # -- state machine

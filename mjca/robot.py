@@ -215,6 +215,8 @@ class Robot:
         reduced_order = [model.names[i] for i in range(1, model.njoints)]
         # Pinocchio orders joints by the tree; q follows the configuration's order.
         self._perm = np.array([reduced_order.index(n) for n in config.arm_joints])
+        self._identity_order = bool((self._perm == np.arange(len(self._perm))).all())
+        self._lower_triangle = np.tril_indices(len(self._perm), -1)
         self.model = model
         self._data = model.createData()
         self.joint_names: tuple[str, ...] = config.arm_joints
@@ -344,6 +346,31 @@ class Robot:
             jac = pin.getFrameJacobian(self.model, self._data, fid, pin.LOCAL_WORLD_ALIGNED)
             out[k] = self._pin_cols(jac[:3])
         return out
+
+    def dynamics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a control step needs, in one Pinocchio pass over the tree.
+
+        Returns:
+            skeleton: (n+1, 3) skeleton points, base frame, m.
+            jacobians: (n+1, 3, n_q) their position Jacobians (LOCAL_WORLD_ALIGNED), m/rad.
+            mass: (n_q, n_q) joint-space inertia M(q) (CRBA), symmetric.
+        """
+        pin = self._pin
+        model, data = self.model, self._data
+        qp = self._pin_q(self.check_q(q))
+        pin.computeJointJacobians(model, data, qp)
+        pin.updateFramePlacements(model, data)
+        ids = self._skeleton_ids
+        skeleton = np.array([data.oMf[i].translation for i in ids])
+        jacobians = np.empty((len(ids), 3, self.nq))
+        for k, fid in enumerate(ids):
+            jacobians[k] = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)[:3]
+        mass = np.array(pin.crba(model, data, qp))
+        mass[self._lower_triangle] = mass.T[self._lower_triangle]  # CRBA fills the upper triangle
+        if not self._identity_order:
+            jacobians = self._pin_cols(jacobians)
+            mass = mass[np.ix_(self._perm, self._perm)]
+        return skeleton, jacobians, mass
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """(n_q, n_q) joint-space inertia M(q) (Pinocchio's CRBA), symmetric, in q's order."""

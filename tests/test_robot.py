@@ -126,3 +126,12 @@ def test_missing_paths_and_bad_q(panda, tmp_path):
         panda.skeleton_points(np.array([0, 0, 0, np.nan, 0, 0, 0]))
     with pytest.raises(ValueError, match="panda_nope"):
         panda.frame_pose(np.zeros(7), "panda_nope")
+
+
+def test_dynamics_in_one_pass_equals_the_separate_calls(panda, rng):
+    for _ in range(5):
+        q = random_q(panda, rng)
+        skeleton, jacobians, mass = panda.dynamics(q)
+        np.testing.assert_allclose(skeleton, panda.skeleton_points(q), atol=1e-12)
+        np.testing.assert_allclose(jacobians, panda.skeleton_jacobians(q), atol=1e-12)
+        np.testing.assert_allclose(mass, panda.mass_matrix(q), atol=1e-12)
