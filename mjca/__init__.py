@@ -16,7 +16,13 @@ sessions in closed loop), ``mjca.evaluate`` and ``mjca.plot``.
 """
 
 from .camera import CameraIntrinsics, depth_to_points, flying_pixel_mask
-from .cloud import crop_mask, mean_neighbor_distances, statistical_outlier_mask, voxel_downsample
+from .cloud import (
+    crop_mask,
+    isolated_point_mask,
+    mean_neighbor_distances,
+    statistical_outlier_mask,
+    voxel_downsample,
+)
 from .control import (
     STATES,
     Command,
@@ -65,6 +71,7 @@ __all__ = [
     "crop_mask",
     "depth_to_points",
     "flying_pixel_mask",
+    "isolated_point_mask",
     "joint_forces",
     "look_at",
     "merge_forces",

@@ -19,6 +19,7 @@ __all__ = [
     "voxel_downsample",
     "mean_neighbor_distances",
     "statistical_outlier_mask",
+    "isolated_point_mask",
 ]
 
 
@@ -132,3 +133,27 @@ def _open3d_statistics(d: np.ndarray) -> tuple[float, float]:
     mu = float(d[positive].sum() / n)
     sigma = float(np.sqrt(((d[positive] - mu) ** 2).sum() / (n - 1)))
     return mu, sigma
+
+
+def isolated_point_mask(points: np.ndarray, radius: float = 0.05, min_neighbors: int = 2) -> np.ndarray:
+    """(N,) True for the points with at least ``min_neighbors`` other points within ``radius``.
+
+    Run on the obstacle space after the self-filter (mjca's addition to SPEC 2-3): statistical
+    outlier removal judges a point among all the cloud's points, the robot's included, so a
+    stray point next to the robot's surface passes it, and once the robot's points are removed
+    it stands alone as an "obstacle" of one point (seen in simulation: a mixed pixel 4 cm behind
+    the Panda's base sent the controller into avoidance). A real obstacle at a 2 cm voxel grid
+    has a dozen points or more within 5 cm of each other.
+
+    Args:
+        points: (N, 3) points, m. radius: m (> 0). min_neighbors: >= 0 (0 keeps every point).
+    """
+    pts = check_points(points, "points")
+    if not np.isfinite(radius) or radius <= 0:
+        raise ValueError(f"radius must be > 0 (m), got {radius!r}")
+    if isinstance(min_neighbors, bool) or int(min_neighbors) != min_neighbors or min_neighbors < 0:
+        raise ValueError(f"min_neighbors must be an integer >= 0, got {min_neighbors!r}")
+    if min_neighbors == 0 or pts.shape[0] == 0:
+        return np.ones(pts.shape[0], dtype=bool)
+    counts = cKDTree(pts).query_ball_point(pts, r=radius, return_length=True) - 1
+    return np.asarray(counts) >= min_neighbors

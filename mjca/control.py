@@ -8,8 +8,7 @@ attractive force and the measured joint state into a joint velocity command::
     tau_rep = sum_j J_j(q)^T F_j                           (SPEC 7; J_j LOCAL_WORLD_ALIGNED)
     F_att   = V_att tanh(|e| / rho_att) e / |e|  +  D_x (v_des - J_ee qd)
     tau_att = J_ee(q)^T F_att                              (task and return states only)
-    qdd_raw = M_v^-1 (tau_rep + tau_att - D (qd - qd_ff))  +  N qdd_posture
-            = k M(q)^-1 (tau_rep + tau_att) - d (qd - qd_ff) + N qdd_posture
+    qdd_raw = M(q)^-1 (k tau_rep + tau_att) - d (qd - qd_ff) + N qdd_posture
     qdd     = jerk_limit(acceleration_limit(SavitzkyGolay(qdd_raw)))
     qd     <- velocity_and_position_limits(qd + qdd dt)
 
@@ -21,8 +20,11 @@ The admittance design (SPEC 7 leaves k and D to the implementer):
   inertia (k = 1) the paper's V_max = 60 N, tuned on the lighter TCR-7, pushed the arm away from
   a hand approaching at 0.32 m/s too slowly: the closest true clearance in ``exp1`` was 0.099 m
   at k = 1, 0.143 m at k = 3, 0.157 m at k = 5 and 0.169 m at k = 8 (first hand; the
-  acceleration, jerk and velocity limits did not bind). k scales the attraction too, so the
-  return after an avoidance is faster; with the dampings below every loop stays overdamped.
+  acceleration, jerk and velocity limits did not bind). k scales the repulsion only (the
+  virtual inertia the obstacles push against): applied to the attraction as well, the return
+  from a 0.4 m avoidance swung through the target for seconds (error 350 -> 115 -> 325 -> 40
+  mm), the loop's gain too high for the limits and the arm's 20 ms lag; with the arm's own
+  inertia the attraction loop below stays well damped.
 - Damping D = d M_v(q) (mass-proportional), d = ``joint_damping`` = 30 1/s. With a constant
   D the Panda's wrist (inertia about 0.006 kg m^2) would decay 400 times faster than the
   shoulder (2.4 kg m^2), and no constant D damps both without making the explicit 2 ms
@@ -31,8 +33,8 @@ The admittance design (SPEC 7 leaves k and D to the implementer):
 - Attraction V_att = 30 N, rho_att = 0.03 m (stiffness V_att / rho_att = 1000 N/m near the
   target), Cartesian damping D_x = 30 N s/m. Along an eigen-direction of J_ee M^-1 J_ee^T
   (eigenvalue lam, about 0.15-1.1 1/kg for the Panda) the end-effector's loop near the target
-  is s^2 + (d + k lam D_x) s + k lam V_att / rho_att: natural frequency 35-94 rad/s (k = 8), damping
-  ratio 0.95-1.6, well damped in every direction. Far from the target the force saturates at
+  is s^2 + (d + lam D_x) s + lam V_att / rho_att: natural frequency 12-33 rad/s, damping
+  ratio 1.4-0.95, well damped in every direction. Far from the target the force saturates at
   V_att (the approach speed is then bounded by the velocity limit).
 - Velocity feed-forward (task state): qd_ff = J_ee^+ v_des (damped pseudo-inverse), and both
   dampings act on the velocity error, so a target moving at constant speed is followed with no
@@ -843,7 +845,8 @@ class Controller:
                 null = np.eye(nq) - j_pinv @ j_ee
                 qdd_posture = null @ (p.posture_gain * (self._q_posture - q))
         tau_att = j_ee.T @ f_att
-        qdd_raw = p.inertia_scale * np.linalg.solve(mass, tau_rep + tau_att)
+        # k scales the repulsion only: the attraction keeps the arm's own inertia (see above).
+        qdd_raw = np.linalg.solve(mass, p.inertia_scale * tau_rep + tau_att)
         qdd_raw += qdd_posture - p.joint_damping * (self._qd - qd_ff)
         if not np.isfinite(qdd_raw).all():
             return None

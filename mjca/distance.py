@@ -80,18 +80,20 @@ def project_onto_segments(
     """Project (N, 3) points onto the n segments of an (n+1, 3) skeleton with (n,) radii.
 
     All inputs in metres, base frame. Inputs are assumed validated (see ``skeleton_distance``).
+    The loops are compiled (``mjca._kernels.project``; numba, loaded on first use).
     """
-    a = skeleton_points[:-1]  # (n, 3)
-    ab = skeleton_points[1:] - a  # (n, 3)
-    length_sq = np.einsum("ij,ij->i", ab, ab)  # (n,)
-    ao = points[:, None, :] - a[None, :, :]  # (N, n, 3)
-    # A zero-length segment degenerates to its start point; dividing by 1 keeps sigma = 0.
-    safe = np.where(length_sq > 0.0, length_sq, 1.0)
-    sigma = np.clip(np.einsum("pij,ij->pi", ao, ab) / safe, 0.0, 1.0)
-    sigma = np.where(length_sq > 0.0, sigma, 0.0)
-    closest = a[None, :, :] + sigma[:, :, None] * ab[None, :, :]
-    axis_distance = np.linalg.norm(points[:, None, :] - closest, axis=2)
-    return SegmentProjection(sigma, closest, axis_distance, axis_distance - radii[None, :])
+    from ._kernels import project
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    joints = np.ascontiguousarray(skeleton_points, dtype=np.float64)
+    r = np.ascontiguousarray(radii, dtype=np.float64)
+    n_points, n_segments = pts.shape[0], r.shape[0]
+    sigma = np.empty((n_points, n_segments))
+    closest = np.empty((n_points, n_segments, 3))
+    axis_distance = np.empty((n_points, n_segments))
+    envelope = np.empty((n_points, n_segments))
+    project(pts, joints, r, sigma, closest, axis_distance, envelope)
+    return SegmentProjection(sigma, closest, axis_distance, envelope)
 
 
 @dataclass(frozen=True)
@@ -133,18 +135,24 @@ def skeleton_distance(
     joints, r = check_skeleton(skeleton_points, radii)
     if points.shape[0] == 0:
         return DistanceResult(np.inf, None, None, None, -1, np.empty(0))
-    proj = project_onto_segments(points, joints, r)
-    per_point_segment = np.argmin(proj.envelope_distance, axis=1)
-    distances = np.take_along_axis(proj.envelope_distance, per_point_segment[:, None], 1)[:, 0]
-    i = int(np.argmin(distances))
-    k = int(per_point_segment[i])
+    return _distance_result(points, r, project_onto_segments(points, joints, r))
+
+
+def _distance_result(points: np.ndarray, r: np.ndarray, proj: SegmentProjection) -> DistanceResult:
+    """The ``DistanceResult`` of N >= 1 validated points from their projection.
+
+    Per point the nearest segment (the first on ties), then the nearest point (the first on
+    ties); P_e = P + R_k (O - P) / |O - P|, or P itself for a point on the axis (any direction
+    is as near). Compiled (``mjca._kernels.nearest_point``).
+    """
+    from ._kernels import nearest_point
+
+    distances = np.empty(points.shape[0])
+    surface = np.empty(3)
+    i, k = nearest_point(
+        np.ascontiguousarray(points, dtype=np.float64), proj.closest, proj.envelope_distance,
+        np.ascontiguousarray(r, dtype=np.float64), distances, surface,
+    )
     obstacle = points[i].copy()
     robot_point = proj.closest[i, k].copy()
-    offset = obstacle - robot_point
-    norm = float(np.linalg.norm(offset))
-    if norm > 0.0:
-        surface = robot_point + r[k] * offset / norm
-    else:
-        # The obstacle lies on the axis: any direction is as near; report P itself.
-        surface = robot_point.copy()
-    return DistanceResult(float(distances[i]), obstacle, robot_point, surface, k, distances)
+    return DistanceResult(float(distances[i]), obstacle, robot_point, surface, int(k), distances)

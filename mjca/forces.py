@@ -236,13 +236,6 @@ class JointForces:
         return np.linalg.norm(self.forces, axis=1)
 
 
-def _unit_or_zero(vectors: np.ndarray, tolerance: float) -> np.ndarray:
-    """Normalise (..., 3) vectors; those with norm <= tolerance become zero."""
-    norm = np.linalg.norm(vectors, axis=-1, keepdims=True)
-    ok = norm > tolerance
-    return np.where(ok, vectors / np.where(ok, norm, 1.0), 0.0)
-
-
 def _read_only(*arrays: np.ndarray) -> None:
     for a in arrays:
         a.setflags(write=False)
@@ -294,59 +287,33 @@ def joint_forces(
     v_max, rho, alpha = _check_parameters(v_max, rho, alpha)
     if not isinstance(mode, str) or mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    points = check_points(points_base, "points_base")
+    points = np.ascontiguousarray(check_points(points_base, "points_base"))
     joints, r = check_skeleton(skeleton_points, radii)
     n = r.shape[0]
+    proj = project_onto_segments(points, joints, r) if points.shape[0] else None
+    return _forces_result(points, proj, n, v_max, rho, alpha, mode)
 
-    if points.shape[0] == 0:
-        segment = np.zeros((n, 2, 3))
-        counts = np.zeros(n, dtype=np.int64)
-        index = np.full(n, -1, dtype=np.int64)
-        dist = np.full(n, np.inf)
-        sig = np.full(n, np.nan)
-    else:
-        proj = project_onto_segments(points, joints, r)
-        sigma = proj.sigma  # (N, n)
-        d_e = proj.envelope_distance  # (N, n)
-        # u(O) = (P - O) / |P - O|, zero where O lies on the axis.
-        offset = proj.closest - points[:, None, :]  # (N, n, 3)
-        on_axis = proj.axis_distance == 0.0
-        u = np.where(
-            on_axis[..., None], 0.0, offset / np.where(on_axis, 1.0, proj.axis_distance)[..., None]
+
+def _forces_result(points, proj, n: int, v_max: float, rho: float, alpha: float, mode: str) -> JointForces:
+    """``joint_forces``'s result from validated points and their projection (None: no points).
+
+    The loops are compiled (``mjca._kernels.segment_forces`` and ``merge_joints``, numba): the
+    direction sums run over the points in index order.
+    """
+    from ._kernels import merge_joints, segment_forces
+
+    segment = np.zeros((n, 2, 3))
+    counts = np.zeros(n, dtype=np.int64)
+    index = np.full(n, -1, dtype=np.int64)
+    dist = np.full(n, np.inf)
+    sig = np.full(n, np.nan)
+    if proj is not None:
+        segment_forces(
+            points, proj.sigma, proj.closest, proj.axis_distance, proj.envelope_distance, v_max, rho, alpha,
+            mode == "all", DIRECTION_TOLERANCE, segment, counts, index, dist, sig,
         )
-        dangerous = d_e < rho  # (N, n): membership of S_k
-        counts = dangerous.sum(axis=0).astype(np.int64)
-        has = counts > 0
-        v = np.where(dangerous, _magnitude(d_e, v_max, rho, alpha), 0.0)  # (N, n)
-
-        masked = np.where(dangerous, d_e, np.inf)
-        i_min = np.argmin(masked, axis=0)  # (n,), first index on ties
-        cols = np.arange(n)
-        sig_min = sigma[i_min, cols]
-        v_min = v[i_min, cols]
-
-        if mode == "all":
-            s_a = np.einsum("pk,pkc->kc", (1.0 - sigma) * v, u)
-            s_b = np.einsum("pk,pkc->kc", sigma * v, u)
-        else:
-            s_a = s_b = u[i_min, cols]
-        dir_a = _unit_or_zero(s_a, DIRECTION_TOLERANCE)
-        dir_b = _unit_or_zero(s_b, DIRECTION_TOLERANCE)
-        mag_a = np.where(has, (1.0 - sig_min) * v_min, 0.0)
-        mag_b = np.where(has, sig_min * v_min, 0.0)
-        segment = np.stack([mag_a[:, None] * dir_a, mag_b[:, None] * dir_b], axis=1)
-
-        index = np.where(has, i_min, -1).astype(np.int64)
-        dist = np.where(has, d_e[i_min, cols], np.inf)
-        sig = np.where(has, sig_min, np.nan)
-
     forces = np.zeros((n + 1, 3))
     squeezed = np.zeros(n + 1, dtype=bool)
-    forces[0] = segment[0, 0]
-    forces[n] = segment[n - 1, 1]
-    if n > 1:
-        merged, flag = merge_forces(segment[:-1, 1], segment[1:, 0])
-        forces[1:n] = merged
-        squeezed[1:n] = flag
+    merge_joints(segment, SQUEEZE_TOLERANCE, forces, squeezed)
     _read_only(forces, squeezed, segment, counts, index, dist, sig)
     return JointForces(forces, squeezed, segment, counts, index, dist, sig, mode)

@@ -18,7 +18,10 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["PipelineParams", "load_toml_table", "dataclass_from_table", "to_toml"]
+__all__ = ["BACKENDS", "PipelineParams", "load_toml_table", "dataclass_from_table", "to_toml"]
+
+#: The values of ``PipelineParams.backend``: the fast path, and the reference it is held to.
+BACKENDS = ("fast", "reference")
 
 
 def load_toml_table(path: str | Path) -> dict[str, Any]:
@@ -96,10 +99,16 @@ class PipelineParams:
     Open3D's own grid at the cloud's minimum bound.
     Outliers (SPEC 2.2): m = ``outlier_neighbors``, k = ``outlier_std_ratio``;
     ``outlier_two_sided`` selects the paper's two-sided rule (default: Open3D's one-sided).
-    Self-filter (SPEC 3): ``padding`` (None: the robot configuration's),
+    Self-filter (SPEC 3): ``padding`` (None: the robot configuration's); then obstacle points
+    with fewer than ``isolated_min_neighbors`` other obstacle points within
+    ``isolated_radius`` (m) are dropped (``mjca.isolated_point_mask``; 0 switches it off);
     ``max_state_age``: the largest gap between an image and a joint state used for it.
     Forces (SPEC 5-6): ``v_max`` (N), ``rho`` (m), ``alpha``, ``force_mode`` ("all" or
     "nearest").
+    Implementation: ``backend`` = "fast" (the default: ``mjca.fastpath``, compiled single-pass
+    kernels, about 1.5 ms a frame on two cores) or "reference" (the stage functions one by one, with
+    Open3D's voxel grid and outlier removal). Both give the same obstacle points, counts,
+    distances and forces (tested); "reference" is the yardstick.
     """
 
     flying_pixels: bool = True
@@ -114,22 +123,31 @@ class PipelineParams:
     outlier_std_ratio: float = 3.0
     outlier_two_sided: bool = False
     padding: float | None = None
+    isolated_radius: float = 0.05
+    isolated_min_neighbors: int = 2
     max_state_age: float = 0.05
     v_max: float = 60.0
     rho: float = 0.30
     alpha: float = 6.0
     force_mode: str = "all"
+    backend: str = "fast"
 
     def __post_init__(self) -> None:
         for name in ("flying_abs_threshold", "flying_rel_threshold", "outlier_std_ratio", "max_state_age", "v_max"):
             _finite(name, getattr(self, name), nonnegative=True)
-        for name in ("voxel_size", "rho", "alpha"):
+        for name in ("voxel_size", "rho", "alpha", "isolated_radius"):
             _finite(name, getattr(self, name), positive=True)
         _finite("flying_max_fraction", self.flying_max_fraction, nonnegative=True)
         if self.flying_max_fraction > 1:
             raise ValueError(f"flying_max_fraction must be in [0, 1], got {self.flying_max_fraction!r}")
         if self.padding is not None:
             _finite("padding", self.padding, nonnegative=True)
+        if (
+            isinstance(self.isolated_min_neighbors, bool)
+            or not isinstance(self.isolated_min_neighbors, int)
+            or self.isolated_min_neighbors < 0
+        ):
+            raise ValueError(f"isolated_min_neighbors must be an integer >= 0, got {self.isolated_min_neighbors!r}")
         if isinstance(self.outlier_neighbors, bool) or not isinstance(self.outlier_neighbors, int) or self.outlier_neighbors < 1:
             raise ValueError(f"outlier_neighbors must be an integer >= 1, got {self.outlier_neighbors!r}")
         for name in ("crop_lower", "crop_upper"):
@@ -145,6 +163,8 @@ class PipelineParams:
             raise ValueError(f"voxel_anchor must be 'crop' or 'cloud', got {self.voxel_anchor!r}")
         if self.force_mode not in ("all", "nearest"):
             raise ValueError(f"force_mode must be 'all' or 'nearest', got {self.force_mode!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         for name in ("flying_pixels", "outlier_two_sided"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")

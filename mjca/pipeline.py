@@ -9,6 +9,16 @@ and workspace crop)::
 
 Everything that does not change per frame (the undistorted rays, the transform, the robot's
 envelope scenes) is built once in the constructor.
+
+Two implementations of the same stages, chosen by ``PipelineParams.backend``: ``"fast"``
+(the default, ``mjca.fastpath``: one compiled pass over the image for the flying-pixel test,
+deprojection and crop, then compiled voxel grid, exact kNN outlier removal, capsule-first
+self-filter, distance and forces; about 1.5 ms a frame on two cores) and ``"reference"`` (the
+stage functions of ``mjca.camera``, ``mjca.cloud`` with Open3D, ``mjca.selffilter``,
+``mjca.distance`` and ``mjca.forces``, one after the other). They give the same obstacle
+points, counts, distances and forces (``tests/test_fast_path.py``); the fast path may list
+the obstacle points in another order. A ``Pipeline`` reuses its buffers from frame to frame:
+do not call ``process`` of one ``Pipeline`` from two threads at once.
 """
 
 from __future__ import annotations
@@ -19,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import CameraIntrinsics, depth_to_metres, depth_to_points, flying_pixel_mask, valid_depth_mask
-from .cloud import crop_mask, statistical_outlier_mask, voxel_downsample
+from .cloud import crop_mask, isolated_point_mask, statistical_outlier_mask, voxel_downsample
 from .distance import DistanceResult, skeleton_distance
 from .forces import JointForces, joint_forces
 from .params import PipelineParams
@@ -30,7 +40,7 @@ from .transforms import check_transform
 __all__ = ["FrameResult", "Pipeline", "STAGES"]
 
 #: The stages of ``FrameResult.counts`` (points left after each) in pipeline order.
-STAGES = ("valid", "flying_pixels", "crop", "voxel", "outliers", "self_filter")
+STAGES = ("valid", "flying_pixels", "crop", "voxel", "outliers", "self_filter", "isolated")
 
 
 @dataclass(frozen=True)
@@ -45,10 +55,13 @@ class FrameResult:
         distance: the ``DistanceResult`` of S_all (SPEC 4).
         forces: the ``JointForces`` at the skeleton joints (SPEC 6).
         counts: points (pixels for the first two) left after each stage of ``STAGES``,
-            plus ``robot_removed``, the points the self-filter took out.
+            plus ``robot_removed``, the points the self-filter took out. ``isolated`` is the
+            obstacle space after dropping isolated points (``mjca.isolated_point_mask``).
         timings: seconds spent in each stage (keys: ``flying_pixels``, ``deproject``,
             ``crop``, ``voxel``, ``outliers``, ``self_filter``, ``distance``, ``forces``,
-            ``total``).
+            ``total``). The fast backend does the flying-pixel test, deprojection and crop in
+            one pass over the image: its time is under ``flying_pixels``, and ``deproject``
+            and ``crop`` are 0.
     """
 
     stamp: float
@@ -89,6 +102,18 @@ class Pipeline:
         self._crop_upper = np.array(self.params.crop_upper)
         self._anchor = self._crop_lower if self.params.voxel_anchor == "crop" else None
         intrinsics.rays  # noqa: B018 -- build the per-pixel rays now, not on the first frame
+        self._fast = None
+        if self.params.backend == "fast":
+            from .fastpath import FastFrame  # imports numba: only when it is used
+
+            self._fast = FastFrame(robot, intrinsics, self.T_base_camera, self.params, self.self_filter.padding)
+            self._fast.warm_up()
+
+    def _forces(self, obstacles: np.ndarray, skeleton: np.ndarray) -> JointForces:
+        p = self.params
+        return joint_forces(
+            obstacles, skeleton, self.robot.radii, v_max=p.v_max, rho=p.rho, alpha=p.alpha, mode=p.force_mode
+        )
 
     def process(self, depth: np.ndarray, q: np.ndarray, stamp: float = 0.0) -> FrameResult:
         """Run SPEC 1-6 on one frame.
@@ -105,6 +130,18 @@ class Pipeline:
         q = self.robot.check_q(q)
         if not np.isfinite(stamp):
             raise ValueError(f"stamp must be finite, got {stamp!r}")
+        if self._fast is not None:
+            skeleton, obstacles, distance, forces, counts, timings = self._fast.process(depth, q)
+            tick = time.perf_counter()
+            keep = isolated_point_mask(obstacles, p.isolated_radius, p.isolated_min_neighbors)
+            counts["isolated"] = int(keep.sum())
+            if not keep.all():  # rare: a stray point; distance and forces without it
+                obstacles = obstacles[keep]
+                distance = skeleton_distance(obstacles, skeleton, self.robot.radii)
+                forces = self._forces(obstacles, skeleton)
+            timings["isolated"] = time.perf_counter() - tick
+            timings["total"] += timings["isolated"]
+            return FrameResult(float(stamp), q, skeleton, obstacles, distance, forces, counts, timings)
         timings: dict[str, float] = {}
         counts: dict[str, int] = {}
         t_start = tick = time.perf_counter()
@@ -158,13 +195,15 @@ class Pipeline:
         counts["robot_removed"] = counts["outliers"] - counts["self_filter"]
         lap("self_filter")
 
+        obstacles = obstacles[isolated_point_mask(obstacles, p.isolated_radius, p.isolated_min_neighbors)]
+        counts["isolated"] = len(obstacles)
+        lap("isolated")
+
         skeleton = self.robot.skeleton_points(q)
         distance = skeleton_distance(obstacles, skeleton, self.robot.radii)
         lap("distance")
 
-        forces = joint_forces(
-            obstacles, skeleton, self.robot.radii, v_max=p.v_max, rho=p.rho, alpha=p.alpha, mode=p.force_mode
-        )
+        forces = self._forces(obstacles, skeleton)
         lap("forces")
         timings["total"] = time.perf_counter() - t_start
         return FrameResult(float(stamp), q, skeleton, obstacles, distance, forces, counts, timings)

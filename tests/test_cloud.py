@@ -94,3 +94,19 @@ def test_tiny_clouds():
         voxel_downsample(np.zeros((2, 3)), 0.0)
     with pytest.raises(ValueError, match="neighbors"):
         statistical_outlier_mask(np.zeros((4, 3)), 0)
+
+
+def test_isolated_point_mask_against_brute_force(rng):
+    from mjca import isolated_point_mask
+
+    pts = np.vstack([rng.normal(0, 0.02, (60, 3)), [[1.0, 1.0, 1.0]], [[-1.0, 0.5, 0.0], [-1.0, 0.52, 0.0]]])
+    d = np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1))
+    for radius, k in [(0.05, 2), (0.03, 5), (0.05, 1)]:
+        expected = ((d <= radius).sum(1) - 1) >= k
+        np.testing.assert_array_equal(isolated_point_mask(pts, radius, k), expected)
+    keep = isolated_point_mask(pts, 0.05, 2)
+    assert not keep[60:].any() and keep[:60].sum() > 50  # the lone point and the pair go
+    assert isolated_point_mask(pts, 0.05, 1)[61:].all()  # a pair survives a threshold of one
+    assert isolated_point_mask(pts, 0.05, 0).all()
+    with pytest.raises(ValueError, match="min_neighbors"):
+        isolated_point_mask(pts, 0.05, -1)

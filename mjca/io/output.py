@@ -614,6 +614,7 @@ class SessionWriter:
         self.complete: bool | None = None  # set by close()
         self._schemas: dict[tuple, int] = {}
         self._channels: dict[str, tuple[int, tuple]] = {}
+        self._json_channels: dict[str, tuple[str, Mapping[str, Any], int]] = {}  # topic -> (name, schema, id)
         self._robot_sent = False
         self._closed = False
 
@@ -919,8 +920,15 @@ class SessionWriter:
         return self._channel(topic, cls.DESCRIPTOR.full_name, "protobuf", data, "protobuf")
 
     def _json_channel(self, topic: str, name: str, schema: Mapping[str, Any]) -> int:
+        # Hot path (a command every control step): serialise a schema once per topic and schema
+        # object, not once per message; another name or schema object is checked as before.
+        known = self._json_channels.get(topic)
+        if known is not None and known[0] == name and known[1] is schema:
+            return known[2]
         data = json.dumps(schema, sort_keys=True).encode()
-        return self._channel(topic, name, "jsonschema", data, "json")
+        channel = self._channel(topic, name, "jsonschema", data, "json")
+        self._json_channels[topic] = (name, schema, channel)
+        return channel
 
     # protobuf builders
 

@@ -1,0 +1,561 @@
+"""The fast frame path: SPEC 1-6 with the reference path's results, in about 1.5 ms a frame.
+
+``Pipeline`` uses it with ``PipelineParams.backend = "fast"`` (the default); ``"reference"``
+runs the stage functions of ``mjca.camera``, ``mjca.cloud`` (Open3D), ``mjca.selffilter``,
+``mjca.distance`` and ``mjca.forces`` one by one. The fast path keeps their results: the same
+counts after every stage, the same obstacle points (the same voxel grid; ``tests/test_fast_path.py``
+holds them to 1e-6 m, on rendered frames they agree to about 1e-16 m: deprojecting pixel by
+pixel rounds differently than the reference's matrix product), the same distances and forces
+(tested to 1e-9). The obstacle points may come in another order (Open3D's voxel order is its
+hash map's; here a voxel comes out where its first point does), so an index such as
+``JointForces.nearest_index`` names the same point at another position.
+
+Stage by stage (the kernels are in ``mjca._kernels``, compiled by numba and cached on disk):
+
+- **Image pass**: one pass over the depth image, row by row through a ring of three rows:
+  metres and validity, the flying-pixel test of ``mjca.camera.flying_pixel_mask`` (branch-free,
+  so the compiler vectorises it), and for the kept pixels whose depth lies in their
+  precomputed crop interval (the depths at which the pixel's ray is inside the crop box, a
+  pre-test only) deprojection along the precomputed undistorted ray
+  (``CameraIntrinsics.rays``), the base frame and the reference's exact crop test. Only the
+  cropped points (a few thousand of 200 k pixels) are written, in row-major pixel order, the
+  reference's order.
+- **Voxel grid**: Open3D's ``voxel_down_sample(_and_trace)`` exactly: voxel index
+  floor((p - anchor) / voxel_size), each voxel's points summed in input order and divided by
+  their count (bit for bit the same centroids); voxels found through an open-addressing hash.
+- **Statistical outliers**: exact k nearest neighbours from a uniform grid (cells of four
+  voxels, linked lists in a grid allocated once for the crop box): each point gathers the
+  candidates within a radius guessed from its predecessor's k-th distance (grown and searched
+  again while fewer than k are inside it, brute force where the search would cover more
+  cells than points), then the k smallest; d_i, mu and sigma as Open3D forms them, Open3D's
+  one-sided rule (or the paper's two-sided one).
+- **Self-filter**: the capsules first; then each collision part decides its points without
+  Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
+  padding; a hull plane beyond the padding; a triangle within it; inside a convex part) and
+  asks the reference's Open3D ``RaycastingScene`` (single-threaded) about the few it cannot
+  decide, so the result is Open3D's (see ``mjca._kernels.mesh_parts``).
+- **Kinematics**: one Pinocchio forward-kinematics call per frame for the skeleton and every
+  envelope link.
+- **Distance and forces**: the code of ``mjca.distance`` and ``mjca.forces`` itself (their
+  loops are compiled kernels too), on one shared point-segment projection, so the numbers
+  are those of ``skeleton_distance`` and ``joint_forces`` on the same obstacle points.
+
+Every per-frame buffer is allocated once (the per-point ones grow to the largest cloud seen)
+and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
+two threads. The arrays a ``FrameResult`` holds are its own.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import open3d as o3d
+
+from . import _kernels as K
+from .camera import CameraIntrinsics, depth_to_metres
+from .distance import DistanceResult, _distance_result, check_points, project_onto_segments
+from .forces import JointForces, _check_parameters, _forces_result
+from .params import PipelineParams
+from .robot import Robot
+from .selffilter import _envelope_parts
+
+__all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"]
+
+# Link-frame bounding boxes are grown by this much on top of the padding (m): Open3D holds the
+# meshes and queries in float32 (about 1e-7 m at a metre).
+_BOX_MARGIN = 1e-5
+# kNN grid edge, in voxel sizes (measured: 2-4 voxels, fewer cells beat fewer candidates).
+_KNN_CELL_VOXELS = 4.0
+# The kNN grid never has more cells than this (it grows its cells instead).
+_KNN_MAX_CELLS = 1 << 22
+
+
+def _pow2_at_least(n: int) -> int:
+    size = 2
+    while size < n:
+        size *= 2
+    return size
+
+
+class _Scratch:
+    """Per-point buffers, allocated once and reused frame after frame; they grow (never
+    shrink) to the largest cloud seen, so their size follows the crop, not the image."""
+
+    def __init__(self, n_points: int):
+        self.capacity = 0
+        self.ensure(n_points)
+
+    def ensure(self, n: int) -> None:
+        """Room for clouds of n points."""
+        if n <= self.capacity and self.capacity:
+            return
+        n = max(int(n), 2 * self.capacity, 1024)
+        self.capacity = n
+        self.sums = np.empty((n, 3))
+        self.counts = np.empty(n, dtype=np.int64)
+        self.voxels = np.empty((n, 3))
+        size = _pow2_at_least(2 * n)
+        self.table_keys = np.empty(size, dtype=np.int64)
+        self.table_slots = np.empty(size, dtype=np.int32)
+        self.d = np.empty(n)
+        self.cell_points = np.empty(n, dtype=np.int32)
+        self.cells = np.empty(n, dtype=np.int64)
+        self.buf = np.empty(n)
+        self.inside = np.empty(n, dtype=np.bool_)
+        self.amb_part = np.empty(n, dtype=np.int64)
+        self.amb_index = np.empty(n, dtype=np.int64)
+        self.amb_link = np.empty((n, 3), dtype=np.float32)
+
+
+def _voxelize(
+    points: np.ndarray, n: int, voxel_size: float, anchor: np.ndarray | None, scratch: _Scratch
+) -> np.ndarray:
+    """Voxel centroids of points[:n] (a view into scratch.voxels); anchor None: Open3D's own grid."""
+    if n == 0:
+        return scratch.voxels[:0]
+    if anchor is None:
+        lo = np.empty(3)
+        K.min_bound(points, n, lo)
+        anchor = lo - voxel_size * 0.5
+    m = K.voxel_centroids(
+        points, n, anchor, voxel_size, scratch.table_keys, scratch.table_slots, scratch.sums, scratch.counts,
+        scratch.voxels,
+    )
+    if m < 0:  # a voxel index beyond 2^20: numpy, same sums in the same order
+        return _voxelize_numpy(points[:n], voxel_size, anchor)
+    return scratch.voxels[:m]
+
+
+def _voxelize_numpy(points: np.ndarray, voxel_size: float, anchor: np.ndarray) -> np.ndarray:
+    index = np.floor((points - anchor) / voxel_size).astype(np.int64)
+    _, first, inverse, counts = np.unique(index, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    # np.bincount adds the weights in input order, as Open3D's accumulation does
+    sums = np.stack([np.bincount(inverse, weights=points[:, j], minlength=len(counts)) for j in range(3)], axis=1)
+    centroids = sums / counts[:, None].astype(np.float64)
+    return centroids[np.argsort(first, kind="stable")]
+
+
+class _KnnGrid:
+    """The kNN search grid: origin, cell edge, dims and its per-cell list heads (all -1 between
+    calls), allocated once for a box (the crop box) or per call for a cloud's bounding box."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, cell: float):
+        extent = np.maximum(np.asarray(upper, dtype=np.float64) - lower, 0.0)
+        cell = float(cell)
+        while float(np.prod(np.floor(extent / cell) + 3)) > _KNN_MAX_CELLS:
+            cell *= 1.26
+        self.cell = cell
+        self.origin = np.asarray(lower, dtype=np.float64) - cell
+        self.dims = (np.floor(extent / cell) + 3).astype(np.int64)
+        self.head = np.full(int(np.prod(self.dims)), -1, dtype=np.int32)
+
+
+def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch) -> np.ndarray:
+    """(N,) d_i (a view into scratch.d), Open3D's definition (see ``mjca.cloud``)."""
+    n = points.shape[0]
+    k = min(int(neighbors), n)
+    out = scratch.d[:n]
+    work = np.empty(max(k, 16))
+    if not K.mean_knn_distances(
+        points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
+        scratch.buf, work, out,
+    ):
+        # a point outside the grid: a grid for this cloud's own bounding box
+        grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell)
+        K.mean_knn_distances(
+            points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
+            scratch.buf, work, out,
+        )
+    return out
+
+
+def _outlier_keep(d: np.ndarray, std_ratio: float, two_sided: bool) -> np.ndarray:
+    keep = np.empty(d.shape[0], dtype=np.bool_)
+    K.outlier_keep(d, float(std_ratio), bool(two_sided), keep)
+    return keep
+
+
+def voxel_downsample_fast(points: np.ndarray, voxel_size: float, anchor: np.ndarray | None = None) -> np.ndarray:
+    """``mjca.cloud.voxel_downsample`` without Open3D: the same centroids, in first-point order."""
+    pts = check_points(points, "points")
+    if not np.isfinite(voxel_size) or voxel_size <= 0:
+        raise ValueError(f"voxel_size must be > 0 (m), got {voxel_size!r}")
+    if anchor is not None:
+        anchor = np.asarray(anchor, dtype=np.float64)
+        if anchor.shape != (3,) or not np.isfinite(anchor).all():
+            raise ValueError(f"anchor must be a finite (3,) point, got {anchor!r}")
+    pts = np.ascontiguousarray(pts)
+    return _voxelize(pts, len(pts), float(voxel_size), anchor, _Scratch(len(pts))).copy()
+
+
+def statistical_outlier_mask_fast(
+    points: np.ndarray, neighbors: int = 20, std_ratio: float = 3.0, two_sided: bool = False,
+    cell: float | None = None,
+) -> np.ndarray:
+    """``mjca.cloud.statistical_outlier_mask`` without Open3D (exact kNN on a grid).
+
+    Args:
+        cell: the search grid's edge, m (default: from the cloud's density); it changes the
+            speed only, never the result.
+    """
+    pts = np.ascontiguousarray(check_points(points, "points"))
+    if neighbors < 1:
+        raise ValueError(f"neighbors must be >= 1, got {neighbors!r}")
+    if not np.isfinite(std_ratio) or std_ratio < 0:
+        raise ValueError(f"std_ratio must be >= 0, got {std_ratio!r}")
+    n = pts.shape[0]
+    if n < 2:
+        return np.zeros(n, dtype=bool)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if cell is None:
+        extent = np.maximum(hi - lo, 1e-6)
+        cell = float(np.cbrt(np.prod(extent) * neighbors / n))
+    d = _mean_knn(pts, neighbors, _KnnGrid(lo, hi, cell), _Scratch(n))
+    return _outlier_keep(d, std_ratio, two_sided)
+
+
+def crop_intervals(rays, rotation, translation, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 depths [z_lower, z_upper] between which each pixel's ray lies in the crop box.
+
+    The ray of pixel (u, v) in the base frame is t + z w, w = R (x_ray, y_ray, 1); per axis
+    the box bounds z to an interval unless w is (nearly) parallel to the box's faces, where
+    the axis is left to the exact test. The intervals are widened by far more than rounding
+    (1e-9 of the depth), so they only pre-test: the kernel applies the exact crop test to the
+    pixels that pass.
+    """
+    h, w = rays.shape[:2]
+    direction = np.concatenate([rays, np.ones((h, w, 1))], axis=2) @ np.asarray(rotation).T
+    z_lower = np.zeros((h, w))
+    z_upper = np.full((h, w), np.inf)
+    for i in range(3):
+        wi = direction[..., i]
+        usable = np.abs(wi) > 1e-9
+        safe = np.where(usable, wi, 1.0)
+        a = (lower[i] - translation[i]) / safe
+        b = (upper[i] - translation[i]) / safe
+        near = np.where(safe > 0, a, b)
+        far = np.where(safe > 0, b, a)
+        z_lower = np.where(usable, np.maximum(z_lower, near), z_lower)
+        z_upper = np.where(usable, np.minimum(z_upper, far), z_upper)
+    slack = 1e-9 * (1.0 + np.abs(z_lower))
+    z_lower = z_lower - slack
+    z_upper = np.where(np.isfinite(z_upper), z_upper + 1e-9 * (1.0 + np.abs(z_upper)), np.inf)
+    # float32, rounded outwards (half the memory the pass streams per frame); an empty
+    # interval stays empty (z_lower > z_upper): no depth of that ray is in the box
+    lower32 = z_lower.astype(np.float32)
+    lower32 = np.where(lower32 > z_lower, np.nextafter(lower32, np.float32(-np.inf)), lower32)
+    upper32 = z_upper.astype(np.float32)
+    upper32 = np.where(upper32 < z_upper, np.nextafter(upper32, np.float32(np.inf)), upper32)
+    return np.ascontiguousarray(lower32, dtype=np.float32), np.ascontiguousarray(upper32, dtype=np.float32)
+
+
+class _Parts:
+    """The self-filter's collision parts, packed for ``mjca._kernels.mesh_parts``.
+
+    Per part (the reference's order): its Open3D scene, its link, bounding sphere (centre in
+    the link frame, radius + padding), link-frame box grown by the padding, its vertices as
+    Open3D holds them (float32) and its convex hull's planes.
+    """
+
+    def __init__(self, parts, meshes, links: list[str], padding: float):
+        from scipy.spatial import ConvexHull
+
+        self.scenes = [p.scene for p in parts]
+        self.link = np.array([links.index(p.link) for p in parts], dtype=np.int64)
+        self.centers = np.array([p.center_link for p in parts], dtype=np.float64).reshape(-1, 3)
+        self.reaches = np.array([p.radius + padding for p in parts], dtype=np.float64)
+        triangles, planes, box_lo, box_hi, convex = [], [], [], [], []
+        for mesh in meshes:
+            v = np.asarray(mesh.vertices, dtype=np.float32).astype(np.float64)
+            tri = v[np.asarray(mesh.faces)]
+            area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            triangles.append(tri[np.argsort(-area, kind="stable")])  # most surface points lie on big faces
+            hull = ConvexHull(v)
+            planes.append(np.unique(np.round(hull.equations, 12), axis=0))
+            # convex: the mesh is its own hull (same volume), so inside the hull is inside the mesh
+            convex.append(bool(mesh.is_watertight and abs(mesh.volume - hull.volume) <= 1e-6 * hull.volume))
+            box_lo.append(v.min(axis=0) - padding - _BOX_MARGIN)
+            box_hi.append(v.max(axis=0) + padding + _BOX_MARGIN)
+        self.triangle_start = np.cumsum([0] + [len(t) for t in triangles]).astype(np.int64)
+        self.plane_start = np.cumsum([0] + [len(f) for f in planes]).astype(np.int64)
+        self.triangles = np.ascontiguousarray(np.concatenate(triangles)) if triangles else np.zeros((0, 3, 3))
+        self.planes = np.ascontiguousarray(np.concatenate(planes)) if planes else np.zeros((0, 4))
+        self.convex = np.array(convex, dtype=np.bool_)
+        self.box_lo = np.array(box_lo, dtype=np.float64).reshape(-1, 3)
+        self.box_hi = np.array(box_hi, dtype=np.float64).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+
+class FastFrame:
+    """Per-camera, per-robot state of the fast path: precomputed data and reusable buffers.
+
+    Args:
+        robot, intrinsics, T_base_camera, params: as for ``Pipeline``.
+        padding: the self-filter's padding, m (``SelfFilter.padding``).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        intrinsics: CameraIntrinsics,
+        T_base_camera: np.ndarray,
+        params: PipelineParams,
+        padding: float,
+    ):
+        import pinocchio as pin
+
+        self.robot = robot
+        self.intrinsics = intrinsics
+        self.params = params
+        self.padding = float(padding)
+        h, w = intrinsics.height, intrinsics.width
+        self._rotation = np.ascontiguousarray(T_base_camera[:3, :3], dtype=np.float64)
+        self._translation = np.ascontiguousarray(T_base_camera[:3, 3], dtype=np.float64)
+        self._lower = np.array(params.crop_lower, dtype=np.float64)
+        self._upper = np.array(params.crop_upper, dtype=np.float64)
+        self._anchor = self._lower.copy() if params.voxel_anchor == "crop" else None
+        self._rays = np.ascontiguousarray(intrinsics.rays)
+        self._z = np.zeros((h + 2, w + 2))  # (stage timings) the border stays 0: no neighbour
+        self._ring = np.zeros((3, w + 2))
+        self._keep_row = np.zeros(8 * ((w + 7) // 8), dtype=np.uint8)
+        self._column = np.zeros(w + 2, dtype=np.int64)
+        self._z_lower, self._z_upper = crop_intervals(
+            self._rays, self._rotation, self._translation, self._lower, self._upper
+        )
+        self._cloud = np.empty((h * w, 3))  # the image pass's output: every pixel may be in the crop
+        self._scratch = _Scratch(16384)
+        self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size)
+        _check_parameters(params.v_max, params.rho, params.alpha)
+        # kinematics: one Pinocchio call per frame for the skeleton and the envelope links
+        self._pin = pin
+        self._model = robot.model
+        self._data = robot.model.createData()
+        order = [robot.model.names[i] for i in range(1, robot.model.njoints)]
+        self._perm = np.array([order.index(name) for name in robot.joint_names])
+        self._qp = np.empty(robot.nq)
+        self._skeleton_ids = [robot.model.getFrameId(f) for f in robot.skeleton_frames]
+        self._radii = np.ascontiguousarray(robot.radii, dtype=np.float64)
+        # the self-filter's collision parts, in the order of mjca.selffilter
+        parts = _envelope_parts(robot)
+        meshes = [m for link in robot.collision_meshes for m in robot.collision_meshes[link]]
+        links = sorted({p.link for p in parts})
+        self._link_ids = [robot.model.getFrameId(n, pin.FrameType.BODY) for n in links]
+        self._parts = _Parts(parts, meshes, links, self.padding)
+        self._poses = np.empty((len(links), 4, 4))
+        #: points sent to Open3D by the self-filter so far (the rest were decided without it)
+        self.ambiguous_queries = 0
+
+    # -- stages ----------------------------------------------------------------------------
+
+    def _depth_scale(self, depth: np.ndarray) -> tuple[np.ndarray, float]:
+        arr = np.asarray(depth)
+        if arr.ndim != 2:
+            raise ValueError(f"depth must be a 2-D (H, W) image, got shape {arr.shape}")
+        if arr.dtype == np.uint16:
+            scale = 1e-3
+        elif arr.dtype in (np.float64, np.float32):
+            scale = 1.0
+        elif np.issubdtype(arr.dtype, np.floating):
+            arr, scale = depth_to_metres(arr), 1.0
+        else:
+            raise ValueError(f"depth must be uint16 millimetres or float metres, got dtype {arr.dtype}")
+        if arr.shape != (self.intrinsics.height, self.intrinsics.width):
+            raise ValueError(
+                f"depth has shape {arr.shape}, the intrinsics are for "
+                f"({self.intrinsics.height}, {self.intrinsics.width})"
+            )
+        return arr, scale
+
+    def image_to_cloud(self, depth: np.ndarray) -> tuple[int, int, np.ndarray]:
+        """(valid, kept, cropped points view): the flying-pixel test, deprojection and crop in one pass."""
+        p = self.params
+        arr, scale = self._depth_scale(depth)
+        intr = self.intrinsics
+        valid, kept, n = K.image_to_cloud(
+            arr, scale, intr.min_depth, intr.max_depth, self._rays, self._rotation, self._translation,
+            self._lower, self._upper, self._z_lower, self._z_upper,
+            p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
+            self._ring, self._keep_row, self._column, self._cloud,
+        )
+        return valid, kept, self._cloud[:n]
+
+    def voxelize(self, cloud: np.ndarray) -> np.ndarray:
+        """Voxel centroids of a cloud (a view into a reused buffer)."""
+        pts = np.ascontiguousarray(cloud, dtype=np.float64)
+        self._scratch.ensure(len(pts))
+        return _voxelize(pts, len(pts), self.params.voxel_size, self._anchor, self._scratch)
+
+    def outlier_mask(self, points: np.ndarray) -> np.ndarray:
+        """(N,) True for the points statistical outlier removal keeps (Open3D's result)."""
+        p = self.params
+        n = points.shape[0]
+        if n < 2:
+            return np.zeros(n, dtype=bool)
+        self._scratch.ensure(n)
+        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch)
+        return _outlier_keep(d, p.outlier_std_ratio, p.outlier_two_sided)
+
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(skeleton (n+1, 3), T_base_link (L, 4, 4) of the envelope links) at q, one FK call.
+
+        Pinocchio as ``Robot.skeleton_points`` and ``Robot.link_poses`` use it (the same
+        numbers); the poses are a reused buffer.
+        """
+        self._qp[self._perm] = q
+        self._pin.framesForwardKinematics(self._model, self._data, self._qp)
+        oMf = self._data.oMf
+        skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
+        poses = self._poses
+        for k, i in enumerate(self._link_ids):
+            poses[k] = oMf[i].homogeneous
+        return skeleton, poses
+
+    def robot_mask(self, points: np.ndarray, skeleton: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """(N,) True for the robot's own points (``SelfFilter.robot_mask``'s result).
+
+        Capsules first; then the collision parts, decided without Open3D where a vertex is
+        within the padding or a hull plane beyond it, and by the reference's Open3D query
+        (single-threaded: a handful of points do not pay for a thread pool) where neither is.
+        The result is a view into a reused buffer.
+        """
+        n = points.shape[0]
+        self._scratch.ensure(n)
+        inside = self._scratch.inside[:n]
+        if n == 0:
+            return inside
+        points = np.ascontiguousarray(points)
+        K.capsule_mask(points, skeleton, self._radii, self.padding, inside)
+        parts = self._parts
+        if not len(parts):
+            return inside
+        sc = self._scratch
+        na = K.mesh_parts(
+            points, inside, poses, parts.link, parts.centers, parts.reaches, parts.box_lo, parts.box_hi,
+            parts.triangles, parts.triangle_start, parts.planes, parts.plane_start, parts.convex, self.padding,
+            _BOX_MARGIN,
+            sc.amb_part, sc.amb_index, sc.amb_link,
+        )
+        if na < 0:  # more ambiguous points than the buffer holds: the reference's way
+            self.ambiguous_queries += n
+            for part in range(len(parts)):
+                T = poses[parts.link[part]]
+                rotation, translation = T[:3, :3], T[:3, 3]
+                offset = points - (rotation @ parts.centers[part] + translation)
+                near = np.flatnonzero(~inside & (np.einsum("ij,ij->i", offset, offset) <= parts.reaches[part] ** 2))
+                if near.size:
+                    query = ((points[near] - translation) @ rotation).astype(np.float32)
+                    signed = parts.scenes[part].compute_signed_distance(o3d.core.Tensor(query), nthreads=1).numpy()
+                    inside[near[signed <= self.padding]] = True
+            return inside
+        if na:
+            self.ambiguous_queries += na
+            amb_part = sc.amb_part[:na]
+            bounds = np.flatnonzero(np.diff(amb_part)) + 1
+            for a, b in zip(np.concatenate(([0], bounds)), np.concatenate((bounds, [na]))):
+                index = sc.amb_index[a:b]
+                todo = ~inside[index]  # an earlier part may have claimed it meanwhile
+                if not todo.any():
+                    continue
+                query = np.ascontiguousarray(sc.amb_link[a:b][todo])
+                signed = parts.scenes[int(amb_part[a])].compute_signed_distance(
+                    o3d.core.Tensor(query), nthreads=1
+                ).numpy()
+                inside[index[todo][signed <= self.padding]] = True
+        return inside
+
+    def distance(self, obstacles: np.ndarray, skeleton: np.ndarray):
+        """SPEC 4: ``skeleton_distance``'s result (its own code, on the same projection), and
+        the projection for ``forces``."""
+        if obstacles.shape[0] == 0:
+            return DistanceResult(np.inf, None, None, None, -1, np.empty(0)), None
+        projection = project_onto_segments(obstacles, skeleton, self._radii)
+        return _distance_result(obstacles, self._radii, projection), projection
+
+    def forces(self, obstacles: np.ndarray, projection) -> JointForces:
+        """SPEC 5-6: ``joint_forces``'s result (its own code) from ``distance``'s projection."""
+        p = self.params
+        return _forces_result(
+            obstacles, projection, self._radii.shape[0], float(p.v_max), float(p.rho), float(p.alpha), p.force_mode
+        )
+
+    # -- the frame -------------------------------------------------------------------------
+
+    def process(self, depth: np.ndarray, q: np.ndarray):
+        """All stages on one frame (q already validated).
+
+        Returns (skeleton, obstacles, distance, forces, counts, timings) as ``Pipeline.process``
+        puts them into a ``FrameResult``.
+        """
+        timings: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        t_start = tick = time.perf_counter()
+
+        valid, kept, cloud = self.image_to_cloud(depth)
+        counts["valid"] = valid
+        counts["flying_pixels"] = kept
+        counts["crop"] = len(cloud)
+        now = time.perf_counter()
+        timings["flying_pixels"], tick = now - tick, now
+        timings["deproject"] = 0.0
+        timings["crop"] = 0.0
+
+        voxels = self.voxelize(cloud)
+        counts["voxel"] = len(voxels)
+        now = time.perf_counter()
+        timings["voxel"], tick = now - tick, now
+
+        points = voxels[self.outlier_mask(voxels)]
+        counts["outliers"] = len(points)
+        now = time.perf_counter()
+        timings["outliers"], tick = now - tick, now
+
+        skeleton, poses = self.kinematics(q)
+        inside = self.robot_mask(points, skeleton, poses)
+        obstacles = points[~inside]
+        counts["self_filter"] = len(obstacles)
+        counts["robot_removed"] = counts["outliers"] - counts["self_filter"]
+        now = time.perf_counter()
+        timings["self_filter"], tick = now - tick, now
+
+        distance, projection = self.distance(obstacles, skeleton)
+        now = time.perf_counter()
+        timings["distance"], tick = now - tick, now
+
+        forces = self.forces(obstacles, projection)
+        now = time.perf_counter()
+        timings["forces"] = now - tick
+        timings["total"] = now - t_start
+        return skeleton, obstacles, distance, forces, counts, timings
+
+    def warm_up(self) -> None:
+        """Load every kernel (compile it, in a fresh cache) on a synthetic frame, so that the
+        first real frame costs what every frame costs. Leaves no state behind."""
+        h, w = self.intrinsics.height, self.intrinsics.width
+        rng = np.random.default_rng(0)
+        # a tilted plane in front of the camera, 1-2 m away, with a few specks
+        z = 1.0 + np.linspace(0.0, 1.0, w)[None, :] + np.zeros((h, 1))
+        z[rng.random((h, w)) < 0.01] = 0.0
+        for depth in (z, z.astype(np.float32), np.round(z * 1000).astype(np.uint16)):
+            arr, scale = self._depth_scale(depth)
+            K.fill_depth(arr, scale, self.intrinsics.min_depth, self.intrinsics.max_depth, self._z)
+            valid, kept, cloud = self.image_to_cloud(depth)
+        n = len(cloud)
+        # the other kernels on points of their own (the plane may lie outside the crop box)
+        pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
+        self.voxelize(pts)
+        self.outlier_mask(pts)
+        skeleton, poses = self.kinematics(self.robot.home)
+        near = skeleton[-1] + rng.normal(0.0, 0.1, (50, 3))
+        self.robot_mask(near, skeleton, poses)
+        distance, projection = self.distance(near, skeleton)
+        self.forces(near, projection)
+        keep = np.zeros((h, w), dtype=np.uint8)
+        K.flying_mask(self._z, 0.015, 0.015, 0.5, self._z_lower, self._z_upper, keep, self._column)
+        K.deproject(self._z, self._rays, keep, self._rotation, self._translation, self._cloud)
+        K.crop(self._cloud, min(n, 10), self._lower, self._upper, np.empty((10, 3)))
+        K.min_bound(pts, len(pts), np.empty(3))
+        del valid, kept

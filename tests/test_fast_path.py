@@ -1,0 +1,292 @@
+"""The fast frame path (``PipelineParams.backend = "fast"``) against the reference (Open3D).
+
+On rendered Kinect V2 frames of the Panda moving in a room with two hands, with sensor noise,
+the two paths must give the same counts after every stage, the same obstacle points (the same
+voxel grid: equal to 1e-6 m as sets), and the same distances and forces to 1e-9. Each fast
+stage is also checked on its own against the reference function, on clouds made to hit the
+edge cases (voxel boundaries, duplicates, tiny clouds, points at the self-filter's padding).
+"""
+
+import dataclasses
+
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial import cKDTree
+
+import mjca
+from mjca import fastpath
+from mjca.cloud import statistical_outlier_mask, voxel_downsample
+from mjca.pipeline import STAGES
+
+# (t, joint offset phase): hands far, hand above near the wrist, both hands away, hand below
+# near the elbow, hand below withdrawing; the arm is at a different pose in each.
+FRAMES = ((0.3, 0.0), (1.5, 1.0), (3.2, 2.0), (5.2, 3.0), (6.2, 4.0))
+
+
+@pytest.fixture(scope="module")
+def loop(panda):
+    from mjca.sim.loop import ClosedLoop
+    from mjca.sim.scenario import load_scenario
+
+    scenario = dataclasses.replace(load_scenario("exp1"), walls=True)
+    return ClosedLoop(scenario, panda)
+
+
+@pytest.fixture(scope="module")
+def frames(loop):
+    out = []
+    for t, phase in FRAMES:
+        q = np.clip(loop.q0 + 0.25 * np.sin(np.arange(7) + phase), loop.robot.lower, loop.robot.upper)
+        out.append((loop.render(q, t), q, t))
+    return out
+
+
+def pipelines(loop, **changes):
+    params = mjca.PipelineParams(**changes)
+    ref = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, params.replace(backend="reference"))
+    fast = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, params.replace(backend="fast"))
+    return ref, fast
+
+
+def matching(a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """The permutation p with b[p] == a to ``tol`` (a bijection); fails otherwise."""
+    assert a.shape == b.shape
+    if len(a) == 0:
+        return np.zeros(0, dtype=int)
+    dist, index = cKDTree(b).query(a)
+    assert dist.max() <= tol
+    assert len(np.unique(index)) == len(index)
+    return index
+
+
+def assert_same_result(ref: mjca.FrameResult, fast: mjca.FrameResult) -> None:
+    assert fast.counts == ref.counts
+    assert set(fast.timings) == set(ref.timings)
+    np.testing.assert_array_equal(fast.skeleton, ref.skeleton)
+    perm = matching(ref.obstacles, fast.obstacles)  # fast.obstacles[perm] == ref.obstacles
+    d, e = ref.distance, fast.distance
+    assert e.segment == d.segment
+    if np.isfinite(d.distance):
+        assert e.distance == pytest.approx(d.distance, abs=1e-9)
+        for name in ("obstacle_point", "robot_point", "surface_point"):
+            np.testing.assert_allclose(getattr(e, name), getattr(d, name), atol=1e-9, rtol=0)
+    else:
+        assert e.distance == np.inf and e.obstacle_point is None
+    np.testing.assert_allclose(e.distances[perm], d.distances, atol=1e-9, rtol=0)
+    f, g = ref.forces, fast.forces
+    np.testing.assert_allclose(g.forces, f.forces, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(g.segment_forces, f.segment_forces, atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(g.dangerous_counts, f.dangerous_counts)
+    np.testing.assert_array_equal(g.squeezed, f.squeezed)
+    np.testing.assert_allclose(g.nearest_distance, f.nearest_distance, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(g.nearest_sigma, f.nearest_sigma, atol=1e-9, rtol=0)
+    assert g.mode == f.mode
+    for k in range(len(f.nearest_index)):
+        if f.nearest_index[k] < 0:
+            assert g.nearest_index[k] == -1
+        else:  # the same point, at its own place in each path's list
+            np.testing.assert_allclose(fast.obstacles[g.nearest_index[k]], ref.obstacles[f.nearest_index[k]], atol=1e-6)
+
+
+def test_rendered_frames_give_the_reference_result(loop, frames):
+    ref, fast = pipelines(loop)
+    assert fast.params.backend == "fast" and mjca.PipelineParams().backend == "fast"
+    seen_forces = 0
+    for depth, q, t in frames:
+        a, b = ref.process(depth, q, t), fast.process(depth, q, t)
+        assert_same_result(a, b)
+        assert b.counts["crop"] > 1000 and b.counts["robot_removed"] > 100
+        seen_forces += bool(np.abs(a.forces.forces).sum() > 0)
+        assert b.timings["deproject"] == 0.0 and b.timings["total"] > 0
+    assert seen_forces >= 2  # the hands come within rho of the arm in some frames
+
+
+def test_stage_by_stage(loop, frames):
+    """Every stage's output, fed the reference's input, against the reference function."""
+    ref, fast = pipelines(loop)
+    f = fast._fast
+    p = ref.params
+    for depth, q, _ in frames[:3]:
+        keep = mjca.flying_pixel_mask(depth, loop.intrinsics)
+        pts = mjca.depth_to_points(depth, loop.intrinsics, keep) @ ref._rotation.T + ref._translation
+        pts = pts[mjca.crop_mask(pts, ref._crop_lower, ref._crop_upper)]
+        valid, kept, cloud = f.image_to_cloud(depth)
+        assert kept == keep.sum() and valid == mjca.camera.valid_depth_mask(depth * 1e-3, 0.5, 4.5).sum()
+        np.testing.assert_allclose(cloud, pts, atol=1e-12, rtol=0)  # same points, same order
+        voxels = voxel_downsample(pts, p.voxel_size, ref._anchor)
+        got = f.voxelize(pts).copy()
+        matching(voxels, got, 1e-12)
+        keep_ref = statistical_outlier_mask(voxels, p.outlier_neighbors, p.outlier_std_ratio)
+        perm = matching(voxels, got, 1e-12)
+        np.testing.assert_array_equal(f.outlier_mask(got)[perm], keep_ref)
+        points = voxels[keep_ref]
+        skeleton, poses = f.kinematics(q)
+        np.testing.assert_array_equal(skeleton, loop.robot.skeleton_points(q))
+        np.testing.assert_array_equal(f.robot_mask(points, skeleton, poses), ref.self_filter.robot_mask(points, q))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        dict(flying_pixels=False),
+        dict(voxel_anchor="cloud"),
+        dict(outlier_two_sided=True, outlier_std_ratio=1.0),
+        dict(force_mode="nearest", rho=0.5, v_max=20.0, alpha=4.0),
+        dict(voxel_size=0.03, crop_lower=(-0.8, -1.0, 0.0), crop_upper=(1.0, 1.0, 1.2), padding=0.05),
+        dict(flying_abs_threshold=0.03, flying_rel_threshold=0.0, flying_max_fraction=0.25, outlier_neighbors=8),
+        dict(crop_lower=(-1.7, -2.5, -0.5), crop_upper=(2.5, 2.5, 3.0)),  # the camera and the room inside
+    ],
+    ids=["no-flying", "cloud-anchor", "two-sided", "nearest", "voxel-crop-padding", "thresholds", "camera-in-crop"],
+)
+def test_parameter_variants(loop, frames, changes):
+    ref, fast = pipelines(loop, **changes)
+    for depth, q, t in (frames[1], frames[3]):
+        assert_same_result(ref.process(depth, q, t), fast.process(depth, q, t))
+
+
+def test_float_depth_and_distortion(loop, frames):
+    depth, q, t = frames[3]
+    ref, fast = pipelines(loop)
+    metres = depth.astype(np.float64) * 1e-3
+    metres[5, 7] = np.nan
+    metres[9, 9] = np.inf
+    for image in (metres, metres.astype(np.float32)):
+        assert_same_result(ref.process(image, q, t), fast.process(image, q, t))
+    k = loop.intrinsics
+    # min_depth below the flying-pixel threshold: the kernel's general neighbour count
+    distorted = mjca.CameraIntrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, distortion=(0.09, -0.27, 0.001, -0.002, 0.09),
+                                      min_depth=0.0)
+    a = mjca.Pipeline(loop.robot, distorted, loop.T_base_camera, mjca.PipelineParams(backend="reference"))
+    b = mjca.Pipeline(loop.robot, distorted, loop.T_base_camera)
+    assert_same_result(a.process(depth, q, t), b.process(depth, q, t))
+    with pytest.raises(ValueError, match="shape"):
+        b.process(depth[:-1], q)
+    with pytest.raises(ValueError, match="dtype"):
+        b.process(depth.astype(np.int32), q)
+    with pytest.raises(ValueError, match="q must have"):
+        b.process(depth, q[:-1])
+
+
+def test_empty_and_blank_frames(loop):
+    ref, fast = pipelines(loop)
+    q = loop.q0
+    for depth in (np.zeros((424, 512), np.uint16), np.full((424, 512), 9000, np.uint16)):
+        a, b = ref.process(depth, q), fast.process(depth, q)
+        assert_same_result(a, b)
+        assert b.counts["valid"] == 0 and b.distance.distance == np.inf and not b.forces.forces.any()
+
+
+def test_voxel_grid_is_open3d(rng):
+    for trial in range(4):
+        pts = rng.uniform(-0.5, 0.5, (4000, 3))
+        pts[:500] = np.round(pts[:500] / 0.02) * 0.02  # on the voxel boundaries of the grid at 0
+        for anchor in (np.zeros(3) - 0.6, None, np.array([-0.6, -0.61, -0.59])):
+            expected = voxel_downsample(pts, 0.02, anchor)
+            got = fastpath.voxel_downsample_fast(pts, 0.02, anchor)
+            matching(expected, got, 0.0)  # the same sums in the same order: bit for bit
+    assert fastpath.voxel_downsample_fast(np.empty((0, 3)), 0.02).shape == (0, 3)
+    far = np.array([[1e5, 0.0, 0.0], [1e5 + 0.001, 0.0, 0.0], [0.0, 0.0, 0.0]])  # beyond the hash's 2^20 voxels
+    matching(voxel_downsample(far, 0.02, np.zeros(3)), fastpath.voxel_downsample_fast(far, 0.02, np.zeros(3)), 1e-9)
+    with pytest.raises(ValueError, match="voxel_size"):
+        fastpath.voxel_downsample_fast(pts, 0.0)
+
+
+@pytest.mark.parametrize("n", [2, 3, 19, 20, 21, 300, 3000])
+def test_outlier_removal_is_open3d(rng, n):
+    clusters = rng.normal(size=(4, 3))
+    pts = clusters[rng.integers(0, 4, n)] + 0.05 * rng.normal(size=(n, 3))
+    pts[: max(1, n // 50)] += rng.uniform(-2, 2, (max(1, n // 50), 3))  # outliers
+    if n > 10:
+        pts[5] = pts[6]  # a duplicate
+    for neighbors, ratio in ((20, 3.0), (5, 1.0), (1, 2.0), (50, 0.5)):
+        for two_sided in (False, True):
+            expected = statistical_outlier_mask(pts, neighbors, ratio, two_sided)
+            np.testing.assert_array_equal(
+                fastpath.statistical_outlier_mask_fast(pts, neighbors, ratio, two_sided), expected
+            )
+            # the grid's cell changes the speed only
+            np.testing.assert_array_equal(
+                fastpath.statistical_outlier_mask_fast(pts, neighbors, ratio, two_sided, cell=0.01), expected
+            )
+    d = fastpath._mean_knn(pts, 20, fastpath._KnnGrid(pts.min(0), pts.max(0), 0.1), fastpath._Scratch(n))
+    np.testing.assert_allclose(d, mjca.mean_neighbor_distances(pts, 20), atol=1e-15, rtol=1e-13)
+    assert not fastpath.statistical_outlier_mask_fast(pts[:1]).any()
+
+
+def test_self_filter_at_the_padding(panda, rng):
+    """Points sampled around every collision part, many within 1 mm of the padding's shell, so
+    that the certain tests, the ambiguous Open3D queries and the capsules all take part."""
+    f = fastpath.FastFrame(panda, mjca.CameraIntrinsics.kinect_v2(), np.eye(4), mjca.PipelineParams(), panda.padding)
+    reference = mjca.SelfFilter(panda)
+    for trial in range(3):
+        q = panda.lower + rng.random(panda.nq) * (panda.upper - panda.lower)
+        poses = panda.link_poses(q)
+        samples = []
+        for link, meshes in panda.collision_meshes.items():
+            T = poses[link]
+            for mesh in meshes:
+                surface, face = mesh.sample(150, return_index=True)
+                normal = mesh.face_normals[face]
+                offset = np.concatenate([
+                    panda.padding + rng.uniform(-1e-3, 1e-3, 100),  # at the padding's shell
+                    rng.uniform(-0.02, 0.08, 50),  # inside, near, beyond
+                ])
+                p_link = surface + offset[:, None] * normal
+                samples.append(p_link @ T[:3, :3].T + T[:3, 3])
+        points = np.concatenate(samples)
+        skeleton, link_poses = f.kinematics(q)
+        np.testing.assert_array_equal(f.robot_mask(points, skeleton, link_poses), reference.robot_mask(points, q))
+    assert f.ambiguous_queries > 0
+    # more ambiguous points than the buffer holds: the reference's own way, same answer
+    small = fastpath.FastFrame(panda, mjca.CameraIntrinsics(8, 6, 5.0, 5.0, 3.5, 2.5), np.eye(4), mjca.PipelineParams(), panda.padding)
+    small._scratch.amb_part = small._scratch.amb_part[:3]
+    skeleton, link_poses = small.kinematics(q)
+    np.testing.assert_array_equal(small.robot_mask(points, skeleton, link_poses), reference.robot_mask(points, q))
+
+
+def test_distance_and_forces_edge_cases(panda, rng):
+    f = fastpath.FastFrame(panda, mjca.CameraIntrinsics.kinect_v2(), np.eye(4), mjca.PipelineParams(), panda.padding)
+    q = panda.home
+    skeleton = panda.skeleton_points(q)
+    middle = 0.5 * (skeleton[1] + skeleton[2])
+    cases = [
+        np.empty((0, 3)),
+        skeleton[-1] + rng.normal(0, 0.2, (300, 3)),
+        np.vstack([middle, middle + [0.0, 0.3, 0.0]]),  # a point on the axis
+        np.vstack([skeleton[2] + [0.0, 0.15, 0.0], skeleton[2] - [0.0, 0.15, 0.0]]),  # around a shared joint
+        np.array([[5.0, 5.0, 5.0]]),  # far: no force
+    ]
+    for points in cases:
+        for mode in ("all", "nearest"):
+            f.params = mjca.PipelineParams(force_mode=mode)
+            d, projection = f.distance(points, skeleton)
+            g = f.forces(points, projection)
+            e = mjca.skeleton_distance(points, skeleton, panda.radii)
+            h = mjca.joint_forces(points, skeleton, panda.radii, mode=mode)
+            assert d.segment == e.segment and d.distance == pytest.approx(e.distance, abs=1e-12)
+            np.testing.assert_allclose(d.distances, e.distances, atol=1e-12, rtol=0)
+            for name in ("forces", "segment_forces", "nearest_distance", "nearest_sigma"):
+                np.testing.assert_allclose(getattr(g, name), getattr(h, name), atol=1e-12, rtol=0)
+            for name in ("squeezed", "dangerous_counts", "nearest_index"):
+                np.testing.assert_array_equal(getattr(g, name), getattr(h, name))
+            assert not g.forces.flags.writeable
+
+
+def test_backend_parameter(tmp_path):
+    with pytest.raises(ValueError, match="backend"):
+        mjca.PipelineParams(backend="gpu")
+    params = mjca.PipelineParams(backend="reference")
+    path = tmp_path / "p.toml"
+    path.write_text(params.to_toml())
+    assert mjca.PipelineParams.from_toml(path) == params
+    assert tuple(STAGES) == ("valid", "flying_pixels", "crop", "voxel", "outliers", "self_filter", "isolated")
+
+
+def test_open3d_single_thread_query_is_the_same(panda, rng):
+    """The fast path queries Open3D with nthreads=1; the reference with its default."""
+    part = fastpath._envelope_parts(panda)[0]
+    points = rng.uniform(-0.2, 0.2, (500, 3)).astype(np.float32)
+    a = part.scene.compute_signed_distance(o3d.core.Tensor(points)).numpy()
+    b = part.scene.compute_signed_distance(o3d.core.Tensor(points), nthreads=1).numpy()
+    np.testing.assert_array_equal(a, b)
