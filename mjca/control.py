@@ -505,7 +505,7 @@ def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, dt
     """
     qd = np.asarray(qd, dtype=np.float64)
     vmax = np.asarray(velocity_limits, dtype=np.float64)
-    ratio = np.max(np.abs(qd) / vmax)
+    ratio = float((np.abs(qd) / vmax).max())
     out = qd / ratio if ratio > 1.0 else qd.copy()
     up = np.maximum(np.asarray(upper) - q, 0.0)
     down = np.maximum(q - np.asarray(lower), 0.0)
@@ -814,9 +814,10 @@ class Controller:
             self._task_time += h
         if self._mode == "return" and previous == "return":  # at least one step in return
             target = self.task.desired(self._task_time)
+            offset = target - ee
             if (
-                np.linalg.norm(target - ee) <= p.return_tolerance
-                and np.linalg.norm(v_ee) <= p.return_speed_tolerance
+                math.sqrt(float(offset @ offset)) <= p.return_tolerance
+                and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
             ):
                 self._mode = "task"
 
@@ -833,7 +834,7 @@ class Controller:
             if self._mode == "task" and p.feedforward:
                 v_des = self.task.velocity(self._task_time)
             e = target - ee
-            error = float(np.linalg.norm(e))
+            error = math.sqrt(float(e @ e))
             s = error / p.rho_att
             # tanh(s) / s, continuous at 0: F = V_att tanh(|e|/rho_att) e/|e| without 0/0.
             gain = math.tanh(s) / s if s > 1e-6 else 1.0 - s * s / 3.0
@@ -848,23 +849,24 @@ class Controller:
         # k scales the repulsion only: the attraction keeps the arm's own inertia (see above).
         qdd_raw = np.linalg.solve(mass, p.inertia_scale * tau_rep + tau_att)
         qdd_raw += qdd_posture - p.joint_damping * (self._qd - qd_ff)
-        if not np.isfinite(qdd_raw).all():
+        if not math.isfinite(float(qdd_raw.sum())):
             return None
 
         # -- smoothing and limits
         qdd = self._filter.push(qdd_raw).copy()
-        ratio = float(np.max(np.abs(qdd))) / p.acceleration_limit
+        ratio = float(np.abs(qdd).max()) / p.acceleration_limit
         if ratio > 1.0:
             qdd /= ratio
         delta = qdd - self._qdd
-        ratio = float(np.max(np.abs(delta))) / (p.jerk_limit * h)
+        ratio = float(np.abs(delta).max()) / (p.jerk_limit * h)
         if ratio > 1.0:
             qdd = self._qdd + delta / ratio
         qd = limit_joint_velocity(
             self._qd + qdd * h, q, robot.lower, robot.upper, self._vmax, p.position_margin, p.dt
         )
-        values = (qd, qdd, f_att, tau_att, tau_rep, ee)
-        if not all(np.isfinite(v).all() for v in values) or not math.isfinite(self._task_time):
+        # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
+        total = float(qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum())
+        if not math.isfinite(total + self._task_time):
             return None
         self._qd = qd
         self._qdd = qdd
