@@ -224,6 +224,7 @@ def time_frames(loop, depth, qs, reps: int, baseline_every: int) -> dict:
         n = K.deproject(f._z, f._rays, keep, f._rotation, f._translation, f._cloud)
         clouds.append(f._cloud[:n].copy())
     cropped = np.empty_like(f._cloud)
+    K.crop(clouds[0], len(clouds[0]), f._lower, f._upper, cropped)  # load it before timing it
     split = {"flying_pixels": [], "deproject": [], "crop": []}
     for rep in range(reps):
         for d, _ in frames:

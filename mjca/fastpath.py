@@ -54,6 +54,7 @@ import open3d as o3d
 
 from . import _kernels as K
 from .camera import CameraIntrinsics, depth_to_metres
+from .cloud import isolated_point_mask
 from .distance import DistanceResult, _distance_result, check_points, project_onto_segments
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
@@ -399,6 +400,19 @@ class FastFrame:
         d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch)
         return _outlier_keep(d, p.outlier_std_ratio, p.outlier_two_sided)
 
+    def isolated_mask(self, points: np.ndarray, radius: float, min_neighbors: int) -> np.ndarray:
+        """``mjca.isolated_point_mask``'s result: True for the points with at least
+        ``min_neighbors`` others within ``radius`` (compiled brute force for the few dozen
+        obstacle points a frame has; scipy's KD-tree, as the reference, beyond 512)."""
+        n = points.shape[0]
+        if min_neighbors == 0 or n == 0:
+            return np.ones(n, dtype=bool)
+        if n > 512:
+            return isolated_point_mask(points, radius, min_neighbors)
+        counts = np.empty(n, dtype=np.int64)
+        K.neighbour_counts(np.ascontiguousarray(points), float(radius), counts)
+        return counts >= min_neighbors
+
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(skeleton (n+1, 3), T_base_link (L, 4, 4) of the envelope links) at q, one FK call.
 
@@ -532,30 +546,27 @@ class FastFrame:
         return skeleton, obstacles, distance, forces, counts, timings
 
     def warm_up(self) -> None:
-        """Load every kernel (compile it, in a fresh cache) on a synthetic frame, so that the
-        first real frame costs what every frame costs. Leaves no state behind."""
+        """Load every kernel the frame path uses (compile it, in a fresh cache) and Open3D's
+        ray-casting on a synthetic frame, so that the first real frame costs about what every
+        frame costs. Leaves no state behind. (``fill_depth``, ``flying_mask``, ``deproject``
+        and ``crop``, which only the benchmark's stage timings use, load on first use.)"""
         h, w = self.intrinsics.height, self.intrinsics.width
         rng = np.random.default_rng(0)
         # a tilted plane in front of the camera, 1-2 m away, with a few specks
         z = 1.0 + np.linspace(0.0, 1.0, w)[None, :] + np.zeros((h, 1))
         z[rng.random((h, w)) < 0.01] = 0.0
         for depth in (z, z.astype(np.float32), np.round(z * 1000).astype(np.uint16)):
-            arr, scale = self._depth_scale(depth)
-            K.fill_depth(arr, scale, self.intrinsics.min_depth, self.intrinsics.max_depth, self._z)
-            valid, kept, cloud = self.image_to_cloud(depth)
-        n = len(cloud)
+            self.image_to_cloud(depth)
         # the other kernels on points of their own (the plane may lie outside the crop box)
         pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
         self.voxelize(pts)
+        K.min_bound(pts, len(pts), np.empty(3))
         self.outlier_mask(pts)
         skeleton, poses = self.kinematics(self.robot.home)
         near = skeleton[-1] + rng.normal(0.0, 0.1, (50, 3))
         self.robot_mask(near, skeleton, poses)
+        if len(self._parts):
+            self._parts.scenes[0].compute_signed_distance(o3d.core.Tensor(np.zeros((1, 3), np.float32)), nthreads=1)
+        self.isolated_mask(near, 0.05, 2)
         distance, projection = self.distance(near, skeleton)
         self.forces(near, projection)
-        keep = np.zeros((h, w), dtype=np.uint8)
-        K.flying_mask(self._z, 0.015, 0.015, 0.5, self._z_lower, self._z_upper, keep, self._column)
-        K.deproject(self._z, self._rays, keep, self._rotation, self._translation, self._cloud)
-        K.crop(self._cloud, min(n, 10), self._lower, self._upper, np.empty((10, 3)))
-        K.min_bound(pts, len(pts), np.empty(3))
-        del valid, kept

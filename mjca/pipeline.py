@@ -133,7 +133,7 @@ class Pipeline:
         if self._fast is not None:
             skeleton, obstacles, distance, forces, counts, timings = self._fast.process(depth, q)
             tick = time.perf_counter()
-            keep = isolated_point_mask(obstacles, p.isolated_radius, p.isolated_min_neighbors)
+            keep = self._fast.isolated_mask(obstacles, p.isolated_radius, p.isolated_min_neighbors)
             counts["isolated"] = int(keep.sum())
             if not keep.all():  # rare: a stray point; distance and forces without it
                 obstacles = obstacles[keep]

@@ -273,6 +273,15 @@ def test_distance_and_forces_edge_cases(panda, rng):
             assert not g.forces.flags.writeable
 
 
+def test_isolated_points_are_the_reference(panda, rng):
+    f = fastpath.FastFrame(panda, mjca.CameraIntrinsics.kinect_v2(), np.eye(4), mjca.PipelineParams(), panda.padding)
+    for n in (0, 1, 2, 40, 300, 700):
+        points = rng.uniform(-0.3, 0.3, (n, 3))
+        points[: n // 3] = np.round(points[: n // 3] / 0.05) * 0.05  # neighbours exactly 5 cm apart
+        for radius, m in ((0.05, 2), (0.1, 5), (0.02, 0), (0.05, 1)):
+            np.testing.assert_array_equal(f.isolated_mask(points, radius, m), mjca.isolated_point_mask(points, radius, m))
+
+
 def test_backend_parameter(tmp_path):
     with pytest.raises(ValueError, match="backend"):
         mjca.PipelineParams(backend="gpu")
