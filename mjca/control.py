@@ -582,6 +582,7 @@ class Controller:
         self.task = task
         self.params = params
         nq = robot.nq
+        self._eye = np.eye(nq)
         self._vmax = params.velocity_scale * np.asarray(robot.velocity_limits, dtype=np.float64)
         if self._vmax.shape != (nq,) or not np.isfinite(self._vmax).all() or (self._vmax <= 0).any():
             raise ValueError(f"robot.velocity_limits must be {nq} finite values > 0, got {robot.velocity_limits}")
@@ -843,7 +844,7 @@ class Controller:
             if self._mode == "task" and p.feedforward:
                 qd_ff = j_pinv @ v_des
             if p.posture_gain > 0.0:
-                null = np.eye(nq) - j_pinv @ j_ee
+                null = self._eye - j_pinv @ j_ee
                 qdd_posture = null @ (p.posture_gain * (self._q_posture - q))
         tau_att = j_ee.T @ f_att
         # k scales the repulsion only: the attraction keeps the arm's own inertia (see above).
