@@ -406,8 +406,8 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
         "(median over the frames): "
         + ", ".join(f"{k} {int(np.median([c[k] for c in counts]))}" for k in counts[0]) + ".",
         "",
-        f"Every frame gave the same counts after every stage on both backends (checked in this run; "
-        f"`tests/test_fast_path.py` checks points, distances and forces).",
+        "Every frame gave the same counts after every stage on both backends (checked in this run; "
+        "`tests/test_fast_path.py` checks points, distances and forces).",
         "",
         "## The whole frame (depth image and joint state in, joint forces out)",
         "",

@@ -9,7 +9,7 @@ are told apart by dtype and converted to metres once.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np

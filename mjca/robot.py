@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path

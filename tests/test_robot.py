@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import mjca
-from mjca.robot import RobotConfig, find_package_file
+from mjca.robot import find_package_file
 
 
 def random_q(robot, rng):
@@ -74,7 +74,6 @@ def test_find_package_file():
 
 
 def write_config(tmp_path: Path, **changes) -> Path:
-    src = Path(mjca.robot.__file__).parent / "data"  # not used: the bundled file is read via resources
     from importlib import resources
 
     text = (resources.files("mjca.data") / "robots" / "panda.toml").read_text()

@@ -7,6 +7,7 @@ true answer (the sphere's clearance to the skeleton capsules) to compare with.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -82,8 +83,8 @@ class DemoRun:
     """
 
     scenario: str
-    simulated: "Path"
-    filtered: "Path"
+    simulated: Path
+    filtered: Path
     plots: list
     figures: dict
     replay_difference_m: float
@@ -96,9 +97,7 @@ def run_demo(out_dir, scenarios=("exp1", "exp2"), *, progress=None) -> list[Demo
     ``mjca filter`` makes of it) and ``<name>-plots/``. ``progress(stage, fraction)`` is called
     with stage "simulate <name>" or "filter <name>".
     """
-    from pathlib import Path
-
-    from ..evaluate import evaluate_file, read_json_topic
+    from ..evaluate import evaluate_file
     from ..plot import plot_session
     from ..session import filter_recording
     from .loop import simulate
