@@ -583,6 +583,9 @@ class Controller:
         self.params = params
         nq = robot.nq
         self._eye = np.eye(nq)
+        from . import _control_kernels  # numba: loaded (or compiled, once) with the first Controller
+
+        self._kernels = _control_kernels
         self._vmax = params.velocity_scale * np.asarray(robot.velocity_limits, dtype=np.float64)
         if self._vmax.shape != (nq,) or not np.isfinite(self._vmax).all() or (self._vmax <= 0).any():
             raise ValueError(f"robot.velocity_limits must be {nq} finite values > 0, got {robot.velocity_limits}")
@@ -783,6 +786,7 @@ class Controller:
         return t - self._clear_since >= p.clear_time
 
     def _pinv(self, jac: np.ndarray) -> np.ndarray:
+        """The damped pseudo-inverse in numpy (the compiled ``damped_pinv`` is held to it)."""
         # J^T (J J^T + mu^2 I)^-1 = ((J J^T + mu^2 I)^-1 J)^T: the matrix is symmetric.
         gram = jac @ jac.T
         gram.flat[:: gram.shape[0] + 1] += self.params.pinv_damping**2
@@ -840,7 +844,7 @@ class Controller:
             # tanh(s) / s, continuous at 0: F = V_att tanh(|e|/rho_att) e/|e| without 0/0.
             gain = math.tanh(s) / s if s > 1e-6 else 1.0 - s * s / 3.0
             f_att = (p.v_att / p.rho_att) * gain * e + p.cartesian_damping * (v_des - v_ee)
-            j_pinv = self._pinv(j_ee)  # (nq, 3)
+            j_pinv = self._kernels.damped_pinv(j_ee, p.pinv_damping**2)  # (nq, 3), = self._pinv
             if self._mode == "task" and p.feedforward:
                 qd_ff = j_pinv @ v_des
             if p.posture_gain > 0.0:
@@ -848,7 +852,7 @@ class Controller:
                 qdd_posture = null @ (p.posture_gain * (self._q_posture - q))
         tau_att = j_ee.T @ f_att
         # k scales the repulsion only: the attraction keeps the arm's own inertia (see above).
-        qdd_raw = np.linalg.solve(mass, p.inertia_scale * tau_rep + tau_att)
+        qdd_raw = self._kernels.solve_spd(mass, p.inertia_scale * tau_rep + tau_att)
         qdd_raw += qdd_posture - p.joint_damping * (self._qd - qd_ff)
         if not math.isfinite(float(qdd_raw.sum())):
             return None
@@ -862,7 +866,7 @@ class Controller:
         ratio = float(np.abs(delta).max()) / (p.jerk_limit * h)
         if ratio > 1.0:
             qdd = self._qdd + delta / ratio
-        qd = limit_joint_velocity(
+        qd = self._kernels.limit_velocity(  # = limit_joint_velocity, compiled
             self._qd + qdd * h, q, robot.lower, robot.upper, self._vmax, p.position_margin, p.dt
         )
         # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).

@@ -699,3 +699,26 @@ def test_closed_loop_polygon_tracking(panda):
     # Every vertex was visited within a few mm.
     for v in task.vertices:
         assert np.min(np.linalg.norm(ee[in_task] - v, axis=1)) < 3e-3
+
+
+def test_compiled_step_kernels_equal_their_numpy_forms(panda):
+    from mjca import _control_kernels as ck
+    from mjca.control import limit_joint_velocity
+
+    rng = np.random.default_rng(3)
+    ctl = Controller(panda, HoldTask(panda.end_effector(panda.home)))
+    for _ in range(50):
+        q = rng.uniform(panda.lower, panda.upper)
+        _, jacobians, mass = panda.dynamics(q)
+        b = rng.normal(size=panda.nq) * 10
+        np.testing.assert_allclose(ck.solve_spd(mass, b), np.linalg.solve(mass, b), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(ck.damped_pinv(jacobians[-1], 0.01**2), ctl._pinv(jacobians[-1]), atol=1e-10)
+        qd = rng.normal(size=panda.nq) * 3
+        near = np.where(rng.random(panda.nq) < 0.3, panda.upper - rng.uniform(0, 0.15, panda.nq), q)
+        vmax = 0.9 * panda.velocity_limits
+        np.testing.assert_allclose(
+            ck.limit_velocity(qd, near, panda.lower, panda.upper, vmax, 0.1, 0.002),
+            limit_joint_velocity(qd, near, panda.lower, panda.upper, vmax, 0.1, 0.002),
+            rtol=0, atol=1e-15,
+        )
+    assert np.isnan(ck.solve_spd(-np.eye(3), np.ones(3))).all()  # not positive definite
