@@ -80,16 +80,14 @@ rho), so an obstacle is never ignored. The controller's ``rho`` should equal the
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from .distance import skeleton_distance
-from .params import dataclass_from_table, load_toml_table, to_toml
+from .params import TomlParams
 
 __all__ = [
     "STATES",
@@ -147,7 +145,7 @@ def _vector3(name: str, value: Any) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class ControlParams:
+class ControlParams(TomlParams):
     """Every tunable number of the motion controller, SPEC 7 (SI units: s, m, N, rad).
 
     Rates and watchdog:
@@ -185,6 +183,8 @@ class ControlParams:
         position_margin: within this distance of a position limit, rad, the velocity towards
             the limit is scaled down linearly, to zero at the limit.
     """
+
+    TOML_TABLE = "control"
 
     control_rate: float = 500.0
     watchdog_timeout: float = 0.1
@@ -242,18 +242,6 @@ class ControlParams:
         """The control period 1 / control_rate, s."""
         return 1.0 / self.control_rate
 
-    @classmethod
-    def from_toml(cls, path: str | Path) -> "ControlParams":
-        """Load from a TOML file of ``name = value`` lines (a ``[control]`` table also works)."""
-        table = load_toml_table(path)
-        table = table.get("control", table)
-        return dataclass_from_table(cls, table, str(path))
-
-    def to_toml(self) -> str:
-        return to_toml(self)
-
-    def replace(self, **changes) -> "ControlParams":
-        return dataclasses.replace(self, **changes)
 
 
 # --------------------------------------------------------------------------- smoothing

@@ -18,7 +18,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["BACKENDS", "PipelineParams", "load_toml_table", "dataclass_from_table", "to_toml"]
+__all__ = ["BACKENDS", "PipelineParams", "TomlParams", "load_toml_table", "dataclass_from_table", "to_toml"]
 
 #: The values of ``PipelineParams.backend``: the fast path, and the reference it is held to.
 BACKENDS = ("fast", "reference")
@@ -87,8 +87,31 @@ def _finite(name: str, value: float, *, positive: bool = False, nonnegative: boo
         raise ValueError(f"{name} must be >= 0, got {value!r}")
 
 
+class TomlParams:
+    """TOML in and out for a frozen parameter dataclass: ``from_toml``, ``to_toml``, ``replace``.
+
+    ``TOML_TABLE`` names the table the parameters may sit in (``[pipeline]``, ``[control]``);
+    flat ``name = value`` lines work too. Unknown names are an error naming the file.
+    """
+
+    TOML_TABLE = ""
+
+    @classmethod
+    def from_toml(cls, path: str | Path):
+        """Load from a TOML file of ``name = value`` lines or a ``[TOML_TABLE]`` table."""
+        table = load_toml_table(path)
+        table = table.get(cls.TOML_TABLE, table)
+        return dataclass_from_table(cls, table, str(path))
+
+    def to_toml(self) -> str:
+        return to_toml(self)
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
 @dataclass(frozen=True)
-class PipelineParams:
+class PipelineParams(TomlParams):
     """Parameters of one depth frame's processing, SPEC 1-6 (SI units: m, s, N).
 
     Flying pixels (mjca's addition, before deprojection): ``flying_pixels`` on/off and the
@@ -110,6 +133,8 @@ class PipelineParams:
     Open3D's voxel grid and outlier removal). Both give the same obstacle points, counts,
     distances and forces (tested); "reference" is the yardstick.
     """
+
+    TOML_TABLE = "pipeline"
 
     flying_pixels: bool = True
     flying_abs_threshold: float = 0.015
@@ -169,15 +194,3 @@ class PipelineParams:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
-    @classmethod
-    def from_toml(cls, path: str | Path) -> "PipelineParams":
-        """Load from a TOML file of ``name = value`` lines (a ``[pipeline]`` table also works)."""
-        table = load_toml_table(path)
-        table = table.get("pipeline", table)
-        return dataclass_from_table(cls, table, str(path))
-
-    def to_toml(self) -> str:
-        return to_toml(self)
-
-    def replace(self, **changes) -> "PipelineParams":
-        return dataclasses.replace(self, **changes)
