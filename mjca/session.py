@@ -42,6 +42,7 @@ import json
 import math
 import os
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -52,6 +53,7 @@ from .camera import CameraIntrinsics
 from .control import ControlParams, Controller, HoldTask
 from .io import RecordingError, SessionWriter, check_output_path, load_camera_pose, load_intrinsics, open_recording
 from .io.output import OutputPathError
+from .io.recording import RawMessage
 from .params import PipelineParams, dataclass_from_table, load_toml_table
 from .pipeline import Pipeline
 from .robot import Robot
@@ -295,10 +297,18 @@ class FilterSession:
         self.T_base_camera = rec.camera_pose(self.robot.urdf.base_link, camera_pose)
         self.camera_pose_source = "given" if camera_pose is not None else "tf"
         self.camera_frame = rec.camera_frame or "camera"
-        # Checks the joint-state topic and the robot's joint names now; reads nothing yet.
-        self._frames = rec.frames(self.robot.joint_names, self.params.max_state_age)
         self.passthrough_topics = sorted(
             t.name for t in rec.topics if t.name.startswith(self.passthrough_prefix) and t.count > 0
+        )
+        # Passthrough messages come in the frames' reading pass and wait here until the
+        # frame before which they were logged is written.
+        self._passthrough: deque[RawMessage] = deque()
+        # Checks the joint-state topic and the robot's joint names now; reads nothing yet.
+        self._frames = rec.frames(
+            self.robot.joint_names,
+            self.params.max_state_age,
+            passthrough=self.passthrough_topics,
+            on_passthrough=self._passthrough.append,
         )
         self.pipeline = Pipeline(self.robot, self.intrinsics, self.T_base_camera, self.params)
         depth = rec.roles["depth"]
@@ -353,14 +363,12 @@ class FilterSession:
         max_gap_steps = math.ceil(self.control_params.watchdog_timeout * 1e9 / dt_ns) + 2
         started = time.perf_counter()
 
-        passthrough = rec.iter_messages(self.passthrough_topics) if self.passthrough_topics else iter(())
-        next_raw: list = [None]
+        waiting = self._passthrough
 
         def copy_through(writer: SessionWriter, until_ns: int | None) -> None:
-            while next_raw[0] is not None and (until_ns is None or next_raw[0].log_time <= until_ns):
-                writer.write_raw_message(next_raw[0])
+            while waiting and (until_ns is None or waiting[0].log_time <= until_ns):
+                writer.write_raw_message(waiting.popleft())
                 summary.passthrough += 1
-                next_raw[0] = next(passthrough, None)
 
         controller: Controller | None = None
         grid0_ns: int | None = None
@@ -384,15 +392,12 @@ class FilterSession:
             )
         except BaseException:
             self._frames.close()
-            if hasattr(passthrough, "close"):
-                passthrough.close()
             summary.complete = False
             summary.elapsed_s = time.perf_counter() - started
             raise
         try:
             with writer:
                 try:
-                    next_raw[0] = next(passthrough, None)
                     for frame in self._frames:
                         stamp_ns, stamp = frame.stamp_ns, frame.stamp
                         if last_step_ns is not None and (stamp_ns <= last_step_ns or stamp <= last_stamp):
@@ -447,8 +452,6 @@ class FilterSession:
                         progress(stats.frames_read, max(total, stats.frames_read))
                 finally:
                     self._frames.close()
-                    if hasattr(passthrough, "close"):
-                        passthrough.close()
                     self._collect(stats, skipped_here)
                     if not writer.closed:
                         writer.update_metadata(self._final_metadata())

@@ -555,3 +555,27 @@ def test_camera_pose_toml_errors(tmp_path):
         load_camera_pose(pose)
     pose.write_text("[camera_pose]\ntranslation = [1, 2, 3]\nquaternion_xyzw = [0, 0, 0, 2]\n")
     np.testing.assert_allclose(load_camera_pose(pose), [[1, 0, 0, 1], [0, 1, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
+
+
+def test_frames_hand_over_passthrough_topics_in_the_same_pass(ros_bag, joint_names):
+    """The frames' pass copies other topics exactly as ``iter_messages`` reads them, and the
+    frames stay the same."""
+    folder, _, scene = ros_bag
+    rec = open_recording(folder)
+    copied_topics = ["/tf", "/kinect2/sd/camera_info"]
+    expected = list(rec.iter_messages(copied_topics))
+    assert {m.topic for m in expected} == set(copied_topics)
+    got = []
+    frames = list(rec.frames(joint_names, passthrough=copied_topics, on_passthrough=got.append))
+    assert got == expected
+    assert [m.log_time for m in got] == sorted(m.log_time for m in got)
+    check_frames(frames, scene)
+    # A topic both copied and used (the joint states) is still used.
+    copied_joints = []
+    frames_again = list(rec.frames(joint_names, passthrough=["/joint_states"], on_passthrough=copied_joints.append))
+    assert [f.index for f in frames_again] == [f.index for f in frames]
+    assert len(copied_joints) == len(scene.state_stamps)
+    with pytest.raises(RecordingError, match="no topic /nope"):
+        rec.frames(joint_names, passthrough=["/nope"], on_passthrough=got.append)
+    with pytest.raises(ValueError, match="on_passthrough"):
+        rec.frames(joint_names, passthrough=copied_topics)

@@ -73,7 +73,7 @@ import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -828,13 +828,26 @@ class Recording:
 
     # ------------------------------------------------------------------ frames
 
-    def frames(self, joint_names: Sequence[str], max_state_age: float = 0.05) -> Iterator[SyncedFrame]:
+    def frames(
+        self,
+        joint_names: Sequence[str],
+        max_state_age: float = 0.05,
+        *,
+        passthrough: Iterable[str] = (),
+        on_passthrough: Callable[[RawMessage], None] | None = None,
+    ) -> Iterator[SyncedFrame]:
         """Depth frames with the joint state interpolated to each one's header stamp.
 
         Args:
             joint_names: the robot's joints (``Robot.joint_names``); q comes in this order.
             max_state_age: s; both joint states either side of an image must be this close
                 to its stamp, otherwise the frame is skipped (``no_joint_state``).
+            passthrough: topics to hand over undecoded in the same pass, so that copying
+                them costs no second read of the file.
+            on_passthrough: called with each ``passthrough`` message (a ``RawMessage``, in
+                log-time order) as soon as it is read: before the frames whose joint states
+                come after it in the file, so a caller that writes frames in order buffers
+                them (``FilterSession`` does).
 
         Raises ``RecordingError`` at once for a missing depth or joint-state topic, or joint
         names the topic lacks; and, while iterating, for a depth message in an unsupported
@@ -848,13 +861,23 @@ class Recording:
             raise ValueError(f"max_state_age must be a finite number >= 0, got {max_state_age!r}")
         depth = self._require("depth")
         joints = self._joints_for(names)
+        copied = self._known_topics(passthrough)
+        if copied and on_passthrough is None:
+            raise ValueError("passthrough topics need an on_passthrough callback")
         self.stats = RecordingStats(
             truncated=self.truncated, messages_recovered=self.messages_recovered, warnings=list(self._problems)
         )
-        return self._frames(depth, joints, names, round(age * 1e9), self.stats)
+        return self._frames(depth, joints, names, round(age * 1e9), self.stats, copied, on_passthrough)
 
     def _frames(
-        self, depth: str, joints: str, names: tuple[str, ...], age_ns: int, stats: RecordingStats
+        self,
+        depth: str,
+        joints: str,
+        names: tuple[str, ...],
+        age_ns: int,
+        stats: RecordingStats,
+        copied: set[str],
+        on_passthrough: Callable[[RawMessage], None] | None,
     ) -> Iterator[SyncedFrame]:
         depth_type, joint_type = self._types[depth], self._types[joints]
         window_ns = max(_STATE_WINDOW_NS, 2 * age_ns)
@@ -897,7 +920,11 @@ class Recording:
 
         log = ReadLog()
         try:
-            for channel, message in self._messages({depth, joints}, log):
+            for channel, message in self._messages({depth, joints} | copied, log):
+                if copied and channel.topic in copied:
+                    on_passthrough(_raw_message(channel, message))
+                    if channel.topic != depth and channel.topic != joints:
+                        continue
                 if channel.topic == joints:
                     try:
                         state = joint_state_msg(joint_type, channel.decode(message.data))
@@ -986,31 +1013,37 @@ class Recording:
 
     def iter_messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
         """Messages as recorded (undecoded), in log-time order: ``topics`` (None: all)."""
-        wanted = None if topics is None else set(topics)
-        if wanted is not None:
-            unknown = sorted(wanted - set(self._channels))
-            if unknown:
-                raise RecordingError(f"{self.path}: no topic {', '.join(unknown)} in the recording")
-        return self._raw(wanted)
+        return self._raw(None if topics is None else self._known_topics(topics))
+
+    def _known_topics(self, topics: Iterable[str]) -> set[str]:
+        wanted = {str(t) for t in topics}
+        unknown = sorted(wanted - set(self._channels))
+        if unknown:
+            raise RecordingError(f"{self.path}: no topic {', '.join(unknown)} in the recording")
+        return wanted
 
     def _raw(self, wanted: set[str] | None) -> Iterator[RawMessage]:
         log = ReadLog()
         try:
             for channel, message in self._messages(wanted, log):
-                yield RawMessage(
-                    topic=channel.topic,
-                    schema_name=channel.schema_name,
-                    schema_encoding=channel.schema_encoding,
-                    schema_data=channel.schema_data,
-                    message_encoding=channel.message_encoding,
-                    data=bytes(message.data),
-                    log_time=message.log_time,
-                    publish_time=message.publish_time,
-                    channel_metadata=dict(channel.metadata),
-                )
+                yield _raw_message(channel, message)
         finally:
             self.stats.truncated = self.stats.truncated or log.truncated
             self.stats.warnings.extend(p for p in log.problems if p not in self.stats.warnings)
+
+
+def _raw_message(channel: Channel, message: Any) -> RawMessage:
+    return RawMessage(
+        topic=channel.topic,
+        schema_name=channel.schema_name,
+        schema_encoding=channel.schema_encoding,
+        schema_data=channel.schema_data,
+        message_encoding=channel.message_encoding,
+        data=bytes(message.data),
+        log_time=message.log_time,
+        publish_time=message.publish_time,
+        channel_metadata=dict(channel.metadata),
+    )
 
 
 def _tf_chain(
