@@ -12,7 +12,13 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["solve_spd", "damped_pinv", "limit_velocity"]
+__all__ = ["solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "GAINS"]
+
+# The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).
+GAINS = (
+    "inertia_scale", "v_att", "rho_att", "cartesian_damping", "pinv_damping2", "posture_gain",
+    "joint_damping", "acceleration_limit", "jerk_limit", "position_margin", "dt",
+)
 
 
 @njit(cache=True, nogil=True)
@@ -83,3 +89,118 @@ def limit_velocity(qd, q, lower, upper, vmax, margin, dt):
         cap_down = min(vmax[i] * min(down / margin, 1.0), down / dt)
         out[i] = max(min(v, cap_up), -cap_down)
     return out
+
+
+@njit(cache=True, nogil=True)
+def skeleton_dynamics(jac_world, points, support, perm, mass_upper):
+    """``Robot.dynamics``' Jacobians and M(q), assembled from one Pinocchio pass.
+
+    Args:
+        jac_world: (6, nv) Pinocchio's ``data.J`` after ``computeJointJacobians`` (WORLD:
+            each column the joint's twist at the base origin, linear part first).
+        points: (nf, 3) the skeleton points, base frame, m.
+        support: (nf, nv) True where Pinocchio joint column v moves point f.
+        perm: (nq,) the Pinocchio column of each joint in the configuration's order.
+        mass_upper: (nv, nv) CRBA's M(q) (its upper triangle is used).
+
+    Returns (jacobians (nf, 3, nq), LOCAL_WORLD_ALIGNED, m/rad; mass (nq, nq), symmetric):
+    a point's velocity is v + w x p, so its column is J_lin + J_ang x p.
+    """
+    nf = points.shape[0]
+    nq = perm.shape[0]
+    jac = np.zeros((nf, 3, nq))
+    for f in range(nf):
+        px, py, pz = points[f, 0], points[f, 1], points[f, 2]
+        for i in range(nq):
+            v = perm[i]
+            if support[f, v]:
+                wx, wy, wz = jac_world[3, v], jac_world[4, v], jac_world[5, v]
+                jac[f, 0, i] = jac_world[0, v] + wy * pz - wz * py
+                jac[f, 1, i] = jac_world[1, v] + wz * px - wx * pz
+                jac[f, 2, i] = jac_world[2, v] + wx * py - wy * px
+    mass = np.empty((nq, nq))
+    for i in range(nq):
+        for k in range(nq):
+            a, b = perm[i], perm[k]
+            mass[i, k] = mass_upper[a, b] if a <= b else mass_upper[b, a]
+    return jac, mass
+
+
+@njit(cache=True, nogil=True)
+def control_core(
+    mass, jacobians, forces, ee, q, qd_state, qdd_state, q_posture, target, v_des,
+    attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h,
+):
+    """One control step's numbers: ``Controller``'s equations (module ``mjca.control``), compiled.
+
+    Args:
+        mass: (nq, nq) M(q). jacobians: (nf, 3, nq) skeleton Jacobians, the last the end
+            effector's, m/rad. forces: (nf, 3) held repulsive forces, N. ee: (3,) the end
+            effector's point, m. q: (nq,) rad.
+        qd_state, qdd_state: (nq,) the last command (rad/s) and acceleration (rad/s^2);
+            overwritten with this step's when it succeeds.
+        q_posture: (nq,) null-space posture, rad. target: (3,) attractive target, m (used
+            when ``attract``). v_des: (3,) its velocity, m/s (used when ``feedforward``).
+        attract: the task or return state. feedforward: the task state, feed-forward on.
+        gains: (11,) in the order of ``GAINS``.
+        sg_row: (W,) Savitzky-Golay coefficients in ring order; sg_buffer: (W, nq) the ring,
+            whose slot ``sg_slot`` takes this step's raw acceleration.
+        bounds: (3, nq) lower and upper position limits (rad), velocity limits (rad/s).
+        h: the time since the last step, s.
+
+    Returns (ok, qd, qdd, f_att (3,) N, tau_att (nq,) N m, tau_rep (nq,) N m, error m): ok is
+    False, and no state is touched, when a value is not finite; qd and qdd are new arrays.
+    """
+    k_scale, v_att, rho_att, c_damp, mu2, w_posture = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
+    d_joint, a_max, j_max, margin, dt = gains[6], gains[7], gains[8], gains[9], gains[10]
+    nf, nq = jacobians.shape[0], jacobians.shape[2]
+    j_ee = jacobians[nf - 1]
+    tau_rep = np.zeros(nq)
+    for f in range(nf):
+        for r in range(3):
+            fr = forces[f, r]
+            for i in range(nq):
+                tau_rep[i] += jacobians[f, r, i] * fr
+    f_att = np.zeros(3)
+    qd_ff = np.zeros(nq)
+    qdd_posture = np.zeros(nq)
+    error = 0.0
+    if attract:
+        v_ee = j_ee @ qd_state
+        e = target - ee
+        error = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+        s = error / rho_att
+        # tanh(s) / s, continuous at 0: F = V_att tanh(|e|/rho_att) e/|e| without 0/0.
+        gain = math.tanh(s) / s if s > 1e-6 else 1.0 - s * s / 3.0
+        v_ref = v_des if feedforward else np.zeros(3)
+        f_att = (v_att / rho_att) * gain * e + c_damp * (v_ref - v_ee)
+        j_pinv = damped_pinv(j_ee, mu2)
+        if feedforward:
+            qd_ff = j_pinv @ v_des
+        if w_posture > 0.0:
+            null = np.eye(nq) - j_pinv @ j_ee
+            qdd_posture = null @ (w_posture * (q_posture - q))
+    tau_att = j_ee.T @ f_att
+    qdd_raw = solve_spd(mass, k_scale * tau_rep + tau_att)
+    qdd_raw += qdd_posture - d_joint * (qd_state - qd_ff)
+    if not math.isfinite(qdd_raw.sum()):
+        return False, qd_state, qdd_state, f_att, tau_att, tau_rep, error
+
+    # Savitzky-Golay, then the acceleration and jerk limits, then velocity and positions.
+    sg_buffer[sg_slot] = qdd_raw
+    qdd = sg_row @ sg_buffer
+    ratio = np.abs(qdd).max() / a_max
+    if ratio > 1.0:
+        qdd /= ratio
+    delta = qdd - qdd_state
+    ratio = np.abs(delta).max() / (j_max * h)
+    if ratio > 1.0:
+        qdd = qdd_state + delta / ratio
+    qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], margin, dt)
+    # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
+    total = qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum()
+    if not math.isfinite(total):
+        return False, qd_state, qdd_state, f_att, tau_att, tau_rep, error
+    qd_state[:] = qd
+    qdd_state[:] = qdd
+    return True, qd, qdd, f_att, tau_att, tau_rep, error

@@ -570,7 +570,6 @@ class Controller:
         self.task = task
         self.params = params
         nq = robot.nq
-        self._eye = np.eye(nq)
         from . import _control_kernels  # numba: loaded (or compiled, once) with the first Controller
 
         self._kernels = _control_kernels
@@ -578,6 +577,16 @@ class Controller:
         if self._vmax.shape != (nq,) or not np.isfinite(self._vmax).all() or (self._vmax <= 0).any():
             raise ValueError(f"robot.velocity_limits must be {nq} finite values > 0, got {robot.velocity_limits}")
         self._filter = SavitzkyGolay(params.savgol_window, params.savgol_order, nq)
+        self._bounds = np.ascontiguousarray(np.stack([robot.lower, robot.upper, self._vmax]), dtype=np.float64)
+        gains = {
+            "inertia_scale": params.inertia_scale, "v_att": params.v_att, "rho_att": params.rho_att,
+            "cartesian_damping": params.cartesian_damping, "pinv_damping2": params.pinv_damping**2,
+            "posture_gain": params.posture_gain, "joint_damping": params.joint_damping,
+            "acceleration_limit": params.acceleration_limit, "jerk_limit": params.jerk_limit,
+            "position_margin": params.position_margin, "dt": params.dt,
+        }
+        self._gains = np.array([float(gains[name]) for name in _control_kernels.GAINS])
+        self._zero3 = np.zeros(3)  # never written: keeps the kernel's argument types (writable arrays) fixed
         self._n_joints = len(robot.skeleton_frames)
         # Held frame
         self._forces = np.zeros((self._n_joints, 3))
@@ -783,13 +792,15 @@ class Controller:
     def _control(self, t: float, q: np.ndarray, h: float) -> Command | None:
         p = self.params
         robot = self.robot
-        nq = robot.nq
+        kernels = self._kernels
         if self._q_posture is None:
             self._q_posture = q.copy()
-        skeleton, jacobians, mass = robot.dynamics(q)  # (n+1, 3), (n+1, 3, nq), (nq, nq)
-        j_ee = jacobians[-1]
+        skeleton, jac_world, mass_upper = robot.pinocchio_pass(q)
+        # (n+1, 3, nq) LOCAL_WORLD_ALIGNED Jacobians and M(q): = robot.dynamics(q), compiled
+        jacobians, mass = kernels.skeleton_dynamics(
+            jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper
+        )
         ee = skeleton[-1]
-        v_ee = j_ee @ self._qd
 
         # -- state machine
         previous = self._mode
@@ -805,74 +816,41 @@ class Controller:
             self._mode = "return"
         if self._mode == "task" and previous == "task":
             self._task_time += h
-        if self._mode == "return" and previous == "return":  # at least one step in return
-            target = self.task.desired(self._task_time)
-            offset = target - ee
+        mode = self._mode
+        if mode == "return" and previous == "return":  # at least one step in return
+            offset = self.task.desired(self._task_time) - ee
+            v_ee = jacobians[-1] @ self._qd
             if (
                 math.sqrt(float(offset @ offset)) <= p.return_tolerance
                 and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
             ):
-                self._mode = "task"
+                self._mode = mode = "task"
 
-        # -- forces and torques
-        tau_rep = np.einsum("jkn,jk->n", jacobians, self._forces)
-        f_att = np.zeros(3)
-        qd_ff = np.zeros(nq)
-        qdd_posture = np.zeros(nq)
-        target = None
-        error = 0.0
-        if self._mode in ("task", "return"):
-            target = self.task.desired(self._task_time)
-            v_des = np.zeros(3)
-            if self._mode == "task" and p.feedforward:
-                v_des = self.task.velocity(self._task_time)
-            e = target - ee
-            error = math.sqrt(float(e @ e))
-            s = error / p.rho_att
-            # tanh(s) / s, continuous at 0: F = V_att tanh(|e|/rho_att) e/|e| without 0/0.
-            gain = math.tanh(s) / s if s > 1e-6 else 1.0 - s * s / 3.0
-            f_att = (p.v_att / p.rho_att) * gain * e + p.cartesian_damping * (v_des - v_ee)
-            j_pinv = self._kernels.damped_pinv(j_ee, p.pinv_damping**2)  # (nq, 3), = self._pinv
-            if self._mode == "task" and p.feedforward:
-                qd_ff = j_pinv @ v_des
-            if p.posture_gain > 0.0:
-                null = self._eye - j_pinv @ j_ee
-                qdd_posture = null @ (p.posture_gain * (self._q_posture - q))
-        tau_att = j_ee.T @ f_att
-        # k scales the repulsion only: the attraction keeps the arm's own inertia (see above).
-        qdd_raw = self._kernels.solve_spd(mass, p.inertia_scale * tau_rep + tau_att)
-        qdd_raw += qdd_posture - p.joint_damping * (self._qd - qd_ff)
-        if not math.isfinite(float(qdd_raw.sum())):
-            return None
-
-        # -- smoothing and limits
-        qdd = self._filter.push(qdd_raw).copy()
-        ratio = float(np.abs(qdd).max()) / p.acceleration_limit
-        if ratio > 1.0:
-            qdd /= ratio
-        delta = qdd - self._qdd
-        ratio = float(np.abs(delta).max()) / (p.jerk_limit * h)
-        if ratio > 1.0:
-            qdd = self._qdd + delta / ratio
-        qd = self._kernels.limit_velocity(  # = limit_joint_velocity, compiled
-            self._qd + qdd * h, q, robot.lower, robot.upper, self._vmax, p.position_margin, p.dt
+        # -- forces, torques, smoothing and limits (SPEC 7; the module docstring's equations)
+        attract = mode != "avoid"
+        feedforward = mode == "task" and p.feedforward
+        target = self.task.desired(self._task_time) if attract else None
+        v_des = self.task.velocity(self._task_time) if feedforward else self._zero3
+        filt = self._filter
+        filt._newest = slot = (filt._newest + 1) % filt.window
+        ok, qd, qdd, f_att, tau_att, tau_rep, error = kernels.control_core(
+            mass, jacobians, self._forces, ee, q, self._qd, self._qdd, self._q_posture,
+            self._zero3 if target is None else np.asarray(target, dtype=np.float64),
+            np.asarray(v_des, dtype=np.float64), attract, feedforward, self._gains,
+            filt._table[slot], filt._buffer, slot, self._bounds, h,
         )
-        # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
-        total = float(qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum())
-        if not math.isfinite(total + self._task_time):
+        if not ok or not math.isfinite(self._task_time):
             return None
-        self._qd = qd
-        self._qdd = qdd
         return Command(
-            qd=qd.copy(),
-            state=self._mode,
+            qd=qd,
+            state=mode,
             t=t,
             task_time=self._task_time,
             min_distance=self._min_distance(),
             target=target,
             end_effector=ee,
             error=error,
-            qdd=qdd.copy(),
+            qdd=qdd,
             f_att=f_att,
             tau_att=tau_att,
             tau_rep=tau_rep,

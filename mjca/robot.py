@@ -225,6 +225,16 @@ class Robot:
             if name not in frames:
                 raise ValueError(f"{where}: skeleton frame {name!r} is not a URDF link or joint")
         self._skeleton_ids = [model.getFrameId(n) for n in config.skeleton_frames]
+        # support[f, v]: Pinocchio velocity column v moves skeleton point f.
+        self.skeleton_support = np.zeros((len(self._skeleton_ids), model.nv), dtype=np.bool_)
+        for k, fid in enumerate(self._skeleton_ids):
+            for jid in model.supports[model.frames[fid].parentJoint]:
+                if jid > 0:
+                    joint = model.joints[jid]
+                    self.skeleton_support[k, joint.idx_v : joint.idx_v + joint.nv] = True
+        self.skeleton_support.setflags(write=False)
+        self.pinocchio_order = self._perm.astype(np.int64)
+        self.pinocchio_order.setflags(write=False)
         self.radii = np.array(config.radii, dtype=np.float64)
         self.padding = float(config.padding)
         self.lower = np.asarray(model.lowerPositionLimit)[self._perm].copy()
@@ -371,6 +381,29 @@ class Robot:
             jacobians = self._pin_cols(jacobians)
             mass = mass[np.ix_(self._perm, self._perm)]
         return skeleton, jacobians, mass
+
+    def pinocchio_pass(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The raw material of ``dynamics``, for a caller that assembles it compiled
+        (``mjca._control_kernels.skeleton_dynamics``, held to ``dynamics`` by the tests).
+
+        Returns:
+            skeleton: (n+1, 3) skeleton points, base frame, m.
+            jac_world: (6, nv) every joint's twist at the base origin (Pinocchio's WORLD
+                Jacobian, linear part first), in Pinocchio's column order
+                (``pinocchio_order[i]`` is joint i's column; ``skeleton_support`` says which
+                columns move which point).
+            mass_upper: (nv, nv) M(q) from CRBA, valid in the upper triangle, Pinocchio's order.
+        """
+        pin = self._pin
+        model, data = self.model, self._data
+        qp = self._pin_q(self.check_q(q))
+        pin.computeJointJacobians(model, data, qp)
+        pin.updateFramePlacements(model, data)
+        oMf = data.oMf
+        skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
+        jac_world = data.J.copy()
+        mass_upper = pin.crba(model, data, qp).copy()
+        return skeleton, jac_world, mass_upper
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """(n_q, n_q) joint-space inertia M(q) (Pinocchio's CRBA), symmetric, in q's order."""

@@ -722,3 +722,104 @@ def test_compiled_step_kernels_equal_their_numpy_forms(panda):
             rtol=0, atol=1e-15,
         )
     assert np.isnan(ck.solve_spd(-np.eye(3), np.ones(3))).all()  # not positive definite
+
+
+def test_compiled_dynamics_equal_pinocchio_frame_jacobians(panda):
+    """skeleton_dynamics on Robot.pinocchio_pass = Robot.dynamics (Pinocchio's own frame
+    Jacobians, which test_robot holds to finite differences)."""
+    from mjca import _control_kernels as ck
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        q = rng.uniform(panda.lower, panda.upper)
+        skeleton, jac_world, mass_upper = panda.pinocchio_pass(q)
+        jacobians, mass = ck.skeleton_dynamics(
+            jac_world, skeleton, panda.skeleton_support, panda.pinocchio_order, mass_upper
+        )
+        want_skeleton, want_jacobians, want_mass = panda.dynamics(q)
+        np.testing.assert_array_equal(skeleton, want_skeleton)
+        np.testing.assert_allclose(jacobians, want_jacobians, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(mass, want_mass, rtol=0, atol=1e-13)
+        assert (mass == mass.T).all()
+
+
+def _core_numpy(p, robot, mass, jacobians, forces, ee, q, qd, qdd_prev, q_posture, target, v_des,
+                attract, feedforward, history, h):
+    """The step's equations (module docstring of mjca.control) in plain numpy: the oracle of
+    the compiled control_core. history: the W-1 older raw accelerations, oldest first."""
+    j_ee = jacobians[-1]
+    tau_rep = np.einsum("jkn,jk->n", jacobians, forces)
+    f_att, qd_ff, qdd_posture, error = np.zeros(3), np.zeros(robot.nq), np.zeros(robot.nq), 0.0
+    if attract:
+        e = target - ee
+        error = np.linalg.norm(e)
+        v_ref = v_des if feedforward else np.zeros(3)
+        direction = e / error if error > 0 else np.zeros(3)
+        f_att = p.v_att * np.tanh(error / p.rho_att) * direction + p.cartesian_damping * (v_ref - j_ee @ qd)
+        j_pinv = j_ee.T @ np.linalg.inv(j_ee @ j_ee.T + p.pinv_damping**2 * np.eye(3))
+        if feedforward:
+            qd_ff = j_pinv @ v_des
+        null = np.eye(robot.nq) - j_pinv @ j_ee
+        qdd_posture = null @ (p.posture_gain * (q_posture - q))
+    tau_att = j_ee.T @ f_att
+    qdd_raw = np.linalg.solve(mass, p.inertia_scale * tau_rep + tau_att) + qdd_posture - p.joint_damping * (qd - qd_ff)
+    coeffs = scipy.signal.savgol_coeffs(p.savgol_window, p.savgol_order, pos=p.savgol_window - 1, use="dot")
+    qdd = coeffs @ np.vstack([history, qdd_raw])
+    qdd = qdd / max(1.0, np.abs(qdd).max() / p.acceleration_limit)
+    delta = qdd - qdd_prev
+    qdd = qdd_prev + delta / max(1.0, np.abs(delta).max() / (p.jerk_limit * h))
+    vmax = p.velocity_scale * robot.velocity_limits
+    qd_new = limit_joint_velocity(qd + qdd * h, q, robot.lower, robot.upper, vmax, p.position_margin, p.dt)
+    return qd_new, qdd, f_att, tau_att, tau_rep, error, qdd_raw
+
+
+@pytest.mark.parametrize("attract,feedforward", [(True, True), (True, False), (False, False)])
+def test_compiled_control_core_equals_the_numpy_equations(panda, attract, feedforward):
+    from mjca import _control_kernels as ck
+
+    rng = np.random.default_rng(5)
+    p = ControlParams()
+    ctl = Controller(panda, HoldTask(panda.end_effector(panda.home)), p)
+    w = p.savgol_window
+    coeffs = scipy.signal.savgol_coeffs(w, p.savgol_order, pos=w - 1, use="dot")
+    bounds = np.stack([panda.lower, panda.upper, p.velocity_scale * panda.velocity_limits])
+    limited = 0
+    for trial in range(60):
+        q = rng.uniform(panda.lower, panda.upper)
+        skeleton, jacobians, mass = panda.dynamics(q)
+        ee = skeleton[-1]
+        forces = rng.normal(size=skeleton.shape) * rng.choice([0.0, 5.0, 60.0])
+        qd = rng.normal(size=panda.nq) * rng.choice([0.5, 3.0])
+        qdd_prev = rng.normal(size=panda.nq) * 2.0
+        q_posture = q + rng.normal(size=panda.nq) * 0.1
+        target = ee + rng.normal(size=3) * rng.choice([0.0, 1e-9, 0.01, 0.3])
+        v_des = rng.normal(size=3) * 0.1
+        h = rng.choice([0.002, 0.0021])
+        slot = int(rng.integers(w))
+        ring = rng.normal(size=(w, panda.nq))
+        history = np.array([ring[(slot + 1 + j) % w] for j in range(w - 1)])
+        row = np.empty(w)
+        row[(slot + 1 + np.arange(w)) % w] = coeffs
+        qd_state, qdd_state = qd.copy(), qdd_prev.copy()
+        ok, qd_new, qdd, f_att, tau_att, tau_rep, error = ck.control_core(
+            mass, jacobians, forces, ee, q, qd_state, qdd_state, q_posture, target, v_des,
+            attract, feedforward, ctl._gains, row, ring, slot, bounds, h,
+        )
+        want = _core_numpy(p, panda, mass, jacobians, forces, ee, q, qd, qdd_prev, q_posture, target, v_des,
+                           attract, feedforward, history, h)
+        assert ok
+        for got, expected in zip((qd_new, qdd, f_att, tau_att, tau_rep), want[:5]):
+            np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9)
+        assert error == pytest.approx(want[5], abs=1e-15)
+        np.testing.assert_allclose(ring[slot], want[6], rtol=1e-9, atol=1e-9)  # the raw sample went in
+        np.testing.assert_array_equal(qd_state, qd_new)  # the state moved on
+        np.testing.assert_array_equal(qdd_state, qdd)
+        limited += not np.allclose(qd_new, qd + qdd * h)
+    assert limited > 0  # some trials reached the velocity or position limits
+    # A non-finite value anywhere: not ok, and the state is left alone.
+    qd_state = np.zeros(panda.nq)
+    ok, *_ = ck.control_core(
+        mass, jacobians, np.full_like(forces, np.nan), ee, q, qd_state, qdd_state, q_posture, target, v_des,
+        attract, feedforward, ctl._gains, row, ring, slot, bounds, 0.002,
+    )
+    assert not ok and (qd_state == 0).all()
