@@ -296,8 +296,18 @@ t4 = time.perf_counter()
 samples = []
 for i in range(20):
     a = time.perf_counter(); fast.process(d, q); samples.append(time.perf_counter() - a)
+result = fast.process(d, q, 0.002)
+t5 = time.perf_counter()
+controller = mjca.Controller(robot, mjca.HoldTask.from_configuration(robot, q))
+t6 = time.perf_counter()
+controller.update(result, 0.002)
+steps = []
+for i in range(21):
+    t = 0.002 * (i + 1)
+    a = time.perf_counter(); controller.step(t, q, t); steps.append(time.perf_counter() - a)
 print(json.dumps({"import": t1 - t0, "robot_and_reference_pipeline": t2 - t1, "fast_pipeline": t3 - t2,
-                  "first_frame": t4 - t3, "steady_frame": float(np.median(samples))}))
+                  "first_frame": t4 - t3, "steady_frame": float(np.median(samples)),
+                  "controller": t6 - t5, "first_step": steps[0], "steady_step": float(np.median(steps[1:]))}))
 """
 
 
@@ -475,18 +485,21 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
         "",
         "Fresh interpreters, seconds: `import mjca`; loading the robot and building a reference `Pipeline`; building the "
         "fast `Pipeline` (numba kernels: compiled into an empty cache, or loaded from it, plus a warm-up on a synthetic "
-        "frame); its first frame; a steady frame (median of 20).",
+        "frame); its first frame; a steady frame (median of 20); building a `Controller` (its numba kernels, compiled "
+        "or loaded, run once on scratch state); its first step; a steady step (median of 20).",
         "",
-        "| numba cache | import mjca | robot + reference pipeline | fast pipeline | first frame | steady frame |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        "| numba cache | import mjca | robot + reference pipeline | fast pipeline | first frame | steady frame "
+        "| controller | first step | steady step |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name, c in first.items():
         lines.append(f"| {name} | {c['import']:.2f} | {c['robot_and_reference_pipeline']:.2f} | {c['fast_pipeline']:.2f} | "
-                     f"{c['first_frame'] * 1e3:.1f} ms | {c['steady_frame'] * 1e3:.2f} ms |")
+                     f"{c['first_frame'] * 1e3:.1f} ms | {c['steady_frame'] * 1e3:.2f} ms | {c['controller']:.2f} | "
+                     f"{us(c['first_step'])} us | {us(c['steady_step'])} us |")
     lines += [
         "",
-        "The kernels are cached by numba (`cache=True`) beside `mjca/_kernels.py` (`mjca/__pycache__`), or in numba's "
-        "user-wide cache where that is not writable; `NUMBA_CACHE_DIR` moves it.",
+        "The kernels are cached by numba (`cache=True`) beside `mjca/_kernels.py` and `mjca/_control_kernels.py` "
+        "(`mjca/__pycache__`), or in numba's user-wide cache where that is not writable; `NUMBA_CACHE_DIR` moves it.",
         "",
         "## mjca filter",
         "",

@@ -556,6 +556,12 @@ class Controller:
 
     Use: call ``update(frame_result, stamp)`` whenever a frame's result arrives (30 Hz) and
     ``step(t, q, q_stamp)`` at the control rate; send ``Command.qd``.
+
+    A step's numbers are computed by compiled kernels (``mjca._control_kernels``, numba,
+    held to numpy restatements by the tests). Building a ``Controller`` loads them from
+    numba's on-disk cache (about 0.15 s) and runs them once, so the first step is as fast as
+    the others; the first ``Controller`` ever built on a machine compiles them into that
+    cache (about 7 s).
     """
 
     def __init__(self, robot, task, params: ControlParams | None = None):
@@ -604,6 +610,23 @@ class Controller:
         self._t_prev: float | None = None
         self._qd = np.zeros(nq)
         self._qdd = np.zeros(nq)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or, the first time on a machine, compile) the step's kernels now, on scratch
+        state, so that the first real step is as fast as the others."""
+        robot, kernels, nq = self.robot, self._kernels, self.robot.nq
+        q = 0.5 * (robot.lower + robot.upper)
+        skeleton, jac_world, mass_upper = robot.pinocchio_pass(q)
+        jacobians, mass = kernels.skeleton_dynamics(
+            jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper
+        )
+        w = self._filter.window
+        kernels.control_core(
+            mass, jacobians, np.zeros((self._n_joints, 3)), skeleton[-1].copy(), q, np.zeros(nq), np.zeros(nq),
+            q.copy(), skeleton[-1].copy(), np.zeros(3), True, True, self._gains, self._filter._table[0].copy(),
+            np.zeros((w, nq)), 0, self._bounds, self.params.dt,
+        )
 
     # -- read-only views ------------------------------------------------------------------
 
