@@ -394,8 +394,8 @@ def test_sigint_to_a_running_filter(tmp_path, panda):
     out = tmp_path / "long.mjca.mcap"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     mjca_exe = Path(sys.executable).with_name("mjca")
-    # 2 kHz control: about 66 controller steps a frame, so that the run lasts about a second
-    process = subprocess.Popen([str(mjca_exe), "filter", str(bag.folder), *FAST, "--control-rate", "2000"],
+    # 20 kHz control: about 660 controller steps a frame, so that the run lasts well over a second
+    process = subprocess.Popen([str(mjca_exe), "filter", str(bag.folder), *FAST, "--control-rate", "20000"],
                                stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=env)
     try:

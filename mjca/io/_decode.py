@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ._cdr import JointState as CdrJointState
 from ._source import BadMessage
 
 # Schema names, normalised ("pkg/Type" -> "pkg/msg/Type").
@@ -267,7 +268,13 @@ class JointStateMsg:
 
 def joint_state_msg(schema_name: str, msg: Any) -> JointStateMsg:
     try:
-        if schema_name == ROS_JOINT_STATE:
+        if type(msg) is CdrJointState:
+            # from mjca.io._cdr (a standard JointState schema): already ints, strings, float64 arrays
+            stamp = msg.sec * 1_000_000_000 + msg.nanosec
+            names = msg.name
+            position = msg.position
+            velocity = msg.velocity if len(msg.velocity) else None
+        elif schema_name == ROS_JOINT_STATE:
             stamp = ros_stamp_ns(msg.header.stamp)
             names = tuple(str(n) for n in msg.name)
             position = np.asarray(msg.position, dtype=np.float64)

@@ -96,6 +96,9 @@ def _make_decoder(channel: Channel) -> Callable[[bytes], Any]:
             raise RecordingError(
                 f"{where}: cdr messages need a 'ros2msg' schema, got {channel.schema_encoding or 'none'!r}"
             )
+        dedicated = _dedicated_cdr_decoder(channel)
+        if dedicated is not None:
+            return dedicated
         from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
         factory: Any = Ros2DecoderFactory()
@@ -116,6 +119,40 @@ def _make_decoder(channel: Channel) -> Callable[[bytes], Any]:
     if decoder is None:
         raise RecordingError(f"{where}: no decoder for schema {channel.schema_name!r}")
     return decoder
+
+
+def _dedicated_cdr_decoder(channel: Channel) -> Callable[[bytes], Any] | None:
+    """mjca's own decoder for a cdr channel whose ros2msg schema is the standard
+    ``sensor_msgs/msg/JointState`` (several times faster than mcap_ros2's generic one, and joint
+    states are the most frequent messages of a recording); None for any other schema.
+
+    A message in an encapsulation it does not read (not CDR_LE / CDR_BE) goes to the generic
+    decoder, as every message did before."""
+    from ._cdr import NamesMemo, UnsupportedEncapsulation, decode_joint_state, joint_state_sec_unsigned
+
+    schema = channel.schema
+    assert schema is not None
+    try:
+        text = schema.data.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    unsigned_sec = joint_state_sec_unsigned(schema.name, text)
+    if unsigned_sec is None:
+        return None
+    memo = NamesMemo()  # one per channel: the names repeat within a stream
+    generic: list[Callable[[bytes], Any]] = []
+
+    def decode(data: bytes) -> Any:
+        try:
+            return decode_joint_state(data, unsigned_sec, memo)
+        except UnsupportedEncapsulation:
+            if not generic:
+                from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+                generic.append(Ros2DecoderFactory().decoder_for(channel.message_encoding, schema))
+            return generic[0](data)
+
+    return decode
 
 
 def find_mcap_files(path: Path) -> list[Path]:
