@@ -30,10 +30,11 @@ Choices:
   trimesh, with their materials), falling back per link to its collision geometry where a
   visual cannot be loaded; or the collision geometry (``"collision"``, drawn in one grey), or
   none. Each link's parts are exported as one binary glTF (``model/gltf-binary``) once per robot
-  and source, and cached in ``robot.cache``. glTF is Y-up, and Foxglove turns every glTF model by
-  +90 degrees about x to its Z-up convention (for STL it depends on a viewer setting, so mjca
-  uses glTF): the vertices are stored as ``GLTF_FROM_LINK @ p_link``, and Foxglove draws them
-  back in the link frame.
+  and source, and cached in ``robot.cache``; robots of an identical URDF (same elements, same
+  mesh files) in one process share the encoding, each with its own ``LinkModel`` copies. glTF
+  is Y-up, and Foxglove turns every glTF model by +90 degrees about x to its Z-up convention
+  (for STL it depends on a viewer setting, so mjca uses glTF): the vertices are stored as
+  ``GLTF_FROM_LINK @ p_link``, and Foxglove draws them back in the link frame.
 - **/tf** follows the URDF tree (parent link -> child link, as robot_state_publisher does), so it
   agrees with a recording's own robot transforms. A ``base_frame`` other than the URDF root gets
   an identity transform base_frame -> root (the pipeline's base frame is the root link's).
@@ -59,10 +60,13 @@ Choices:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
 import secrets
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -326,6 +330,84 @@ def _list_or_none(point) -> list[float] | None:
     return None if point is None else [float(v) for v in np.asarray(point, dtype=np.float64)]
 
 
+# -- fast, exact serialisation helpers ------------------------------------------------------
+# The writer's hot paths build JSON text and protobuf fields directly instead of going through
+# dicts, ``json.dumps`` and fresh messages. Each helper gives bit for bit what the plain form
+# gives (tests/test_output_speed_equivalence.py holds them to it): json writes a float with
+# ``float.__repr__`` and an int with ``int.__repr__``; the quaternions repeat numpy's operations
+# one by one in Python floats (the same IEEE double arithmetic), and every sum of more than two
+# terms that numpy leaves to BLAS (``np.linalg.norm`` is ``sqrt(x.dot(x))``) is still computed
+# by the same ``ndarray.dot`` on a contiguous float64 vector.
+
+_JSON_COMPACT = (",", ":")
+_IDENTITY_QUATERNION = (0.0, 0.0, 0.0, 1.0)
+_UNIT_AXES = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+@functools.lru_cache(maxsize=512)
+def _json_string(text: str) -> str:
+    """``json.dumps(text)``, cached: frame names and controller states repeat."""
+    return json.dumps(text)
+
+
+def _floats_json(values: list[float]) -> str:
+    """``json.dumps(values, separators=(",", ":"))`` of a list of Python floats, without the
+    ``allow_nan=False`` check: the text contains an ``n`` exactly when a value is not finite
+    (``inf``, ``-inf``, ``nan``; a finite float's repr has none), which the callers test."""
+    return "[" + ",".join(map(float.__repr__, values)) + "]"
+
+
+def _matrix_quaternion(m: list) -> tuple[float, float, float, float] | None:
+    """``quaternion_from_matrix`` of a rotation given as nested lists of floats (rows of a (3+, 3+)
+    matrix), with the same operations in the same order, so the same numbers; None where that
+    function would divide by zero or meet NaN (the caller then asks it)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m[0][:3], m[1][:3], m[2][:3]
+    trace = m00 + m11 + m22
+    if trace > 0.0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        if not s > 0.0:
+            return None
+        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        if not s > 0.0:
+            return None
+        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        if not s > 0.0:
+            return None
+        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    v = np.array(q)
+    norm = math.sqrt(v.dot(v))  # np.linalg.norm(v)
+    if not norm > 0.0:
+        return None
+    x, y, z, w = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
+    return (-x, -y, -z, -w) if w < 0 else (x, y, z, w)
+
+
+def _axis_quaternion(axis: int, b0: float, b1: float, b2: float, nb: float):
+    """``quaternion_between(e_axis, b)`` for the unit vector ``e_axis`` (0: x, 1: y, 2: z) and
+    ``b = (b0, b1, b2)`` with ``nb = np.linalg.norm(b)``, with the same operations (the cross
+    product as ``np.cross`` forms it; ``e_axis @ b`` is exactly ``b[axis]``: the other terms are
+    signed zeros), so the same numbers; None where that function turns half round (b opposite
+    to the axis), which the caller then asks it for."""
+    if not (math.isfinite(nb) and nb > 1e-12):
+        return _IDENTITY_QUATERNION
+    b0, b1, b2 = b0 / nb, b1 / nb, b2 / nb
+    a0, a1, a2 = _UNIT_AXES[axis]
+    c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    w = 1.0 + (b0, b1, b2)[axis]
+    v = np.array((c0, c1, c2, w))
+    norm = math.sqrt(v.dot(v))  # np.linalg.norm(v)
+    if norm < 1e-9:
+        return None
+    return (c0 / norm, c1 / norm, c2 / norm, w / norm)
+
+
 # -- robot meshes ----------------------------------------------------------------------------
 
 
@@ -450,6 +532,118 @@ def robot_models(robot, source: str = "visual") -> dict[str, LinkModel]:
         return cached
     models: dict[str, LinkModel] = {}
     if source != "none":
+        # Loading the COLLADA meshes and encoding them is most of a writer's start-up (~0.5 s for
+        # the Panda): a robot loaded again in the same process (another session, the tests)
+        # reuses the encoded models of an identical URDF, each robot with its own copies.
+        try:
+            fingerprint = _models_fingerprint(robot, source)
+            hash(fingerprint)
+        except Exception:  # a URDF object of another shape: no sharing, the models all the same
+            fingerprint = None
+        shared = None if fingerprint is None else _MODELS_CACHE.get(fingerprint)
+        if shared is None:
+            shared = _encode_models(robot, source)
+            if fingerprint is not None:
+                _MODELS_CACHE.put(fingerprint, shared)
+        models = {link: dataclasses.replace(m, bounds=m.bounds.copy()) for link, m in shared.items()}
+    robot.cache[key] = models
+    return models
+
+
+class _SmallCache:
+    """A thread-safe least-recently-used dict of a few entries."""
+
+    def __init__(self, size: int):
+        self._size, self._items, self._lock = size, OrderedDict(), threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+            return value
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
+#: Encoded link models by ``_models_fingerprint``, for this process only.
+_MODELS_CACHE = _SmallCache(8)
+
+
+def _models_fingerprint(robot, source: str) -> tuple:
+    """Everything ``_encode_models`` reads: the links' visual and collision elements (geometry,
+    origin, material), the URDF's named materials, each mesh file's resolved path, size and
+    modification time, and the mesh loader (``trimesh.load``: a patched one is a new key)."""
+    import trimesh
+
+    from ..robot import resolve_package_uri
+
+    urdf_path = robot.config.urdf_path
+
+    def array(value):
+        if value is None:
+            return None
+        a = np.asarray(value, dtype=np.float64)
+        return (a.shape, a.tobytes())
+
+    def color(material):
+        c = getattr(material, "color", None)
+        return None if c is None else array(getattr(c, "rgba", None))
+
+    def geometry(g):
+        if g is None:
+            return None
+        if g.mesh is not None:
+            try:
+                filename = resolve_package_uri(g.mesh.filename, urdf_path)
+                try:
+                    st = os.stat(filename)
+                    stat = (st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev)
+                except OSError as exc:
+                    stat = repr(exc)
+                where = (str(filename), stat)
+            except Exception as exc:  # an unresolvable URI: the loader says so again
+                where = (repr(exc),)
+            return ("mesh", g.mesh.filename, where, array(g.mesh.scale))
+        if g.box is not None:
+            return ("box", array(g.box.size))
+        if g.cylinder is not None:
+            return ("cylinder", array(g.cylinder.radius), array(g.cylinder.length))
+        if g.sphere is not None:
+            return ("sphere", array(g.sphere.radius))
+        return ("empty",)
+
+    def elements(items):
+        out = []
+        for e in items or ():
+            material = getattr(e, "material", None)
+            out.append(
+                (
+                    geometry(e.geometry),
+                    array(e.origin),
+                    None if material is None else (getattr(material, "name", None), color(material)),
+                )
+            )
+        return tuple(out)
+
+    urdf_robot = robot.urdf.robot
+    links = tuple((lk.name, elements(lk.visuals), elements(lk.collisions)) for lk in urdf_robot.links)
+    materials = tuple((m.name, color(m)) for m in getattr(urdf_robot, "materials", None) or [])
+    return (source, str(urdf_path), links, materials, trimesh.load)
+
+
+def _encode_models(robot, source: str) -> dict[str, LinkModel]:
+    models: dict[str, LinkModel] = {}
+    if source != "none":
         for link in robot.urdf.robot.links:
             meshes, used, note = [], source, ""
             if source == "visual" and link.visuals:
@@ -466,7 +660,6 @@ def robot_models(robot, source: str = "visual") -> dict[str, LinkModel]:
                 continue
             data, bounds = _encode_glb(meshes)
             models[link.name] = LinkModel(link.name, data, _GLB, used, bounds, note if used != source else "")
-    robot.cache[key] = models
     return models
 
 
@@ -617,6 +810,16 @@ class SessionWriter:
         self._json_channels: dict[str, tuple[str, Mapping[str, Any], int]] = {}  # topic -> (name, schema, id)
         self._robot_sent = False
         self._closed = False
+        # Per-frame messages are filled into protobuf messages kept from frame to frame (every
+        # field that varies is set on every frame; serialising a reused message gives the bytes
+        # of a fresh one), made again when what they were made for (frames, radii) changes.
+        self._tf_template: _Template | None = None
+        self._cloud_template: _Template | None = None
+        self._skeleton_template: _Template | None = None
+        self._arrows_template: _Template | None = None
+        self._command_names: tuple[tuple | None, str] = (None, "")  # (names, their JSON)
+        self._frames_json: dict[tuple, str] = {}  # (skeleton frames, segment or None) -> JSON
+        self._raw_channels: dict[str, tuple] = {}  # topic -> (schema data, names, channel) of write_raw_message
 
         from mcap.writer import CompressionType, Writer
 
@@ -689,35 +892,55 @@ class SessionWriter:
         batch.append(
             (
                 self._json_channel(TOPICS["distance"], "mjca.Distance", DISTANCE_SCHEMA),
-                self._dumps(self.distance_message(result, state)),
+                self._distance_json(result, state, ns),
             )
         )
         batch.append(
             (
                 self._json_channel(TOPICS["joint_forces"], "mjca.JointForces", JOINT_FORCES_SCHEMA),
-                self._dumps(self.joint_forces_message(result)),
+                self._joint_forces_json(result, ns),
             )
         )
+        add = self._writer.add_message
         for channel, data in batch:
-            self._writer.add_message(channel_id=channel, log_time=ns, data=data, publish_time=ns)
+            add(channel, ns, data, ns)
         self._robot_sent = True
         self.frames_written += 1
 
     def write_command(self, stamp: float, names: Sequence[str], qd, state: str | None = None) -> None:
         """Write a joint velocity command (``/mjca/joint_command``): ``qd`` (n,) rad/s for ``names``."""
+        # Hot path (every control step): the JSON text of
+        # {"timestamp": {"sec", "nsec"}, "name": names, "velocity": qd, "state": state} is formed
+        # directly, the names' JSON kept from the last call; json.dumps gives the same text.
         self._check_open()
         ns = _stamp_ns(stamp)
-        names = [str(n) for n in names]
+        key = tuple(names)
+        known, names_json = self._command_names
+        if key != known:
+            text = [str(n) for n in key]
+            names_json = json.dumps(text, separators=_JSON_COMPACT)
+            # a tuple of str only: a non-str name may equal a str and print otherwise
+            self._command_names = (key if all(type(n) is str for n in key) else None, names_json)
         qd = np.asarray(qd, dtype=np.float64)
-        if qd.shape != (len(names),):
-            raise ValueError(f"qd must have one value per joint name ({len(names)}), got shape {qd.shape}")
-        if not np.isfinite(qd).all():
-            raise ValueError(f"qd must be finite, got {qd.tolist()}")
-        if state is not None and not isinstance(state, str):
+        if qd.shape != (len(key),):
+            raise ValueError(f"qd must have one value per joint name ({len(key)}), got shape {qd.shape}")
+        velocity = qd.tolist()
+        velocity_json = _floats_json(velocity)
+        if "n" in velocity_json:  # inf or nan
+            raise ValueError(f"qd must be finite, got {velocity}")
+        if state is None:
+            state_json = "null"
+        elif isinstance(state, str):
+            state_json = _json_string(state)
+        else:
             raise ValueError(f"state must be a string or None, got {state!r}")
-        message = {"timestamp": _time_json(ns), "name": names, "velocity": qd.tolist(), "state": state}
+        sec, nsec = divmod(ns, 1_000_000_000)
+        data = (
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"name":{names_json},'
+            f'"velocity":{velocity_json},"state":{state_json}}}'
+        ).encode()
         channel = self._json_channel(TOPICS["joint_command"], "mjca.JointCommand", JOINT_COMMAND_SCHEMA)
-        self._writer.add_message(channel_id=channel, log_time=ns, data=self._dumps(message), publish_time=ns)
+        self._writer.add_message(channel, ns, data, ns)
         self.commands_written += 1
 
     def write_json(self, topic: str, schema_name: str, schema: Mapping[str, Any], message: Mapping[str, Any],
@@ -755,7 +978,7 @@ class SessionWriter:
         """
         self._check_open()
         for name, value in (("log_time_ns", log_time_ns), ("publish_time_ns", publish_time_ns)):
-            if value is None:
+            if value is None or (type(value) is int and value >= 0):
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
@@ -763,19 +986,39 @@ class SessionWriter:
             topic, schema_name, schema_encoding, bytes(schema_data), message_encoding, channel_metadata
         )
         self._writer.add_message(
-            channel_id=channel,
-            log_time=int(log_time_ns),
-            data=bytes(data),
-            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
-            sequence=int(sequence),
+            channel,
+            int(log_time_ns),
+            bytes(data),
+            int(log_time_ns if publish_time_ns is None else publish_time_ns),
+            int(sequence),
         )
 
     def write_raw_message(self, message) -> None:
         """``write_raw`` of a recorded message: any object with ``topic``, ``schema_name``,
         ``schema_encoding``, ``schema_data``, ``message_encoding``, ``data``, ``log_time`` and
         ``publish_time`` (ns), and optionally ``channel_metadata`` (as ``mjca.io.RawMessage``)."""
+        # Hot path (a recording's messages copied through): a topic's later messages with the very
+        # schema object and names of its first go straight to the channel write_raw registered.
+        topic = message.topic
+        known = self._raw_channels.get(topic)
+        if known is not None and not self._closed:
+            schema_data, schema_name, schema_encoding, message_encoding, channel = known
+            log_time, publish_time = message.log_time, message.publish_time
+            if (
+                message.schema_data is schema_data
+                and message.schema_name == schema_name
+                and message.schema_encoding == schema_encoding
+                and message.message_encoding == message_encoding
+                and type(log_time) is int
+                and log_time >= 0
+                and type(publish_time) is int
+                and publish_time >= 0
+            ):
+                data = message.data
+                self._writer.add_message(channel, log_time, data if type(data) is bytes else bytes(data), publish_time, 0)
+                return
         self.write_raw(
-            message.topic,
+            topic,
             message.schema_name,
             message.schema_encoding,
             message.schema_data,
@@ -785,6 +1028,14 @@ class SessionWriter:
             message.publish_time,
             channel_metadata=getattr(message, "channel_metadata", None),
         )
+        if known is None:
+            self._raw_channels[topic] = (
+                message.schema_data,
+                message.schema_name,
+                message.schema_encoding,
+                message.message_encoding,
+                self._channels[topic][0],
+            )
 
     def close(self, complete: bool = True) -> Path:
         """Finish the file (index, summary, metadata) and rename it to the output path.
@@ -967,38 +1218,75 @@ class SessionWriter:
         return update.SerializeToString()
 
     def _transforms(self, q, ns: int) -> bytes:
-        message = self._pb_tf()
+        T_camera = self.T_base_camera
+        key = (self.base_frame, self._root, self.camera_frame, None if T_camera is None else T_camera.tobytes())
+        tpl = self._tf_template
+        if tpl is None or tpl.key != key:
+            tpl = self._tf_template = self._make_tf_template(key)
+        seconds, nanos = divmod(ns, 1_000_000_000)
+        for stamp in tpl.stamps:
+            stamp.seconds = seconds
+            stamp.nanos = nanos
+        poses = self.robot.link_poses(q, self._links)
+        if tpl.tree:
+            # parent -> child for every joint at once: the same LAPACK solve, matrix by matrix
+            relative = np.linalg.solve(
+                np.array([poses[parent] for parent in tpl.parents]),
+                np.array([poses[child] for child in tpl.children]),
+            )
+            for (translation, rotation), T, matrix in zip(tpl.tree, relative.tolist(), relative):
+                translation.x, translation.y, translation.z = T[0][3], T[1][3], T[2][3]
+                quaternion = _matrix_quaternion(T) or quaternion_from_matrix(matrix).tolist()
+                rotation.x, rotation.y, rotation.z, rotation.w = quaternion
+        return tpl.message.SerializeToString()
 
-        def add(parent: str, child: str, T: np.ndarray) -> None:
+    def _make_tf_template(self, key) -> "_Template":
+        message = self._pb_tf()
+        stamps = []
+
+        def add(parent: str, child: str, T: np.ndarray | None = None):
             tf = message.transforms.add()
-            self._set_time(tf.timestamp, ns)
+            stamps.append(tf.timestamp)
             tf.parent_frame_id, tf.child_frame_id = parent, child
-            tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
-            r = tf.rotation
-            r.x, r.y, r.z, r.w = (float(v) for v in quaternion_from_matrix(T))
+            if T is not None:  # a fixed transform: set once
+                tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
+                r = tf.rotation
+                r.x, r.y, r.z, r.w = (float(v) for v in quaternion_from_matrix(T))
+            return tf
 
         if self.base_frame != self._root:
             add(self.base_frame, self._root, np.eye(4))
         if self.T_base_camera is not None:
             add(self.base_frame, self.camera_frame, self.T_base_camera)
-        poses = self.robot.link_poses(q, self._links)
+        tree = []
         for parent, child in self._tree:
-            add(parent, child, np.linalg.solve(poses[parent], poses[child]))
-        return message.SerializeToString()
+            tf = add(parent, child)
+            tree.append((tf.translation, tf.rotation))
+        return _Template(
+            key=key,
+            message=message,
+            stamps=stamps,
+            tree=tree,
+            parents=[parent for parent, _ in self._tree],
+            children=[child for _, child in self._tree],
+        )
 
     def _cloud(self, obstacles, ns: int) -> bytes:
-        from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
-
         points = np.ascontiguousarray(np.asarray(obstacles, dtype="<f4").reshape(-1, 3))
-        cloud = self._pb_cloud()
-        self._set_time(cloud.timestamp, ns)
-        cloud.frame_id = self.base_frame
-        self._set_pose(cloud.pose)
-        cloud.point_stride = 12
-        for k, name in enumerate("xyz"):
-            cloud.fields.add(name=name, offset=4 * k, type=PackedElementField.FLOAT32)
-        cloud.data = points.tobytes()
-        return cloud.SerializeToString()
+        tpl = self._cloud_template
+        if tpl is None or tpl.key != self.base_frame:
+            from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+
+            cloud = self._pb_cloud()
+            cloud.frame_id = self.base_frame
+            self._set_pose(cloud.pose)
+            cloud.point_stride = 12
+            for k, name in enumerate("xyz"):
+                cloud.fields.add(name=name, offset=4 * k, type=PackedElementField.FLOAT32)
+            tpl = self._cloud_template = _Template(key=self.base_frame, message=cloud, stamp=cloud.timestamp)
+        tpl.stamp.seconds, tpl.stamp.nanos = divmod(ns, 1_000_000_000)
+        tpl.message.data = points.tobytes()
+        return tpl.message.SerializeToString()
 
     def _safety_color(self, distance: float):
         if distance < self.danger_distance:
@@ -1008,69 +1296,223 @@ class SessionWriter:
         return _GREEN
 
     def _skeleton(self, result, ns: int) -> bytes:
-        from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-
         skeleton = np.asarray(result.skeleton, dtype=np.float64)
         radii = np.asarray(self.robot.radii, dtype=np.float64)
+        n = len(radii)
+        if skeleton.ndim != 2 or skeleton.shape[1] != 3 or len(skeleton) < n + 1:
+            raise ValueError(
+                f"result.skeleton must be ({n + 1}, 3) points (the robot's {n} segments), got shape {skeleton.shape}"
+            )
+        key = (self.base_frame, radii.tobytes(), len(skeleton))
+        tpl = self._skeleton_template
+        if tpl is None or tpl.key != key:
+            tpl = self._skeleton_template = self._make_skeleton_template(key, radii, len(skeleton))
+        seconds, nanos = divmod(ns, 1_000_000_000)
+        for stamp in tpl.stamps:
+            stamp.seconds = seconds
+            stamp.nanos = nanos
+
+        points = skeleton.tolist()
+        if n:
+            a, b = skeleton[:n], skeleton[1 : n + 1]
+            axes = b - a  # each row contiguous, as b - a of two points is
+            middles = (0.5 * (a + b)).tolist()
+            for k, ((position, orientation, size), (dx, dy, dz)) in enumerate(zip(tpl.cylinders, axes.tolist())):
+                d = axes[k]
+                length = math.sqrt(d.dot(d))  # np.linalg.norm(b - a)
+                quaternion = _axis_quaternion(2, dx, dy, dz, length) or quaternion_between((0.0, 0.0, 1.0), d).tolist()
+                position.x, position.y, position.z = middles[k]
+                orientation.x, orientation.y, orientation.z, orientation.w = quaternion
+                size.z = length
+            spheres = tpl.spheres  # per segment k: at J_k, then at J_k+1
+            for k in range(n):
+                first, second = spheres[2 * k], spheres[2 * k + 1]
+                first.x, first.y, first.z = points[k]
+                second.x, second.y, second.z = points[k + 1]
+        for point, p in zip(tpl.axis, points):
+            point.x, point.y, point.z = p
+
+        d = result.distance
+        if d.obstacle_point is not None and d.surface_point is not None and math.isfinite(d.distance):
+            nearest = tpl.nearest
+            if tpl.line is None:
+                from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+
+                line = nearest.lines.add()
+                line.type = LinePrimitive.LINE_LIST
+                self._set_pose(line.pose)
+                line.thickness = 0.008
+                ends = (line.points.add(), line.points.add())
+                meta = nearest.metadata.add()
+                meta.key = "distance_m"
+                tpl.line = (ends, line.color, meta)
+            ends, color, meta = tpl.line
+            for point, p in zip(ends, (d.obstacle_point, d.surface_point)):
+                point.x, point.y, point.z = float(p[0]), float(p[1]), float(p[2])
+            self._set_color(color, self._safety_color(float(d.distance)))
+            meta.value = f"{float(d.distance):.4f}"
+        elif tpl.line is not None:  # no line this frame
+            tpl.nearest.ClearField("lines")
+            tpl.nearest.ClearField("metadata")
+            tpl.line = None
+        return tpl.message.SerializeToString()
+
+    def _make_skeleton_template(self, key, radii: np.ndarray, points: int) -> "_Template":
+        from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+
         update = self._pb_scene()
         envelopes = update.entities.add()
-        self._set_time(envelopes.timestamp, ns)
         envelopes.frame_id, envelopes.id = self.base_frame, "envelopes"
-        for k, radius in enumerate(radii):
-            a, b = skeleton[k], skeleton[k + 1]
-            length = float(np.linalg.norm(b - a))
+        cylinders, spheres = [], []
+        for radius in radii:
             cylinder = envelopes.cylinders.add()
-            self._set_pose(cylinder.pose, 0.5 * (a + b), quaternion_between((0.0, 0.0, 1.0), b - a))
             cylinder.size.x = cylinder.size.y = 2.0 * radius
-            cylinder.size.z = length
             cylinder.bottom_scale = cylinder.top_scale = 1.0
             self._set_color(cylinder.color, _ENVELOPE_COLOR)
-            for end in (a, b):
+            cylinders.append((cylinder.pose.position, cylinder.pose.orientation, cylinder.size))
+            for _ in range(2):
                 sphere = envelopes.spheres.add()
-                self._set_pose(sphere.pose, end)
+                self._set_pose(sphere.pose)
                 sphere.size.x = sphere.size.y = sphere.size.z = 2.0 * radius
                 self._set_color(sphere.color, _ENVELOPE_COLOR)
+                spheres.append(sphere.pose.position)
         axis = envelopes.lines.add()
         axis.type = LinePrimitive.LINE_STRIP
         self._set_pose(axis.pose)
         axis.thickness = 0.004
-        for p in skeleton:
-            axis.points.add(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+        axis_points = [axis.points.add() for _ in range(points)]
         self._set_color(axis.color, _AXIS_COLOR)
-
         nearest = update.entities.add()  # replaces the last frame's; empty when there is none
-        self._set_time(nearest.timestamp, ns)
         nearest.frame_id, nearest.id = self.base_frame, "nearest"
-        d = result.distance
-        if d.obstacle_point is not None and d.surface_point is not None and math.isfinite(d.distance):
-            line = nearest.lines.add()
-            line.type = LinePrimitive.LINE_LIST
-            self._set_pose(line.pose)
-            line.thickness = 0.008
-            for p in (d.obstacle_point, d.surface_point):
-                line.points.add(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-            self._set_color(line.color, self._safety_color(float(d.distance)))
-            meta = nearest.metadata.add()
-            meta.key, meta.value = "distance_m", f"{float(d.distance):.4f}"
-        return update.SerializeToString()
+        return _Template(
+            key=key,
+            message=update,
+            stamps=(envelopes.timestamp, nearest.timestamp),
+            cylinders=cylinders,
+            spheres=spheres,
+            axis=axis_points,
+            nearest=nearest,
+            line=None,
+        )
 
     def _arrows(self, result, ns: int) -> bytes:
         skeleton = np.asarray(result.skeleton, dtype=np.float64)
-        forces = np.asarray(result.forces.forces, dtype=np.float64)
-        update = self._pb_scene()
-        entity = update.entities.add()
-        self._set_time(entity.timestamp, ns)
-        entity.frame_id, entity.id = self.base_frame, "forces"
-        for joint, force in zip(skeleton, forces):
-            magnitude = float(np.linalg.norm(force))
-            length = self.force_scale * magnitude
+        forces = np.ascontiguousarray(np.asarray(result.forces.forces, dtype=np.float64))
+        if skeleton.ndim != 2 or skeleton.shape[1] != 3 or forces.ndim != 2 or forces.shape[1] != 3:
+            raise ValueError(
+                f"result.skeleton and result.forces.forces must be (n+1, 3), got shapes {skeleton.shape}, {forces.shape}"
+            )
+        tpl = self._arrows_template
+        if tpl is None or tpl.key != self.base_frame:
+            update = self._pb_scene()
+            entity = update.entities.add()
+            entity.frame_id, entity.id = self.base_frame, "forces"
+            tpl = self._arrows_template = _Template(
+                key=self.base_frame, message=update, entity=entity, stamp=entity.timestamp, arrows=[]
+            )
+        tpl.stamp.seconds, tpl.stamp.nanos = divmod(ns, 1_000_000_000)
+        drawn = []
+        force_scale = self.force_scale
+        joints, values = skeleton.tolist(), forces.tolist()
+        for k in range(min(len(joints), len(values))):
+            f = forces[k]
+            magnitude = math.sqrt(f.dot(f))  # np.linalg.norm(force)
+            length = force_scale * magnitude
             if not (math.isfinite(length) and length > 1e-9):
                 continue
-            arrow = entity.arrows.add()
-            self._set_pose(arrow.pose, joint, quaternion_between((1.0, 0.0, 0.0), force))
+            fx, fy, fz = values[k]
+            quaternion = _axis_quaternion(0, fx, fy, fz, magnitude) or quaternion_between((1.0, 0.0, 0.0), f).tolist()
+            drawn.append((joints[k], quaternion, length))
+        arrows = tpl.arrows
+        if len(arrows) != len(drawn):
+            tpl.entity.ClearField("arrows")
+            arrows.clear()
+            for _ in drawn:
+                arrow = tpl.entity.arrows.add()
+                arrow.shaft_diameter = 0.01
+                arrow.head_diameter = 0.025
+                self._set_color(arrow.color, _ARROW_COLOR)
+                arrows.append((arrow, arrow.pose.position, arrow.pose.orientation))
+        for (arrow, position, orientation), (joint, quaternion, length) in zip(arrows, drawn):
+            position.x, position.y, position.z = joint
+            orientation.x, orientation.y, orientation.z, orientation.w = quaternion
             arrow.shaft_length = 0.75 * length
             arrow.head_length = 0.25 * length
-            arrow.shaft_diameter = 0.01
-            arrow.head_diameter = 0.025
-            self._set_color(arrow.color, _ARROW_COLOR)
-        return update.SerializeToString()
+        return tpl.message.SerializeToString()
+
+    # JSON frame messages: the text of json.dumps(distance_message(...)) and
+    # json.dumps(joint_forces_message(...)) formed directly; anything out of the ordinary (a value
+    # that is not finite, a point that is not a flat vector, a subclass with its own messages)
+    # goes the plain way, which writes it or raises as before.
+
+    def _frames_text(self, frames: Sequence[str], k: int | None) -> str:
+        """The JSON of the skeleton frames (k None) or of segment k's two frames."""
+        key = (frames, k)
+        try:
+            return self._frames_json[key]
+        except KeyError:
+            pass
+        except TypeError:  # frames not hashable (a list): no cache
+            key = None
+        if k is None:
+            value = list(frames)
+        else:
+            value = [frames[k], frames[k + 1]] if 0 <= k < len(frames) - 1 else []
+        text = json.dumps(value, separators=_JSON_COMPACT)
+        if key is not None and len(self._frames_json) < 1024:
+            self._frames_json[key] = text
+        return text
+
+    def _distance_json(self, result, state: str | None, ns: int) -> bytes:
+        if type(self).distance_message is SessionWriter.distance_message:
+            d = result.distance
+            k = int(d.segment)
+            frames = self.robot.skeleton_frames
+            distance = float(d.distance)
+            texts = []
+            for point in (d.obstacle_point, d.surface_point, d.robot_point, result.skeleton[-1]):
+                if point is None:
+                    texts.append("null")
+                    continue
+                values = np.asarray(point, dtype=np.float64)
+                if values.ndim != 1:
+                    break
+                text = _floats_json(values.tolist())
+                if "n" in text:
+                    break
+                texts.append(text)
+            else:
+                obstacle, surface, robot_point, end_effector = texts
+                sec, nsec = divmod(ns, 1_000_000_000)
+                return (
+                    f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{_json_string(self.base_frame)},'
+                    f'"min_distance_m":{float.__repr__(distance) if math.isfinite(distance) else "null"},'
+                    f'"obstacle_point":{obstacle},"surface_point":{surface},"robot_point":{robot_point},'
+                    f'"segment":{k},"segment_frames":{self._frames_text(frames, k)},'
+                    f'"obstacle_count":{int(len(result.obstacles))},"end_effector":{end_effector},'
+                    f'"state":{"null" if state is None else _json_string(state)}}}'
+                ).encode()
+        return self._dumps(self.distance_message(result, state))
+
+    def _joint_forces_json(self, result, ns: int) -> bytes:
+        if type(self).joint_forces_message is SessionWriter.joint_forces_message:
+            forces = np.asarray(result.forces.forces, dtype=np.float64)
+            if forces.ndim == 2 and forces.shape[1] >= 3:
+                r = float.__repr__
+                vectors = ",".join([f'{{"x":{r(f[0])},"y":{r(f[1])},"z":{r(f[2])}}}' for f in forces.tolist()])
+                magnitudes = _floats_json(np.linalg.norm(forces, axis=1).tolist())
+                if "n" not in vectors and "n" not in magnitudes:
+                    sec, nsec = divmod(ns, 1_000_000_000)
+                    return (
+                        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{_json_string(self.base_frame)},'
+                        f'"joints":{self._frames_text(self.robot.skeleton_frames, None)},'
+                        f'"forces":[{vectors}],"magnitudes":{magnitudes}}}'
+                    ).encode()
+        return self._dumps(self.joint_forces_message(result))
+
+
+class _Template:
+    """A protobuf message kept between frames, with handles on the parts that change."""
+
+    def __init__(self, **parts):
+        self.__dict__.update(parts)
