@@ -367,15 +367,11 @@ class Robot:
         """
         pin = self._pin
         model, data = self.model, self._data
-        qp = self._pin_q(self.check_q(q))
-        pin.computeJointJacobians(model, data, qp)
-        pin.updateFramePlacements(model, data)
+        skeleton, _, mass = self.pinocchio_pass(q)
         ids = self._skeleton_ids
-        skeleton = np.array([data.oMf[i].translation for i in ids])
         jacobians = np.empty((len(ids), 3, self.nq))
-        for k, fid in enumerate(ids):
+        for k, fid in enumerate(ids):  # Pinocchio's own frame Jacobians, from the pass's data
             jacobians[k] = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)[:3]
-        mass = np.array(pin.crba(model, data, qp))
         mass[self._lower_triangle] = mass.T[self._lower_triangle]  # CRBA fills the upper triangle
         if not self._identity_order:
             jacobians = self._pin_cols(jacobians)

@@ -31,7 +31,11 @@ Choices:
   visual cannot be loaded; or the collision geometry (``"collision"``, drawn in one grey), or
   none. Each link's parts are exported as one binary glTF (``model/gltf-binary``) once per robot
   and source, and cached in ``robot.cache``; robots of an identical URDF (same elements, same
-  mesh files) in one process share the encoding, each with its own ``LinkModel`` copies. glTF
+  mesh files) in one process share the encoding, each with its own ``LinkModel`` copies, and
+  processes share it through a file in ``models_cache_dir()`` (``~/.cache/mjca``, or
+  ``$MJCA_CACHE_DIR``; empty: none), keyed by the URDF's elements, the mesh files' paths, sizes
+  and times, this module's text and the versions of mjca, trimesh and pycollada. Encoding the
+  Panda's COLLADA meshes takes about 0.4 s; reading the file about 0.02 s. glTF
   is Y-up, and Foxglove turns every glTF model by +90 degrees about x to its Z-up convention
   (for STL it depends on a viewer setting, so mjca uses glTF): the vertices are stored as
   ``GLTF_FROM_LINK @ p_link``, and Foxglove draws them back in the link frame.
@@ -542,7 +546,12 @@ def robot_models(robot, source: str = "visual") -> dict[str, LinkModel]:
             fingerprint = None
         shared = None if fingerprint is None else _MODELS_CACHE.get(fingerprint)
         if shared is None:
-            shared = _encode_models(robot, source)
+            disk = None if fingerprint is None else _models_cache_file(fingerprint)
+            shared = None if disk is None else _read_models(disk)
+            if shared is None:
+                shared = _encode_models(robot, source)
+                if disk is not None:
+                    _write_models(disk, shared)
             if fingerprint is not None:
                 _MODELS_CACHE.put(fingerprint, shared)
         models = {link: dataclasses.replace(m, bounds=m.bounds.copy()) for link, m in shared.items()}
@@ -639,6 +648,109 @@ def _models_fingerprint(robot, source: str) -> tuple:
     links = tuple((lk.name, elements(lk.visuals), elements(lk.collisions)) for lk in urdf_robot.links)
     materials = tuple((m.name, color(m)) for m in getattr(urdf_robot, "materials", None) or [])
     return (source, str(urdf_path), links, materials, trimesh.load)
+
+
+_MODELS_FILE_FORMAT = "mjca robot models 1"
+_MODELS_FILES_KEPT = 8
+
+
+def models_cache_dir() -> Path | None:
+    """Where encoded robot models are kept between processes: ``$MJCA_CACHE_DIR`` (empty: no
+    cache on disk), else ``$XDG_CACHE_HOME/mjca``, else ``~/.cache/mjca``."""
+    env = os.environ.get("MJCA_CACHE_DIR")
+    if env is not None:
+        return Path(env) if env else None
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "mjca"
+
+
+def _models_cache_file(fingerprint: tuple) -> Path | None:
+    """The cache file of a fingerprint; None when there is no cache on disk, or when the
+    mesh loader is not trimesh's own (a patched loader's output must not be kept)."""
+    import hashlib
+
+    import trimesh
+
+    *rest, loader = fingerprint
+    if getattr(loader, "__module__", None) != "trimesh.exchange.load":
+        return None
+    try:
+        folder = models_cache_dir()
+    except RuntimeError:  # no home folder to be found
+        return None
+    if folder is None:
+        return None
+    try:
+        import collada
+
+        collada_version = getattr(collada, "__version__", "")
+    except ImportError:  # pragma: no cover - a declared dependency
+        collada_version = ""
+    from .. import __version__
+
+    # This module's own text is part of the key: a change to the encoding is a new file.
+    code = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()
+    text = repr((_MODELS_FILE_FORMAT, __version__, code, trimesh.__version__, collada_version, tuple(rest)))
+    return folder / f"robot-models-{hashlib.sha256(text.encode()).hexdigest()[:32]}.bin"
+
+
+def _read_models(path: Path) -> dict[str, LinkModel] | None:
+    """The models kept in ``path``; None when it is missing or unreadable (then made again).
+
+    The file: one JSON line (format, and per link its fields and its data's length), then the
+    links' data, back to back."""
+    try:
+        with open(path, "rb") as f:
+            header = json.loads(f.readline())
+            if header.get("format") != _MODELS_FILE_FORMAT:
+                return None
+            models = {}
+            for entry in header["links"]:
+                data = f.read(entry["length"])
+                if len(data) != entry["length"]:
+                    return None
+                bounds = np.array(entry["bounds"], dtype=np.float64).reshape(2, 3)
+                models[entry["link"]] = LinkModel(
+                    entry["link"], data, entry["media_type"], entry["source"], bounds, entry["note"]
+                )
+            if f.read(1):
+                return None
+            return models
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def _write_models(path: Path, models: Mapping[str, LinkModel]) -> None:
+    """Keep ``models`` in ``path`` (a temporary name, then a rename); quietly nothing where
+    the folder cannot be written."""
+    header = {
+        "format": _MODELS_FILE_FORMAT,
+        "links": [
+            {"link": m.link, "media_type": m.media_type, "source": m.source, "bounds": m.bounds.tolist(),
+             "note": m.note, "length": len(m.data)}
+            for m in models.values()
+        ],
+    }
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(json.dumps(header).encode() + b"\n")
+            for m in models.values():
+                f.write(m.data)
+        os.replace(tmp, path)
+    except OSError:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        return
+    try:  # keep the newest few: each URDF, mesh change or version makes a file of its own
+        kept = sorted(path.parent.glob("robot-models-*.bin"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in kept[_MODELS_FILES_KEPT:]:
+            old.unlink()
+    except OSError:
+        pass
 
 
 def _encode_models(robot, source: str) -> dict[str, LinkModel]:
