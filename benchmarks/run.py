@@ -345,15 +345,19 @@ _PEAK_RSS = (
 )
 
 
-def run_filter(path: Path, backend: str = "fast") -> dict:
-    """``mjca filter`` in a subprocess: wall time, its own frames/s line, peak resident memory."""
+def run_filter(path: Path, models_cache: Path, backend: str = "fast") -> dict:
+    """``mjca filter`` in a subprocess: wall time, its own frames/s line, peak resident memory.
+    ``models_cache``: its ``MJCA_CACHE_DIR`` (the encoded robot meshes: empty, the first run
+    encodes them; then read)."""
     mjca_cmd = Path(sys.executable).parent / "mjca"
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out.mcap"
         cmd = [str(mjca_cmd), "filter", str(path), "-o", str(out), "--backend", backend]
+        cold = not any(models_cache.glob("robot-models-*.bin"))
+        env = dict(os.environ, MJCA_CACHE_DIR=str(models_cache))
         t0 = time.perf_counter()
         run = subprocess.run([sys.executable, "-c", _PEAK_RSS, *cmd], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             text=True, cwd=str(ROOT))
+                             text=True, cwd=str(ROOT), env=env)
         wall = time.perf_counter() - t0
         if run.returncode != 0:
             raise RuntimeError(f"{shlex.join(cmd)} failed:\n{run.stdout}")
@@ -373,6 +377,7 @@ def run_filter(path: Path, backend: str = "fast") -> dict:
         "peak_rss_mb": peak_kb / 1024.0,
         "output_mb": size / 2**20,
         "line": line,
+        "models": "encoded (cold cache)" if cold else "read (warm cache)",
     }
 
 
@@ -513,24 +518,29 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
             "OUT` in a subprocess, all outputs written (Foxglove scene, JSON channels, a command per 500 Hz control "
             "step, /sim passthrough). Frames per second: frames over the processing loop's time (the line `mjca filter` "
             "prints) and over the whole process (start-up included). Peak resident memory of the `mjca filter` process "
-            "(`getrusage(RUSAGE_CHILDREN)` in a small parent of its own).",
+            "(`getrusage(RUSAGE_CHILDREN)` in a small parent of its own). The robot's meshes: the first run encodes "
+            "them into an empty models cache (`MJCA_CACHE_DIR`), the later runs read them from it.",
             "",
-            "| recording | backend | frames | frames/s (loop) | frames/s (whole process) | wall, s | peak RSS, MB | output, MB |",
-            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| recording | backend | robot meshes | frames | frames/s (loop) | frames/s (whole process) | wall, s "
+            "| peak RSS, MB | output, MB |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, r in filt.items():
-            lines.append(f"| {name} | {r['backend']} | {r['frames']} | {r['fps_loop']:.0f} | {r['fps_wall']:.0f} | {r['wall_s']:.1f} | "
-                         f"{r['peak_rss_mb']:.0f} | {r['output_mb']:.1f} |")
+            lines.append(f"| {name} | {r['backend']} | {r['models']} | {r['frames']} | {r['fps_loop']:.0f} | "
+                         f"{r['fps_wall']:.0f} | {r['wall_s']:.1f} | {r['peak_rss_mb']:.0f} | {r['output_mb']:.1f} |")
         fast_runs = {k: v for k, v in filt.items() if v["backend"] == "fast"}
         if "10 s" in fast_runs and "60 s" in fast_runs:
             a, b = fast_runs["10 s"], fast_runs["60 s"]
             growth = b["peak_rss_mb"] / a["peak_rss_mb"] - 1
+            first_run = fast_runs.get("10 s, first run")
+            also = "" if first_run is None else f"; {first_run['fps_loop']:.0f} on the first run, encoding the meshes"
+            fps_met = "met" if min(a["fps_loop"], b["fps_loop"]) >= 150 else "NOT met"
+            rss_met = "met" if max(a["peak_rss_mb"], b["peak_rss_mb"]) <= 600 else "NOT met"
             lines += [
                 "",
-                f"Targets: >= 150 frames/s ({'met' if min(a['fps_loop'], b['fps_loop']) >= 150 else 'NOT met'}: "
-                f"{a['fps_loop']:.0f} and {b['fps_loop']:.0f} in the loop), peak memory <= 600 MB "
-                f"({'met' if max(a['peak_rss_mb'], b['peak_rss_mb']) <= 600 else 'NOT met'}), the 60 s peak within 10 % of "
-                f"the 10 s one ({'met' if abs(growth) <= 0.10 else 'NOT met'}: {100 * growth:+.1f} %).",
+                f"Targets: >= 150 frames/s ({fps_met}: {a['fps_loop']:.0f} and {b['fps_loop']:.0f} in the loop{also}), "
+                f"peak memory <= 600 MB ({rss_met}), the 60 s peak within 10 % of the 10 s one "
+                f"({'met' if abs(growth) <= 0.10 else 'NOT met'}: {100 * growth:+.1f} %).",
             ]
     lines.append("")
     return "\n".join(lines)
@@ -571,13 +581,15 @@ def main(argv=None) -> int:
         print("mjca filter: skipped, `mjca filter --help` does not work here", flush=True)
     else:
         filt = {}
-        for seconds in ((10,) if args.quick else (10, 60)):
-            path = recording(seconds)
-            print(f"mjca filter on the {seconds} s recording ...", flush=True)
-            filt[f"{seconds} s"] = dict(run_filter(path), backend="fast")
-            print(f"  {filt[f'{seconds} s']['line']}; peak RSS {filt[f'{seconds} s']['peak_rss_mb']:.0f} MB", flush=True)
-        path = recording(10)
-        filt["10 s (reference)"] = dict(run_filter(path, "reference"), backend="reference")
+        with tempfile.TemporaryDirectory() as models_cache:
+            runs = [("10 s, first run", 10), ("10 s", 10)] + ([] if args.quick else [("60 s", 60)])
+            for name, seconds in runs:
+                path = recording(seconds)
+                print(f"mjca filter on the {seconds} s recording ...", flush=True)
+                filt[name] = dict(run_filter(path, Path(models_cache)), backend="fast")
+                print(f"  {filt[name]['line']}; peak RSS {filt[name]['peak_rss_mb']:.0f} MB", flush=True)
+            path = recording(10)
+            filt["10 s (reference)"] = dict(run_filter(path, Path(models_cache), "reference"), backend="reference")
     text = report(args, info, (load_before, os.getloadavg()), {"n": len(depth)}, stage, ctl, first, filt, started)
     args.out.write_text(text)
     print(f"wrote {args.out}")
