@@ -121,6 +121,16 @@ def _number(name: str, value: Any, *, positive: bool = False, nonnegative: bool 
     return f
 
 
+def _task_vector(method: str, value: Any) -> np.ndarray:
+    """A task's (3,) point or velocity as the step's kernel takes it (a ValueError stops)."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,):
+        raise ValueError(f"task.{method}() must give 3 values, got shape {arr.shape}")
+    if not arr.flags.c_contiguous or not arr.flags.writeable:
+        arr = arr.copy()  # one array type for the compiled kernel
+    return arr
+
+
 def _integer(name: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{name} must be an integer, got {value!r}")
@@ -741,7 +751,7 @@ class Controller:
                 command = self._control(t, q, h)
         except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError, OverflowError):
             return self._stop(t, q, "numerical failure")
-        except ValueError as exc:  # a task giving a non-finite point, among others
+        except (ValueError, TypeError) as exc:  # a task giving a non-finite or malformed point, among others
             return self._stop(t, q, f"invalid value inside the controller: {exc}")
         if command is None:
             return self._stop(t, q, "non-finite value inside the controller")
@@ -841,7 +851,7 @@ class Controller:
             self._task_time += h
         mode = self._mode
         if mode == "return" and previous == "return":  # at least one step in return
-            offset = self.task.desired(self._task_time) - ee
+            offset = _task_vector("desired", self.task.desired(self._task_time)) - ee
             v_ee = jacobians[-1] @ self._qd
             if (
                 math.sqrt(float(offset @ offset)) <= p.return_tolerance
@@ -852,14 +862,13 @@ class Controller:
         # -- forces, torques, smoothing and limits (SPEC 7; the module docstring's equations)
         attract = mode != "avoid"
         feedforward = mode == "task" and p.feedforward
-        target = self.task.desired(self._task_time) if attract else None
-        v_des = self.task.velocity(self._task_time) if feedforward else self._zero3
+        target = _task_vector("desired", self.task.desired(self._task_time)) if attract else None
+        v_des = _task_vector("velocity", self.task.velocity(self._task_time)) if feedforward else self._zero3
         filt = self._filter
         filt._newest = slot = (filt._newest + 1) % filt.window
         ok, qd, qdd, f_att, tau_att, tau_rep, error = kernels.control_core(
             mass, jacobians, self._forces, ee, q, self._qd, self._qdd, self._q_posture,
-            self._zero3 if target is None else np.asarray(target, dtype=np.float64),
-            np.asarray(v_des, dtype=np.float64), attract, feedforward, self._gains,
+            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains,
             filt._table[slot], filt._buffer, slot, self._bounds, h,
         )
         if not ok or not math.isfinite(self._task_time):

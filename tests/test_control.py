@@ -823,3 +823,37 @@ def test_compiled_control_core_equals_the_numpy_equations(panda, attract, feedfo
         attract, feedforward, ctl._gains, row, ring, slot, bounds, 0.002,
     )
     assert not ok and (qd_state == 0).all()
+
+
+@pytest.mark.parametrize("bad", [np.zeros((1, 3)), np.zeros(4), np.array([np.nan, 0.0, 0.0]), "xyz"])
+def test_a_task_giving_a_malformed_point_stops_the_arm(panda, bad):
+    class Broken:
+        def desired(self, task_time):
+            return bad
+
+        def velocity(self, task_time):
+            return np.zeros(3)
+
+    ctl = Controller(panda, Broken())
+    ctl.update(zero_frame(panda), 0.002)
+    for t in (0.002, 0.004):
+        command = ctl.step(t, panda.home, t)
+        assert command.state == "stopped" and (command.qd == 0).all() and command.reason
+
+
+def test_a_task_giving_other_array_types_is_followed(panda):
+    """Lists, integers, strided views: the same commands as a plain float64 array."""
+    target = panda.end_effector(panda.home) + np.array([0.02, -0.01, 0.03])
+    variants = [target, target.tolist(), np.ascontiguousarray(np.stack([target, target])[:, ::-1][:, ::-1][0])]
+    strided = np.empty(6)
+    strided[::2] = target
+    variants.append(strided[::2])
+    runs = []
+    for value in variants:
+        task = SimpleNamespace(desired=lambda t, v=value: v, velocity=lambda t: [0, 0, 0])
+        ctl = Controller(panda, task)
+        ctl.update(zero_frame(panda), 0.002)
+        runs.append(np.array([ctl.step(0.002 * (i + 1), panda.home, 0.002 * (i + 1)).qd for i in range(5)]))
+    assert np.abs(runs[0]).max() > 0
+    for run in runs[1:]:
+        np.testing.assert_array_equal(run, runs[0])
