@@ -74,6 +74,8 @@ __all__ = [
 OUTPUT_SUFFIX = ".mjca.mcap"
 #: Topics under this prefix are ground truth, copied through unchanged.
 PASSTHROUGH_PREFIX = "/sim/"
+PASSTHROUGH_WAITING = 4096
+"""Copied messages held back at most, waiting for the frame they were logged before."""
 #: ``commands``: every control step's command, or the one at each frame.
 COMMAND_MODES = ("step", "frame")
 #: The skip reason of a frame whose stamp is not after the previous frame's.
@@ -301,14 +303,16 @@ class FilterSession:
             t.name for t in rec.topics if t.name.startswith(self.passthrough_prefix) and t.count > 0
         )
         # Passthrough messages come in the frames' reading pass and wait here until the
-        # frame before which they were logged is written.
+        # frame before which they were logged is written (at most PASSTHROUGH_WAITING of them:
+        # where no frame comes, e.g. all skipped, the oldest are written at once).
         self._passthrough: deque[RawMessage] = deque()
+        self._writer: SessionWriter | None = None
         # Checks the joint-state topic and the robot's joint names now; reads nothing yet.
         self._frames = rec.frames(
             self.robot.joint_names,
             self.params.max_state_age,
             passthrough=self.passthrough_topics,
-            on_passthrough=self._passthrough.append,
+            on_passthrough=self._hold_passthrough,
         )
         self.pipeline = Pipeline(self.robot, self.intrinsics, self.T_base_camera, self.params)
         depth = rec.roles["depth"]
@@ -326,6 +330,13 @@ class FilterSession:
             messages_recovered=rec.messages_recovered,
         )
         self._ran = False
+
+    def _hold_passthrough(self, message: RawMessage) -> None:
+        waiting = self._passthrough
+        waiting.append(message)
+        if len(waiting) > PASSTHROUGH_WAITING and self._writer is not None:
+            self._writer.write_raw_message(waiting.popleft())
+            self.summary.passthrough += 1
 
     def _check_not_input(self) -> None:
         out = self.output_path
@@ -395,6 +406,7 @@ class FilterSession:
             summary.complete = False
             summary.elapsed_s = time.perf_counter() - started
             raise
+        self._writer = writer
         try:
             with writer:
                 try:

@@ -418,3 +418,30 @@ def test_a_foxglove_recording_is_filtered_too(tmp_path, panda):
     assert [(m[0], m[1], json.loads(m[5])) for m in out["/sim/obstacles"]] == [
         (t, "sim.Obstacle", msg) for _, t, msg in written
     ]
+
+
+def test_copied_messages_held_back_are_bounded(tmp_path, panda, bag, monkeypatch):
+    """Where frames do not come (here all of them are empty), copied messages do not pile up
+    in memory: beyond PASSTHROUGH_WAITING the oldest are written at once, and all arrive."""
+    import mjca.session as session_module
+
+    monkeypatch.setattr(session_module, "PASSTHROUGH_WAITING", 2)
+    empty = write_demo_bag(tmp_path / "empty", panda, 6, depth_for=lambda i, render: np.zeros_like(render.depth))
+    session = FilterSession(empty.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none")
+    held = []
+    hold = session._hold_passthrough
+
+    def watch(message):
+        hold(message)
+        held.append(len(session._passthrough))
+
+    session._frames = session.recording.frames(
+        panda.joint_names, session.params.max_state_age, passthrough=session.passthrough_topics, on_passthrough=watch
+    )
+    summary = session.run()
+    assert summary.frames == 0 and summary.passthrough == 6
+    assert max(held) == 2
+    with open(empty.path, "rb") as f:
+        written = sorted(bytes(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/sim/note"]))
+    copied = sorted(m[5] for m in read_all(tmp_path / "o.mcap")["/sim/note"])
+    assert copied == written and len(written) == 6
