@@ -308,6 +308,14 @@ class SavitzkyGolay:
         self._buffer[:] = value
         self._newest = self.window - 1
 
+    def advance(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """Make room for the newest sample, for a caller that writes it and filters itself
+        (the compiled control step): (coefficient row (window,) in ring order, the ring
+        buffer (window, dim), the slot to write); the filtered value is then
+        ``row @ buffer`` once ``buffer[slot]`` holds the sample, which is what ``push`` does."""
+        self._newest = (self._newest + 1) % self.window
+        return self._table[self._newest], self._buffer, self._newest
+
     def push(self, sample: np.ndarray) -> np.ndarray:
         """Add the newest (dim,) sample and return the filtered value at it, (dim,).
 
@@ -634,7 +642,7 @@ class Controller:
         w = self._filter.window
         kernels.control_core(
             mass, jacobians, np.zeros((self._n_joints, 3)), skeleton[-1].copy(), q, np.zeros(nq), np.zeros(nq),
-            q.copy(), skeleton[-1].copy(), np.zeros(3), True, True, self._gains, self._filter._table[0].copy(),
+            q.copy(), skeleton[-1].copy(), np.zeros(3), True, True, self._gains, np.zeros(w),
             np.zeros((w, nq)), 0, self._bounds, self.params.dt,
         )
 
@@ -864,12 +872,11 @@ class Controller:
         feedforward = mode == "task" and p.feedforward
         target = _task_vector("desired", self.task.desired(self._task_time)) if attract else None
         v_des = _task_vector("velocity", self.task.velocity(self._task_time)) if feedforward else self._zero3
-        filt = self._filter
-        filt._newest = slot = (filt._newest + 1) % filt.window
+        sg_row, sg_buffer, sg_slot = self._filter.advance()
         ok, qd, qdd, f_att, tau_att, tau_rep, error = kernels.control_core(
             mass, jacobians, self._forces, ee, q, self._qd, self._qdd, self._q_posture,
             self._zero3 if target is None else target, v_des, attract, feedforward, self._gains,
-            filt._table[slot], filt._buffer, slot, self._bounds, h,
+            sg_row, sg_buffer, sg_slot, self._bounds, h,
         )
         if not ok or not math.isfinite(self._task_time):
             return None

@@ -142,6 +142,12 @@ def test_savgol_ring_buffer_matches_direct_dot(rng):
     for k in range(50):
         y = filt.push(x[k])
         np.testing.assert_allclose(y, h @ padded[k : k + 9], atol=1e-12)
+    # advance(): the caller writes the sample and filters; the same values as push.
+    other = SavitzkyGolay(9, 2, dim=2)
+    for k in range(50):
+        row, buffer, slot = other.advance()
+        buffer[slot] = x[k]
+        np.testing.assert_allclose(row @ buffer, h @ padded[k : k + 9], atol=1e-12)
 
 
 def test_savgol_bad_arguments():
