@@ -6,17 +6,23 @@ import click
 
 import mjca
 
+from ._interrupt import is_interrupt
 from .recordings import COMMANDS
 from .sim import demo_command, simulate_command
 
 
 class _Group(click.Group):
-    """Ctrl-C in any command exits 130 (click's own handling would exit 1)."""
+    """Ctrl-C in any command exits 130 (click's own handling would exit 1), also where it surfaced
+    as another exception raised because of it (``is_interrupt``)."""
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
-        except KeyboardInterrupt:
+        except (click.exceptions.Exit, click.ClickException, click.Abort, SystemExit):
+            raise  # a command's own ending, an interrupt it reported included
+        except BaseException as exc:
+            if not is_interrupt(exc):
+                raise
             click.echo("interrupted", err=True)
             ctx.exit(130)
 

@@ -16,6 +16,8 @@ from typing import Any
 
 import click
 
+from ._interrupt import StopRequest, is_interrupt
+
 __all__ = ["BadInput", "ProcessingFailure", "COMMANDS", "EXIT_INTERRUPTED"]
 
 EXIT_INTERRUPTED = 130
@@ -144,8 +146,9 @@ Examples:
   mjca filter cap.mcap --config params.toml --no-flying-pixels
 
 Exit codes: 0 done (also for a salvaged truncated recording, with a warning), 1 the
-processing failed, 2 bad input or usage, 130 interrupted (Ctrl-C: the frames done so far are
-kept in the output, its metadata says complete = false).
+processing failed, 2 bad input or usage, 130 interrupted (Ctrl-C: the frame under way is
+finished and the frames done are kept in the output, its metadata says complete = false; a
+second Ctrl-C stops at once).
 """
 
 
@@ -187,7 +190,9 @@ def filter_command(ctx, recording, output, robot_name, depth_topic, camera_info_
         )
     except (RecordingError, ValueError, OSError) as exc:
         raise _bad_input(exc) from None
-    except KeyboardInterrupt:
+    except BaseException as exc:
+        if not is_interrupt(exc):
+            raise
         click.echo("interrupted before any frame was written", err=True)
         ctx.exit(EXIT_INTERRUPTED)
     s = session.summary
@@ -205,21 +210,26 @@ def filter_command(ctx, recording, output, robot_name, depth_topic, camera_info_
 
     done = [0]
     try:
-        if sys.stderr.isatty():  # a progress bar for people; nothing in logs and pipes
-            with click.progressbar(length=max(1, s.depth_messages), label="frames", file=sys.stderr) as bar:
-                def progress(read: int, total: int) -> None:
-                    bar.update(read - done[0])
-                    done[0] = read
+        with StopRequest() as stop:
+            if sys.stderr.isatty():  # a progress bar for people; nothing in logs and pipes
+                with click.progressbar(length=max(1, s.depth_messages), label="frames", file=sys.stderr) as bar:
+                    def progress(read: int, total: int) -> None:
+                        bar.update(read - done[0])
+                        done[0] = read
+                        stop.check()
 
-                session.run(progress)
-        else:
-            session.run()
-    except KeyboardInterrupt:
-        click.echo(f"interrupted: {kept()}", err=True)
-        ctx.exit(EXIT_INTERRUPTED)
-    except RecordingError as exc:
-        raise BadInput(f"{' '.join(str(exc).split())}; {kept()}") from None
-    except Exception as exc:  # a processing failure: say where, keep what was done
+                    session.run(progress)
+            else:
+                session.run(lambda read, total: stop.check())
+    except BaseException as exc:
+        if is_interrupt(exc):
+            click.echo(f"interrupted: {kept()}", err=True)
+            ctx.exit(EXIT_INTERRUPTED)
+        if isinstance(exc, RecordingError):
+            raise BadInput(f"{' '.join(str(exc).split())}; {kept()}") from None
+        if not isinstance(exc, Exception):  # SystemExit and the like
+            raise
+        # a processing failure: say where, keep what was done
         raise ProcessingFailure(
             f"processing failed after {s.frames} frames ({type(exc).__name__}: {exc}); {kept()}"
         ) from None

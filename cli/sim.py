@@ -8,7 +8,8 @@ from pathlib import Path
 
 import click
 
-from .recordings import BadInput, ProcessingFailure
+from ._interrupt import StopRequest, is_interrupt
+from .recordings import EXIT_INTERRUPTED, BadInput, ProcessingFailure
 
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
 
@@ -47,6 +48,7 @@ def simulate_command(scenario: str, output: Path | None) -> None:
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"
     bar = _progress_bar(f"simulating {spec.name}")
     done = [0]
+    stop = StopRequest()
 
     def progress(fraction: float) -> None:
         if bar is not None:
@@ -54,17 +56,22 @@ def simulate_command(scenario: str, output: Path | None) -> None:
             if step > 0:
                 bar.update(step)
                 done[0] += step
+        stop.check()
 
     try:
         if bar is not None:
             bar.__enter__()
-        summary = simulate(spec, out, progress=progress)
-    except (OutputPathError, ValueError) as exc:
-        raise BadInput(str(exc)) from None
-    except KeyboardInterrupt:
-        click.echo(f"\ninterrupted: the steps simulated so far are in {out} (complete = false)", err=True)
-        sys.exit(130)
-    except Exception as exc:  # noqa: BLE001 -- report, keep what was written
+        with stop:
+            summary = simulate(spec, out, progress=progress)
+    except BaseException as exc:
+        if is_interrupt(exc):
+            click.echo(f"\ninterrupted: the steps simulated so far are in {out} (complete = false)", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        if isinstance(exc, (OutputPathError, ValueError)):
+            raise BadInput(str(exc)) from None
+        if not isinstance(exc, Exception):  # SystemExit and the like
+            raise
+        # report, keep what was written
         raise ProcessingFailure(f"simulation of {spec.name} failed: {exc}") from None
     finally:
         if bar is not None:
@@ -98,8 +105,10 @@ def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
     from mjca.sim.demo import PAPER_FIGURES, run_demo
 
     current = {"stage": None, "bar": None, "done": 0}
+    stop = StopRequest()
 
     def progress(stage: str, fraction: float) -> None:
+        stop.check()
         if not sys.stderr.isatty():
             if stage != current["stage"]:
                 click.echo(f"{stage} ...", err=True)
@@ -116,12 +125,15 @@ def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
             current["done"] += step
 
     try:
-        runs = run_demo(out_dir, scenarios, progress=progress)
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
-    except KeyboardInterrupt:
-        click.echo(f"\ninterrupted: what was finished is in {out_dir}/ (complete = false)", err=True)
-        sys.exit(130)
+        with stop:
+            runs = run_demo(out_dir, scenarios, progress=progress)
+    except BaseException as exc:
+        if is_interrupt(exc):
+            click.echo(f"\ninterrupted: what was finished is in {out_dir}/ (complete = false)", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        if isinstance(exc, ValueError):
+            raise BadInput(str(exc)) from None
+        raise
     finally:
         if current["bar"] is not None:
             current["bar"].__exit__(None, None, None)

@@ -381,6 +381,62 @@ def test_ctrl_c_in_other_commands_exits_130(filtered, monkeypatch):
     assert result.exit_code == 130 and "interrupted" in result.stderr
 
 
+def _interrupt_seen_as_system_error() -> SystemError:
+    """What CPython makes of a KeyboardInterrupt that a compiled (numba) call returned over:
+    a SystemError whose cause is the interrupt (``_PyErr_FormatFromCause``)."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as interrupt:
+        error = SystemError("CPUDispatcher(<function kernel>) returned a result with an exception set")
+        error.__cause__ = interrupt
+        return error
+
+
+def test_an_interrupt_surfacing_inside_a_compiled_call_exits_130(tmp_path, bag, monkeypatch):
+    _fail_at(monkeypatch, 4, _interrupt_seen_as_system_error())
+    out = tmp_path / "o.mcap"
+    result = run("filter", bag.folder, *FAST, "-o", out)
+    assert result.exit_code == 130, result.output
+    assert f"interrupted: {out} keeps the 3 frames done" in result.stderr
+    assert "processing failed" not in result.stderr
+    assert read_metadata(out)["complete"] == "false"
+
+
+def test_an_interrupt_surfacing_as_another_error_in_other_commands_exits_130(filtered, monkeypatch):
+    import mjca.evaluate
+
+    def interrupted(*args, **kwargs):
+        raise _interrupt_seen_as_system_error()
+
+    monkeypatch.setattr(mjca.evaluate, "evaluate_file", interrupted)
+    result = run("evaluate", filtered[1])
+    assert result.exit_code == 130 and "interrupted" in result.stderr
+
+
+def test_sigint_stops_the_filter_after_the_frame_it_is_in(tmp_path, bag, monkeypatch):
+    """The first Ctrl-C lets the frame under way finish: frame 4 is written, frame 5 never starts."""
+    calls = [0]
+    process = mjca.Pipeline.process
+
+    def signalling(self, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 4:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)  # the handler runs in this thread, before the frame goes on
+        return process(self, *args, **kwargs)
+
+    monkeypatch.setattr(mjca.Pipeline, "process", signalling)
+    before = signal.getsignal(signal.SIGINT)
+    out = tmp_path / "o.mcap"
+    result = run("filter", bag.folder, *FAST, "-o", out)
+    assert result.exit_code == 130, result.output
+    assert f"interrupted: {out} keeps the 4 frames done" in result.stderr
+    assert calls[0] == 4
+    _, distance = read_json_topic(out, "/mjca/distance")
+    assert len(distance) == 4 and read_metadata(out)["frames"] == "4"
+    assert signal.getsignal(signal.SIGINT) is before  # the command put Python's handler back
+
+
 def test_processing_failure_exits_1(tmp_path, bag, monkeypatch):
     _fail_at(monkeypatch, 3, RuntimeError("boom"))
     out = tmp_path / "o.mcap"
