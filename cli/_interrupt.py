@@ -11,9 +11,14 @@ the library closes what it finished. A second Ctrl-C raises at once, as Python w
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 
-__all__ = ["StopRequest", "is_interrupt"]
+import click
+
+__all__ = ["EXIT_INTERRUPTED", "StopRequest", "exit_if_interrupt", "is_interrupt"]
+
+EXIT_INTERRUPTED = 130
 
 
 def is_interrupt(exc: BaseException) -> bool:
@@ -33,6 +38,13 @@ def is_interrupt(exc: BaseException) -> bool:
         else:
             current = None
     return False
+
+
+def exit_if_interrupt(exc: BaseException, message: str) -> None:
+    """If ``exc`` is an interrupt (``is_interrupt``), say ``message`` on stderr and exit 130."""
+    if is_interrupt(exc):
+        click.echo(message, err=True)
+        sys.exit(EXIT_INTERRUPTED)
 
 
 class StopRequest:

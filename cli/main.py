@@ -6,7 +6,7 @@ import click
 
 import mjca
 
-from ._interrupt import is_interrupt
+from ._interrupt import exit_if_interrupt
 from .recordings import COMMANDS
 from .sim import demo_command, simulate_command
 
@@ -21,10 +21,8 @@ class _Group(click.Group):
         except (click.exceptions.Exit, click.ClickException, click.Abort, SystemExit):
             raise  # a command's own ending, an interrupt it reported included
         except BaseException as exc:
-            if not is_interrupt(exc):
-                raise
-            click.echo("interrupted", err=True)
-            ctx.exit(130)
+            exit_if_interrupt(exc, "interrupted")
+            raise
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})

@@ -16,11 +16,9 @@ from typing import Any
 
 import click
 
-from ._interrupt import StopRequest, is_interrupt
+from ._interrupt import EXIT_INTERRUPTED, StopRequest, exit_if_interrupt
 
 __all__ = ["BadInput", "ProcessingFailure", "COMMANDS", "EXIT_INTERRUPTED"]
-
-EXIT_INTERRUPTED = 130
 
 
 class BadInput(click.ClickException):
@@ -175,8 +173,7 @@ second Ctrl-C stops at once).
               help="Write every control step's command, or the one at each frame.")
 @click.option("--robot-meshes", type=click.Choice(["visual", "collision", "none"]), default="visual",
               help="Robot models in the output for Foxglove.")
-@click.pass_context
-def filter_command(ctx, recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
+def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
                    intrinsics, config, control_rate, commands, robot_meshes, **pipeline):
     from mjca.io import RecordingError
     from mjca.session import FilterSession, session_params
@@ -191,10 +188,8 @@ def filter_command(ctx, recording, output, robot_name, depth_topic, camera_info_
     except (RecordingError, ValueError, OSError) as exc:
         raise _bad_input(exc) from None
     except BaseException as exc:
-        if not is_interrupt(exc):
-            raise
-        click.echo("interrupted before any frame was written", err=True)
-        ctx.exit(EXIT_INTERRUPTED)
+        exit_if_interrupt(exc, "interrupted before any frame was written")
+        raise
     s = session.summary
     click.echo(
         f"{s.input} -> {s.output}: depth {s.topics['depth']}, camera info {s.topics['camera_info'] or 'given'}, "
@@ -222,9 +217,7 @@ def filter_command(ctx, recording, output, robot_name, depth_topic, camera_info_
             else:
                 session.run(lambda read, total: stop.check())
     except BaseException as exc:
-        if is_interrupt(exc):
-            click.echo(f"interrupted: {kept()}", err=True)
-            ctx.exit(EXIT_INTERRUPTED)
+        exit_if_interrupt(exc, f"interrupted: {kept()}")
         if isinstance(exc, RecordingError):
             raise BadInput(f"{' '.join(str(exc).split())}; {kept()}") from None
         if not isinstance(exc, Exception):  # SystemExit and the like

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-from ._interrupt import StopRequest, is_interrupt
-from .recordings import EXIT_INTERRUPTED, BadInput, ProcessingFailure
+from ._interrupt import StopRequest, exit_if_interrupt
+from .recordings import BadInput, ProcessingFailure
 
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
 
@@ -64,9 +64,7 @@ def simulate_command(scenario: str, output: Path | None) -> None:
         with stop:
             summary = simulate(spec, out, progress=progress)
     except BaseException as exc:
-        if is_interrupt(exc):
-            click.echo(f"\ninterrupted: the steps simulated so far are in {out} (complete = false)", err=True)
-            sys.exit(EXIT_INTERRUPTED)
+        exit_if_interrupt(exc, f"\ninterrupted: the steps simulated so far are in {out} (complete = false)")
         if isinstance(exc, (OutputPathError, ValueError)):
             raise BadInput(str(exc)) from None
         if not isinstance(exc, Exception):  # SystemExit and the like
@@ -128,9 +126,7 @@ def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
         with stop:
             runs = run_demo(out_dir, scenarios, progress=progress)
     except BaseException as exc:
-        if is_interrupt(exc):
-            click.echo(f"\ninterrupted: what was finished is in {out_dir}/ (complete = false)", err=True)
-            sys.exit(EXIT_INTERRUPTED)
+        exit_if_interrupt(exc, f"\ninterrupted: what was finished is in {out_dir}/ (complete = false)")
         if isinstance(exc, ValueError):
             raise BadInput(str(exc)) from None
         raise
