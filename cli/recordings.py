@@ -64,6 +64,9 @@ _PIPELINE_HELP = {
     "outlier_two_sided": ("--outlier-two-sided/--outlier-one-sided",
                           "The paper's two-sided rule, or Open3D's one-sided one."),
     "padding": (None, "Self-filter padding, m (SPEC 3)."),
+    "isolated_radius": (None, "Isolated obstacle points: neighbour radius, m ..."),
+    "isolated_min_neighbors": (None, "... an obstacle point with fewer other points within it is dropped "
+                                     "(0: none is)."),
     "max_state_age": (None, "Joint states either side of an image must be this close to its stamp, s; "
                             "else it is skipped."),
     "v_max": (None, "V_max: the largest repulsive force, N (eq. 6)."),
@@ -73,6 +76,7 @@ _PIPELINE_HELP = {
     "backend": (None, "Pipeline implementation: the fast path, or the reference stages."),
 }
 _CHOICES = {"voxel_anchor": ("crop", "cloud"), "force_mode": ("all", "nearest")}
+_INT_MIN = {"isolated_min_neighbors": 0}  # the others count at least one
 
 
 def _show(value: Any) -> str:
@@ -115,7 +119,7 @@ def _pipeline_options(func):
         elif isinstance(default, tuple):
             kwargs.update(type=float, nargs=len(default), metavar=" ".join("XYZW"[: len(default)]))
         elif isinstance(default, int):
-            kwargs["type"] = click.IntRange(min=1)
+            kwargs["type"] = click.IntRange(min=_INT_MIN.get(name, 1))
         elif isinstance(default, str):
             kwargs["type"] = str
         else:
@@ -199,9 +203,9 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
 
     def kept() -> str:
         out = Path(s.output)
-        if out.is_file():
-            return f"{out} keeps the {s.frames} frames done (metadata complete = false)"
-        return "no output was written"
+        if s.frames == 0:  # the library keeps no empty output
+            return "no output was written" + (f" ({out} is left as it was)" if out.is_file() else "")
+        return f"{out} keeps the {s.frames} frames done (metadata complete = false)"
 
     done = [0]
     try:

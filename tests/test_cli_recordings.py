@@ -86,12 +86,13 @@ def test_options_override_the_config_file(tmp_path, bag):
     result = run("filter", bag.folder, "-o", out, *FAST, "--config", config, "--voxel-size", "0.04",
                  "--no-flying-pixels", "--outlier-two-sided", "--crop-lower", "-1", "-1", "0.05",
                  "--force-mode", "nearest", "--v-max", "50", "--alpha", "5", "--padding", "0.02",
-                 "--outlier-std-ratio", "2.5", "--commands", "frame")
+                 "--outlier-std-ratio", "2.5", "--isolated-min-neighbors", "0", "--commands", "frame")
     assert result.exit_code == 0, result.output
     meta = read_metadata(out)
     expected = {"voxel_size": 0.04, "outlier_neighbors": 10, "rho": 0.25, "flying_pixels": False,
                 "outlier_two_sided": True, "crop_lower": [-1.0, -1.0, 0.05], "force_mode": "nearest",
-                "v_max": 50.0, "alpha": 5.0, "padding": 0.02, "outlier_std_ratio": 2.5}
+                "v_max": 50.0, "alpha": 5.0, "padding": 0.02, "outlier_std_ratio": 2.5,
+                "isolated_min_neighbors": 0}
     for name, value in expected.items():
         assert json.loads(meta[f"pipeline.{name}"]) == value, name
     assert json.loads(meta["control.joint_damping"]) == 20.0 and json.loads(meta["control.rho"]) == 0.25
@@ -297,6 +298,24 @@ def test_no_camera_info_needs_intrinsics(tmp_path, panda):
     one_line_error(run("filter", bag.folder, "--intrinsics", toml), 2, "kinect.toml", "missing")
 
 
+def test_a_failure_before_the_first_frame_leaves_an_existing_output_as_it_was(tmp_path, panda):
+    bag = write_demo_bag(tmp_path / "s", panda, 2)
+    out = tmp_path / "s.mjca.mcap"
+    assert run("filter", bag.folder, *FAST, "-o", out).exit_code == 0
+    before = out.read_bytes()
+    i = bag.intrinsics
+    toml = tmp_path / "vga.toml"  # intrinsics of another image size: frame 0 does not fit
+    toml.write_text(f"width = 640\nheight = 480\nfx = {i.fx}\nfy = {i.fy}\ncx = 320.0\ncy = 240.0\n")
+    line = one_line_error(run("filter", bag.folder, *FAST, "-o", out, "--intrinsics", toml), 2,
+                          "frame 0 is 512x424", "640x480")
+    assert f"no output was written ({out} is left as it was)" in line
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s", "s.mjca.mcap", "vga.toml"]  # no partial left
+    out.unlink()
+    line = one_line_error(run("filter", bag.folder, *FAST, "-o", out, "--intrinsics", toml), 2, "640x480")
+    assert line.endswith("no output was written") and not out.exists()
+
+
 def test_empty_depth_frames(tmp_path, panda):
     some = write_demo_bag(tmp_path / "some", panda, 3,
                           depth_for=lambda i, r: np.zeros_like(r.depth) if i == 1 else r.depth)
@@ -340,6 +359,7 @@ def test_output_folder_missing_or_not_writable(tmp_path, bag, monkeypatch):
 def test_bad_option_values_are_usage_errors(bag):
     assert run("filter", bag.folder, "--voxel-size", "zero").exit_code == 2
     assert run("filter", bag.folder, "--outlier-neighbors", "0").exit_code == 2
+    assert run("filter", bag.folder, "--isolated-min-neighbors", "-1").exit_code == 2
     one_line_error(run("filter", bag.folder, "--voxel-size", "-0.01"), 2, "voxel_size")
     one_line_error(run("filter", bag.folder, "--config", "no_such.toml"), 2, "no_such.toml")
 

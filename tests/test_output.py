@@ -466,6 +466,17 @@ def test_interrupted_session_keeps_the_frames(tmp_path, panda, frame, results):
     assert len(topics["/mjca/obstacles"]) == 2 and len(topics["/mjca/robot"]) == 1
 
 
+def test_an_exception_before_any_frame_keeps_no_output(tmp_path, panda, results):
+    path = tmp_path / "kept.mcap"
+    path.write_bytes(b"an earlier file")
+    with pytest.raises(RuntimeError, match="before the first frame"):
+        with SessionWriter(path, panda, robot_meshes="none") as out:
+            raise RuntimeError("before the first frame")
+    assert out.closed and out.complete is False
+    assert path.read_bytes() == b"an earlier file"
+    assert [p.name for p in tmp_path.iterdir()] == ["kept.mcap"]
+
+
 def test_close_incomplete_explicitly(tmp_path, panda, results):
     path = tmp_path / "stopped.mcap"
     out = SessionWriter(path, panda, robot_meshes="none")

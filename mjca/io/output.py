@@ -58,7 +58,9 @@ Choices:
   renamed to the output name by ``close()``. On an exception inside ``with SessionWriter(...)``
   (KeyboardInterrupt included) or ``close(complete=False)``, the frames written so far are
   closed into a valid, indexed MCAP under the output name with ``complete = "false"``, and the
-  exception goes on. A process killed outright leaves the ``.partial`` file behind.
+  exception goes on; an exception before any frame or command was written leaves no output (a
+  file already there keeps its content). A process killed outright leaves the ``.partial``
+  file behind.
 """
 
 from __future__ import annotations
@@ -953,6 +955,12 @@ class SessionWriter:
             return False
         if exc_type is None:
             self.close(complete=True)
+            return False
+        if self.frames_written == 0 and self.commands_written == 0:
+            # nothing worth keeping: an existing file of the output's name stays as it was
+            self._closed = True
+            self.complete = False
+            self._discard()
             return False
         try:
             self.close(complete=False)
