@@ -81,6 +81,7 @@ rho), so an obstacle is never ignored. The controller's ``rho`` should equal the
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
@@ -616,6 +617,7 @@ class Controller:
         self._forces = np.zeros((self._n_joints, 3))
         self._distance = math.inf
         self._frame_stamp: float | None = None
+        self._blind_frames = 0  # frames without a valid depth pixel since the held one
         self._obstacles: np.ndarray | None = None
         self._pause_clear: bool | None = None  # cached per frame
         # State
@@ -675,10 +677,20 @@ class Controller:
                 for the way-back check; else ``distance.obstacle_point`` is used.
             stamp: the frame's time, s (the image's stamp; default ``frame_result.stamp``).
 
+        A frame whose ``counts`` (a ``FrameResult``'s) say it had no valid depth pixel
+        (``counts["valid"] == 0``: the camera blocked or blind, or float depth not in metres)
+        is no sensor data, and its "no obstacle" is not believed: it is not taken, the held
+        frame keeps ageing, and a camera that stays blind stops the arm after
+        ``watchdog_timeout``, as a silent one does; the stop's reason says so.
+
         Raises:
             ValueError: wrong shapes, non-finite forces, a NaN distance or stamp. The held
                 frame is discarded first, so the next ``step`` stops (safety first).
         """
+        counts = getattr(frame_result, "counts", None)
+        if isinstance(counts, Mapping) and counts.get("valid", 1) == 0:
+            self._blind_frames += 1
+            return
         self._frame_stamp = None  # until this frame is known good
         self._pause_clear = None
         if stamp is None:
@@ -712,6 +724,7 @@ class Controller:
         self._distance = distance
         self._obstacles = points
         self._frame_stamp = stamp
+        self._blind_frames = 0
 
     def step(self, t: float, q, q_stamp: float | None = None) -> Command:
         """One control step: the joint velocity command for the measured configuration q.
@@ -748,6 +761,9 @@ class Controller:
             reason = "no valid frame yet"
         elif abs(t - self._frame_stamp) > timeout:
             reason = f"frame is {t - self._frame_stamp:.3f} s old (timeout {timeout} s)"
+        if reason and self._blind_frames:
+            since = "since" if self._frame_stamp is not None else "so far"
+            reason += f"; {self._blind_frames} frame(s) {since} had no valid depth pixel (camera blind?)"
         elif abs(t - q_stamp) > timeout:
             reason = f"joint state is {t - q_stamp:.3f} s old (timeout {timeout} s)"
         elif h > timeout:

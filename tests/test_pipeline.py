@@ -63,3 +63,38 @@ def test_bad_frames(panda, frame):
         pipeline.process(frame.depth, frame.q[:-1])
     with pytest.raises(ValueError, match="T_base_camera"):
         mjca.Pipeline(panda, frame.intrinsics, np.eye(3))
+
+
+def test_a_blind_camera_is_no_sensor_data_for_the_controller(panda, frame):
+    """An all-zero frame, or float depth in mm (every pixel past the range), is not 'all clear':
+    the controller does not take it, the frame held before it ages, and the watchdog stops."""
+    pipeline = mjca.Pipeline(panda, frame.intrinsics, frame.T_base_camera)
+    depth_m = np.asarray(frame.depth, dtype=np.float32) / (1000.0 if frame.depth.dtype == np.uint16 else 1.0)
+    blind = {
+        "zeros": np.zeros_like(frame.depth),
+        "float mm": depth_m * 1000.0,
+    }
+    for name, depth in blind.items():
+        result = pipeline.process(depth, frame.q, 0.05)
+        assert result.counts["valid"] == 0 and result.distance.distance == np.inf, name
+        controller = mjca.Controller(panda, mjca.HoldTask.from_configuration(panda, frame.q))
+        controller.update(result)
+        command = controller.step(0.05, frame.q)
+        assert command.state == "stopped" and "no valid frame yet" in command.reason, name
+        assert "1 frame(s) so far had no valid depth pixel" in command.reason
+        seen = pipeline.process(frame.depth, frame.q, 0.1)
+        assert seen.counts["valid"] > 0 and seen.distance.distance < 0.3
+        controller.update(seen)
+        assert controller.step(0.1, frame.q).state != "stopped"
+        timeout = controller.params.watchdog_timeout
+        t = 0.1
+        while t < 0.1 + timeout - 0.01:  # blind frames at 30 Hz: the sphere seen at 0.1 s is held
+            t += 1 / 30
+            controller.update(pipeline.process(depth, frame.q, t))
+            command = controller.step(t, frame.q)
+            assert command.state != "stopped" and command.min_distance == pytest.approx(seen.distance.distance)
+        t += 1 / 30
+        controller.update(pipeline.process(depth, frame.q, t))
+        command = controller.step(t, frame.q)
+        assert command.state == "stopped" and np.array_equal(command.qd, np.zeros(panda.nq))
+        assert "frame is" in command.reason and "frame(s) since had no valid depth pixel" in command.reason

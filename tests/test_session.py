@@ -340,7 +340,9 @@ def test_a_frame_of_the_wrong_size_is_bad_input(tmp_path, panda, bag):
                             intrinsics=tmp_path / "k.toml")
     with pytest.raises(RecordingError, match=r"frame 0 is 512x424.*320x240"):
         session.run()
-    assert read_metadata(tmp_path / "o.mcap")["complete"] == "false"
+    # nothing was written before the error: no output (an empty one would hide an earlier file)
+    assert not (tmp_path / "o.mcap").exists() and not list(tmp_path.glob(".o.mcap.partial-*"))
+    assert session.summary.complete is False and session.summary.frames == 0
 
 
 # ----------------------------------------------------------------------------- the simulator's recordings
