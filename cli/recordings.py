@@ -41,6 +41,22 @@ def _bad_input(exc: BaseException) -> BadInput:
     return BadInput(" ".join(str(exc).split()) or type(exc).__name__)
 
 
+def _can_show() -> bool:
+    """Whether matplotlib can open windows here (an interactive backend)."""
+    import matplotlib
+
+    backend = matplotlib.get_backend().lower()
+    try:
+        from matplotlib.backends import BackendFilter, backend_registry
+
+        headless = backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE)
+    except ImportError:  # matplotlib < 3.9
+        from matplotlib import rcsetup
+
+        headless = rcsetup.non_interactive_bk
+    return backend not in {name.lower() for name in headless}
+
+
 def _counts(counts: dict[str, Any]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "none"
 
@@ -282,10 +298,14 @@ def replay_command(file, plot, out_dir, show, rho):
         target = out_dir if out_dir is not None else default_plot_dir(file)
         try:
             written = plot_session(file, target, rho=rho, show=show)
+        except (FileExistsError, NotADirectoryError):
+            raise BadInput(f"{target}: a file, not a folder for the figures: choose another with -o") from None
         except (ValueError, OSError) as exc:
             raise _bad_input(exc) from None
         for path in written:
             click.echo(str(path))
+        if show and not _can_show():
+            _warn("--show: no display here (matplotlib's backend is non-interactive); the figures are only written")
         return
     header = f"{'t_s':>9}  {'min_distance_m':>14}  {'segment':<34}  {'obstacles':>9}  {'max_force_N':>11}  state"
     count = 0
@@ -368,6 +388,8 @@ def evaluate_command(files, as_json, rho):
     for f in figures:
         if f["frames"] == 0:
             _warn(f"{f['file']}: no /mjca/distance messages: not a file written by mjca filter or simulate")
+        elif f["truncated"]:
+            _warn(f"{f['file']}: truncated or damaged: the figures are from its readable part")
         elif f["complete"] is False:
             _warn(f"{f['file']}: an interrupted session (metadata complete = false)")
 

@@ -8,6 +8,12 @@ seconds from the file's first message.
 
 ``iter_frames`` streams the per-frame records (``mjca replay`` without ``--plot``) with bounded
 memory; ``evaluate_file`` holds the JSON channels it reads.
+
+A truncated or damaged file (no intact end: a copy cut short, a disk that filled up) is read as
+``mjca filter`` reads a recording, through ``mjca.io``'s reader: up to its first unreadable
+record. Its figures come from that readable part (``SessionFigures.complete`` is False). mjca
+writes its output in compressed chunks of 1 MiB or more, so a file cut inside its first chunk
+holds no readable message: ``ValueError`` saying so.
 """
 
 from __future__ import annotations
@@ -67,24 +73,80 @@ def _open_reader(path: Path):
         raise ValueError(f"{path}: cannot read MCAP: {exc}") from None
 
 
-def read_json_topic(path: str | Path, topic: str) -> tuple[np.ndarray, list[dict[str, Any]]]:
-    """All messages of a JSON channel: ((K,) log times in s, [K decoded dicts]), log-time order."""
-    from mcap.exceptions import McapError
+class _Source:
+    """One MCAP file, read through ``mjca.io``'s reader: an intact file by its index, a truncated
+    or damaged one front to back up to its first unreadable record.
 
-    path = Path(path)
-    handle, reader = _open_reader(path)
-    times, messages = [], []
-    try:
-        for _schema, channel, message in reader.iter_messages(topics=[topic], log_time_order=True):
+    Attributes:
+        path: the file. truncated: the file has no intact end or did not read to its end.
+        start, end: log time of its first and last readable message, s (None without messages).
+    """
+
+    def __init__(self, path: str | Path):
+        from .io._source import McapFile
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ValueError(f"{self.path}: no such file")
+        try:
+            self._file = McapFile(self.path)  # RecordingError (a ValueError) naming the file
+        except OSError as exc:
+            raise ValueError(f"{self.path}: cannot be read ({exc.strerror or exc})") from None
+        self.truncated = self._file.truncated
+        if self.truncated and self._file.message_count == 0:
+            raise ValueError(
+                f"{self.path}: truncated or damaged MCAP (no intact end) with no readable message: "
+                "mjca writes its output in compressed chunks of 1 MiB or more, and a file cut inside "
+                "its first chunk holds none; use an intact copy of the file, or run the session again"
+            )
+        self.start = None if self._file.start_ns is None else self._file.start_ns * 1e-9
+        self.end = None if self._file.end_ns is None else self._file.end_ns * 1e-9
+
+    def missing(self, topic: str) -> str:
+        """Why a truncated file has no message on ``topic``: one line naming the file."""
+        n = self._file.message_count
+        span = "" if self.start is None else f", {self.end - self.start:.3f} s"
+        return (
+            f"{self.path}: truncated or damaged MCAP (no intact end): its readable part "
+            f"({n} message{'' if n == 1 else 's'}{span}) holds no {topic} message; "
+            f"`mjca info {self.path}` shows what is readable"
+        )
+
+    def json_messages(self, topics: list[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        """(topic, log time in ns, decoded message) of the JSON ``topics``, in log-time order."""
+        from .io._source import ReadLog
+
+        log = ReadLog()
+        for channel, message in self._file.messages(set(topics), log):
             if channel.message_encoding != "json":
-                raise ValueError(f"{path}: topic {topic} is not JSON ({channel.message_encoding})")
-            times.append(message.log_time * 1e-9)
-            messages.append(json.loads(message.data))
-    except McapError as exc:
-        raise ValueError(f"{path}: cannot read MCAP: {exc}") from None
-    finally:
-        handle.close()
-    return np.asarray(times, dtype=np.float64), messages
+                raise ValueError(f"{self.path}: topic {channel.topic} is not JSON ({channel.message_encoding})")
+            try:
+                decoded = json.loads(message.data)
+            except (ValueError, UnicodeDecodeError):
+                raise ValueError(
+                    f"{self.path}: topic {channel.topic}: the message at log time {message.log_time} ns "
+                    "is not valid JSON"
+                ) from None
+            yield channel.topic, message.log_time, decoded
+        if log.truncated:  # an indexed file with a damaged chunk: what came before it is kept
+            self.truncated = True
+
+    def json_topic(self, topic: str) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """((K,) log times in s, [K decoded dicts]) of a JSON channel, in log-time order."""
+        times, messages = [], []
+        for _topic, ns, decoded in self.json_messages([topic]):
+            times.append(ns * 1e-9)
+            messages.append(decoded)
+        return np.asarray(times, dtype=np.float64), messages
+
+
+def read_json_topic(path: str | Path, topic: str) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """All messages of a JSON channel: ((K,) log times in s, [K decoded dicts]), log-time order.
+
+    A truncated file gives the messages of its readable part; ``ValueError`` naming the file
+    where it is not an MCAP, or is truncated with no readable message.
+    """
+    return _Source(path).json_topic(topic)
 
 
 def read_metadata(path: str | Path, name: str = "mjca") -> dict[str, str]:
@@ -100,24 +162,6 @@ def read_metadata(path: str | Path, name: str = "mjca") -> dict[str, str]:
     finally:
         handle.close()
     return {}
-
-
-def _first_last_log_time(path: Path) -> tuple[float | None, float | None]:
-    handle, reader = _open_reader(path)
-    try:
-        summary = reader.get_summary()
-        if summary is not None and summary.statistics is not None and summary.statistics.message_count:
-            return summary.statistics.message_start_time * 1e-9, summary.statistics.message_end_time * 1e-9
-        first = last = None
-        for _s, _c, message in reader.iter_messages(log_time_order=False):
-            t = message.log_time * 1e-9
-            first = t if first is None else min(first, t)
-            last = t if last is None else max(last, t)
-        return first, last
-    except Exception:
-        return None, None
-    finally:
-        handle.close()
 
 
 @dataclass(frozen=True)
@@ -142,15 +186,17 @@ class FrameRecord:
 
 
 def iter_frames(path: str | Path) -> Iterator[FrameRecord]:
-    """The frames of an mjca output in log-time order, streamed (bounded memory)."""
-    from mcap.exceptions import McapError
+    """The frames of an mjca output in log-time order, streamed (bounded memory).
 
-    path = Path(path)
-    handle, reader = _open_reader(path)
+    A truncated file gives the frames of its readable part; ``ValueError`` where that part holds
+    no frame.
+    """
+    source = _Source(path)
     topics = ["/mjca/distance", "/mjca/joint_forces"]
     t0: float | None = None
     group_time: int | None = None
     group: dict[str, dict] = {}
+    yielded = 0
 
     def record(group: dict[str, dict], ns: int) -> FrameRecord | None:
         nonlocal t0
@@ -171,25 +217,22 @@ def iter_frames(path: str | Path) -> Iterator[FrameRecord]:
             max_force_n=float(max(magnitudes)) if magnitudes else (0.0 if forces is not None else None),
         )
 
-    try:
-        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-            if channel.message_encoding != "json":
-                raise ValueError(f"{path}: topic {channel.topic} is not JSON ({channel.message_encoding})")
-            if group_time is not None and message.log_time != group_time:
-                done = record(group, group_time)
-                if done is not None:
-                    yield done
-                group = {}
-            group_time = message.log_time
-            group[channel.topic] = json.loads(message.data)
-        if group_time is not None:
+    for topic, log_time, decoded in source.json_messages(topics):
+        if group_time is not None and log_time != group_time:
             done = record(group, group_time)
             if done is not None:
+                yielded += 1
                 yield done
-    except McapError as exc:
-        raise ValueError(f"{path}: cannot read MCAP: {exc}") from None
-    finally:
-        handle.close()
+            group = {}
+        group_time = log_time
+        group[topic] = decoded
+    if group_time is not None:
+        done = record(group, group_time)
+        if done is not None:
+            yielded += 1
+            yield done
+    if yielded == 0 and source.truncated:
+        raise ValueError(source.missing("/mjca/distance"))
 
 
 def _none_if_inf(value: float | None) -> float | None:
@@ -204,12 +247,31 @@ def _entries(states: list[str], state: str) -> int:
 
 @dataclass
 class SessionFigures:
-    """A session's figures (SI units; None where a figure does not apply)."""
+    """A session's figures (SI units; None where a figure does not apply).
+
+    Times are in s from the file's first (readable) message; distances in m.
+
+    Attributes:
+        complete: False for a session cut short (metadata ``complete = false``) and for a
+            truncated or damaged file, whose figures come from its readable part; None where
+            an intact file has no ``complete`` metadata.
+        truncated: the file is truncated or damaged (no intact end, or a chunk that does not
+            read): its figures come from the part before that.
+        duration_s: first to last log time of the file's (readable) messages.
+        time_in_state_s: state -> s; each frame's state lasts until the next frame, the last
+            one's until the file's last message, so the states add up to at most duration_s.
+        return_error_m: a hold task's end-effector error at the last ground-truth step, where
+            the session ended back in the state "task" (None where it ended in avoid, return or
+            stopped: it never returned).
+        max_tracking_error_m: a moving task's largest end-effector error over the ground-truth
+            steps in the state "task".
+    """
 
     file: str
     frames: int
     frames_skipped: dict[str, int] = field(default_factory=dict)
     complete: bool | None = None
+    truncated: bool = False
     robot: str | None = None
     duration_s: float | None = None
     min_distance_m: float | None = None
@@ -230,11 +292,14 @@ class SessionFigures:
 
 
 def _time_in_state(times: np.ndarray, states: list[str | None], end: float | None = None) -> dict[str, float]:
+    """Seconds in each state: each frame's state lasts from its time to the next frame's, the
+    last frame's until ``end`` (the file's last log time, s; None or earlier: the last frame's
+    own time). ``times``: (K,) frame log times, s, ascending."""
     out: dict[str, float] = {}
     if len(times) == 0:
         return out
-    period = float(np.median(np.diff(times))) if len(times) > 1 else 0.0
-    stops = np.append(times[1:], times[-1] + period if end is None else end)
+    last = float(times[-1]) if end is None else max(float(end), float(times[-1]))
+    stops = np.append(times[1:], last)
     for state, start, stop in zip(states, times, stops):
         if state is None:
             continue
@@ -250,11 +315,12 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
             (default: the file's metadata ``rho``, else 0.30).
     """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
+    source = _Source(path)
     meta = read_metadata(path)
-    start, end = _first_last_log_time(path)
-    times, distance = read_json_topic(path, "/mjca/distance")
+    start, end = source.start, source.end
+    times, distance = source.json_topic("/mjca/distance")
+    if not distance and source.truncated:
+        raise ValueError(source.missing("/mjca/distance"))
     try:
         skipped = json.loads(meta.get("frames_skipped", "{}")) if meta else {}
         skipped = {str(k): int(v) for k, v in skipped.items()}
@@ -264,7 +330,7 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
         file=str(path),
         frames=len(distance),
         frames_skipped=skipped,
-        complete=None if "complete" not in meta else meta["complete"] == "true",
+        complete=False if source.truncated else (None if "complete" not in meta else meta["complete"] == "true"),
         robot=meta.get("robot") or None,
         duration_s=None if start is None or end is None else float(end - start),
     )
@@ -278,8 +344,10 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
             figures.min_distance_m = float(d[i])
             figures.min_distance_time_s = float(times[i] - t0)
             figures.min_distance_segment = list(distance[i].get("segment_frames") or []) or None
-        figures.time_in_state_s = _time_in_state(times, [m.get("state") for m in distance])
-    truth_times, truth = read_json_topic(path, "/sim/clearance")
+        figures.time_in_state_s = _time_in_state(times, [m.get("state") for m in distance], end)
+    truth_times, truth = source.json_topic("/sim/clearance")
+    if source.truncated:  # also where a damaged chunk was found while reading
+        figures.complete, figures.truncated = False, True
     if not truth:
         return figures
     clearance = np.array([np.inf if m.get("clearance_m") is None else m["clearance_m"] for m in truth])
@@ -295,7 +363,8 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
     task = truth[-1].get("task")
     errors = np.array([np.nan if m.get("ee_error_m") is None else m["ee_error_m"] for m in truth])
     if task == "hold":
-        figures.return_error_m = _none_if_inf(errors[-1])
+        if states[-1] == "task":  # back from any avoidance: the error it returned with
+            figures.return_error_m = _none_if_inf(errors[-1])
     elif task is not None:
         in_task = np.array([s == "task" for s in states]) & np.isfinite(errors)
         figures.max_tracking_error_m = float(errors[in_task].max()) if in_task.any() else None

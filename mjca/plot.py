@@ -1,7 +1,8 @@
 """Figures of a processed session in the style of the paper's Fig. 9 and Fig. 10 (matplotlib).
 
-Headless by default (the Agg backend); ``show=True`` opens windows instead where a display is
-available.
+Headless by default: standalone matplotlib figures written as PNG, without pyplot, so the
+caller's matplotlib backend and pyplot state are left alone; ``show=True`` makes them pyplot
+figures and opens their windows too where a display is available.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import read_json_topic, read_metadata
+from .evaluate import _Source, read_metadata
 
 __all__ = ["SessionSeries", "read_series", "plot_session", "default_plot_dir", "LIMIT_M"]
 
@@ -28,12 +29,18 @@ class SessionSeries:
         force_t, forces: (F,) times and (F, n+1, 3) joint forces, N; joints: their names.
         command_t, commands: (C,) times and (C, n_q) joint velocity commands, rad/s; names.
         truth_t, clearance: (G,) times and true clearance, m, where the file has ground truth.
+        truncated: the file is truncated or damaged: the series are those of its readable part.
+
+    ``ValueError`` naming the file where it is not an MCAP or holds no (readable) frame.
     """
 
     def __init__(self, path: str | Path):
         path = Path(path)
-        times, distance = read_json_topic(path, "/mjca/distance")
+        source = _Source(path)
+        times, distance = source.json_topic("/mjca/distance")
         if not distance:
+            if source.truncated:
+                raise ValueError(source.missing("/mjca/distance"))
             raise ValueError(f"{path}: no /mjca/distance messages: not a file written by mjca filter or simulate")
         t0 = times[0]
         self.t = times - t0
@@ -41,7 +48,7 @@ class SessionSeries:
         self.states = [m.get("state") for m in distance]
         ee = [m.get("end_effector") for m in distance]
         self.end_effector = np.array(ee, dtype=float) if all(e is not None for e in ee) else None
-        ft, forces = read_json_topic(path, "/mjca/joint_forces")
+        ft, forces = source.json_topic("/mjca/joint_forces")
         self.force_t = ft - t0
         self.forces = (
             np.array([[[f["x"], f["y"], f["z"]] for f in m["forces"]] for m in forces], dtype=float)
@@ -49,13 +56,14 @@ class SessionSeries:
             else np.zeros((0, 0, 3))
         )
         self.joints = forces[0]["joints"] if forces else []
-        ct, commands = read_json_topic(path, "/mjca/joint_command")
+        ct, commands = source.json_topic("/mjca/joint_command")
         self.command_t = ct - t0
         self.commands = np.array([m["velocity"] for m in commands], dtype=float) if commands else np.zeros((0, 0))
         self.names = commands[0]["name"] if commands else []
-        gt, truth = read_json_topic(path, "/sim/clearance")
+        gt, truth = source.json_topic("/sim/clearance")
         self.truth_t = gt - t0
         self.clearance = np.array([np.inf if m.get("clearance_m") is None else m["clearance_m"] for m in truth])
+        self.truncated = source.truncated
 
 
 def read_series(path: str | Path) -> SessionSeries:
@@ -93,11 +101,16 @@ def plot_session(
     in 3D coloured by time (Fig. 10). forces.png: |F| at each skeleton joint.
     commands.png: the joint velocity commands.
     """
-    import matplotlib
+    if show:  # pyplot's figures, for its windows
+        import matplotlib.pyplot as plt
 
-    if not show:
-        matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+        def new_figure(size: tuple[float, float]):
+            return plt.figure(figsize=size)
+    else:  # standalone figures: no pyplot state, and matplotlib's backend is left as it is
+        from matplotlib.figure import Figure
+
+        def new_figure(size: tuple[float, float]):
+            return Figure(figsize=size)
 
     series = SessionSeries(path)
     if rho is None:
@@ -112,10 +125,9 @@ def plot_session(
         fig.savefig(tmp, dpi=120, bbox_inches="tight")
         os.replace(tmp, target)
         written.append(target)
-        if not show:
-            plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = new_figure((8, 4))
+    ax = fig.subplots()
     finite = np.where(np.isfinite(series.distance), series.distance, np.nan)
     ax.plot(series.t, finite, label="perceived closest distance", color="tab:blue")
     if len(series.truth_t):
@@ -131,7 +143,7 @@ def plot_session(
     save(fig, "distance.png")
 
     if series.end_effector is not None and len(series.end_effector):
-        fig = plt.figure(figsize=(6, 5))
+        fig = new_figure((6, 5))
         ax3 = fig.add_subplot(projection="3d")
         p = series.end_effector
         sc = ax3.scatter(p[:, 0], p[:, 1], p[:, 2], c=series.t, cmap="viridis", s=6)
@@ -144,7 +156,8 @@ def plot_session(
         save(fig, "trajectory.png")
 
     if series.forces.size:
-        fig, ax = plt.subplots(figsize=(8, 4))
+        fig = new_figure((8, 4))
+        ax = fig.subplots()
         magnitudes = np.linalg.norm(series.forces, axis=2)
         for j, name in enumerate(series.joints):
             ax.plot(series.force_t, magnitudes[:, j], label=name)
@@ -156,7 +169,8 @@ def plot_session(
         save(fig, "forces.png")
 
     if series.commands.size:
-        fig, ax = plt.subplots(figsize=(8, 4))
+        fig = new_figure((8, 4))
+        ax = fig.subplots()
         for j, name in enumerate(series.names):
             ax.plot(series.command_t, series.commands[:, j], label=name, linewidth=0.8)
         ax.set_xlabel("time (s)")

@@ -52,6 +52,17 @@ def test_simulate_bad_scenario_exits_2(tmp_path):
     assert result.exit_code == 2 and "shape" in result.output
     result = CliRunner().invoke(main, ["simulate", "exp1", "-o", str(tmp_path / "missing" / "x.mcap")])
     assert result.exit_code == 2 and "missing" in result.output
+    # each error names the scenario file and the key
+    for text, words in [
+        (TINY.replace("duration = 0.3", "duration = -1"), ["bad.toml: duration must be > 0"]),
+        (TINY.replace("[robot]\n", "[robot]\nq0 = [0.0, -0.3]\n"), ["bad.toml: robot.q0", "7"]),
+        (TINY.replace("look_at = [0.4, 0.0, 0.4]", "look_at = [1.8, 0.0, 0.9]"), ["bad.toml: look_at", "coincide"]),
+    ]:
+        bad.write_text(text)
+        result = CliRunner().invoke(main, ["simulate", str(bad), "-o", str(tmp_path / "x.mcap")])
+        assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+        for word in words:
+            assert word in result.output, (word, result.output)
 
 
 def test_help_lists_commands():

@@ -143,6 +143,36 @@ def test_replay_plot_into_a_folder_and_usage_errors(filtered, tmp_path):
     result = run("replay", out, "--plot", "-o", tmp_path / "figs")
     assert result.exit_code == 0 and (tmp_path / "figs" / "distance.png").stat().st_size > 0
     assert run("replay", out, "-o", tmp_path / "x").exit_code == 2
+    before = out.read_bytes()
+    one_line_error(run("replay", out, "--plot", "-o", out), 2, str(out), "not a folder", "-o")
+    assert out.read_bytes() == before
+
+
+def test_plotting_leaves_matplotlib_as_it_was(filtered, tmp_path):
+    """The library draws standalone figures: no pyplot, the caller's backend untouched."""
+    code = (
+        "import sys, matplotlib\n"
+        "matplotlib.use('svg')\n"
+        "from mjca.plot import plot_session\n"
+        f"written = plot_session({str(filtered[1])!r}, {str(tmp_path / 'figs')!r})\n"
+        "assert 'matplotlib.pyplot' not in sys.modules, 'pyplot imported'\n"
+        "assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()\n"
+        "print(len(written))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) == 4 and (tmp_path / "figs" / "distance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_replay_show_without_a_display_says_so(filtered, tmp_path, monkeypatch):
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    matplotlib.use("Agg", force=True)  # what matplotlib falls back to where there is no display
+    monkeypatch.setattr(plt, "show", lambda *a, **k: None)
+    result = run("replay", filtered[1], "--plot", "-o", tmp_path / "figs", "--show")
+    assert result.exit_code == 0 and (tmp_path / "figs" / "distance.png").is_file()
+    assert "warning: --show: no display here" in result.stderr
 
 
 def test_replay_text_summary(filtered):
@@ -170,7 +200,9 @@ def test_evaluate_json(filtered, bag):
     assert figures["min_distance_time_s"] == pytest.approx(0.0, abs=1e-6)
     assert figures["min_clearance_m"] is None and figures["collision"] is None  # no ground truth
     assert set(figures["time_in_state_s"]) <= set(mjca.STATES)
-    assert sum(figures["time_in_state_s"].values()) == pytest.approx(0.2, abs=1e-3)
+    # 6 frames 1/30 s apart: the last frame's state lasts until the file's last message
+    in_states = sum(figures["time_in_state_s"].values())
+    assert 5 / 30 - 1e-9 <= in_states == pytest.approx(figures["duration_s"], abs=1e-9)
     several = json.loads(run("evaluate", out, out, "--json").stdout)
     assert isinstance(several, list) and len(several) == 2 and several[0] == figures
 

@@ -46,7 +46,10 @@ class ReadLog:
 
     def note(self, path: Path, exc: BaseException) -> None:
         self.truncated = True
-        text = f"{path}: truncated or corrupt after the last readable message ({type(exc).__name__}: {exc})"
+        detail = str(exc) or ("the file ends inside a record" if type(exc).__name__ == "EndOfFile" else "")
+        text = f"{path}: truncated or corrupt after the last readable message ({type(exc).__name__}" + (
+            f": {detail})" if detail else ")"
+        )
         if text not in self.problems:
             self.problems.append(text)
 

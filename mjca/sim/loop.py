@@ -121,12 +121,16 @@ class ClosedLoop:
         self.scenario = scenario
         self.robot = robot or Robot.load(scenario.robot)
         robot = self.robot
-        self.q0 = robot.home if scenario.q0 is None else robot.check_q(scenario.q0, "robot.q0")
+        source = scenario.source or scenario.name
+        try:
+            self.q0 = robot.home if scenario.q0 is None else robot.check_q(scenario.q0, "robot.q0")
+            self.T_base_camera = look_at(scenario.camera.position, scenario.camera.look_at)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
         self.intrinsics = CameraIntrinsics.kinect_v2()
-        self.T_base_camera = look_at(scenario.camera.position, scenario.camera.look_at)
         self.pipeline_params = scenario.pipeline
         self.pipeline = Pipeline(robot, self.intrinsics, self.T_base_camera, scenario.pipeline)
-        where = f"{scenario.source or scenario.name}: [control]"
+        where = f"{source}: [control]"
         control = dict(scenario.control)
         control.setdefault("control_rate", scenario.control_rate)
         control.setdefault("rho", scenario.pipeline.rho)

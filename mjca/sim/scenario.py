@@ -68,15 +68,18 @@ def _vector(value: Any, n: int, where: str) -> np.ndarray:
 
 
 def _number(table: dict, key: str, where: str, default: float | None = None, positive: bool = True) -> float:
+    """``table[key]`` as a finite float; ``where`` names the table ("FILE: camera", or "FILE:"
+    for the top level) in the errors."""
+    name = f"{where} {key}" if where.endswith(":") else f"{where}.{key}"
     if key not in table:
         if default is None:
-            raise ValueError(f"{where}: missing key {key!r}")
+            raise ValueError(f"{where.rstrip(':')}: missing key {key!r}")
         return float(default)
     value = table[key]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{where}.{key} must be a finite number, got {value!r}")
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
     if positive and value <= 0:
-        raise ValueError(f"{where}.{key} must be > 0, got {value!r}")
+        raise ValueError(f"{name} must be > 0, got {value!r}")
     return float(value)
 
 
@@ -275,7 +278,7 @@ class Scenario:
             raise ValueError(f"{where}: seed must be an integer, got {seed!r}")
         return cls(
             name=str(raw.get("name", source.stem if source else "scenario")),
-            duration=_number(raw, "duration", where),
+            duration=_number(raw, "duration", f"{where}:"),
             seed=seed,
             robot=config,
             q0=q0,
