@@ -693,13 +693,13 @@ class Controller:
             return
         self._frame_stamp = None  # until this frame is known good
         self._pause_clear = None
+        if not hasattr(frame_result, "forces") or not hasattr(frame_result, "distance"):
+            raise ValueError(f"frame_result must have 'forces' and 'distance', got {type(frame_result).__name__}")
         if stamp is None:
             stamp = getattr(frame_result, "stamp", None)
             if stamp is None:
                 raise ValueError("stamp must be given (frame_result has no stamp)")
         stamp = _number("stamp", stamp)
-        if not hasattr(frame_result, "forces") or not hasattr(frame_result, "distance"):
-            raise ValueError(f"frame_result must have 'forces' and 'distance', got {type(frame_result).__name__}")
         forces = _check_forces(self.robot, frame_result.forces)
         dist_obj = frame_result.distance
         try:

@@ -514,6 +514,8 @@ def test_bad_inputs_raise_naming_the_argument(panda):
         ctl.update(frame(np.zeros((4, 3)), 1.0), float("nan"))
     with pytest.raises(ValueError, match="frame_result"):
         ctl.update(object(), 0.004)
+    with pytest.raises(ValueError, match="frame_result must have 'forces' and 'distance'"):
+        ctl.update(object())  # what is missing first, not its stamp
     with pytest.raises(ValueError, match="obstacles"):
         ctl.update(frame(np.zeros((4, 3)), 1.0, obstacles=np.zeros((5, 2))), 0.004)
     with pytest.raises(ValueError, match="params"):
