@@ -17,7 +17,7 @@ __all__ = ["solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "c
 # The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).
 GAINS = (
     "inertia_scale", "v_att", "rho_att", "cartesian_damping", "pinv_damping2", "posture_gain",
-    "joint_damping", "acceleration_limit", "jerk_limit", "position_margin", "dt",
+    "joint_damping", "acceleration_limit", "jerk_limit", "position_margin", "hold_time",
 )
 
 
@@ -74,8 +74,8 @@ def damped_pinv(jac, mu2):
 
 
 @njit(cache=True, nogil=True)
-def limit_velocity(qd, q, lower, upper, vmax, margin, dt):
-    """``mjca.control.limit_joint_velocity``, compiled: (n,) rad/s."""
+def limit_velocity(qd, q, lower, upper, vmax, margin, hold_time):
+    """``mjca.control.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by the caller)."""
     n = qd.shape[0]
     ratio = 0.0
     for i in range(n):
@@ -85,8 +85,8 @@ def limit_velocity(qd, q, lower, upper, vmax, margin, dt):
         v = qd[i] / ratio if ratio > 1.0 else qd[i]
         up = max(upper[i] - q[i], 0.0)
         down = max(q[i] - lower[i], 0.0)
-        cap_up = min(vmax[i] * min(up / margin, 1.0), up / dt)
-        cap_down = min(vmax[i] * min(down / margin, 1.0), down / dt)
+        cap_up = min(vmax[i] * min(up / margin, 1.0), up / hold_time)
+        cap_down = min(vmax[i] * min(down / margin, 1.0), down / hold_time)
         out[i] = max(min(v, cap_up), -cap_down)
     return out
 
@@ -152,7 +152,7 @@ def control_core(
     False, and no state is touched, when a value is not finite; qd and qdd are new arrays.
     """
     k_scale, v_att, rho_att, c_damp, mu2, w_posture = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
-    d_joint, a_max, j_max, margin, dt = gains[6], gains[7], gains[8], gains[9], gains[10]
+    d_joint, a_max, j_max, margin, hold_time = gains[6], gains[7], gains[8], gains[9], gains[10]
     nf, nq = jacobians.shape[0], jacobians.shape[2]
     j_ee = jacobians[nf - 1]
     tau_rep = np.zeros(nq)
@@ -196,7 +196,7 @@ def control_core(
     ratio = np.abs(delta).max() / (j_max * h)
     if ratio > 1.0:
         qdd = qdd_state + delta / ratio
-    qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], margin, dt)
+    qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], margin, hold_time)
     # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
     total = qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum()
     if not math.isfinite(total):

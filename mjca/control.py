@@ -497,27 +497,51 @@ def _check_forces(robot, forces) -> np.ndarray:
     return f
 
 
-def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, dt: float) -> np.ndarray:
+def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, hold_time: float) -> np.ndarray:
     """Velocity and position limits on a joint velocity command, (n_q,) rad/s.
 
     1. The whole vector is scaled down (direction kept) so that |qd_i| <= velocity_limits_i.
     2. Per joint, the velocity towards a position limit is at most
-       velocity_limits_i * clip(s / margin, 0, 1) and s / dt, s being the distance to that
-       limit (rad): full speed outside the margin, linear braking inside it, zero at (or past)
-       the limit. So q + qd dt never passes a limit, and a joint at a limit is never pushed
-       further; motion away from a limit is not restricted.
+       velocity_limits_i * clip(s / margin, 0, 1) and s / hold_time, s being the distance to
+       that limit (rad): full speed outside the margin, linear braking inside it, zero at (or
+       past) the limit. So q + qd t never passes a limit for any t <= hold_time, and a joint at
+       a limit is never pushed further; motion away from a limit is not restricted.
 
-    Args: qd, q, lower, upper, velocity_limits: (n_q,) arrays (rad, rad/s); margin > 0, rad;
-    dt > 0, s, the period the command will be held for.
+    Args:
+        qd, q, lower, upper: (n_q,) the command (rad/s), the joint positions and their limits
+            (rad); finite, lower <= upper.
+        velocity_limits: (n_q,) rad/s, > 0.
+        margin: the braking zone before each limit, rad, > 0.
+        hold_time: the longest the command may be held, s, > 0. ``Controller`` uses its
+            ``watchdog_timeout``: a command held until the watchdog would stop never takes a
+            joint past a limit, even when the next step comes late.
+
+    Raises:
+        ValueError: a shape, a non-finite value, lower > upper, or a limit, margin or
+            hold_time not > 0, naming it.
     """
     qd = np.asarray(qd, dtype=np.float64)
-    vmax = np.asarray(velocity_limits, dtype=np.float64)
-    ratio = float((np.abs(qd) / vmax).max())
+    arrays = {"qd": qd, "q": q, "lower": lower, "upper": upper, "velocity_limits": velocity_limits}
+    arrays = {name: np.asarray(value, dtype=np.float64) for name, value in arrays.items()}
+    for name, value in arrays.items():
+        if value.ndim != 1 or value.shape != qd.shape:
+            raise ValueError(f"{name} must have shape {qd.shape} like qd, got {value.shape}")
+        if not np.isfinite(value).all():
+            raise ValueError(f"{name} must be finite, got {value.tolist()}")
+    qd, q, lower, upper, vmax = arrays.values()
+    if (vmax <= 0).any():
+        raise ValueError(f"velocity_limits must be > 0, got {vmax.tolist()}")
+    if (lower > upper).any():
+        raise ValueError(f"lower must be <= upper, got lower {lower.tolist()} and upper {upper.tolist()}")
+    for name, value in (("margin", margin), ("hold_time", hold_time)):
+        if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    ratio = float((np.abs(qd) / vmax).max()) if qd.size else 0.0
     out = qd / ratio if ratio > 1.0 else qd.copy()
-    up = np.maximum(np.asarray(upper) - q, 0.0)
-    down = np.maximum(q - np.asarray(lower), 0.0)
-    cap_up = np.minimum(vmax * np.minimum(up / margin, 1.0), up / dt)
-    cap_down = np.minimum(vmax * np.minimum(down / margin, 1.0), down / dt)
+    up = np.maximum(upper - q, 0.0)
+    down = np.maximum(q - lower, 0.0)
+    cap_up = np.minimum(vmax * np.minimum(up / margin, 1.0), up / hold_time)
+    cap_down = np.minimum(vmax * np.minimum(down / margin, 1.0), down / hold_time)
     np.minimum(out, cap_up, out=out)
     np.maximum(out, -cap_down, out=out)
     return out
@@ -608,7 +632,8 @@ class Controller:
             "cartesian_damping": params.cartesian_damping, "pinv_damping2": params.pinv_damping**2,
             "posture_gain": params.posture_gain, "joint_damping": params.joint_damping,
             "acceleration_limit": params.acceleration_limit, "jerk_limit": params.jerk_limit,
-            "position_margin": params.position_margin, "dt": params.dt,
+            # the command may be held until the watchdog would stop: no joint passes a limit before
+            "position_margin": params.position_margin, "hold_time": params.watchdog_timeout,
         }
         self._gains = np.array([float(gains[name]) for name in _control_kernels.GAINS])
         self._zero3 = np.zeros(3)  # never written: keeps the kernel's argument types (writable arrays) fixed
@@ -777,6 +802,8 @@ class Controller:
             return self._stop(t, q, "numerical failure")
         except (ValueError, TypeError) as exc:  # a task giving a non-finite or malformed point, among others
             return self._stop(t, q, f"invalid value inside the controller: {exc}")
+        except Exception as exc:  # noqa: BLE001 -- whatever fails inside (a task's bug), the arm stops
+            return self._stop(t, q, f"error inside the controller: {type(exc).__name__}: {exc}")
         if command is None:
             return self._stop(t, q, "non-finite value inside the controller")
         return command

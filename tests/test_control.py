@@ -355,6 +355,32 @@ def test_limit_joint_velocity_by_hand():
     # At and past a limit: zero outward.
     out = limit_joint_velocity(np.array([1.0, -1.0]), np.array([1.0, -1.2]), lower, upper, vmax, 0.1, 0.002)
     np.testing.assert_array_equal(out, [0.0, 0.0])
+    # Held for 0.1 s: 0.02 rad from the limit allows 0.2 rad/s (the margin's ramp alone, 0.2 too
+    # at vmax 1: so take vmax 2, whose ramp allows 0.4)
+    out = limit_joint_velocity(np.array([2.0, 0.0]), np.array([0.98, 0.0]), lower, upper, np.array([2.0, 2.0]),
+                               0.1, 0.1)
+    np.testing.assert_allclose(out, [0.2, 0.0])
+
+
+@pytest.mark.parametrize(
+    "change, name",
+    [
+        (dict(qd=[np.nan, 0.0]), "qd must be finite"),
+        (dict(q=[0.0, np.inf]), "q must be finite"),
+        (dict(qd=[1.0, 0.0, 0.0]), "must have shape"),
+        (dict(velocity_limits=[-1.0, 1.0]), "velocity_limits must be > 0"),
+        (dict(lower=[0.5, -1.0], upper=[0.0, 1.0]), "lower must be <= upper"),
+        (dict(margin=0.0), "margin"),
+        (dict(hold_time=0.0), "hold_time"),
+        (dict(hold_time=float("nan")), "hold_time"),
+    ],
+)
+def test_limit_joint_velocity_rejects_bad_input(change, name):
+    args = dict(qd=[1.0, 0.0], q=[0.0, 0.0], lower=[-1.0, -1.0], upper=[1.0, 1.0], velocity_limits=[1.0, 1.0],
+                margin=0.1, hold_time=0.002)
+    args.update(change)
+    with pytest.raises(ValueError, match=name):
+        limit_joint_velocity(**args)
 
 
 # --------------------------------------------------------------------------- properties
@@ -386,6 +412,9 @@ def test_commands_finite_and_within_velocity_limits(panda, data):
             assert np.all(np.abs(cmd.qdd) <= ctl.params.acceleration_limit * (1 + 1e-12))
             nxt = q + cmd.qd * DT
             assert np.all(nxt <= panda.upper + 1e-12) and np.all(nxt >= panda.lower - 1e-12)
+            # held until the watchdog would stop (the next step late), still within the limits
+            held = q + cmd.qd * ctl.params.watchdog_timeout
+            assert np.all(held <= panda.upper + 1e-12) and np.all(held >= panda.lower - 1e-12)
             q = np.clip(nxt, panda.lower, panda.upper)
             t += DT
 
@@ -479,6 +508,14 @@ def test_non_finite_inside_gives_zero_stopped_command(panda):
         cmd = ctl.step(k * DT, panda.home)
         assert cmd.state == "stopped" and "non-finite" in cmd.reason
         assert np.array_equal(cmd.qd, np.zeros(7)) and command_is_finite(cmd)
+    def broken(t):
+        waypoints = []
+        return waypoints[int(t)]  # a task with a bug: IndexError
+
+    ctl = Controller(panda, TrajectoryTask(broken))
+    ctl.update(zero_frame(panda), 0.0)
+    cmd = ctl.step(0.0, panda.home)
+    assert cmd.state == "stopped" and "IndexError" in cmd.reason and np.array_equal(cmd.qd, np.zeros(7))
     nan_task = TrajectoryTask(lambda t: [np.nan, 0.0, 0.0])
     ctl = Controller(panda, nan_task)
     ctl.update(zero_frame(panda), 0.0)
@@ -777,7 +814,8 @@ def _core_numpy(p, robot, mass, jacobians, forces, ee, q, qd, qdd_prev, q_postur
     delta = qdd - qdd_prev
     qdd = qdd_prev + delta / max(1.0, np.abs(delta).max() / (p.jerk_limit * h))
     vmax = p.velocity_scale * robot.velocity_limits
-    qd_new = limit_joint_velocity(qd + qdd * h, q, robot.lower, robot.upper, vmax, p.position_margin, p.dt)
+    qd_new = limit_joint_velocity(qd + qdd * h, q, robot.lower, robot.upper, vmax, p.position_margin,
+                                  p.watchdog_timeout)
     return qd_new, qdd, f_att, tau_att, tau_rep, error, qdd_raw
 
 
