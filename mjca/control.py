@@ -866,13 +866,6 @@ class Controller:
             self._clear_since = t
         return t - self._clear_since >= p.clear_time
 
-    def _pinv(self, jac: np.ndarray) -> np.ndarray:
-        """The damped pseudo-inverse in numpy (the compiled ``damped_pinv`` is held to it)."""
-        # J^T (J J^T + mu^2 I)^-1 = ((J J^T + mu^2 I)^-1 J)^T: the matrix is symmetric.
-        gram = jac @ jac.T
-        gram.flat[:: gram.shape[0] + 1] += self.params.pinv_damping**2
-        return np.linalg.solve(gram, jac).T
-
     def _control(self, t: float, q: np.ndarray, h: float) -> Command | None:
         p = self.params
         robot = self.robot

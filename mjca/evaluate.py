@@ -32,6 +32,7 @@ __all__ = [
     "TRUTH_KEYS",
     "evaluate_file",
     "iter_frames",
+    "metadata_rho",
     "read_json_topic",
     "read_metadata",
 ]
@@ -307,6 +308,19 @@ def _time_in_state(times: np.ndarray, states: list[str | None], end: float | Non
     return out
 
 
+def metadata_rho(meta: dict[str, str], default: float = 0.30) -> float:
+    """The safe distance rho of a file's mjca metadata, m: ``rho``, else ``pipeline.rho``, else
+    ``default`` (where neither is a finite number > 0)."""
+    for key in ("rho", "pipeline.rho"):
+        try:
+            value = float(meta[key])
+        except (KeyError, ValueError, TypeError):
+            continue
+        if value > 0 and math.isfinite(value):
+            return value
+    return default
+
+
 def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
     """Evaluate one mjca MCAP file.
 
@@ -335,7 +349,7 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
         duration_s=None if start is None or end is None else float(end - start),
     )
     if rho is None:
-        rho = float(meta.get("rho", 0.30))
+        rho = metadata_rho(meta)
     t0 = start if start is not None else 0.0
     if distance:
         d = np.array([np.inf if m.get("min_distance_m") is None else m["min_distance_m"] for m in distance])

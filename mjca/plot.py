@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import _Source, read_metadata
+from .evaluate import _Source, metadata_rho, read_metadata
 
 __all__ = ["SessionSeries", "read_series", "plot_session", "default_plot_dir", "LIMIT_M"]
 
@@ -77,18 +77,6 @@ def default_plot_dir(path: str | Path) -> Path:
     return path.with_name(f"{stem}-plots")
 
 
-def _file_rho(path: Path) -> float:
-    meta = read_metadata(path)
-    for key in ("rho", "pipeline.rho"):
-        try:
-            value = float(meta[key])
-        except (KeyError, ValueError):
-            continue
-        if value > 0 and np.isfinite(value):
-            return value
-    return 0.30
-
-
 def plot_session(
     path: str | Path, out_dir: str | Path | None = None, *, rho: float | None = None, show: bool = False
 ) -> list[Path]:
@@ -114,7 +102,7 @@ def plot_session(
 
     series = SessionSeries(path)
     if rho is None:
-        rho = _file_rho(Path(path))
+        rho = metadata_rho(read_metadata(path))
     out = default_plot_dir(path) if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []

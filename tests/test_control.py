@@ -751,13 +751,14 @@ def test_compiled_step_kernels_equal_their_numpy_forms(panda):
     from mjca.control import limit_joint_velocity
 
     rng = np.random.default_rng(3)
-    ctl = Controller(panda, HoldTask(panda.end_effector(panda.home)))
     for _ in range(50):
         q = rng.uniform(panda.lower, panda.upper)
         _, jacobians, mass = panda.dynamics(q)
         b = rng.normal(size=panda.nq) * 10
         np.testing.assert_allclose(ck.solve_spd(mass, b), np.linalg.solve(mass, b), rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(ck.damped_pinv(jacobians[-1], 0.01**2), ctl._pinv(jacobians[-1]), atol=1e-10)
+        j = jacobians[-1]  # the damped pseudo-inverse J^T (J J^T + mu^2 I)^-1, written out
+        np.testing.assert_allclose(ck.damped_pinv(j, 0.01**2), j.T @ np.linalg.inv(j @ j.T + 0.01**2 * np.eye(3)),
+                                   atol=1e-10)
         qd = rng.normal(size=panda.nq) * 3
         near = np.where(rng.random(panda.nq) < 0.3, panda.upper - rng.uniform(0, 0.15, panda.nq), q)
         vmax = 0.9 * panda.velocity_limits

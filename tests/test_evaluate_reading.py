@@ -244,3 +244,13 @@ def test_mjca_output_cut_after_three_chunks(tiny_run, tmp_path):
     assert json.loads(result.stdout)["frames"] == f.frames and json.loads(result.stdout)["truncated"] is True
     result = CliRunner().invoke(main, ["evaluate", str(part)])
     assert result.exit_code == 0 and "truncated or damaged: the figures are from its readable part" in result.stderr
+
+
+def test_metadata_rho_falls_back_in_order():
+    from mjca.evaluate import metadata_rho
+
+    assert metadata_rho({"rho": "0.25", "pipeline.rho": "0.4"}) == 0.25
+    assert metadata_rho({"pipeline.rho": "0.4"}) == 0.4
+    assert metadata_rho({"rho": "nan", "pipeline.rho": "0.4"}) == 0.4  # not a usable distance
+    assert metadata_rho({"rho": "-1"}) == 0.30 and metadata_rho({}) == 0.30
+    assert metadata_rho({"rho": "abc"}, default=0.5) == 0.5

@@ -898,10 +898,10 @@ class SessionWriter:
             if j.parent in self._links and j.child in self._links
         ]
 
-        import mjca  # lazily: mjca imports the io package
+        from .. import __version__
 
         self._metadata: dict[str, str] = {
-            "mjca_version": mjca.__version__,
+            "mjca_version": __version__,
             "robot": robot.name,
             "urdf": str(robot.config.urdf_path),
             "input": "" if input_file is None else os.fspath(input_file),
@@ -940,7 +940,7 @@ class SessionWriter:
         self._temp, self._file = self._open_temp()
         try:
             self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-            self._writer.start(profile="", library=f"mjca {mjca.__version__}")
+            self._writer.start(profile="", library=f"mjca {__version__}")
         except BaseException:
             self._discard()
             raise
