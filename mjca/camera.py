@@ -107,8 +107,17 @@ class CameraIntrinsics:
         return out
 
     def project(self, points_camera: np.ndarray) -> np.ndarray:
-        """Project (N, 3) camera-frame points (m, z > 0) to (N, 2) pixels (u, v), distortion applied."""
+        """Project (N, 3) camera-frame points (m, z > 0) to (N, 2) pixels (u, v), distortion applied.
+
+        Raises ``ValueError`` for a wrong shape, a non-finite point or one with z <= 0.
+        """
         p = np.asarray(points_camera, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points_camera must have shape (N, 3), got {p.shape}")
+        bad = ~np.isfinite(p).all(axis=1) | ~(p[:, 2] > 0)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"points_camera must be finite with z > 0; row {row} is {p[row].tolist()}")
         x = p[:, 0] / p[:, 2]
         y = p[:, 1] / p[:, 2]
         xd, yd = _distort_normalised(x, y, self.distortion)
@@ -247,7 +256,7 @@ def flying_pixel_mask(
     Returns:
         (H, W) bool, True for valid pixels to keep; invalid pixels are False.
     """
-    if abs_threshold < 0 or rel_threshold < 0 or not 0.0 <= max_fraction <= 1.0:
+    if not (abs_threshold >= 0 and rel_threshold >= 0 and 0.0 <= max_fraction <= 1.0):  # NaN fails too
         raise ValueError(
             "flying_pixel_mask needs abs_threshold >= 0, rel_threshold >= 0 and "
             f"0 <= max_fraction <= 1, got {abs_threshold!r}, {rel_threshold!r}, {max_fraction!r}"

@@ -38,7 +38,8 @@ def crop_mask(points_base: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> 
     hi = np.asarray(upper, dtype=np.float64)
     if lo.shape != (3,) or hi.shape != (3,) or not (lo < hi).all():
         raise ValueError(f"crop box needs lower < upper, each (3,), got lower={lo}, upper={hi}")
-    return np.all((points_base >= lo) & (points_base <= hi), axis=1)
+    points = check_points(points_base, "points_base")
+    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def voxel_downsample(
@@ -74,7 +75,8 @@ def voxel_downsample(
 
 
 def mean_neighbor_distances(points: np.ndarray, neighbors: int) -> np.ndarray:
-    """(N,) d_i: mean Euclidean distance from each point to its ``neighbors`` nearest points.
+    """(N,) d_i, m: mean Euclidean distance from each of the (N, 3) ``points`` (m) to its
+    ``neighbors`` nearest points.
 
     The point itself is counted among them (at distance 0), as Open3D's KNN search returns
     it; a cloud of fewer points uses all of them.

@@ -288,6 +288,11 @@ class SavitzkyGolay:
     A ring buffer of the last ``window`` samples; no allocation per sample. Before ``window``
     samples have arrived, the missing older ones are the value given to ``reset`` (zero by
     default: a controller at rest).
+
+    Args:
+        window: W, the number of samples fitted (odd, > order). order: the polynomial's
+            degree. dim: the length of each sample vector (the controller: n_q joint
+            accelerations, rad/s^2; the filter is unit-agnostic).
     """
 
     def __init__(self, window: int, order: int, dim: int):
@@ -320,10 +325,14 @@ class SavitzkyGolay:
     def push(self, sample: np.ndarray) -> np.ndarray:
         """Add the newest (dim,) sample and return the filtered value at it, (dim,).
 
-        The returned array is reused by the next call: copy it to keep it.
+        The returned array is reused by the next call: copy it to keep it. Raises
+        ``ValueError`` for a wrong shape or a non-finite value (the history is unchanged).
         """
+        value = np.asarray(sample, dtype=np.float64)
+        if value.shape not in ((self.dim,), ()) or not np.isfinite(value).all():
+            raise ValueError(f"sample must be ({self.dim},) finite values, got {value.tolist()}")
         self._newest = (self._newest + 1) % self.window
-        self._buffer[self._newest] = sample
+        self._buffer[self._newest] = value
         np.dot(self._table[self._newest], self._buffer, out=self._out)
         return self._out
 
@@ -358,10 +367,12 @@ class HoldTask:
         return cls(robot.end_effector(robot.check_q(q, "q")))
 
     def desired(self, task_time: float) -> np.ndarray:
+        """(3,) the target, base frame, m, at any task time (s)."""
         _task_time(task_time)
         return self.target.copy()
 
     def velocity(self, task_time: float) -> np.ndarray:
+        """(3,) zeros, m/s: the target does not move."""
         _task_time(task_time)
         return np.zeros(3)
 
@@ -422,6 +433,7 @@ class PolygonTask:
         return k, min(max(phase - k, 0.0), 1.0)
 
     def desired(self, task_time: float) -> np.ndarray:
+        """(3,) the point on the polygon at task time (s), base frame, m."""
         k, frac = self._edge(task_time)
         start, end = self.vertices[k], self.vertices[(k + 1) % self.sides]
         return start + frac * (end - start)
@@ -458,9 +470,11 @@ class TrajectoryTask:
         self.step = _number("step", step, positive=True)
 
     def desired(self, task_time: float) -> np.ndarray:
+        """(3,) ``fn(task_time)``, base frame, m (checked: a ``ValueError`` names a bad one)."""
         return _vector3("fn(task_time)", self.fn(_task_time(task_time)))
 
     def velocity(self, task_time: float) -> np.ndarray:
+        """(3,) the given ``velocity(task_time)``, else a central difference of ``fn``, m/s."""
         t = _task_time(task_time)
         if self._velocity is not None:
             return _vector3("velocity(task_time)", self._velocity(t))

@@ -16,11 +16,19 @@ def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
-    """(N, 3) points in frame a from (N, 3) points in frame b: p_a = T_a_b @ p_b."""
+    """(N, 3) points in frame a from (N, 3) points in frame b (m): p_a = T_a_b @ p_b.
+
+    ``T_a_b``: (4, 4) homogeneous transform. Raises ``ValueError`` for a wrong shape or a
+    non-finite value in either.
+    """
     T = np.asarray(T_a_b, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"T_a_b must be a finite (4, 4) transform, got shape {T.shape}")
-    return points_b @ T[:3, :3].T + T[:3, 3]
+        shown = T.tolist() if T.shape == (4, 4) else f"shape {T.shape}"
+        raise ValueError(f"T_a_b must be a finite (4, 4) transform, got {shown}")
+    points = np.asarray(points_b, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_b must have shape (N, 3), got {points.shape}")
+    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def check_transform(T: np.ndarray, name: str) -> np.ndarray:
@@ -37,14 +45,20 @@ def check_transform(T: np.ndarray, name: str) -> np.ndarray:
 
 
 def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_base_camera of an optical camera frame (x right, y down, z forward) at ``position``
-    looking at ``target``, with ``up`` (base frame) pointing up in the image.
+    """(4, 4) T_base_camera of an optical camera frame (x right, y down, z forward) at
+    ``position`` looking at ``target``, with ``up`` pointing up in the image.
 
-    Raises ``ValueError`` when the viewing direction is parallel to ``up`` or zero.
+    Args: position, target: (3,) base frame, m. up: (3,) a base-frame direction.
+
+    Raises ``ValueError`` for a non-finite or wrongly shaped argument, and when the viewing
+    direction is parallel to ``up`` or zero.
     """
-    p = np.asarray(position, dtype=np.float64)
-    t = np.asarray(target, dtype=np.float64)
-    u = np.asarray(up, dtype=np.float64)
+    vectors = {"position": position, "target": target, "up": up}
+    for name, value in vectors.items():
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.shape != (3,) or not np.isfinite(arr).all():
+            raise ValueError(f"look_at: {name} must be 3 finite numbers, got {arr.tolist()}")
+    p, t, u = (np.asarray(v, dtype=np.float64) for v in vectors.values())
     forward = t - p
     norm = np.linalg.norm(forward)
     if norm < 1e-9:

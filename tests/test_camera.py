@@ -113,6 +113,27 @@ def test_bad_depth_raises():
         depth_to_points(np.ones((18, 24)), intr, mask=np.ones((18, 24), dtype=np.uint8))
 
 
+def test_bad_points_and_thresholds_raise_naming_them():
+    from mjca.transforms import look_at, transform_points
+
+    intr = small_intrinsics()
+    for bad in ([[0.1, 0.0, 0.0]], [[np.nan, 0.0, 1.0]], [[0.0, 0.0, -1.0]]):
+        with pytest.raises(ValueError, match="points_camera must be finite with z > 0"):
+            intr.project(np.array(bad))
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        intr.project(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="abs_threshold"):
+        flying_pixel_mask(np.ones((18, 24)), abs_threshold=float("nan"))
+    with pytest.raises(ValueError, match="position must be 3 finite numbers"):
+        look_at((np.nan, 0.0, 1.0), (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="points_b"):
+        transform_points(np.eye(4), np.zeros((3, 2)))
+    T = np.eye(4)
+    T[0, 3] = np.inf
+    with pytest.raises(ValueError, match="T_a_b must be a finite"):
+        transform_points(T, np.zeros((1, 3)))
+
+
 def test_flying_pixel_mask_removes_mixed_pixels_at_an_edge():
     h, w = 40, 60
     depth = np.full((h, w), 1.0)

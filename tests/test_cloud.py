@@ -17,6 +17,11 @@ def test_crop_against_loop(rng):
     np.testing.assert_array_equal(crop_mask(pts, lo, hi), expected)
     with pytest.raises(ValueError, match="lower < upper"):
         crop_mask(pts, hi, lo)
+    pts[7, 1] = np.nan
+    with pytest.raises(ValueError, match="points_base must be finite; row 7"):
+        crop_mask(pts, lo, hi)
+    with pytest.raises(ValueError, match="points_base must have shape"):
+        crop_mask(pts[:, :2], lo, hi)
 
 
 def test_voxel_anchored_grid_against_brute_force(rng):

@@ -157,6 +157,13 @@ def test_savgol_bad_arguments():
         savgol_coefficients(5, -1)
     with pytest.raises(ValueError, match="window"):
         savgol_coefficients(5.0, 2)
+    sg = SavitzkyGolay(5, 2, 2)
+    first = sg.push(np.array([1.0, 2.0])).copy()
+    for bad in ([np.nan, 0.0], [1.0, 2.0, 3.0]):
+        with pytest.raises(ValueError, match="sample"):
+            sg.push(np.array(bad))
+    sg.reset()
+    np.testing.assert_array_equal(sg.push(np.array([1.0, 2.0])), first)  # a rejected sample left no trace
 
 
 # --------------------------------------------------------------------------- tasks

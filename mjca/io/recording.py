@@ -166,7 +166,9 @@ _HINT_INTRINSICS = "give the intrinsics (--intrinsics FILE.toml)"
 def joint_state_json(
     stamp_ns: int, names: Sequence[str], position: Sequence[float], velocity: Sequence[float] | None = None
 ) -> bytes:
-    """One ``mjca.JointState`` message (JSON bytes) for a writer."""
+    """One ``mjca.JointState`` message (JSON bytes) for a writer: ``stamp_ns`` (ns, >= 0),
+    joint ``names``, ``position`` (rad, or m for a prismatic joint) and optional ``velocity``
+    (rad/s or m/s), one value per name."""
     stamp_ns = int(stamp_ns)
     if stamp_ns < 0:
         raise ValueError(f"stamp_ns must be >= 0, got {stamp_ns}")

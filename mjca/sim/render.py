@@ -19,7 +19,8 @@ __all__ = ["DepthRenderer", "robot_meshes_base"]
 
 
 def robot_meshes_base(robot: Robot, q: np.ndarray) -> list[trimesh.Trimesh]:
-    """The robot's envelope-link collision parts posed at configuration q, base frame, m."""
+    """The robot's envelope-link collision parts posed at configuration q ((n_q,) rad), as
+    trimesh meshes in the base frame, m."""
     poses = robot.link_poses(q, list(robot.collision_meshes))
     out = []
     for link, parts in robot.collision_meshes.items():
