@@ -310,7 +310,7 @@ def replay_command(file, plot, out_dir, show, rho):
     header = f"{'t_s':>9}  {'min_distance_m':>14}  {'segment':<34}  {'obstacles':>9}  {'max_force_N':>11}  state"
     count = 0
     try:
-        for record in iter_frames(file):
+        for record in iter_frames(file, on_truncated=_warn):
             if count == 0:
                 click.echo(header)
             count += 1
@@ -337,6 +337,7 @@ min_distance_m, min_distance_time_s, min_distance_segment, time_in_state_s (stat
 and, where the file carries a simulation's ground truth (/sim/clearance), min_clearance_m,
 min_clearance_time_s, collision, static_clearance_m, return_error_m, max_tracking_error_m,
 perception_error_p95_m, avoid_entries. A figure that does not apply is null (- in the table).
+A truncated or damaged file is scored on its readable part (truncated = true, with a warning).
 
 \b
 Examples:

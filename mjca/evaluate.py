@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -186,11 +186,13 @@ class FrameRecord:
     max_force_n: float | None
 
 
-def iter_frames(path: str | Path) -> Iterator[FrameRecord]:
+def iter_frames(
+    path: str | Path, *, on_truncated: Callable[[str], None] | None = None
+) -> Iterator[FrameRecord]:
     """The frames of an mjca output in log-time order, streamed (bounded memory).
 
-    A truncated file gives the frames of its readable part; ``ValueError`` where that part holds
-    no frame.
+    A truncated file gives the frames of its readable part, then ``on_truncated(message)``
+    (one line naming the file) is called; ``ValueError`` where that part holds no frame.
     """
     source = _Source(path)
     topics = ["/mjca/distance", "/mjca/joint_forces"]
@@ -234,6 +236,8 @@ def iter_frames(path: str | Path) -> Iterator[FrameRecord]:
             yield done
     if yielded == 0 and source.truncated:
         raise ValueError(source.missing("/mjca/distance"))
+    if source.truncated and on_truncated is not None:
+        on_truncated(f"{source.path}: truncated or damaged: these are the frames of its readable part")
 
 
 def _none_if_inf(value: float | None) -> float | None:

@@ -244,6 +244,11 @@ def test_mjca_output_cut_after_three_chunks(tiny_run, tmp_path):
     assert json.loads(result.stdout)["frames"] == f.frames and json.loads(result.stdout)["truncated"] is True
     result = CliRunner().invoke(main, ["evaluate", str(part)])
     assert result.exit_code == 0 and "truncated or damaged: the figures are from its readable part" in result.stderr
+    result = CliRunner().invoke(main, ["replay", str(part)])
+    assert result.exit_code == 0 and len(result.stdout.splitlines()) == 1 + f.frames  # a header, then the frames
+    assert f"warning: {part}: truncated or damaged: these are the frames of its readable part" in result.stderr
+    whole_replay = CliRunner().invoke(main, ["replay", str(tiny_run)])
+    assert whole_replay.exit_code == 0 and "warning" not in whole_replay.stderr
 
 
 def test_metadata_rho_falls_back_in_order():
