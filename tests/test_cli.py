@@ -70,3 +70,29 @@ def test_help_lists_commands():
     assert result.exit_code == 0
     for command in ("demo", "simulate", "filter", "replay", "evaluate", "info"):
         assert command in result.output
+
+
+def test_demo_on_one_short_scenario_simulates_filters_scores_and_plots(tmp_path):
+    from mjca.evaluate import read_json_topic
+
+    scenario = tmp_path / "tiny.toml"
+    scenario.write_text(TINY)
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(main, ["demo", "--scenario", str(scenario), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    simulated, filtered = out / "tiny.mcap", out / "tiny.mjca.mcap"
+    assert simulated.is_file() and filtered.is_file()
+    for name in ("distance.png", "trajectory.png", "forces.png", "commands.png"):
+        assert (out / "tiny-plots" / name).read_bytes()[:4] == b"\x89PNG", name
+    cells = [re.split(r"\s{2,}", line.strip()) for line in result.stdout.splitlines() if line[:1] not in ("", "-")]
+    rows = {row[0]: row[1] for row in cells if len(row) == 2}
+    # a 5 cm sphere 0.35 m beside the hand, whose capsule has radius 0.09 (no paper figure: not exp1/exp2)
+    clearance = re.fullmatch(r"([0-9.]+) m", rows["closest true clearance"])
+    assert clearance and abs(float(clearance.group(1)) - (0.35 - 0.09 - 0.05)) < 0.01
+    assert rows["collision"] == "no" and "paper" not in result.stdout.split("figure", 1)[1]
+    # the filter, run on the recording, saw what the closed loop saw: frame by frame
+    t_loop, loop = read_json_topic(simulated, "/mjca/distance")
+    t_filt, filt = read_json_topic(filtered, "/mjca/distance")
+    assert len(filt) == len(loop) == 10
+    worst = max(abs(a["min_distance_m"] - b["min_distance_m"]) for a, b in zip(loop, filt))
+    assert rows["filter replay |d difference|"] == f"{worst:.9f} m" and worst < 1e-9

@@ -21,7 +21,7 @@ from mjca.evaluate import read_json_topic, read_metadata
 from mjca.plot import SessionSeries
 from mjca_cli.main import main
 from recording_fixtures import ros_image, write_bag
-from session_fixtures import CAMERA_FRAME, DEPTH_TOPIC, INFO_TOPIC, demo_messages, write_demo_bag
+from session_fixtures import CAMERA_FRAME, DEPTH_TOPIC, GAPS, INFO_TOPIC, demo_messages, write_demo_bag
 
 FAST = ["--robot-meshes", "none"]
 
@@ -182,7 +182,11 @@ def test_replay_text_summary(filtered):
     lines = result.stdout.splitlines()
     assert lines[0].split()[:2] == ["t_s", "min_distance_m"] and len(lines) == 7
     first = lines[1].split()
-    assert first[0] == "0.000" and first[1] == "0.1202" and "panda_link7" in lines[1] and first[-1] == "avoid"
+    _, messages = read_json_topic(out, "/mjca/distance")
+    # the first render's sphere is GAPS[0] from the wrist's envelope; voxel centroids sit < 1 cm inside
+    assert abs(messages[0]["min_distance_m"] - GAPS[0]) < 0.01
+    assert first[0] == "0.000" and first[1] == f"{messages[0]['min_distance_m']:.4f}"
+    assert "panda_link7" in lines[1] and first[-1] == "avoid"
 
 
 def test_evaluate_json(filtered, bag):
@@ -212,7 +216,10 @@ def test_evaluate_table(filtered):
     result = run("evaluate", out)
     assert result.exit_code == 0
     rows = {line.split()[0]: line.split()[1:] for line in result.stdout.splitlines()[1:]}
-    assert rows["frames"] == ["6"] and rows["min_distance_m"] == ["0.1202"] and rows["collision"] == ["-"]
+    _, messages = read_json_topic(out, "/mjca/distance")
+    nearest = min(m["min_distance_m"] for m in messages)
+    assert abs(nearest - min(GAPS)) < 0.01  # the renders' closest sphere
+    assert rows["frames"] == ["6"] and rows["min_distance_m"] == [f"{nearest:.4f}"] and rows["collision"] == ["-"]
 
 
 def test_evaluate_and_replay_bad_files(tmp_path):
@@ -502,8 +509,8 @@ def test_sigint_to_a_running_filter(tmp_path, panda):
     out = tmp_path / "long.mjca.mcap"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     mjca_exe = Path(sys.executable).with_name("mjca")
-    # 20 kHz control: about 660 controller steps a frame, so that the run lasts well over a second
-    process = subprocess.Popen([str(mjca_exe), "filter", str(bag.folder), *FAST, "--control-rate", "20000"],
+    # 50 kHz control: about 1650 controller steps a frame, so that the run lasts some seconds
+    process = subprocess.Popen([str(mjca_exe), "filter", str(bag.folder), *FAST, "--control-rate", "50000"],
                                stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -511,7 +518,7 @@ def test_sigint_to_a_running_filter(tmp_path, panda):
         while not list(tmp_path.glob(".long.mjca.mcap.partial-*")) and process.poll() is None:
             assert time.monotonic() < deadline, "the output was never started"
             time.sleep(0.02)
-        time.sleep(0.15)
+        time.sleep(0.5)  # some frames done, most to come
         process.send_signal(signal.SIGINT)
         stdout, stderr = process.communicate(timeout=60)
     finally:
@@ -521,7 +528,7 @@ def test_sigint_to_a_running_filter(tmp_path, panda):
     assert "Traceback" not in stderr and "interrupted:" in stderr and "complete = false" in stderr
     meta = read_metadata(out)
     kept = int(meta["frames"])
-    assert meta["complete"] == "false" and 0 <= kept < 60
+    assert meta["complete"] == "false" and 1 <= kept < 60
     assert f"keeps the {kept} frames" in stderr
     _, distance = read_json_topic(out, "/mjca/distance")
     assert len(distance) == kept

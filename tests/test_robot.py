@@ -16,6 +16,7 @@ def test_bundled_panda(panda):
     assert panda.nq == 7 and panda.joint_names[0] == "panda_joint1"
     assert panda.skeleton_frames[-1] == "panda_hand_tcp"
     assert panda.radii.shape == (len(panda.skeleton_frames) - 1,)
+    # Franka Emika's published joint limits (datasheet), which the URDF states
     np.testing.assert_allclose(panda.velocity_limits, [2.175] * 4 + [2.61] * 3)
     assert panda.lower[3] == pytest.approx(-3.0718) and panda.upper[5] == pytest.approx(3.7525)
     assert "site-packages" in str(panda.config.urdf_path) or panda.config.urdf_path.is_file()
@@ -52,6 +53,39 @@ def test_skeleton_jacobians_against_finite_differences(panda, rng):
         dq[i] = h
         fd = (panda.skeleton_points(q + dq) - panda.skeleton_points(q - dq)) / (2 * h)
         np.testing.assert_allclose(jac[:, :, i], fd, atol=1e-7)
+
+
+def test_mass_matrix_against_the_kinetic_energy_from_yourdfpy(panda, rng):
+    """1/2 qd^T M(q) qd (Pinocchio's CRBA) equals the links' kinetic energy computed without
+    Pinocchio: yourdfpy's link poses, finite-differenced along qd, and the URDF's inertials."""
+    urdf = panda.urdf
+    base = urdf.base_link
+    links = [link for link in urdf.robot.links if link.inertial is not None and link.inertial.mass > 0]
+    assert len(links) >= 8
+
+    def com_frames(q):
+        cfg = panda.full_configuration(q)
+        urdf.update_cfg({name: cfg[name] for name in urdf.actuated_joint_names})
+        frames = {}
+        for link in links:
+            origin = link.inertial.origin if link.inertial.origin is not None else np.eye(4)
+            frames[link.name] = urdf.get_transform(link.name, base) @ origin
+        return frames
+
+    h = 1e-6
+    for _ in range(10):
+        q = random_q(panda, rng)
+        qd = rng.normal(size=panda.nq)
+        plus, minus, here = com_frames(q + h * qd), com_frames(q - h * qd), com_frames(q)
+        energy = 0.0
+        for link in links:
+            v = (plus[link.name][:3, 3] - minus[link.name][:3, 3]) / (2 * h)
+            rotation = here[link.name][:3, :3]
+            spin = (plus[link.name][:3, :3] - minus[link.name][:3, :3]) / (2 * h) @ rotation.T  # [w]x
+            w = np.array([spin[2, 1], spin[0, 2], spin[1, 0]])
+            inertia_base = rotation @ np.asarray(link.inertial.inertia) @ rotation.T
+            energy += 0.5 * link.inertial.mass * v @ v + 0.5 * w @ inertia_base @ w
+        assert 0.5 * qd @ panda.mass_matrix(q) @ qd == pytest.approx(energy, rel=1e-6)
 
 
 def test_mass_matrix_is_symmetric_positive_definite(panda, rng):
