@@ -378,7 +378,9 @@ def test_a_simulator_recording_is_filtered_like_a_capture(simulated):
         assert [(m[0], m[1], m[5]) for m in out[topic]] == [(m[0], m[1], m[5]) for m in source[topic]]
     assert len(out["/mjca/distance"]) == summary.frames
     figures = evaluate_file(summary.output)
-    assert figures.min_clearance_m is not None and figures.collision is not None
+    clearance = [m[6]["clearance_m"] for m in out["/sim/clearance"] if m[6]["clearance_m"] is not None]
+    assert figures.min_clearance_m == pytest.approx(min(clearance), abs=1e-12)
+    assert figures.collision is any(m[6]["collision"] for m in out["/sim/clearance"])
     assert figures.frames == summary.frames
 
 

@@ -46,9 +46,12 @@ def test_short_scenario_records_inputs_outputs_and_truth(short_run):
     assert topics["/mjca/obstacles"] == "foxglove.PointCloud"
     _, truth = read_json_topic(out, SIM_TOPICS["clearance"])
     assert len(truth) == summary.steps
-    # the sphere comes within rho of the hand: the controller must have entered avoidance
+    # the sphere comes within rho of the hand once: one approach costs one entry into
+    # avoidance (SPEC 7: no chatter of returns and pushes)
     figures = evaluate_file(out)
-    assert figures.avoid_entries >= 1 and figures.collision is False
+    states = [m["state"] for m in truth]
+    assert "avoid" in states and figures.collision is False
+    assert figures.avoid_entries == 1 == sum(a != "avoid" and b == "avoid" for a, b in zip(states, states[1:]))
     assert figures.min_clearance_m == pytest.approx(summary.min_clearance_m)
     assert read_metadata(out)["complete"] == "true"
 

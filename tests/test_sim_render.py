@@ -55,7 +55,11 @@ def test_noise_model(rng):
     edge = noisy[:, 49:51]
     mixed = (edge > 2.05) & (edge < 2.95)
     assert 0.2 < mixed.mean() < 0.8  # flying pixels at the depth edge, about half of them
-    assert 0.0005 < (noisy == 0).mean() < 0.01  # drop-outs
+    # drop-outs: a binomial count (the model's 0.3 % of the 10^4 pixels, about 30 +- 5.5)
+    from scipy.stats import binom
+
+    low, high = binom.ppf([1e-6, 1 - 1e-6], z.size, noise.dropout_probability)
+    assert low <= int((noisy == 0).sum()) <= high
     grazing = noise.apply(z, np.full_like(z, 0.1), rng)
     assert (grazing == 0).all()
     mm = to_millimetres(np.array([[0.0, 1.2344, np.nan, 70.0]]))
