@@ -168,3 +168,47 @@ def test_dynamics_in_one_pass_equals_the_separate_calls(panda, rng):
         np.testing.assert_allclose(skeleton, panda.skeleton_points(q), atol=1e-12)
         np.testing.assert_allclose(jacobians, panda.skeleton_jacobians(q), atol=1e-12)
         np.testing.assert_allclose(mass, panda.mass_matrix(q), atol=1e-12)
+
+
+def test_arm_joints_in_another_order_than_the_urdf(tmp_path, panda, rng):
+    """A configuration may list the arm joints in any order: q, limits, Jacobian columns, M(q)
+    and the controller's commands follow that order (the Panda with its joints listed shuffled
+    is the oracle, its q permuted)."""
+    order = [3, 0, 6, 1, 5, 2, 4]  # position in the shuffled q -> the Panda's joint index
+    names = ", ".join(f'"panda_joint{i + 1}"' for i in order)
+    home = ", ".join(str(v) for v in panda.home[order])
+    path = write_config(tmp_path, **{
+        '''arm_joints = ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4",
+              "panda_joint5", "panda_joint6", "panda_joint7"]''': f"arm_joints = [{names}]",
+        "home = [0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785]": f"home = [{home}]",
+    })
+    shuffled = mjca.Robot.load(path)
+    assert shuffled.joint_names == tuple(panda.joint_names[i] for i in order)
+    assert not shuffled._identity_order  # the reordering path runs
+    np.testing.assert_array_equal(shuffled.lower, panda.lower[order])
+    np.testing.assert_array_equal(shuffled.velocity_limits, panda.velocity_limits[order])
+    for _ in range(5):
+        q = random_q(panda, rng)
+        qs = q[order]
+        np.testing.assert_allclose(shuffled.skeleton_points(qs), panda.skeleton_points(q), atol=1e-12)
+        np.testing.assert_allclose(shuffled.skeleton_jacobians(qs), panda.skeleton_jacobians(q)[..., order], atol=1e-12)
+        np.testing.assert_allclose(shuffled.mass_matrix(qs), panda.mass_matrix(q)[np.ix_(order, order)], atol=1e-12)
+        _, jac_s, mass_s = shuffled.dynamics(qs)
+        _, jac_p, mass_p = panda.dynamics(q)
+        np.testing.assert_allclose(jac_s, jac_p[..., order], atol=1e-12)
+        np.testing.assert_allclose(mass_s, mass_p[np.ix_(order, order)], atol=1e-12)
+    # the compiled controller step, fed the same frame: the same command, in the listed order
+    forces = np.zeros((len(panda.skeleton_frames), 3))
+    forces[-1] = [0.0, 0.0, 30.0]
+    frame = type("Frame", (), {"forces": forces, "distance": 0.1, "obstacles": np.array([[0.4, 0.0, 0.3]])})()
+    q = panda.home.copy()
+    commands = []
+    for robot, q0 in ((panda, q), (shuffled, q[order])):
+        controller = mjca.Controller(robot, mjca.HoldTask.from_configuration(robot, q0))
+        controller.update(frame, 0.0)
+        for k in range(20):
+            command = controller.step(0.002 * k, q0)
+        commands.append(command)
+    assert commands[0].state == commands[1].state == "avoid"
+    assert np.abs(commands[0].qd).max() > 1e-3
+    np.testing.assert_allclose(commands[1].qd, commands[0].qd[order], atol=1e-12)
