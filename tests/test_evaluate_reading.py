@@ -14,27 +14,10 @@ from mjca_cli.main import main
 
 from mjca.evaluate import _time_in_state, evaluate_file, iter_frames
 from mjca.plot import SessionSeries
+from test_cli import TINY  # the short hold scenario (0.3 s, a sphere beside the hand)
 
 T0 = 10_000_000_000  # ns: the hand-built files start at 10 s of log time
 MS = 1_000_000
-
-TINY = """
-name = "tiny"
-duration = 0.3
-seed = 0
-[robot]
-config = "panda"
-[camera]
-position = [1.8, 0.0, 0.9]
-look_at = [0.4, 0.0, 0.4]
-noise = "none"
-[task]
-type = "hold"
-[[obstacles]]
-shape = "sphere"
-radius = 0.05
-path = [[0.0, 0.46, 0.35, 0.45]]
-"""
 
 
 def write_session(path: Path, messages, chunk_size: int = 1024 * 1024) -> Path:
