@@ -175,6 +175,9 @@ class SessionSummary:
         truncated: the recording did not read to its end (salvaged). messages_recovered:
             messages readable in it.
         min_distance_m: the smallest per-frame minimum distance (None: no obstacle point).
+        frames_outside_workspace: frames processed without a single point inside the
+            workspace crop box, the robot's own included: a camera pose that is wrong (not in
+            metres, another camera's) or a camera that looks away.
         complete: the output holds the whole session (False after an interrupt or error;
             None before ``run`` ends).
         elapsed_s: wall time of ``run``. processing_s: time in the pipeline, s.
@@ -197,6 +200,7 @@ class SessionSummary:
     truncated: bool = False
     messages_recovered: int = 0
     min_distance_m: float | None = None
+    frames_outside_workspace: int = 0
     complete: bool | None = None
     elapsed_s: float = 0.0
     processing_s: float = 0.0
@@ -452,6 +456,8 @@ class FilterSession:
                             writer.write_command(stamp, names, command.qd, command.state)
                             summary.commands += 1
                             summary.frames += 1
+                            if result.counts.get("crop", 1) == 0:
+                                summary.frames_outside_workspace += 1
                             if math.isfinite(result.distance.distance):
                                 min_distance = min(min_distance, float(result.distance.distance))
                                 summary.min_distance_m = min_distance
@@ -508,6 +514,16 @@ class FilterSession:
             warnings.append(
                 f"{s.joint_states_ignored} joint-state messages ignored (without all of the robot's joints, "
                 "malformed or stamped 0)"
+            )
+        if s.frames_outside_workspace:
+            box = f"{list(self.params.crop_lower)} to {list(self.params.crop_upper)} m"
+            where = "from the recording's TF" if self.camera_pose_source == "tf" else "given"
+            which = "no frame" if s.frames_outside_workspace == s.frames else (
+                f"{s.frames_outside_workspace} of {s.frames} frames")
+            warnings.append(
+                f"{which} had a point inside the workspace crop box ({box}, base frame), not even the "
+                f"robot's own: check the camera pose (T_base_camera, {where}; in metres) "
+                "and the crop box"
             )
         if self.control_params.rho != self.params.rho:
             warnings.append(

@@ -355,6 +355,23 @@ def test_a_failure_before_the_first_frame_leaves_an_existing_output_as_it_was(tm
     assert line.endswith("no output was written") and not out.exists()
 
 
+def test_a_camera_pose_in_millimetres_is_flagged(tmp_path, panda):
+    from scipy.spatial.transform import Rotation
+
+    bag = write_demo_bag(tmp_path / "mm", panda, 2)
+    q = Rotation.from_matrix(bag.T_base_camera[:3, :3]).as_quat()
+    pose = tmp_path / "pose.toml"
+    t = bag.T_base_camera[:3, 3]
+    pose.write_text(f"translation = {(t * 1000).tolist()}\nquaternion_xyzw = {q.tolist()}\n")
+    result = run("filter", bag.folder, *FAST, "--camera-pose", pose)
+    assert result.exit_code == 0, result.output
+    assert "no frame had a point inside the workspace crop box" in result.stderr
+    assert "check the camera pose (T_base_camera, given; in metres)" in result.stderr
+    pose.write_text(f"translation = {t.tolist()}\nquaternion_xyzw = {q.tolist()}\n")  # metres: no warning
+    result = run("filter", bag.folder, *FAST, "--camera-pose", pose)
+    assert result.exit_code == 0 and "crop box" not in result.stderr, result.stderr
+
+
 def test_empty_depth_frames(tmp_path, panda):
     some = write_demo_bag(tmp_path / "some", panda, 3,
                           depth_for=lambda i, r: np.zeros_like(r.depth) if i == 1 else r.depth)
