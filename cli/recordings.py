@@ -297,7 +297,7 @@ def replay_command(file, plot, out_dir, show, rho):
     if plot:
         target = out_dir if out_dir is not None else default_plot_dir(file)
         try:
-            written = plot_session(file, target, rho=rho, show=show)
+            written = plot_session(file, target, rho=rho, show=show, on_truncated=_warn)
         except (FileExistsError, NotADirectoryError):
             raise BadInput(f"{target}: a file, not a folder for the figures: choose another with -o") from None
         except (ValueError, OSError) as exc:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -78,11 +79,17 @@ def default_plot_dir(path: str | Path) -> Path:
 
 
 def plot_session(
-    path: str | Path, out_dir: str | Path | None = None, *, rho: float | None = None, show: bool = False
+    path: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    rho: float | None = None,
+    show: bool = False,
+    on_truncated: Callable[[str], None] | None = None,
 ) -> list[Path]:
     """Write the session's figures as PNGs into ``out_dir`` (created; default
     ``default_plot_dir(path)``); returns their paths. ``rho``: the safe distance drawn, m
-    (default: the file's metadata ``rho``, else 0.30).
+    (default: the file's metadata ``rho``, else 0.30). A truncated file is drawn from its
+    readable part, and ``on_truncated(message)`` (one line naming the file) is called.
 
     distance.png: closest distance over time with rho and the 150 mm limit (red dashed), the
     true clearance too where the file has it (Fig. 9). trajectory.png: the end-effector's path
@@ -101,6 +108,8 @@ def plot_session(
             return Figure(figsize=size)
 
     series = SessionSeries(path)
+    if series.truncated and on_truncated is not None:
+        on_truncated(f"{path}: truncated or damaged: the figures are of its readable part")
     if rho is None:
         rho = metadata_rho(read_metadata(path))
     out = default_plot_dir(path) if out_dir is None else Path(out_dir)

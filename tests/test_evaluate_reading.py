@@ -230,6 +230,9 @@ def test_mjca_output_cut_after_three_chunks(tiny_run, tmp_path):
     result = CliRunner().invoke(main, ["replay", str(part)])
     assert result.exit_code == 0 and len(result.stdout.splitlines()) == 1 + f.frames  # a header, then the frames
     assert f"warning: {part}: truncated or damaged: these are the frames of its readable part" in result.stderr
+    result = CliRunner().invoke(main, ["replay", str(part), "--plot", "-o", str(tmp_path / "figs")])
+    assert result.exit_code == 0 and (tmp_path / "figs" / "distance.png").is_file(), result.output
+    assert f"warning: {part}: truncated or damaged: the figures are of its readable part" in result.stderr
     whole_replay = CliRunner().invoke(main, ["replay", str(tiny_run)])
     assert whole_replay.exit_code == 0 and "warning" not in whole_replay.stderr
 
