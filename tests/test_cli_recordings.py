@@ -436,27 +436,6 @@ def _fail_at(monkeypatch, frame: int, exc: BaseException):
     monkeypatch.setattr(mjca.Pipeline, "process", failing)
 
 
-def test_ctrl_c_keeps_the_frames_done(tmp_path, bag, monkeypatch):
-    _fail_at(monkeypatch, 4, KeyboardInterrupt())
-    out = tmp_path / "o.mcap"
-    result = run("filter", bag.folder, *FAST, "-o", out)
-    assert result.exit_code == 130, result.output
-    assert f"interrupted: {out} keeps the 3 frames done (metadata complete = false)" in result.stderr
-    meta = read_metadata(out)
-    assert meta["complete"] == "false" and meta["frames"] == "3"
-
-
-def test_ctrl_c_in_other_commands_exits_130(filtered, monkeypatch):
-    import mjca.evaluate
-
-    def interrupted(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(mjca.evaluate, "evaluate_file", interrupted)
-    result = run("evaluate", filtered[1])
-    assert result.exit_code == 130 and "interrupted" in result.stderr
-
-
 def _interrupt_seen_as_system_error() -> SystemError:
     """What CPython makes of a KeyboardInterrupt that a compiled (numba) call returned over:
     a SystemError whose cause is the interrupt (``_PyErr_FormatFromCause``)."""
@@ -468,21 +447,29 @@ def _interrupt_seen_as_system_error() -> SystemError:
         return error
 
 
-def test_an_interrupt_surfacing_inside_a_compiled_call_exits_130(tmp_path, bag, monkeypatch):
-    _fail_at(monkeypatch, 4, _interrupt_seen_as_system_error())
+INTERRUPTS = pytest.mark.parametrize(
+    "interrupt", [KeyboardInterrupt, _interrupt_seen_as_system_error], ids=["plain", "inside_a_compiled_call"]
+)
+
+
+@INTERRUPTS
+def test_ctrl_c_keeps_the_frames_done(tmp_path, bag, monkeypatch, interrupt):
+    _fail_at(monkeypatch, 4, interrupt())
     out = tmp_path / "o.mcap"
     result = run("filter", bag.folder, *FAST, "-o", out)
     assert result.exit_code == 130, result.output
-    assert f"interrupted: {out} keeps the 3 frames done" in result.stderr
+    assert f"interrupted: {out} keeps the 3 frames done (metadata complete = false)" in result.stderr
     assert "processing failed" not in result.stderr
-    assert read_metadata(out)["complete"] == "false"
+    meta = read_metadata(out)
+    assert meta["complete"] == "false" and meta["frames"] == "3"
 
 
-def test_an_interrupt_surfacing_as_another_error_in_other_commands_exits_130(filtered, monkeypatch):
+@INTERRUPTS
+def test_ctrl_c_in_other_commands_exits_130(filtered, monkeypatch, interrupt):
     import mjca.evaluate
 
     def interrupted(*args, **kwargs):
-        raise _interrupt_seen_as_system_error()
+        raise interrupt()
 
     monkeypatch.setattr(mjca.evaluate, "evaluate_file", interrupted)
     result = run("evaluate", filtered[1])
