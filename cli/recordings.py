@@ -16,29 +16,14 @@ from typing import Any
 
 import click
 
+from ._errors import BadInput, ProcessingFailure, failure, one_line
 from ._interrupt import EXIT_INTERRUPTED, StopRequest, exit_if_interrupt
 
 __all__ = ["BadInput", "ProcessingFailure", "COMMANDS", "EXIT_INTERRUPTED"]
 
 
-class BadInput(click.ClickException):
-    """Bad input (a file, topic, field or option value): a one-line message, exit code 2."""
-
-    exit_code = 2
-
-
-class ProcessingFailure(click.ClickException):
-    """The processing failed part-way (not the input's fault, as far as mjca can tell): exit 1."""
-
-    exit_code = 1
-
-
 def _warn(text: str) -> None:
     click.echo(f"warning: {text}", err=True)
-
-
-def _bad_input(exc: BaseException) -> BadInput:
-    return BadInput(" ".join(str(exc).split()) or type(exc).__name__)
 
 
 def _can_show() -> bool:
@@ -195,7 +180,6 @@ second Ctrl-C stops at once).
               help="Robot models in the output for Foxglove.")
 def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
                    intrinsics, config, control_rate, commands, robot_meshes, **pipeline):
-    from mjca.io import RecordingError
     from mjca.session import FilterSession, session_params
 
     try:
@@ -205,11 +189,9 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
             depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic,
             intrinsics=intrinsics, camera_pose=camera_pose, commands=commands, robot_meshes=robot_meshes,
         )
-    except (RecordingError, ValueError, OSError) as exc:
-        raise _bad_input(exc) from None
     except BaseException as exc:
         exit_if_interrupt(exc, "interrupted before any frame was written")
-        raise
+        raise  # an InputError: exit 2; anything else: internal (main's handler)
     s = session.summary
     click.echo(
         f"{s.input} -> {s.output}: depth {s.topics['depth']}, camera info {s.topics['camera_info'] or 'given'}, "
@@ -238,14 +220,10 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
                 session.run(lambda read, total: stop.check())
     except BaseException as exc:
         exit_if_interrupt(exc, f"interrupted: {kept()}")
-        if isinstance(exc, RecordingError):
-            raise BadInput(f"{' '.join(str(exc).split())}; {kept()}") from None
         if not isinstance(exc, Exception):  # SystemExit and the like
             raise
-        # a processing failure: say where, keep what was done
-        raise ProcessingFailure(
-            f"processing failed after {s.frames} frames ({type(exc).__name__}: {exc}); {kept()}"
-        ) from None
+        # say where it failed, and what was kept of the output
+        raise failure(exc, f"processing failed after {s.frames} frames", kept()) from None
     for warning in s.warnings:
         _warn(warning)
     if s.frames == 0:
@@ -288,7 +266,10 @@ Examples:
 @click.option("--show", is_flag=True, help="Also open the figures in windows (with --plot).")
 @click.option("--rho", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
               help="rho drawn on the distance plot, m.  [default: the file's, else 0.30]")
-def replay_command(file, plot, out_dir, show, rho):
+@click.option("--dpi", type=click.FloatRange(min=0, min_open=True), default=150.0,
+              help="Resolution of the figures, dots per inch (with --plot).")
+def replay_command(file, plot, out_dir, show, rho, dpi):
+    from mjca.errors import OutputPathError
     from mjca.evaluate import iter_frames
     from mjca.plot import default_plot_dir, plot_session
 
@@ -297,11 +278,9 @@ def replay_command(file, plot, out_dir, show, rho):
     if plot:
         target = out_dir if out_dir is not None else default_plot_dir(file)
         try:
-            written = plot_session(file, target, rho=rho, show=show, on_truncated=_warn)
-        except (FileExistsError, NotADirectoryError):
-            raise BadInput(f"{target}: a file, not a folder for the figures: choose another with -o") from None
-        except (ValueError, OSError) as exc:
-            raise _bad_input(exc) from None
+            written = plot_session(file, target, rho=rho, show=show, on_truncated=_warn, dpi=dpi)
+        except OutputPathError as exc:
+            raise BadInput(f"{one_line(exc)}: choose another folder with -o") from None
         for path in written:
             click.echo(str(path))
         if show and not _can_show():
@@ -309,20 +288,17 @@ def replay_command(file, plot, out_dir, show, rho):
         return
     header = f"{'t_s':>9}  {'min_distance_m':>14}  {'segment':<34}  {'obstacles':>9}  {'max_force_N':>11}  state"
     count = 0
-    try:
-        for record in iter_frames(file, on_truncated=_warn):
-            if count == 0:
-                click.echo(header)
-            count += 1
-            d = "-" if record.min_distance_m is None else f"{record.min_distance_m:.4f}"
-            segment = " -> ".join(record.segment_frames) or "-"
-            force = "-" if record.max_force_n is None else f"{record.max_force_n:.2f}"
-            click.echo(
-                f"{record.t:9.3f}  {d:>14}  {segment:<34}  {record.obstacle_count:>9}  {force:>11}  "
-                f"{record.state or '-'}"
-            )
-    except ValueError as exc:
-        raise _bad_input(exc) from None
+    for record in iter_frames(file, on_truncated=_warn):
+        if count == 0:
+            click.echo(header)
+        count += 1
+        d = "-" if record.min_distance_m is None else f"{record.min_distance_m:.4f}"
+        segment = " -> ".join(record.segment_frames) or "-"
+        force = "-" if record.max_force_n is None else f"{record.max_force_n:.2f}"
+        click.echo(
+            f"{record.t:9.3f}  {d:>14}  {segment:<34}  {record.obstacle_count:>9}  {force:>11}  "
+            f"{record.state or '-'}"
+        )
     if count == 0:
         raise BadInput(f"{file}: no /mjca/distance messages: not a file written by mjca filter or simulate")
 
@@ -370,10 +346,7 @@ def evaluate_command(files, as_json, rho):
 
     figures = []
     for file in files:
-        try:
-            figures.append(evaluate_file(file, rho=rho).to_dict())
-        except (ValueError, OSError) as exc:
-            raise _bad_input(exc) from None
+        figures.append(evaluate_file(file, rho=rho).to_dict())
     if as_json:
         out = figures[0] if len(figures) == 1 else figures
         click.echo(json.dumps(out, indent=2, allow_nan=False))
@@ -419,13 +392,10 @@ Examples:
 @click.option("--joints-topic", default=None, help="Joint-state topic.  [default: found by message type]")
 @click.option("--json", "as_json", is_flag=True, help="Print it as one JSON object.")
 def info_command(file, depth_topic, camera_info_topic, joints_topic, as_json):
-    from mjca.io import RecordingError, info
-    from mjca.session import PASSTHROUGH_PREFIX
+    from mjca.io import info
+    from mjca.io.schemas import PASSTHROUGH_PREFIX
 
-    try:
-        summary = info(file, depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic)
-    except (RecordingError, ValueError, OSError) as exc:
-        raise _bad_input(exc) from None
+    summary = info(file, depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic)
     passthrough = [t.name for t in summary.topics if t.name.startswith(PASSTHROUGH_PREFIX) and t.count > 0]
     if as_json:
         out = summary.as_dict()

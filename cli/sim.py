@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
+from ._errors import failure
 from ._interrupt import StopRequest, exit_if_interrupt
-from .recordings import BadInput, ProcessingFailure
 
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
 
@@ -37,14 +37,10 @@ def _progress_bar(label: str):
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, show_default=False,
               help="Output MCAP.  [default: <scenario name>.mcap in the current folder]")
 def simulate_command(scenario: str, output: Path | None) -> None:
-    from mjca.io.output import OutputPathError
     from mjca.sim.loop import simulate
     from mjca.sim.scenario import load_scenario
 
-    try:
-        spec = load_scenario(scenario)
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
+    spec = load_scenario(scenario)  # an InputError: exit 2 (main's handler)
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"
     bar = _progress_bar(f"simulating {spec.name}")
     done = [0]
@@ -65,12 +61,10 @@ def simulate_command(scenario: str, output: Path | None) -> None:
             summary = simulate(spec, out, progress=progress)
     except BaseException as exc:
         exit_if_interrupt(exc, f"\ninterrupted: the steps simulated so far are in {out} (complete = false)")
-        if isinstance(exc, (OutputPathError, ValueError)):
-            raise BadInput(str(exc)) from None
         if not isinstance(exc, Exception):  # SystemExit and the like
             raise
         # report, keep what was written
-        raise ProcessingFailure(f"simulation of {spec.name} failed: {exc}") from None
+        raise failure(exc, f"simulation of {spec.name} failed") from None
     finally:
         if bar is not None:
             bar.__exit__(None, None, None)
@@ -127,9 +121,7 @@ def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
             runs = run_demo(out_dir, scenarios, progress=progress)
     except BaseException as exc:
         exit_if_interrupt(exc, f"\ninterrupted: what was finished is in {out_dir}/ (complete = false)")
-        if isinstance(exc, ValueError):
-            raise BadInput(str(exc)) from None
-        raise
+        raise  # an InputError: exit 2; anything else: internal (main's handler)
     finally:
         if current["bar"] is not None:
             current["bar"].__exit__(None, None, None)

@@ -37,6 +37,7 @@ from .control import (
     savgol_coefficients,
 )
 from .distance import DistanceResult, skeleton_distance
+from .errors import InputError, MjcaError, OutputPathError, RecordingError
 from .forces import JointForces, joint_forces, merge_forces, repulsion_magnitude, split_force
 from .params import PipelineParams
 from .pipeline import FrameResult, Pipeline
@@ -47,6 +48,10 @@ from .transforms import look_at, transform_points
 __version__ = "0.1.0"
 
 __all__ = [
+    "InputError",
+    "MjcaError",
+    "OutputPathError",
+    "RecordingError",
     "STATES",
     "Command",
     "ControlParams",

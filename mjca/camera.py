@@ -14,6 +14,8 @@ from functools import cached_property
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = [
     "CameraIntrinsics",
     "depth_to_metres",
@@ -49,18 +51,18 @@ class CameraIntrinsics:
         for name in ("width", "height"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value <= 0:
-                raise ValueError(f"CameraIntrinsics.{name} must be a positive integer, got {value!r}")
+                raise InputError(f"CameraIntrinsics.{name} must be a positive integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         for name in ("fx", "fy", "cx", "cy", "min_depth", "max_depth"):
             value = float(getattr(self, name))
             if not math.isfinite(value):
-                raise ValueError(f"CameraIntrinsics.{name} must be finite, got {value!r}")
+                raise InputError(f"CameraIntrinsics.{name} must be finite, got {value!r}")
             object.__setattr__(self, name, value)
         for name in ("fx", "fy"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"CameraIntrinsics.{name} must be > 0, got {getattr(self, name)!r}")
+                raise InputError(f"CameraIntrinsics.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 <= self.min_depth < self.max_depth:
-            raise ValueError(
+            raise InputError(
                 "CameraIntrinsics needs 0 <= min_depth < max_depth, got "
                 f"min_depth={self.min_depth!r}, max_depth={self.max_depth!r}"
             )
@@ -68,7 +70,7 @@ class CameraIntrinsics:
         if len(dist) == 4:
             dist = dist + (0.0,)
         if len(dist) != 5 or not all(math.isfinite(c) for c in dist):
-            raise ValueError(
+            raise InputError(
                 f"CameraIntrinsics.distortion must be 5 finite plumb_bob coefficients "
                 f"(k1, k2, p1, p2, k3), got {self.distortion!r}"
             )

@@ -22,6 +22,7 @@ __all__ = [
     "DistanceResult",
     "project_onto_segments",
     "skeleton_distance",
+    "distance_result",
     "check_points",
     "check_skeleton",
 ]
@@ -135,10 +136,10 @@ def skeleton_distance(
     joints, r = check_skeleton(skeleton_points, radii)
     if points.shape[0] == 0:
         return DistanceResult(np.inf, None, None, None, -1, np.empty(0))
-    return _distance_result(points, r, project_onto_segments(points, joints, r))
+    return distance_result(points, r, project_onto_segments(points, joints, r))
 
 
-def _distance_result(points: np.ndarray, r: np.ndarray, proj: SegmentProjection) -> DistanceResult:
+def distance_result(points: np.ndarray, r: np.ndarray, proj: SegmentProjection) -> DistanceResult:
     """The ``DistanceResult`` of N >= 1 validated points from their projection.
 
     Per point the nearest segment (the first on ties), then the nearest point (the first on

@@ -13,7 +13,7 @@ A truncated or damaged file (no intact end: a copy cut short, a disk that filled
 ``mjca filter`` reads a recording, through ``mjca.io``'s reader: up to its first unreadable
 record. Its figures come from that readable part (``SessionFigures.complete`` is False). mjca
 writes its output in compressed chunks of 1 MiB or more, so a file cut inside its first chunk
-holds no readable message: ``ValueError`` saying so.
+holds no readable message: ``InputError`` saying so.
 """
 
 from __future__ import annotations
@@ -26,9 +26,13 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from .errors import InputError
+from .io.schemas import SIM_TOPICS, TOPICS
+
 __all__ = [
     "FrameRecord",
     "SessionFigures",
+    "SessionFile",
     "TRUTH_KEYS",
     "evaluate_file",
     "iter_frames",
@@ -56,14 +60,14 @@ def _open_reader(path: Path):
 
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
+        raise InputError(f"{path}: no such file")
     try:
         handle = open(path, "rb")
     except OSError as exc:
-        raise ValueError(f"{path}: cannot be opened ({exc.strerror or exc})") from None
+        raise InputError(f"{path}: cannot be opened ({exc.strerror or exc})") from None
     try:
         if handle.read(8) != b"\x89MCAP0\r\n":
-            raise ValueError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+            raise InputError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
         handle.seek(0)
         return handle, make_reader(handle)
     except ValueError:
@@ -71,10 +75,10 @@ def _open_reader(path: Path):
         raise
     except Exception as exc:
         handle.close()
-        raise ValueError(f"{path}: cannot read MCAP: {exc}") from None
+        raise InputError(f"{path}: cannot read MCAP: {exc}") from None
 
 
-class _Source:
+class SessionFile:
     """One MCAP file, read through ``mjca.io``'s reader: an intact file by its index, a truncated
     or damaged one front to back up to its first unreadable record.
 
@@ -84,18 +88,18 @@ class _Source:
     """
 
     def __init__(self, path: str | Path):
-        from .io._source import McapFile
+        from .io import McapFile
 
         self.path = Path(path)
         if not self.path.is_file():
-            raise ValueError(f"{self.path}: no such file")
+            raise InputError(f"{self.path}: no such file")
         try:
-            self._file = McapFile(self.path)  # RecordingError (a ValueError) naming the file
+            self._file = McapFile(self.path)  # RecordingError (an InputError) naming the file
         except OSError as exc:
-            raise ValueError(f"{self.path}: cannot be read ({exc.strerror or exc})") from None
+            raise InputError(f"{self.path}: cannot be read ({exc.strerror or exc})") from None
         self.truncated = self._file.truncated
         if self.truncated and self._file.message_count == 0:
-            raise ValueError(
+            raise InputError(
                 f"{self.path}: truncated or damaged MCAP (no intact end) with no readable message: "
                 "mjca writes its output in compressed chunks of 1 MiB or more, and a file cut inside "
                 "its first chunk holds none; use an intact copy of the file, or run the session again"
@@ -115,16 +119,16 @@ class _Source:
 
     def json_messages(self, topics: list[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
         """(topic, log time in ns, decoded message) of the JSON ``topics``, in log-time order."""
-        from .io._source import ReadLog
+        from .io import ReadLog
 
         log = ReadLog()
         for channel, message in self._file.messages(set(topics), log):
             if channel.message_encoding != "json":
-                raise ValueError(f"{self.path}: topic {channel.topic} is not JSON ({channel.message_encoding})")
+                raise InputError(f"{self.path}: topic {channel.topic} is not JSON ({channel.message_encoding})")
             try:
                 decoded = json.loads(message.data)
             except (ValueError, UnicodeDecodeError):
-                raise ValueError(
+                raise InputError(
                     f"{self.path}: topic {channel.topic}: the message at log time {message.log_time} ns "
                     "is not valid JSON"
                 ) from None
@@ -147,7 +151,7 @@ def read_json_topic(path: str | Path, topic: str) -> tuple[np.ndarray, list[dict
     A truncated file gives the messages of its readable part; ``ValueError`` naming the file
     where it is not an MCAP, or is truncated with no readable message.
     """
-    return _Source(path).json_topic(topic)
+    return SessionFile(path).json_topic(topic)
 
 
 def read_metadata(path: str | Path, name: str = "mjca") -> dict[str, str]:
@@ -194,8 +198,8 @@ def iter_frames(
     A truncated file gives the frames of its readable part, then ``on_truncated(message)``
     (one line naming the file) is called; ``ValueError`` where that part holds no frame.
     """
-    source = _Source(path)
-    topics = ["/mjca/distance", "/mjca/joint_forces"]
+    source = SessionFile(path)
+    topics = [TOPICS["distance"], TOPICS["joint_forces"]]
     t0: float | None = None
     group_time: int | None = None
     group: dict[str, dict] = {}
@@ -203,12 +207,12 @@ def iter_frames(
 
     def record(group: dict[str, dict], ns: int) -> FrameRecord | None:
         nonlocal t0
-        d = group.get("/mjca/distance")
+        d = group.get(TOPICS["distance"])
         if d is None:
             return None
         stamp = ns * 1e-9
         t0 = stamp if t0 is None else t0
-        forces = group.get("/mjca/joint_forces")
+        forces = group.get(TOPICS["joint_forces"])
         magnitudes = None if forces is None else forces.get("magnitudes")
         return FrameRecord(
             t=stamp - t0,
@@ -235,7 +239,7 @@ def iter_frames(
             yielded += 1
             yield done
     if yielded == 0 and source.truncated:
-        raise ValueError(source.missing("/mjca/distance"))
+        raise InputError(source.missing(TOPICS["distance"]))
     if source.truncated and on_truncated is not None:
         on_truncated(f"{source.path}: truncated or damaged: these are the frames of its readable part")
 
@@ -333,17 +337,17 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
             (default: the file's metadata ``rho``, else 0.30).
     """
     path = Path(path)
-    source = _Source(path)
+    source = SessionFile(path)
     meta = read_metadata(path)
     start, end = source.start, source.end
-    times, distance = source.json_topic("/mjca/distance")
+    times, distance = source.json_topic(TOPICS["distance"])
     if not distance and source.truncated:
-        raise ValueError(source.missing("/mjca/distance"))
+        raise InputError(source.missing(TOPICS["distance"]))
     try:
         skipped = json.loads(meta.get("frames_skipped", "{}")) if meta else {}
         skipped = {str(k): int(v) for k, v in skipped.items()}
     except (ValueError, TypeError, AttributeError):
-        raise ValueError(f"{path}: metadata frames_skipped is not a JSON object of counts") from None
+        raise InputError(f"{path}: metadata frames_skipped is not a JSON object of counts") from None
     figures = SessionFigures(
         file=str(path),
         frames=len(distance),
@@ -363,7 +367,7 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
             figures.min_distance_time_s = float(times[i] - t0)
             figures.min_distance_segment = list(distance[i].get("segment_frames") or []) or None
         figures.time_in_state_s = _time_in_state(times, [m.get("state") for m in distance], end)
-    truth_times, truth = source.json_topic("/sim/clearance")
+    truth_times, truth = source.json_topic(SIM_TOPICS["clearance"])
     if source.truncated:  # also where a damaged chunk was found while reading
         figures.complete, figures.truncated = False, True
     if not truth:

@@ -55,11 +55,11 @@ import open3d as o3d
 from . import _kernels as K
 from .camera import CameraIntrinsics, depth_to_metres
 from .cloud import isolated_point_mask
-from .distance import DistanceResult, _distance_result, check_points, project_onto_segments
+from .distance import DistanceResult, distance_result, check_points, project_onto_segments
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
 from .robot import Robot
-from .selffilter import _envelope_parts
+from .selffilter import envelope_parts
 
 __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"]
 
@@ -341,7 +341,7 @@ class FastFrame:
         self._skeleton_ids = [robot.model.getFrameId(f) for f in robot.skeleton_frames]
         self._radii = np.ascontiguousarray(robot.radii, dtype=np.float64)
         # the self-filter's collision parts, in the order of mjca.selffilter
-        parts = _envelope_parts(robot)
+        parts = envelope_parts(robot)
         meshes = [m for link in robot.collision_meshes for m in robot.collision_meshes[link]]
         links = sorted({p.link for p in parts})
         self._link_ids = [robot.model.getFrameId(n, pin.FrameType.BODY) for n in links]
@@ -487,7 +487,7 @@ class FastFrame:
         if obstacles.shape[0] == 0:
             return DistanceResult(np.inf, None, None, None, -1, np.empty(0)), None
         projection = project_onto_segments(obstacles, skeleton, self._radii)
-        return _distance_result(obstacles, self._radii, projection), projection
+        return distance_result(obstacles, self._radii, projection), projection
 
     def forces(self, obstacles: np.ndarray, projection) -> JointForces:
         """SPEC 5-6: ``joint_forces``'s result (its own code) from ``distance``'s projection."""

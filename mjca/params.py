@@ -13,26 +13,57 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .errors import InputError
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["BACKENDS", "PipelineParams", "TomlParams", "load_toml_table", "dataclass_from_table", "to_toml"]
+__all__ = [
+    "BACKENDS",
+    "PipelineParams",
+    "TomlParams",
+    "check_known_keys",
+    "dataclass_from_table",
+    "load_toml_table",
+    "to_toml",
+]
 
 #: The values of ``PipelineParams.backend``: the fast path, and the reference it is held to.
 BACKENDS = ("fast", "reference")
 
 
-def load_toml_table(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file into a dict; ``ValueError`` naming the file when missing or invalid."""
+def load_toml_table(path: str | Path, what: str = "parameter file") -> dict[str, Any]:
+    """Read a TOML file into a dict; ``InputError`` naming the file when it is missing,
+    unreadable or not valid TOML (``what`` names the kind of file in the message)."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"parameter file {str(path)!r} does not exist")
+        raise InputError(f"{what} {str(path)!r} does not exist")
     try:
         return tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file (TOML expected)") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        raise InputError(f"{path}: not valid TOML: {exc}") from None
+
+
+def check_known_keys(table: Any, known, where: str, name: str = "") -> dict[str, Any]:
+    """``table`` itself when it is a TOML table whose keys are all in ``known``; otherwise an
+    ``InputError`` naming ``where`` (the file) and the table ``name`` ("" for the top level)
+    and the first unknown keys, with the known ones."""
+    place = f" in [{name}]" if name else ""
+    if not isinstance(table, dict):
+        raise InputError(f"{where}: {name or 'the file'} must be a table, got {table!r}")
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        keys = ", ".join(repr(k) for k in unknown)
+        raise InputError(
+            f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {keys}{place} (known: {', '.join(sorted(known))})"
+        )
+    return table
 
 
 def dataclass_from_table(cls, table: dict[str, Any], where: str):
@@ -40,7 +71,7 @@ def dataclass_from_table(cls, table: dict[str, Any], where: str):
     names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(names))
     if unknown:
-        raise ValueError(f"{where}: unknown parameter(s) {unknown}; known: {sorted(names)}")
+        raise InputError(f"{where}: unknown parameter(s) {unknown}; known: {sorted(names)}")
     values = {}
     for key, value in table.items():
         default = names[key].default
@@ -52,7 +83,7 @@ def dataclass_from_table(cls, table: dict[str, Any], where: str):
     try:
         return cls(**values)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
+        raise InputError(f"{where}: {exc}") from None
 
 
 def to_toml(obj) -> str:
@@ -80,11 +111,11 @@ def _toml_value(value) -> str:
 
 def _finite(name: str, value: float, *, positive: bool = False, nonnegative: bool = False) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
+        raise InputError(f"{name} must be a finite number, got {value!r}")
     if positive and value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
+        raise InputError(f"{name} must be > 0, got {value!r}")
     if nonnegative and value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
+        raise InputError(f"{name} must be >= 0, got {value!r}")
 
 
 class TomlParams:
@@ -164,7 +195,7 @@ class PipelineParams(TomlParams):
             _finite(name, getattr(self, name), positive=True)
         _finite("flying_max_fraction", self.flying_max_fraction, nonnegative=True)
         if self.flying_max_fraction > 1:
-            raise ValueError(f"flying_max_fraction must be in [0, 1], got {self.flying_max_fraction!r}")
+            raise InputError(f"flying_max_fraction must be in [0, 1], got {self.flying_max_fraction!r}")
         if self.padding is not None:
             _finite("padding", self.padding, nonnegative=True)
         if (
@@ -172,25 +203,25 @@ class PipelineParams(TomlParams):
             or not isinstance(self.isolated_min_neighbors, int)
             or self.isolated_min_neighbors < 0
         ):
-            raise ValueError(f"isolated_min_neighbors must be an integer >= 0, got {self.isolated_min_neighbors!r}")
+            raise InputError(f"isolated_min_neighbors must be an integer >= 0, got {self.isolated_min_neighbors!r}")
         if isinstance(self.outlier_neighbors, bool) or not isinstance(self.outlier_neighbors, int) or self.outlier_neighbors < 1:
-            raise ValueError(f"outlier_neighbors must be an integer >= 1, got {self.outlier_neighbors!r}")
+            raise InputError(f"outlier_neighbors must be an integer >= 1, got {self.outlier_neighbors!r}")
         for name in ("crop_lower", "crop_upper"):
             value = tuple(getattr(self, name))
             if len(value) != 3:
-                raise ValueError(f"{name} must have 3 values (x, y, z in m), got {value!r}")
+                raise InputError(f"{name} must have 3 values (x, y, z in m), got {value!r}")
             for v in value:
                 _finite(name, v)
             object.__setattr__(self, name, tuple(float(v) for v in value))
         if not all(lo < hi for lo, hi in zip(self.crop_lower, self.crop_upper)):
-            raise ValueError(f"crop_lower must be below crop_upper, got {self.crop_lower} and {self.crop_upper}")
+            raise InputError(f"crop_lower must be below crop_upper, got {self.crop_lower} and {self.crop_upper}")
         if self.voxel_anchor not in ("crop", "cloud"):
-            raise ValueError(f"voxel_anchor must be 'crop' or 'cloud', got {self.voxel_anchor!r}")
+            raise InputError(f"voxel_anchor must be 'crop' or 'cloud', got {self.voxel_anchor!r}")
         if self.force_mode not in ("all", "nearest"):
-            raise ValueError(f"force_mode must be 'all' or 'nearest', got {self.force_mode!r}")
+            raise InputError(f"force_mode must be 'all' or 'nearest', got {self.force_mode!r}")
         if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+            raise InputError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         for name in ("flying_pixels", "outlier_two_sided"):
             if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
 

@@ -7,15 +7,29 @@ figures and opens their windows too where a display is available.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .evaluate import _Source, metadata_rho, read_metadata
+from .errors import InputError, OutputPathError
+from .evaluate import SessionFile, metadata_rho, read_metadata
+from .io.schemas import SIM_TOPICS, TOPICS
 
-__all__ = ["SessionSeries", "read_series", "plot_session", "default_plot_dir", "LIMIT_M"]
+__all__ = [
+    "DEFAULT_DPI",
+    "LIMIT_M",
+    "SessionSeries",
+    "commands_figure",
+    "default_plot_dir",
+    "distance_figure",
+    "forces_figure",
+    "plot_session",
+    "read_series",
+    "trajectory_figure",
+]
 
 #: The paper's safety limit drawn on Fig. 9, m.
 LIMIT_M = 0.150
@@ -32,24 +46,24 @@ class SessionSeries:
         truth_t, clearance: (G,) times and true clearance, m, where the file has ground truth.
         truncated: the file is truncated or damaged: the series are those of its readable part.
 
-    ``ValueError`` naming the file where it is not an MCAP or holds no (readable) frame.
+    ``InputError`` naming the file where it is not an MCAP or holds no (readable) frame.
     """
 
     def __init__(self, path: str | Path):
         path = Path(path)
-        source = _Source(path)
-        times, distance = source.json_topic("/mjca/distance")
+        source = SessionFile(path)
+        times, distance = source.json_topic(TOPICS["distance"])
         if not distance:
             if source.truncated:
-                raise ValueError(source.missing("/mjca/distance"))
-            raise ValueError(f"{path}: no /mjca/distance messages: not a file written by mjca filter or simulate")
+                raise InputError(source.missing(TOPICS["distance"]))
+            raise InputError(f"{path}: no /mjca/distance messages: not a file written by mjca filter or simulate")
         t0 = times[0]
         self.t = times - t0
         self.distance = np.array([np.inf if m.get("min_distance_m") is None else m["min_distance_m"] for m in distance])
         self.states = [m.get("state") for m in distance]
         ee = [m.get("end_effector") for m in distance]
         self.end_effector = np.array(ee, dtype=float) if all(e is not None for e in ee) else None
-        ft, forces = source.json_topic("/mjca/joint_forces")
+        ft, forces = source.json_topic(TOPICS["joint_forces"])
         self.force_t = ft - t0
         self.forces = (
             np.array([[[f["x"], f["y"], f["z"]] for f in m["forces"]] for m in forces], dtype=float)
@@ -57,11 +71,11 @@ class SessionSeries:
             else np.zeros((0, 0, 3))
         )
         self.joints = forces[0]["joints"] if forces else []
-        ct, commands = source.json_topic("/mjca/joint_command")
+        ct, commands = source.json_topic(TOPICS["joint_command"])
         self.command_t = ct - t0
         self.commands = np.array([m["velocity"] for m in commands], dtype=float) if commands else np.zeros((0, 0))
         self.names = commands[0]["name"] if commands else []
-        gt, truth = source.json_topic("/sim/clearance")
+        gt, truth = source.json_topic(SIM_TOPICS["clearance"])
         self.truth_t = gt - t0
         self.clearance = np.array([np.inf if m.get("clearance_m") is None else m["clearance_m"] for m in truth])
         self.truncated = source.truncated
@@ -78,51 +92,19 @@ def default_plot_dir(path: str | Path) -> Path:
     return path.with_name(f"{stem}-plots")
 
 
-def plot_session(
-    path: str | Path,
-    out_dir: str | Path | None = None,
-    *,
-    rho: float | None = None,
-    show: bool = False,
-    on_truncated: Callable[[str], None] | None = None,
-) -> list[Path]:
-    """Write the session's figures as PNGs into ``out_dir`` (created; default
-    ``default_plot_dir(path)``); returns their paths. ``rho``: the safe distance drawn, m
-    (default: the file's metadata ``rho``, else 0.30). A truncated file is drawn from its
-    readable part, and ``on_truncated(message)`` (one line naming the file) is called.
+#: The figures' resolution by default, dots per inch.
+DEFAULT_DPI = 150
 
-    distance.png: closest distance over time with rho and the 150 mm limit (red dashed), the
-    true clearance too where the file has it (Fig. 9). trajectory.png: the end-effector's path
-    in 3D coloured by time (Fig. 10). forces.png: |F| at each skeleton joint.
-    commands.png: the joint velocity commands.
-    """
-    if show:  # pyplot's figures, for its windows
-        import matplotlib.pyplot as plt
 
-        def new_figure(size: tuple[float, float]):
-            return plt.figure(figsize=size)
-    else:  # standalone figures: no pyplot state, and matplotlib's backend is left as it is
-        from matplotlib.figure import Figure
+def _standalone_figure(size: tuple[float, float]):
+    from matplotlib.figure import Figure
 
-        def new_figure(size: tuple[float, float]):
-            return Figure(figsize=size)
+    return Figure(figsize=size)
 
-    series = SessionSeries(path)
-    if series.truncated and on_truncated is not None:
-        on_truncated(f"{path}: truncated or damaged: the figures are of its readable part")
-    if rho is None:
-        rho = metadata_rho(read_metadata(path))
-    out = default_plot_dir(path) if out_dir is None else Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
 
-    def save(fig, name: str) -> None:
-        target = out / name
-        tmp = out / f".{name}.partial.png"
-        fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        os.replace(tmp, target)
-        written.append(target)
-
+def distance_figure(series: SessionSeries, rho: float, new_figure=_standalone_figure):
+    """Fig. 9: the closest distance over time with rho and the 150 mm limit (red dashed), the
+    true clearance too where the file has it."""
     fig = new_figure((8, 4))
     ax = fig.subplots()
     finite = np.where(np.isfinite(series.distance), series.distance, np.nan)
@@ -137,45 +119,123 @@ def plot_session(
     ax.set_title("Closest robot-obstacle distance")
     ax.legend(loc="best")
     ax.grid(True, alpha=0.3)
-    save(fig, "distance.png")
+    return fig
 
-    if series.end_effector is not None and len(series.end_effector):
-        fig = new_figure((6, 5))
-        ax3 = fig.add_subplot(projection="3d")
-        p = series.end_effector
-        sc = ax3.scatter(p[:, 0], p[:, 1], p[:, 2], c=series.t, cmap="viridis", s=6)
-        ax3.plot(p[:, 0], p[:, 1], p[:, 2], color="gray", linewidth=0.5)
-        ax3.set_xlabel("x (m)")
-        ax3.set_ylabel("y (m)")
-        ax3.set_zlabel("z (m)")
-        ax3.set_title("End-effector trajectory")
-        fig.colorbar(sc, ax=ax3, label="time (s)", shrink=0.7)
-        save(fig, "trajectory.png")
 
-    if series.forces.size:
-        fig = new_figure((8, 4))
-        ax = fig.subplots()
-        magnitudes = np.linalg.norm(series.forces, axis=2)
-        for j, name in enumerate(series.joints):
-            ax.plot(series.force_t, magnitudes[:, j], label=name)
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("|F| (N)")
-        ax.set_title("Repulsive force at each skeleton joint")
-        ax.legend(loc="best")
-        ax.grid(True, alpha=0.3)
-        save(fig, "forces.png")
+def trajectory_figure(series: SessionSeries, new_figure=_standalone_figure):
+    """Fig. 10: the end-effector's path in 3D coloured by time; None without end-effector data."""
+    if series.end_effector is None or not len(series.end_effector):
+        return None
+    fig = new_figure((7, 5))
+    ax3 = fig.add_subplot(projection="3d")
+    p = series.end_effector
+    sc = ax3.scatter(p[:, 0], p[:, 1], p[:, 2], c=series.t, cmap="viridis", s=6)
+    ax3.plot(p[:, 0], p[:, 1], p[:, 2], color="gray", linewidth=0.5)
+    ax3.set_xlabel("x (m)")
+    ax3.set_ylabel("y (m)")
+    ax3.set_zlabel("z (m)")
+    ax3.set_title("End-effector trajectory")
+    # The 3D axes' z label sits at their right edge: the colour bar goes clear of it.
+    fig.colorbar(sc, ax=ax3, label="time (s)", shrink=0.7, pad=0.15)
+    return fig
 
-    if series.commands.size:
-        fig = new_figure((8, 4))
-        ax = fig.subplots()
-        for j, name in enumerate(series.names):
-            ax.plot(series.command_t, series.commands[:, j], label=name, linewidth=0.8)
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("joint velocity command (rad/s)")
-        ax.set_title("Joint velocity commands")
-        ax.legend(loc="best", fontsize="small", ncol=2)
-        ax.grid(True, alpha=0.3)
-        save(fig, "commands.png")
+
+def forces_figure(series: SessionSeries, new_figure=_standalone_figure):
+    """|F| at each skeleton joint over time; None without joint forces."""
+    if not series.forces.size:
+        return None
+    fig = new_figure((8, 4))
+    ax = fig.subplots()
+    magnitudes = np.linalg.norm(series.forces, axis=2)
+    for j, name in enumerate(series.joints):
+        ax.plot(series.force_t, magnitudes[:, j], label=name)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("|F| (N)")
+    ax.set_title("Repulsive force at each skeleton joint")
+    ax.legend(loc="best")
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def commands_figure(series: SessionSeries, new_figure=_standalone_figure):
+    """The joint velocity commands over time; None without commands."""
+    if not series.commands.size:
+        return None
+    fig = new_figure((10, 4))
+    ax = fig.subplots()
+    for j, name in enumerate(series.names):
+        ax.plot(series.command_t, series.commands[:, j], label=name, linewidth=0.8)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("joint velocity command (rad/s)")
+    ax.set_title("Joint velocity commands")
+    # Seven traces fill the axes wherever a legend would go: it goes beside them.
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize="small")
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def plot_session(
+    path: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    rho: float | None = None,
+    show: bool = False,
+    on_truncated: Callable[[str], None] | None = None,
+    dpi: float = DEFAULT_DPI,
+) -> list[Path]:
+    """Write the session's figures as PNGs into ``out_dir`` (created; default
+    ``default_plot_dir(path)``); returns their paths. ``rho``: the safe distance drawn, m
+    (default: the file's metadata ``rho``, else 0.30). ``dpi``: the PNGs' resolution. A
+    truncated file is drawn from its readable part, and ``on_truncated(message)`` (one line
+    naming the file) is called.
+
+    distance.png (``distance_figure``, Fig. 9), trajectory.png (``trajectory_figure``, Fig. 10),
+    forces.png (``forces_figure``), commands.png (``commands_figure``).
+
+    Raises ``InputError`` for a file that is not a session (see ``SessionSeries``) or a ``dpi``
+    that is not a positive number, ``OutputPathError`` where ``out_dir`` cannot be made or
+    written (a file in its way, no permission).
+    """
+    if isinstance(dpi, bool) or not isinstance(dpi, (int, float)) or not math.isfinite(dpi) or dpi <= 0:
+        raise InputError(f"dpi must be a finite number > 0, got {dpi!r}")
+    if show:  # pyplot's figures, for its windows
+        import matplotlib.pyplot as plt
+
+        def new_figure(size: tuple[float, float]):
+            return plt.figure(figsize=size)
+    else:  # standalone figures: no pyplot state, and matplotlib's backend is left as it is
+        new_figure = _standalone_figure
+
+    series = SessionSeries(path)
+    if series.truncated and on_truncated is not None:
+        on_truncated(f"{path}: truncated or damaged: the figures are of its readable part")
+    if rho is None:
+        rho = metadata_rho(read_metadata(path))
+    out = default_plot_dir(path) if out_dir is None else Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise OutputPathError(f"{out}: not a folder for the figures (a file is in the way)") from None
+    except OSError as exc:
+        raise OutputPathError(f"{out}: cannot make the folder for the figures ({exc.strerror or exc})") from None
+    written: list[Path] = []
+    figures = (
+        ("distance.png", distance_figure(series, rho, new_figure)),
+        ("trajectory.png", trajectory_figure(series, new_figure)),
+        ("forces.png", forces_figure(series, new_figure)),
+        ("commands.png", commands_figure(series, new_figure)),
+    )
+    for name, fig in figures:
+        if fig is None:
+            continue
+        target = out / name
+        tmp = out / f".{name}.partial.png"
+        try:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+            os.replace(tmp, target)
+        except OSError as exc:
+            raise OutputPathError(f"{target}: cannot be written ({exc.strerror or exc})") from None
+        written.append(target)
 
     if show:
         plt.show()

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import math
-import sys
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -21,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from .errors import InputError
 
-__all__ = ["RobotConfig", "Robot", "bundled_robots", "find_package_file"]
+__all__ = ["RobotConfig", "Robot", "bundled_robots", "find_package_file", "geometry_meshes", "resolve_package_uri"]
+
+#: Icosphere subdivisions of a URDF ``<sphere>`` (642 vertices: about 0.2 % of the radius flat).
+SPHERE_SUBDIVISIONS = 3
 
 
 def bundled_robots() -> list[str]:
@@ -44,11 +43,11 @@ def find_package_file(distribution: str, path: str) -> Path:
     try:
         dist = importlib.metadata.distribution(distribution)
     except importlib.metadata.PackageNotFoundError:
-        raise ValueError(f"urdf.package: Python distribution {distribution!r} is not installed") from None
+        raise InputError(f"urdf.package: Python distribution {distribution!r} is not installed") from None
     wanted = path.strip("/").replace("\\", "/")
     matches = [f for f in (dist.files or []) if str(f).replace("\\", "/").endswith(wanted)]
     if not matches:
-        raise ValueError(f"urdf.path: no file ending in {path!r} in distribution {distribution!r}")
+        raise InputError(f"urdf.path: no file ending in {path!r} in distribution {distribution!r}")
     return Path(dist.locate_file(min(matches, key=lambda f: len(str(f))))).resolve()
 
 
@@ -68,9 +67,55 @@ def resolve_package_uri(uri: str, urdf_path: Path) -> Path:
             candidate = folder / name
             if candidate.is_dir():
                 return candidate / rest
-        raise ValueError(f"{urdf_path}: cannot resolve {uri!r}: no folder {name!r} above the URDF")
+        raise InputError(f"{urdf_path}: cannot resolve {uri!r}: no folder {name!r} above the URDF")
     path = Path(uri)
     return path if path.is_absolute() else urdf_path.parent / path
+
+
+def geometry_meshes(geometry, urdf_path: Path) -> list:
+    """The ``trimesh.Trimesh`` parts of one URDF ``<geometry>`` in its element's frame (the mesh
+    scale applied, the element's origin not): a mesh file's parts (a COLLADA scene keeps its
+    parts and their materials), or a box, cylinder or sphere; [] for an empty geometry.
+
+    Raises ``InputError`` for a mesh file that does not exist or holds no triangles.
+    """
+    import trimesh
+
+    if geometry.mesh is not None:
+        filename = resolve_package_uri(geometry.mesh.filename, urdf_path)
+        if not filename.is_file():
+            raise InputError(f"mesh {str(filename)!r} does not exist")
+        loaded = trimesh.load(str(filename))
+        if isinstance(loaded, trimesh.Scene):
+            dumped = loaded.dump()
+            meshes = list(dumped) if isinstance(dumped, (list, tuple)) else [dumped]
+        else:
+            meshes = [loaded]
+        meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.faces)]
+        if not meshes:
+            raise InputError(f"mesh {str(filename)!r} has no triangles")
+        if geometry.mesh.scale is not None:
+            for m in meshes:
+                m.apply_scale(geometry.mesh.scale)
+        return meshes
+    if geometry.box is not None:
+        return [trimesh.creation.box(extents=geometry.box.size)]
+    if geometry.cylinder is not None:
+        return [trimesh.creation.cylinder(radius=geometry.cylinder.radius, height=geometry.cylinder.length)]
+    if geometry.sphere is not None:
+        return [trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=geometry.sphere.radius)]
+    return []
+
+
+#: The keys of a robot configuration TOML, and of its tables (``fixed_joints`` takes any joint
+#: name; ``limits`` is the controller's per-joint limits table).
+ROBOT_KEYS = ("name", "arm_joints", "home", "urdf", "fixed_joints", "skeleton", "envelopes", "limits")
+ROBOT_TABLE_KEYS = {
+    "urdf": ("path", "package"),
+    "skeleton": ("frames", "radii"),
+    "envelopes": ("padding", "mesh_links"),
+    "limits": ("acceleration", "jerk", "velocity"),
+}
 
 
 @dataclass(frozen=True)
@@ -104,14 +149,10 @@ class RobotConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "RobotConfig":
+        from .params import load_toml_table
+
         path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"robot configuration {str(path)!r} does not exist")
-        try:
-            raw = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from None
-        return cls.from_dict(raw, path)
+        return cls.from_dict(load_toml_table(path, "robot configuration"), path)
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any], source: Path) -> "RobotConfig":
@@ -119,34 +160,40 @@ class RobotConfig:
 
         def need(table: dict, key: str, prefix: str = "") -> Any:
             if key not in table:
-                raise ValueError(f"{where}: missing key {prefix + key!r}")
+                raise InputError(f"{where}: missing key {prefix + key!r}")
             return table[key]
 
+        from .params import check_known_keys
+
+        check_known_keys(raw, ROBOT_KEYS, where)
+        for table, keys in ROBOT_TABLE_KEYS.items():
+            if table in raw:
+                check_known_keys(raw[table], keys, where, table)
         urdf = need(raw, "urdf")
         if not isinstance(urdf, dict):
-            raise ValueError(f"{where}: 'urdf' must be a table with 'path' (and optional 'package')")
+            raise InputError(f"{where}: 'urdf' must be a table with 'path' (and optional 'package')")
         urdf_rel = str(need(urdf, "path", "urdf."))
         if "package" in urdf:
             urdf_path = find_package_file(str(urdf["package"]), urdf_rel)
         else:
             urdf_path = (source.parent / urdf_rel).resolve()
         if not urdf_path.is_file():
-            raise ValueError(f"{where}: urdf.path {str(urdf_path)!r} does not exist")
+            raise InputError(f"{where}: urdf.path {str(urdf_path)!r} does not exist")
         skeleton = need(raw, "skeleton")
         frames = tuple(str(f) for f in need(skeleton, "frames", "skeleton."))
         radii = tuple(float(r) for r in need(skeleton, "radii", "skeleton."))
         if len(frames) < 2:
-            raise ValueError(f"{where}: skeleton.frames needs at least 2 frames, got {list(frames)}")
+            raise InputError(f"{where}: skeleton.frames needs at least 2 frames, got {list(frames)}")
         if len(radii) != len(frames) - 1:
-            raise ValueError(
+            raise InputError(
                 f"{where}: skeleton.radii needs {len(frames) - 1} values (one per segment), got {list(radii)}"
             )
         if any(not math.isfinite(r) or r < 0 for r in radii):
-            raise ValueError(f"{where}: skeleton.radii must be finite and >= 0, got {list(radii)}")
+            raise InputError(f"{where}: skeleton.radii must be finite and >= 0, got {list(radii)}")
         envelopes = raw.get("envelopes", {})
         padding = float(envelopes.get("padding", 0.03))
         if not math.isfinite(padding) or padding < 0:
-            raise ValueError(f"{where}: envelopes.padding must be >= 0 (m), got {padding!r}")
+            raise InputError(f"{where}: envelopes.padding must be >= 0 (m), got {padding!r}")
         home = raw.get("home")
         return cls(
             name=str(raw.get("name", source.stem)),
@@ -192,15 +239,15 @@ class Robot:
         movable = [full.names[i] for i in range(1, full.njoints)]
         for name in config.arm_joints:
             if not full.existJointName(name):
-                raise ValueError(f"{where}: arm joint {name!r} is not in the URDF (joints: {movable})")
+                raise InputError(f"{where}: arm joint {name!r} is not in the URDF (joints: {movable})")
             joint = full.joints[full.getJointId(name)]
             if joint.nq != 1:
-                raise ValueError(f"{where}: arm joint {name!r} must be revolute or prismatic (nq = 1)")
+                raise InputError(f"{where}: arm joint {name!r} must be revolute or prismatic (nq = 1)")
         if len(set(config.arm_joints)) != len(config.arm_joints):
-            raise ValueError(f"{where}: arm_joints lists a joint twice: {list(config.arm_joints)}")
+            raise InputError(f"{where}: arm_joints lists a joint twice: {list(config.arm_joints)}")
         for name in config.fixed_joints:
             if not full.existJointName(name):
-                raise ValueError(f"{where}: fixed joint {name!r} is not in the URDF (joints: {movable})")
+                raise InputError(f"{where}: fixed joint {name!r} is not in the URDF (joints: {movable})")
         q_ref = pin.neutral(full)
         lock = []
         for jid in range(1, full.njoints):
@@ -223,7 +270,7 @@ class Robot:
         frames = {f.name for f in model.frames}
         for name in config.skeleton_frames:
             if name not in frames:
-                raise ValueError(f"{where}: skeleton frame {name!r} is not a URDF link or joint")
+                raise InputError(f"{where}: skeleton frame {name!r} is not a URDF link or joint")
         self._skeleton_ids = [model.getFrameId(n) for n in config.skeleton_frames]
         # support[f, v]: Pinocchio velocity column v moves skeleton point f.
         self.skeleton_support = np.zeros((len(self._skeleton_ids), model.nv), dtype=np.bool_)
@@ -244,7 +291,7 @@ class Robot:
         self._link_names = {f.name for f in model.frames if f.type == pin.FrameType.BODY}
         for link in config.mesh_links:
             if link not in self._link_names:
-                raise ValueError(f"{where}: envelopes.mesh_links names {link!r}, not a URDF link")
+                raise InputError(f"{where}: envelopes.mesh_links names {link!r}, not a URDF link")
 
     @classmethod
     def load(cls, name_or_path: str | Path = "panda") -> "Robot":
@@ -255,7 +302,7 @@ class Robot:
                 return cls(RobotConfig.from_toml(p))
         path = Path(text)
         if not path.is_file():
-            raise ValueError(
+            raise InputError(
                 f"robot {text!r} is neither a bundled configuration ({', '.join(bundled_robots())}) "
                 "nor an existing TOML file"
             )
@@ -440,27 +487,19 @@ class Robot:
         link = self.urdf.link_map[link_name]
         parts = []
         for collision in link.collisions:
-            geometry = collision.geometry
-            if geometry.mesh is not None:
-                filename = resolve_package_uri(geometry.mesh.filename, self.config.urdf_path)
-                if not filename.is_file():
-                    raise ValueError(f"{self.config.urdf_path}: collision mesh {str(filename)!r} does not exist")
-                mesh = trimesh.load(str(filename), force="mesh")
-                if geometry.mesh.scale is not None:
-                    mesh.apply_scale(geometry.mesh.scale)
-            elif geometry.box is not None:
-                mesh = trimesh.creation.box(extents=geometry.box.size)
-            elif geometry.cylinder is not None:
-                mesh = trimesh.creation.cylinder(radius=geometry.cylinder.radius, height=geometry.cylinder.length)
-            elif geometry.sphere is not None:
-                mesh = trimesh.creation.icosphere(subdivisions=3, radius=geometry.sphere.radius)
-            else:
+            try:
+                meshes = geometry_meshes(collision.geometry, self.config.urdf_path)
+            except InputError as exc:
+                raise InputError(f"{self.config.urdf_path}: link {link_name!r}: collision {exc}") from None
+            if not meshes:
                 continue
+            # one closed part per <collision> element (a file of several parts as one mesh)
+            mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
             if collision.origin is not None:
                 mesh.apply_transform(collision.origin)
             parts.append(mesh)
         if not parts:
-            raise ValueError(f"{self.config.urdf_path}: link {link_name!r} has no collision geometry")
+            raise InputError(f"{self.config.urdf_path}: link {link_name!r} has no collision geometry")
         return parts
 
     def __repr__(self) -> str:

@@ -20,7 +20,7 @@ import open3d as o3d
 from .distance import check_points, project_onto_segments
 from .robot import Robot
 
-__all__ = ["EnvelopePart", "SelfFilter", "remove_robot"]
+__all__ = ["EnvelopePart", "SelfFilter", "envelope_parts", "remove_robot"]
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,9 @@ class EnvelopePart:
     radius: float
 
 
-def _envelope_parts(robot: Robot) -> list[EnvelopePart]:
+def envelope_parts(robot: Robot) -> list[EnvelopePart]:
+    """The robot's self-filter parts (each link's collision parts), made once per robot
+    (``robot.cache``)."""
     parts = robot.cache.get("selffilter.parts")
     if parts is None:
         parts = []
@@ -72,7 +74,7 @@ class SelfFilter:
         self.padding = robot.padding if padding is None else float(padding)
         if not np.isfinite(self.padding) or self.padding < 0:
             raise ValueError(f"padding must be >= 0 (m), got {padding!r}")
-        self.parts = _envelope_parts(robot)
+        self.parts = envelope_parts(robot)
         self._links = sorted({p.link for p in self.parts})
 
     def robot_mask(self, points_base: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -131,3 +133,7 @@ def remove_robot(
         points kept (``~keep_mask`` were removed as the robot's own).
     """
     return SelfFilter(robot, padding)(points_base, q)
+
+
+# The name mjca.sim.truth imports (kept until it takes the public one).
+_envelope_parts = envelope_parts

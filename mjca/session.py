@@ -3,7 +3,7 @@
 ``FilterSession`` reads a ROS 2 or Foxglove recording (``mjca.io.recording``) frame by frame,
 runs the ``Pipeline`` on every depth frame at its joint state, runs the ``Controller``
 open-loop over the frames, and writes the results with a ``SessionWriter``
-(``mjca.io.output``): the Foxglove topics, the JSON channels, and every ``/sim/...`` topic of
+(``mjca.io.writer``): the Foxglove topics, the JSON channels, and every ``/sim/...`` topic of
 the recording copied through byte for byte. ``filter_recording`` is the one-call form.
 
 Choices:
@@ -51,9 +51,10 @@ import numpy as np
 
 from .camera import CameraIntrinsics
 from .control import ControlParams, Controller, HoldTask
+from .errors import InputError, OutputPathError
 from .io import RecordingError, SessionWriter, check_output_path, load_camera_pose, load_intrinsics, open_recording
-from .io.output import OutputPathError
-from .io.recording import RawMessage
+from .io.records import RawMessage
+from .io.schemas import PASSTHROUGH_PREFIX
 from .params import PipelineParams, dataclass_from_table, load_toml_table
 from .pipeline import Pipeline
 from .robot import Robot
@@ -73,7 +74,6 @@ __all__ = [
 #: What ``mjca filter`` appends to the recording's stem for its default output.
 OUTPUT_SUFFIX = ".mjca.mcap"
 #: Topics under this prefix are ground truth, copied through unchanged.
-PASSTHROUGH_PREFIX = "/sim/"
 PASSTHROUGH_WAITING = 4096
 """Copied messages held back at most, waiting for the frame they were logged before."""
 #: ``commands``: every control step's command, or the one at each frame.
@@ -104,25 +104,25 @@ def load_config(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Any]
 
     The file holds ``[pipeline]`` (``PipelineParams`` names) and/or ``[control]``
     (``ControlParams`` names) tables, or flat ``name = value`` lines, each name going to the
-    dataclass that has it (``rho``, which both have, to both). Unknown names are a
-    ``ValueError`` naming the file and the name.
+    dataclass that has it (``rho``, which both have, to both). Unknown names are an
+    ``InputError`` naming the file and the name.
     """
     table = load_toml_table(path)
     where = str(path)
     if "pipeline" in table or "control" in table:
         others = sorted(k for k in table if k not in ("pipeline", "control"))
         if others:
-            raise ValueError(f"{where}: unknown keys beside [pipeline] and [control]: {', '.join(others)}")
+            raise InputError(f"{where}: unknown keys beside [pipeline] and [control]: {', '.join(others)}")
         pipeline, control = table.get("pipeline", {}), table.get("control", {})
         for name, value in (("pipeline", pipeline), ("control", control)):
             if not isinstance(value, dict):
-                raise ValueError(f"{where}: {name} must be a table ([{name}])")
+                raise InputError(f"{where}: {name} must be a table ([{name}])")
         return dict(pipeline), dict(control)
     pipeline_names = {f.name for f in dataclasses.fields(PipelineParams)}
     control_names = {f.name for f in dataclasses.fields(ControlParams)}
     unknown = sorted(set(table) - pipeline_names - control_names)
     if unknown:
-        raise ValueError(
+        raise InputError(
             f"{where}: unknown parameter(s) {', '.join(unknown)} (not a PipelineParams or ControlParams name)"
         )
     pipeline = {k: v for k, v in table.items() if k in pipeline_names}
@@ -267,16 +267,16 @@ class FilterSession:
         passthrough_prefix: str = PASSTHROUGH_PREFIX,
     ):
         if commands not in COMMAND_MODES:
-            raise ValueError(f"commands must be one of {', '.join(COMMAND_MODES)}, got {commands!r}")
+            raise InputError(f"commands must be one of {', '.join(COMMAND_MODES)}, got {commands!r}")
         if robot_meshes not in ("visual", "collision", "none"):
-            raise ValueError(f"robot_meshes must be 'visual', 'collision' or 'none', got {robot_meshes!r}")
+            raise InputError(f"robot_meshes must be 'visual', 'collision' or 'none', got {robot_meshes!r}")
         self.params = params if params is not None else PipelineParams()
         if not isinstance(self.params, PipelineParams):
-            raise ValueError(f"params must be a PipelineParams, got {type(self.params).__name__}")
+            raise InputError(f"params must be a PipelineParams, got {type(self.params).__name__}")
         if control_params is None:
             control_params = ControlParams(rho=self.params.rho)
         if not isinstance(control_params, ControlParams):
-            raise ValueError(f"control_params must be a ControlParams, got {type(control_params).__name__}")
+            raise InputError(f"control_params must be a ControlParams, got {type(control_params).__name__}")
         self.control_params = control_params
         self.commands = commands
         self.robot_meshes = robot_meshes

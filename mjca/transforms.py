@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["transform_points", "look_at", "make_transform", "quaternion_xyzw_to_matrix"]
+__all__ = [
+    "check_transform",
+    "look_at",
+    "make_transform",
+    "quaternion_between",
+    "quaternion_from_matrix",
+    "quaternion_xyzw_to_matrix",
+    "transform_points",
+]
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -86,3 +96,47 @@ def quaternion_xyzw_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def quaternion_between(a, b) -> np.ndarray:
+    """The unit quaternion (x, y, z, w) of the shortest rotation taking direction ``a`` onto ``b``.
+
+    A zero (or non-finite) ``b`` gives the identity; ``b`` opposite to ``a`` gives a half turn
+    about an axis perpendicular to ``a``. Never NaN.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+    if not (np.isfinite(na) and na > 1e-300):
+        raise ValueError(f"quaternion_between: a must be a non-zero finite vector, got {a.tolist()}")
+    if not (np.isfinite(nb) and nb > 1e-12 * max(1.0, na)):
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    a, b = a / na, b / nb
+    q = np.append(np.cross(a, b), 1.0 + float(a @ b))
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-9:  # opposite: a half turn about any axis perpendicular to a
+        other = np.eye(3)[int(np.argmin(np.abs(a)))]
+        axis = np.cross(a, other)
+        return np.append(axis / np.linalg.norm(axis), 0.0)
+    return q / norm
+
+
+def quaternion_from_matrix(rotation) -> np.ndarray:
+    """The unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation (or the rotation part of (4, 4))."""
+    m = np.asarray(rotation, dtype=np.float64)[:3, :3]
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0.0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
+        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0))
+        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q

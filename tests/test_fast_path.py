@@ -294,7 +294,7 @@ def test_backend_parameter(tmp_path):
 
 def test_open3d_single_thread_query_is_the_same(panda, rng):
     """The fast path queries Open3D with nthreads=1; the reference with its default."""
-    part = fastpath._envelope_parts(panda)[0]
+    part = fastpath.envelope_parts(panda)[0]
     points = rng.uniform(-0.2, 0.2, (500, 3)).astype(np.float32)
     a = part.scene.compute_signed_distance(o3d.core.Tensor(points)).numpy()
     b = part.scene.compute_signed_distance(o3d.core.Tensor(points), nthreads=1).numpy()

@@ -1,4 +1,4 @@
-"""The robot models' cache on disk (mjca.io.output): byte-identical to a fresh encoding,
+"""The robot models' cache on disk (mjca.io.robot_models): byte-identical to a fresh encoding,
 rebuilt when damaged, never in the way."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 import mjca
-from mjca.io import output
+from mjca.io import robot_models as output
 
 
 def fresh_models(monkeypatch, source="visual"):

@@ -1,10 +1,10 @@
-"""The SessionWriter's fast write paths write what the plain construction writes.
+"""The SessionWriter's reused messages write what a plain construction writes.
 
-``SessionWriter`` forms its JSON text directly, keeps protobuf messages from frame to frame and
-computes the quaternions with scalar arithmetic. Here every message it writes is held, bit for
-bit, to a plain construction from the same inputs: ``json.dumps`` of the dict built from the
-inputs, and fresh protobuf messages filled field by field (the writer's former code, kept here
-as the reference), plus decoded fields checked against the inputs themselves.
+``mjca.io.foxglove.FoxgloveScenes`` keeps protobuf messages from frame to frame. Here every
+message the writer writes is held, bit for bit, to a plain construction from the same inputs:
+``json.dumps`` of the dict built from the inputs, and fresh protobuf messages filled field by
+field (the writer's former code, kept here as the reference), plus decoded fields checked
+against the inputs themselves.
 """
 
 import dataclasses
@@ -22,8 +22,11 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 
 import mjca
-from mjca.io import output
-from mjca.io.output import TOPICS, SessionWriter, quaternion_between, quaternion_from_matrix, robot_models
+from mjca.io import foxglove as output
+from mjca.io import SessionWriter
+from mjca.io.robot_models import robot_models
+from mjca.io.schemas import TOPICS
+from mjca.transforms import quaternion_between, quaternion_from_matrix
 
 # -- the plain construction (the writer's code before the fast paths) -----------------------
 
@@ -499,48 +502,6 @@ def random_rotations(rng, count):
         ],
         1,
     )
-
-
-def test_matrix_quaternion_is_quaternion_from_matrix_bit_for_bit(panda):
-    rng = np.random.default_rng(11)
-    matrices = list(random_rotations(rng, 4000))
-    matrices += [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
-    matrices += [np.diag([-1.0, -1.0, -1.0]), np.zeros((3, 3)), np.full((3, 3), np.nan)]  # no rotations at all
-    for q in rng.normal(size=(200, 7)):  # the link transforms the writer sees
-        poses = panda.link_poses(q)
-        matrices += [np.linalg.solve(poses[a], poses[b]) for a, b in zip(sorted(poses), sorted(poses)[1:])]
-    for m in matrices:
-        with np.errstate(all="ignore"):
-            plain = quaternion_from_matrix(m)
-        fast = output._matrix_quaternion(np.asarray(m).tolist())
-        if fast is None:  # NaN: the writer then asks quaternion_from_matrix
-            assert not np.all(np.isfinite(plain))
-            continue
-        assert bits(fast) == bits(plain), m
-
-
-@pytest.mark.filterwarnings("ignore:overflow encountered")
-def test_axis_quaternion_is_quaternion_between_bit_for_bit():
-    rng = np.random.default_rng(5)
-    vectors = list(rng.normal(size=(3000, 3)) * rng.choice([1e-8, 1e-3, 1.0, 1e3], size=(3000, 1)))
-    for axis in range(3):
-        e = np.eye(3)[axis]
-        vectors += [e, -e, 2.5 * e, -1e-3 * e, e + 1e-12, -e + 1e-9 * np.roll(e, 1)]
-    vectors += [np.zeros(3), np.array([-0.0, -0.0, -0.0]), np.array([1e-13, 0.0, 0.0]), np.array([-0.0, 1.0, -0.0]),
-                np.array([1e200, 1.0, 0.0]), np.array([np.inf, 0.0, 0.0]), np.array([np.nan, 1.0, 1.0]),
-                np.array([5e-324, 0.0, -5e-324])]
-    for b in vectors:
-        b = np.ascontiguousarray(b, dtype=np.float64)
-        for axis in range(3):
-            e = tuple(np.eye(3)[axis])
-            plain = quaternion_between(e, b)
-            with np.errstate(all="ignore"):
-                nb = math.sqrt(b.dot(b))
-            fast = output._axis_quaternion(axis, *b.tolist(), nb)
-            if fast is None:  # opposite: the half turn, which the writer asks quaternion_between for
-                assert plain[3] == 0.0
-                continue
-            assert bits(fast) == bits(plain), (axis, b)
 
 
 # -- robot models ----------------------------------------------------------------------------

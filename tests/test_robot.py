@@ -125,7 +125,7 @@ def write_config(tmp_path: Path, **changes) -> Path:
         ('"panda_joint7"]', '"panda_joint77"]', "panda_joint77"),
         ('"panda_hand_tcp"]', '"panda_tool"]', "panda_tool"),
         ('path = "robots/panda_description/urdf/panda.urdf"', 'path = "robots/none.urdf"', "none.urdf"),
-        ('package = "example-robot-data"', 'package = "example-robot-data"\nunused = 1', None),
+        ('package = "example-robot-data"', 'package = "example-robot-data"\nunused = 1', r"'unused' in \[urdf\]"),
         ('radii = [0.10, 0.10, 0.09]', "radii = [0.10, 0.10]", "radii"),
         ('radii = [0.10, 0.10, 0.09]', "radii = [0.10, -0.10, 0.09]", "radii"),
         ('padding = 0.03', "padding = -0.01", "padding"),

@@ -1,4 +1,15 @@
-"""Calibration files given beside a recording: the camera's pose and its intrinsics (TOML).
+"""The camera's calibration: intrinsics from a CameraInfo message, the camera pose from TF, and the
+TOML files that give either by hand.
+
+Intrinsics from CameraInfo (SPEC 1): a rectified depth topic (name containing ``rect``) uses P
+(fx = P[0], fy = P[5], cx = P[2], cy = P[6]) and ignores D, as ROS's image_geometry does (K
+where P is all zero); a raw one uses K and D (plumb_bob, or rational_polynomial whose k4-k6
+are zero): ``intrinsics_from_camera_info``.
+
+Camera pose from TF: ``TfTree`` collects the transforms of the TF topics, static ones as they
+come, and for each dynamic edge the sample whose stamp is nearest to the first depth frame's
+stamp (no interpolation); ``TfTree.chain`` gives T_base_camera through a common ancestor
+(e.g. ``world``), or None.
 
 Camera pose (``--camera-pose FILE.toml``), T_base_camera: the camera's optical frame in the
 robot's base frame, flat or in a ``[camera_pose]`` table::
@@ -26,7 +37,7 @@ import dataclasses
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -39,7 +50,19 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["load_camera_pose", "load_intrinsics"]
+__all__ = [
+    "CAMERA_POSE_HINT",
+    "INTRINSICS_HINT",
+    "TfTree",
+    "intrinsics_from_camera_info",
+    "load_camera_pose",
+    "load_intrinsics",
+    "plumb_bob_distortion",
+]
+
+#: What to do where a recording lacks the camera pose or the intrinsics.
+CAMERA_POSE_HINT = "give the camera pose (--camera-pose FILE.toml)"
+INTRINSICS_HINT = "give the intrinsics (--intrinsics FILE.toml)"
 
 
 def _read_toml(path: str | Path, table: str) -> tuple[Path, dict[str, Any]]:
@@ -106,3 +129,119 @@ def load_intrinsics(path: str | Path) -> CameraIntrinsics:
         return CameraIntrinsics(**values)
     except (TypeError, ValueError) as exc:
         raise RecordingError(f"{path}: {exc}") from None
+
+
+# -- from a recording ------------------------------------------------------------------------
+
+
+def plumb_bob_distortion(model: str, d: Sequence[float], where: str) -> tuple[float, ...]:
+    """The 5 plumb_bob coefficients (k1, k2, p1, p2, k3) of a CameraInfo's ``distortion_model``
+    and ``D``; a rational_polynomial model is taken where its k4-k6 are zero. Any other model
+    is a ``RecordingError`` naming ``where``."""
+    d = tuple(d)
+    if not any(d):
+        return (0.0,) * 5
+    name = model.strip().lower()
+    if name in ("plumb_bob", "rational_polynomial", "") and len(d) >= 4 and not any(d[5:]):
+        return tuple(d[:5]) + (0.0,) * (5 - len(d[:5]))
+    raise RecordingError(
+        f"{where}: distortion model {model!r} with D = {list(d)} is not supported "
+        f"(plumb_bob k1, k2, p1, p2, k3 only); {INTRINSICS_HINT}"
+    )
+
+
+def intrinsics_from_camera_info(cal, *, rectified: bool, where: str,
+                                image_size: Callable[[], tuple[int, int]]) -> CameraIntrinsics:
+    """``CameraIntrinsics`` of a decoded CameraInfo / CameraCalibration ``cal`` (with ``K`` (9),
+    ``P`` (12), ``D``, ``distortion_model``, ``width``, ``height``).
+
+    Args:
+        rectified: the depth topic is rectified (P, no distortion), else raw (K and D).
+        where: names the file and topic in errors.
+        image_size: () -> (width, height) of the depth images, asked where the message has none.
+
+    Raises ``RecordingError`` for a calibration of zeros, an unsupported distortion, no size.
+    """
+    k_ok = len(cal.K) == 9 and cal.K[0] > 0 and cal.K[4] > 0
+    p_ok = len(cal.P) == 12 and cal.P[0] > 0 and cal.P[5] > 0
+    if rectified and p_ok:
+        fx, fy, cx, cy = cal.P[0], cal.P[5], cal.P[2], cal.P[6]
+    elif k_ok:
+        fx, fy, cx, cy = cal.K[0], cal.K[4], cal.K[2], cal.K[5]
+    else:
+        zero = "P and K" if rectified else "K"
+        raise RecordingError(f"{where}: no calibration ({zero} all zero); {INTRINSICS_HINT}")
+    distortion = (0.0,) * 5 if rectified else plumb_bob_distortion(cal.distortion_model, cal.D, where)
+    width, height = cal.width, cal.height
+    if width <= 0 or height <= 0:
+        width, height = image_size()
+    if width <= 0 or height <= 0:
+        raise RecordingError(f"{where}: width and height are 0; {INTRINSICS_HINT}")
+    try:
+        return CameraIntrinsics(width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy, distortion=distortion)
+    except ValueError as exc:
+        raise RecordingError(f"{where}: {exc}") from None
+
+
+class TfTree:
+    """The TF tree of a recording around one stamp: child -> (parent, T_parent_child) edges.
+
+    Static edges are kept as they come (the last one wins); of each dynamic edge, the sample
+    whose stamp is nearest to ``stamp_ns`` (the first depth frame's).
+    """
+
+    def __init__(self, stamp_ns: int):
+        self.stamp_ns = int(stamp_ns)
+        self._static: dict[str, tuple[str, np.ndarray]] = {}
+        self._dynamic: dict[str, tuple[str, np.ndarray, int]] = {}
+
+    def add(self, parent: str, child: str, translation, rotation_xyzw, stamp_ns: int, *, static: bool) -> bool:
+        """Take one transform (translation (3,) m, unit quaternion (x, y, z, w)); one without both
+        frame names, or not finite, is left out (returns False)."""
+        if not parent or not child:
+            return False
+        try:
+            rotation = quaternion_xyzw_to_matrix(np.array(rotation_xyzw))
+            T = make_transform(rotation, np.array(translation))
+        except ValueError:
+            return False
+        if not np.isfinite(T).all():
+            return False
+        if static:
+            self._static[child] = (parent, T)
+        else:
+            gap = abs(stamp_ns - self.stamp_ns)
+            if child not in self._dynamic or gap < self._dynamic[child][2]:
+                self._dynamic[child] = (parent, T, gap)
+        return True
+
+    def frames(self) -> list[str]:
+        """Every frame named by an edge, sorted."""
+        edges = [(c, p) for c, (p, _) in self._static.items()] + [(c, p) for c, (p, _, _) in self._dynamic.items()]
+        return sorted({f for edge in edges for f in edge})
+
+    def chain(self, base: str, camera: str) -> np.ndarray | None:
+        """(4, 4) T_base_camera through the tree (static edges over dynamic ones), or None where
+        the two frames are not connected."""
+        edges: dict[str, tuple[str, np.ndarray]] = {c: (p, T) for c, (p, T, _) in self._dynamic.items()}
+        edges.update(self._static)
+
+        def ancestors(frame: str) -> list[tuple[str, np.ndarray]]:
+            out = [(frame, np.eye(4))]
+            seen = {frame}
+            T = np.eye(4)
+            while frame in edges:
+                parent, T_parent_frame = edges[frame]
+                if parent in seen:
+                    break
+                T = T_parent_frame @ T
+                out.append((parent, T))
+                seen.add(parent)
+                frame = parent
+            return out
+
+        up_base = dict(ancestors(base))
+        for frame, T_a_camera in ancestors(camera):
+            if frame in up_base:
+                return np.linalg.inv(up_base[frame]) @ T_a_camera
+        return None

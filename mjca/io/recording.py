@@ -21,33 +21,17 @@ Depth comes out as ``uint16`` mm or ``float32`` m (NaN or 0 invalid). A 32FC1 fr
 valid value exceeds 20 is in millimetres (a raw libfreenect2 float image): it is converted to m
 and counted (``stats.depth_mm_converted``).
 
-Topics, found by message type (each overridable):
-- depth: an image topic whose first message is a depth image (above). Where several are, those
-  with "depth" in their name win (kinect2_bridge's ``image_ir`` is 16UC1 too), and one stream
-  recorded both raw and compressed (``X`` and ``X/compressed``) counts once, as ``X``. More than
-  one left is an error that lists them.
-- camera_info: the CameraInfo / CameraCalibration topic in the depth topic's namespace (its
-  parent, after dropping a ``/compressed`` or ``/compressedDepth`` suffix: ``/kinect2/sd`` for
-  ``/kinect2/sd/image_depth_rect``); for a Foxglove RawImage also the only CameraCalibration.
-- joints: the JointState topic; where there are several, the one whose messages hold all the
-  robot's joints (decided in ``frames``).
-- TF: every TFMessage / FrameTransform(s) topic; those whose name ends in ``tf_static`` are static.
-
-Intrinsics (SPEC 1): the first CameraInfo message. A rectified depth topic (name containing
-``rect``) uses P (fx = P[0], fy = P[5], cx = P[2], cy = P[6]) and ignores D, as ROS's
-image_geometry does (K where P is all zero); a raw one uses K and D (plumb_bob, or
-rational_polynomial whose k4-k6 are zero). Intrinsics given by the caller win.
-
-Camera pose: T_base_camera, the TF chain from the robot's base frame (URDF root) to the depth
-image's header frame_id, at the first depth frame: static transforms from the ``tf_static``
-topics, and for each dynamic edge the sample whose stamp is nearest to the first depth frame's
-stamp (no interpolation; a camera that moves during the recording is not followed). The two
-frames may hang from a common ancestor (e.g. ``world``). A pose given by the caller wins.
+Topics are found by message type (each overridable; ``mjca.io.topics``); TF: every TFMessage /
+FrameTransform(s) topic, those whose name ends in ``tf_static`` static. The intrinsics come
+from the first CameraInfo message and the camera pose (T_base_camera) from the TF chain from
+the robot's base frame (URDF root) to the depth image's header frame_id at the first depth frame
+(``mjca.io.calibration``; a camera that moves during the recording is not followed); either,
+given by the caller, wins.
 
 Synchronisation: messages are taken in log-time order. Joint states are matched to the robot by
 name and interpolated linearly to each image's header stamp between the states either side of
-it, when both are within ``max_state_age`` of it (a state at exactly the stamp is used as is);
-otherwise the frame is skipped and counted, never guessed. Skip reasons, checked in this order:
+it, when both are within ``max_state_age`` of it (a state at exactly the stamp is used as is;
+``mjca.io.sync``); otherwise the frame is skipped and counted, never guessed. Skip reasons, checked in this order:
 ``zero_stamp`` (header stamp 0), ``no_joint_state``, ``bad_image`` (a malformed image message),
 ``empty_depth`` (no valid pixel: all zero or NaN). Joint-state messages lacking some of the
 robot's joints (a gripper's own states on ``/joint_states``), malformed, or stamped 0 are
@@ -67,26 +51,18 @@ names the file, topic or field.
 
 from __future__ import annotations
 
-import bisect
-import json
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
 from ..camera import CameraIntrinsics
-from ..transforms import check_transform, make_transform, quaternion_xyzw_to_matrix
+from ..errors import RecordingError
+from ..transforms import check_transform
 from ._decode import (
-    CAMERA_INFO_TYPES,
-    FOX_CALIBRATION,
-    FOX_RAW_IMAGE,
-    IMAGE_TYPES,
-    JOINT_TYPES,
-    ROS_COMPRESSED,
-    SUPPORTED_DEPTH,
     TF_TYPES,
     ImageMsg,
     camera_info_msg,
@@ -99,8 +75,18 @@ from ._decode import (
     strip_frame,
     transform_msgs,
 )
-from ._source import BadMessage, Channel, McapFile, ReadLog, find_mcap_files, merged_messages
-from .errors import RecordingError
+from ._source import BadMessage, Channel, McapFile, ReadLog, find_mcap_files
+from .calibration import CAMERA_POSE_HINT, INTRINSICS_HINT, TfTree, intrinsics_from_camera_info
+from .records import RawMessage, RecordingInfo, RecordingStats, SyncedFrame, TopicInfo
+from .schemas import (
+    JOINT_STATE_MESSAGE_ENCODING,
+    JOINT_STATE_SCHEMA,
+    JOINT_STATE_SCHEMA_ENCODING,
+    JOINT_STATE_SCHEMA_NAME,
+    joint_state_json,
+)
+from .sync import JointStateBuffer
+from .topics import ImagePeek, TopicRoles, base_topic
 
 __all__ = [
     "JOINT_STATE_MESSAGE_ENCODING",
@@ -120,213 +106,10 @@ __all__ = [
     "open_recording",
 ]
 
-JOINT_STATE_SCHEMA_NAME = "mjca.JointState"
-JOINT_STATE_SCHEMA_ENCODING = "jsonschema"
-JOINT_STATE_MESSAGE_ENCODING = "json"
-JOINT_STATE_SCHEMA: dict[str, Any] = {
-    "$schema": "http://json-schema.org/draft-07/schema#",
-    "title": "mjca.JointState",
-    "description": "Positions (and optionally velocities) of named robot joints at one time",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "description": "Time the state was measured: sec + nsec / 1e9 s since the epoch (Foxglove JSON time)",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-            },
-            "required": ["sec", "nsec"],
-        },
-        "name": {"type": "array", "items": {"type": "string"}, "description": "Joint names, as in the URDF"},
-        "position": {
-            "type": "array",
-            "items": {"type": "number"},
-            "description": "Joint positions, rad (m for prismatic joints), one per name",
-        },
-        "velocity": {
-            "type": "array",
-            "items": {"type": "number"},
-            "description": "Joint velocities, rad/s (m/s for prismatic joints), one per name; optional",
-        },
-    },
-    "required": ["timestamp", "name", "position"],
-}
-
 MAX_PENDING_IMAGES = 32
 _STATE_WINDOW_NS = 2_000_000_000
 _MAX_STATES = 200_000
 _TF_HORIZON_NS = 1_000_000_000
-_JOINT_PEEK = 20
-_HINT_POSE = "give the camera pose (--camera-pose FILE.toml)"
-_HINT_INTRINSICS = "give the intrinsics (--intrinsics FILE.toml)"
-
-
-def joint_state_json(
-    stamp_ns: int, names: Sequence[str], position: Sequence[float], velocity: Sequence[float] | None = None
-) -> bytes:
-    """One ``mjca.JointState`` message (JSON bytes) for a writer: ``stamp_ns`` (ns, >= 0),
-    joint ``names``, ``position`` (rad, or m for a prismatic joint) and optional ``velocity``
-    (rad/s or m/s), one value per name."""
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f"stamp_ns must be >= 0, got {stamp_ns}")
-    names = [str(n) for n in names]
-    position = [float(v) for v in position]
-    if len(position) != len(names):
-        raise ValueError(f"{len(names)} names but {len(position)} positions")
-    msg: dict[str, Any] = {
-        "timestamp": {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000},
-        "name": names,
-        "position": position,
-    }
-    if velocity is not None:
-        velocity = [float(v) for v in velocity]
-        if len(velocity) != len(names):
-            raise ValueError(f"{len(names)} names but {len(velocity)} velocities")
-        msg["velocity"] = velocity
-    return json.dumps(msg, allow_nan=False).encode()
-
-
-@dataclass(frozen=True)
-class TopicInfo:
-    """One topic of a recording.
-
-    Attributes:
-        name: the topic. schema_name: the message type (e.g. ``sensor_msgs/msg/Image``).
-        schema_encoding: ``ros2msg``, ``protobuf``, ``jsonschema``... message_encoding: ``cdr``,
-        ``protobuf``, ``json``... count: messages (readable ones, for a truncated file).
-        image_encoding: for image topics that were looked at, the first message's encoding
-            (CompressedImage: its format); None otherwise.
-    """
-
-    name: str
-    schema_name: str
-    schema_encoding: str
-    message_encoding: str
-    count: int
-    image_encoding: str | None = None
-
-
-@dataclass
-class RecordingStats:
-    """What reading a recording met; ``frames`` fills it as it goes.
-
-    Attributes:
-        frames_read: depth messages read. frames_yielded: frames handed out.
-        skipped: reason -> frames skipped (``zero_stamp``, ``no_joint_state``, ``bad_image``,
-            ``empty_depth``).
-        stamps_backwards: topic -> header stamps earlier than the topic's previous one.
-        joint_states_read: joint-state messages used. joint_states_ignored: joint-state
-            messages without all the robot's joints, malformed or stamped 0.
-        depth_mm_converted: 32FC1 frames found in mm and converted to m.
-        log_time_disorder: messages an unindexed file held too far out of log-time order.
-        truncated: the recording did not read to its end (a warning: what was readable is used).
-        messages_recovered: messages readable in the recording (all of them, unless truncated).
-        warnings: one line each, e.g. where a file was cut.
-    """
-
-    frames_read: int = 0
-    frames_yielded: int = 0
-    skipped: dict[str, int] = field(default_factory=dict)
-    stamps_backwards: dict[str, int] = field(default_factory=dict)
-    joint_states_read: int = 0
-    joint_states_ignored: int = 0
-    depth_mm_converted: int = 0
-    log_time_disorder: int = 0
-    truncated: bool = False
-    messages_recovered: int = 0
-    warnings: list[str] = field(default_factory=list)
-
-    def skip(self, reason: str) -> None:
-        self.skipped[reason] = self.skipped.get(reason, 0) + 1
-
-    def backwards(self, topic: str) -> None:
-        self.stamps_backwards[topic] = self.stamps_backwards.get(topic, 0) + 1
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class SyncedFrame:
-    """One depth frame with the robot's joint state at its stamp.
-
-    Attributes:
-        index: 0-based position of the image on the depth topic (skipped frames leave gaps).
-        stamp, stamp_ns: the image's header stamp, s and ns.
-        log_time, log_time_ns: when it was recorded, s and ns.
-        depth: (H, W) ``uint16`` mm (0 invalid) or ``float32`` m (0 / NaN invalid).
-        q: (n,) joint positions at ``stamp``, rad, in the order of the ``joint_names`` asked for.
-        qd: (n,) joint velocities at ``stamp``, rad/s, or None where the states hold none.
-        frame_id: the image's header frame_id (the camera's optical frame).
-    """
-
-    index: int
-    stamp: float
-    stamp_ns: int
-    log_time: float
-    log_time_ns: int
-    depth: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray | None
-    frame_id: str
-
-
-@dataclass(frozen=True)
-class RawMessage:
-    """One message as recorded, for copying it through unchanged (log_time, publish_time: ns)."""
-
-    topic: str
-    schema_name: str
-    schema_encoding: str
-    schema_data: bytes
-    message_encoding: str
-    data: bytes
-    log_time: int
-    publish_time: int
-    channel_metadata: dict[str, str]
-
-
-@dataclass(frozen=True)
-class RecordingInfo:
-    """What ``mjca info`` shows: topics, time range, the topics chosen for each role (or why
-    none could be), and whether the recording was cut short."""
-
-    path: str
-    files: tuple[str, ...]
-    topics: tuple[TopicInfo, ...]
-    start_time: float | None
-    end_time: float | None
-    duration: float
-    roles: dict[str, str | None]
-    role_errors: dict[str, str]
-    tf_topics: tuple[str, ...]
-    truncated: bool
-    messages_recovered: int
-    warnings: tuple[str, ...]
-
-    def as_dict(self) -> dict[str, Any]:
-        out = asdict(self)
-        out["files"] = list(self.files)
-        out["topics"] = [asdict(t) for t in self.topics]
-        out["tf_topics"] = list(self.tf_topics)
-        out["warnings"] = list(self.warnings)
-        return out
-
-
-@dataclass(frozen=True)
-class _Peek:
-    """The first message of an image topic."""
-
-    codec: str | None
-    encoding: str
-    stamp_ns: int
-    frame_id: str
-    log_time_ns: int
-    width: int
-    height: int
 
 
 @dataclass
@@ -335,20 +118,6 @@ class _Pending:
     img: ImageMsg
     codec: str
     log_time_ns: int
-
-
-def _base_topic(topic: str) -> str:
-    """An image topic without its image_transport suffix."""
-    for suffix in ("/compressedDepth", "/compressed"):
-        if topic.endswith(suffix) and len(topic) > len(suffix):
-            return topic[: -len(suffix)]
-    return topic
-
-
-def _namespace(topic: str) -> str:
-    base = _base_topic(topic).rstrip("/")
-    parent = base.rsplit("/", 1)[0] if "/" in base else ""
-    return parent or "/"
 
 
 def open_recording(
@@ -385,7 +154,7 @@ def info(
     return rec.info()
 
 
-class Recording:
+class Recording(TopicRoles):
     """A recorded session: its topics, calibration and synchronised frames.
 
     Build it with ``open_recording``. Attributes:
@@ -428,7 +197,7 @@ class Recording:
         ends = [f.end_ns for f in self._files if f.end_ns is not None]
         self._start_ns = min(starts) if starts else None
         self._end_ns = max(ends) if ends else None
-        self._peeks: dict[str, _Peek] = {}
+        self._peeks: dict[str, ImagePeek] = {}
         self.stats = RecordingStats(
             truncated=self.truncated, messages_recovered=self.messages_recovered, warnings=list(self._problems)
         )
@@ -514,198 +283,6 @@ class Recording:
     def __repr__(self) -> str:
         return f"Recording({str(self.path)!r}, roles={self.roles}, duration={self.duration:.3f} s)"
 
-    def _messages(self, topics: set[str] | None, log: ReadLog) -> Iterator[tuple[Channel, Any]]:
-        return merged_messages(self._files, topics, log)
-
-    def _first_messages(self, topic: str, n: int) -> list[tuple[Channel, Any]]:
-        out = []
-        for item in self._messages({topic}, ReadLog()):
-            out.append(item)
-            if len(out) >= n:
-                break
-        return out
-
-    def _need_topic(self, topic: str, types: Iterable[str], argument: str) -> None:
-        if topic not in self._channels:
-            raise RecordingError(
-                f"{self.path}: {argument} {topic!r} is not in the recording "
-                f"(topics: {', '.join(sorted(self._channels)) or 'none'})"
-            )
-        if self._types[topic] not in types:
-            raise RecordingError(
-                f"{self.path}: {argument} {topic!r} holds {self._channels[topic].schema_name or 'schemaless'} "
-                f"messages, not {' or '.join(sorted(types))}"
-            )
-        if self._counts.get(topic, 0) == 0:
-            raise RecordingError(f"{self.path}: {argument} {topic!r} has no messages")
-
-    def _peek_image(self, topic: str) -> _Peek:
-        peek = self._peeks.get(topic)
-        if peek is not None:
-            return peek
-        first = self._first_messages(topic, 1)
-        if not first:
-            raise RecordingError(f"{self.path}: image topic {topic!r} has no readable messages")
-        channel, message = first[0]
-        try:
-            img = image_msg(self._types[topic], channel.decode(message.data))
-        except BadMessage as exc:
-            raise RecordingError(f"{self.path}: {exc}") from None
-        peek = _Peek(
-            depth_codec(img), img.encoding, img.stamp_ns, img.frame_id, message.log_time, img.width, img.height
-        )
-        self._peeks[topic] = peek
-        return peek
-
-    def _unsupported(self, topic: str, encoding: str) -> RecordingError:
-        return RecordingError(
-            f"{self.path}: topic {topic!r}: unsupported depth image encoding {encoding!r} "
-            f"(supported: {SUPPORTED_DEPTH})"
-        )
-
-    # ------------------------------------------------------------------ roles
-
-    def _choose_depth(self, override: str | None, peek_all: bool) -> str:
-        image_topics = [t for t in sorted(self._channels) if self._types[t] in IMAGE_TYPES and self._counts[t] > 0]
-        if override is not None:
-            if peek_all:
-                for t in image_topics:
-                    if t != override:
-                        self._try_peek(t)
-            self._need_topic(override, IMAGE_TYPES, "depth_topic")
-            peek = self._peek_image(override)
-            if peek.codec is None or peek.codec == "rvl":
-                raise self._unsupported(override, peek.encoding)
-            return override
-        candidates = []
-        for t in image_topics:
-            peek = self._try_peek(t)
-            if peek is not None and peek.codec is not None and peek.codec != "rvl":
-                candidates.append(t)
-        if not candidates:
-            found = ", ".join(
-                f"{t} ({self._peeks[t].encoding if t in self._peeks else self._channels[t].schema_name})"
-                for t in image_topics
-            )
-            raise RecordingError(
-                f"{self.path}: no depth image topic ({SUPPORTED_DEPTH}); image topics: {found or 'none'}"
-            )
-        named = [t for t in candidates if "depth" in t.lower()]
-        if named:
-            candidates = named
-        groups: dict[str, list[str]] = {}
-        for t in candidates:
-            groups.setdefault(_base_topic(t), []).append(t)
-        chosen = sorted(min(g, key=lambda t: (self._types[t] == ROS_COMPRESSED, t)) for g in groups.values())
-        if len(chosen) > 1:
-            raise RecordingError(
-                f"{self.path}: several depth image topics: {', '.join(chosen)}; "
-                "choose one with depth_topic (--depth-topic)"
-            )
-        return chosen[0]
-
-    def _try_peek(self, topic: str) -> _Peek | None:
-        try:
-            return self._peek_image(topic)
-        except RecordingError:
-            return None
-
-    def _choose_camera_info(self, override: str | None) -> str:
-        if override is not None:
-            self._need_topic(override, CAMERA_INFO_TYPES, "camera_info_topic")
-            return override
-        depth = self.roles["depth"]
-        if depth is None:
-            raise RecordingError(f"{self.path}: no depth topic, so no camera info beside it")
-        infos = [t for t in sorted(self._channels) if self._types[t] in CAMERA_INFO_TYPES and self._counts[t] > 0]
-        namespace = _namespace(depth)
-        beside = [t for t in infos if _namespace(t) == namespace]
-        if len(beside) > 1:
-            raise RecordingError(
-                f"{self.path}: several camera info topics beside depth topic {depth!r}: {', '.join(beside)}; "
-                "choose one with camera_info_topic (--camera-info-topic)"
-            )
-        if beside:
-            return beside[0]
-        if self._types[depth] == FOX_RAW_IMAGE:
-            calibrations = [t for t in infos if self._types[t] == FOX_CALIBRATION]
-            if len(calibrations) == 1:
-                return calibrations[0]
-        raise RecordingError(
-            f"{self.path}: no CameraInfo beside depth topic {depth!r} (none in namespace {namespace!r}); "
-            f"{_HINT_INTRINSICS}"
-        )
-
-    def _joint_candidates(self) -> list[str]:
-        return [t for t in sorted(self._channels) if self._types[t] in JOINT_TYPES and self._counts[t] > 0]
-
-    def _choose_joints(self, override: str | None) -> str:
-        if override is not None:
-            self._need_topic(override, JOINT_TYPES, "joints_topic")
-            return override
-        candidates = self._joint_candidates()
-        if not candidates:
-            raise RecordingError(
-                f"{self.path}: no joint-state topic ({', '.join(sorted(JOINT_TYPES))}); "
-                "choose one with joints_topic (--joints-topic)"
-            )
-        if len(candidates) > 1:
-            raise RecordingError(
-                f"{self.path}: several joint-state topics: {', '.join(candidates)}; the one holding all the "
-                "robot's joints is used, or choose one with joints_topic (--joints-topic)"
-            )
-        return candidates[0]
-
-    def _missing_joints(self, topic: str, names: tuple[str, ...]) -> tuple[list[str], tuple[str, ...]]:
-        """(robot joints missing from the best of the topic's first messages, names it has)."""
-        best: tuple[list[str], tuple[str, ...]] | None = None
-        for channel, message in self._first_messages(topic, _JOINT_PEEK):
-            try:
-                state = joint_state_msg(self._types[topic], channel.decode(message.data))
-            except BadMessage:
-                continue
-            have = set(state.names)
-            missing = [n for n in names if n not in have]
-            if best is None or len(missing) < len(best[0]):
-                best = (missing, state.names)
-            if not missing:
-                break
-        if best is None:
-            raise RecordingError(f"{self.path}: joint-state topic {topic!r} has no readable messages")
-        return best
-
-    def _joints_for(self, names: tuple[str, ...]) -> str:
-        topic = self.roles["joints"]
-        if topic is None:
-            candidates = self._joint_candidates()
-            if not candidates:
-                raise RecordingError(self.role_errors.get("joints", f"{self.path}: no joint-state topic"))
-            fitting = [t for t in candidates if not self._missing_joints(t, names)[0]]
-            if len(fitting) == 1:
-                return fitting[0]
-            if not fitting:
-                raise RecordingError(
-                    f"{self.path}: no joint-state topic ({', '.join(candidates)}) holds the robot's joints "
-                    f"{', '.join(names)}"
-                )
-            raise RecordingError(
-                f"{self.path}: several joint-state topics hold the robot's joints: {', '.join(fitting)}; "
-                "choose one with joints_topic (--joints-topic)"
-            )
-        missing, have = self._missing_joints(topic, names)
-        if missing:
-            raise RecordingError(
-                f"{self.path}: joint-state topic {topic!r} lacks the robot's joints {', '.join(missing)} "
-                f"(it has {', '.join(have) or 'none'})"
-            )
-        return topic
-
-    def _require(self, role: str) -> str:
-        topic = self.roles[role]
-        if topic is None:
-            raise RecordingError(self.role_errors.get(role, f"{self.path}: no {role} topic"))
-        return topic
-
     # ------------------------------------------------------------------ calibration
 
     def intrinsics(self, override: CameraIntrinsics | None = None) -> CameraIntrinsics:
@@ -719,12 +296,12 @@ class Recording:
         topic = self.roles["camera_info"]
         if topic is None:
             raise RecordingError(
-                self.role_errors.get("camera_info", f"{self.path}: no CameraInfo topic; {_HINT_INTRINSICS}")
+                self.role_errors.get("camera_info", f"{self.path}: no CameraInfo topic; {INTRINSICS_HINT}")
             )
         first = self._first_messages(topic, 1)
         if not first:
             raise RecordingError(
-                f"{self.path}: camera info topic {topic!r} has no readable messages; {_HINT_INTRINSICS}"
+                f"{self.path}: camera info topic {topic!r} has no readable messages; {INTRINSICS_HINT}"
             )
         channel, message = first[0]
         try:
@@ -732,39 +309,13 @@ class Recording:
         except BadMessage as exc:
             raise RecordingError(f"{self.path}: {exc}") from None
         where = f"{self.path}: camera info topic {topic!r}"
-        k_ok = len(cal.K) == 9 and cal.K[0] > 0 and cal.K[4] > 0
-        p_ok = len(cal.P) == 12 and cal.P[0] > 0 and cal.P[5] > 0
-        rectified = "rect" in _base_topic(depth).lower()
-        if rectified and p_ok:
-            fx, fy, cx, cy = cal.P[0], cal.P[5], cal.P[2], cal.P[6]
-        elif k_ok:
-            fx, fy, cx, cy = cal.K[0], cal.K[4], cal.K[2], cal.K[5]
-        else:
-            zero = "P and K" if rectified else "K"
-            raise RecordingError(f"{where}: no calibration ({zero} all zero); {_HINT_INTRINSICS}")
-        distortion = (0.0,) * 5 if rectified else self._plumb_bob(cal.distortion_model, cal.D, where)
-        width, height = cal.width, cal.height
-        if width <= 0 or height <= 0:
-            peek = self._peek_image(depth)
-            width, height = peek.width, peek.height
-        if width <= 0 or height <= 0:
-            raise RecordingError(f"{where}: width and height are 0; {_HINT_INTRINSICS}")
-        try:
-            return CameraIntrinsics(width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy, distortion=distortion)
-        except ValueError as exc:
-            raise RecordingError(f"{where}: {exc}") from None
 
-    @staticmethod
-    def _plumb_bob(model: str, d: tuple[float, ...], where: str) -> tuple[float, ...]:
-        if not any(d):
-            return (0.0,) * 5
-        name = model.strip().lower()
-        if name in ("plumb_bob", "rational_polynomial", "") and len(d) >= 4 and not any(d[5:]):
-            return tuple(d[:5]) + (0.0,) * (5 - len(d[:5]))
-        raise RecordingError(
-            f"{where}: distortion model {model!r} with D = {list(d)} is not supported "
-            f"(plumb_bob k1, k2, p1, p2, k3 only); {_HINT_INTRINSICS}"
-        )
+        def image_size() -> tuple[int, int]:
+            peek = self._peek_image(depth)
+            return peek.width, peek.height
+
+        return intrinsics_from_camera_info(cal, rectified="rect" in base_topic(depth).lower(), where=where,
+                                           image_size=image_size)
 
     def camera_pose(self, base_frame: str, override: np.ndarray | None = None) -> np.ndarray:
         """(4, 4) T_base_camera: ``override`` where given, else the TF chain from ``base_frame``
@@ -778,18 +329,16 @@ class Recording:
         if not camera:
             raise RecordingError(
                 f"{self.path}: depth topic {depth!r} has an empty header frame_id, so TF cannot place it; "
-                f"{_HINT_POSE}"
+                f"{CAMERA_POSE_HINT}"
             )
         if camera == base:
             return np.eye(4)
         if not self.tf_topics:
             raise RecordingError(
                 f"{self.path}: no TF topics (/tf, /tf_static) for a chain from base frame {base!r} "
-                f"to camera frame {camera!r}; {_HINT_POSE}"
+                f"to camera frame {camera!r}; {CAMERA_POSE_HINT}"
             )
-        static: dict[str, tuple[str, np.ndarray]] = {}
-        dynamic: dict[str, tuple[str, np.ndarray, int]] = {}
-        t0 = peek.stamp_ns
+        tree = TfTree(peek.stamp_ns)
         horizon = peek.log_time_ns + _TF_HORIZON_NS
         log = ReadLog()
         for channel, message in self._messages(set(self.tf_topics), log):
@@ -799,33 +348,17 @@ class Recording:
                 continue
             is_static = channel.topic.endswith("tf_static")
             for tr in transforms:
-                if not tr.parent or not tr.child:
-                    continue
-                try:
-                    rotation = quaternion_xyzw_to_matrix(np.array(tr.rotation_xyzw))
-                    T = make_transform(rotation, np.array(tr.translation))
-                except ValueError:
-                    continue
-                if not np.isfinite(T).all():
-                    continue
-                if is_static:
-                    static[tr.child] = (tr.parent, T)
-                else:
-                    gap = abs(tr.stamp_ns - t0)
-                    if tr.child not in dynamic or gap < dynamic[tr.child][2]:
-                        dynamic[tr.child] = (tr.parent, T, gap)
+                tree.add(tr.parent, tr.child, tr.translation, tr.rotation_xyzw, tr.stamp_ns, static=is_static)
             if message.log_time > horizon:
-                found = _tf_chain(static, dynamic, base, camera)
+                found = tree.chain(base, camera)
                 if found is not None:
                     return found
-        found = _tf_chain(static, dynamic, base, camera)
+        found = tree.chain(base, camera)
         if found is not None:
             return found
-        edges = [(c, p) for c, (p, _) in static.items()] + [(c, p) for c, (p, _, _) in dynamic.items()]
-        frames = sorted({f for edge in edges for f in edge})
         raise RecordingError(
             f"{self.path}: no TF chain from base frame {base!r} to camera frame {camera!r} in "
-            f"{', '.join(self.tf_topics)} (frames: {', '.join(frames) or 'none'}); {_HINT_POSE}"
+            f"{', '.join(self.tf_topics)} (frames: {', '.join(tree.frames()) or 'none'}); {CAMERA_POSE_HINT}"
         )
 
     # ------------------------------------------------------------------ frames
@@ -882,10 +415,7 @@ class Recording:
         on_passthrough: Callable[[RawMessage], None] | None,
     ) -> Iterator[SyncedFrame]:
         depth_type, joint_type = self._types[depth], self._types[joints]
-        window_ns = max(_STATE_WINDOW_NS, 2 * age_ns)
-        st_t: list[int] = []
-        st_q: list[np.ndarray] = []
-        st_v: list[np.ndarray | None] = []
+        states = JointStateBuffer(age_ns, max(_STATE_WINDOW_NS, 2 * age_ns), _MAX_STATES)
         index_of: dict[tuple[str, ...], np.ndarray | None] = {}
         pending: deque[_Pending] = deque()
         last_depth_stamp: int | None = None
@@ -893,18 +423,11 @@ class Recording:
 
         def resolve(p: _Pending) -> SyncedFrame | None:
             t = p.img.stamp_ns
-            j = bisect.bisect_left(st_t, t)
-            if j < len(st_t) and st_t[j] == t:
-                q, qd = st_q[j].copy(), None if st_v[j] is None else st_v[j].copy()
-            else:
-                if j == 0 or j == len(st_t) or t - st_t[j - 1] > age_ns or st_t[j] - t > age_ns:
-                    stats.skip("no_joint_state")
-                    return None
-                t0, t1 = st_t[j - 1], st_t[j]
-                w = (t - t0) / (t1 - t0)
-                q = st_q[j - 1] + w * (st_q[j] - st_q[j - 1])
-                v0, v1 = st_v[j - 1], st_v[j]
-                qd = None if v0 is None or v1 is None else v0 + w * (v1 - v0)
+            state = states.at(t)
+            if state is None:
+                stats.skip("no_joint_state")
+                return None
+            q, qd = state
             image, converted = decode_depth(p.img, p.codec)
             if image is None:
                 stats.skip("bad_image")
@@ -956,18 +479,12 @@ class Recording:
                     if last_joint_stamp is not None and stamp < last_joint_stamp:
                         stats.backwards(joints)
                     last_joint_stamp = stamp
-                    at = bisect.bisect_right(st_t, stamp)
-                    st_t.insert(at, stamp)
-                    st_q.insert(at, q)
-                    st_v.insert(at, v)
-                    cut = bisect.bisect_left(st_t, st_t[-1] - window_ns)
-                    cut = max(cut, len(st_t) - _MAX_STATES)
-                    if cut > 256 or (cut > 0 and len(st_t) > _MAX_STATES):
-                        del st_t[:cut], st_q[:cut], st_v[:cut]
-                    if pending and any(p.img.stamp_ns <= st_t[-1] for p in pending):
+                    states.add(stamp, q, v)
+                    newest = states.newest_ns
+                    if pending and any(p.img.stamp_ns <= newest for p in pending):
                         waiting: deque[_Pending] = deque()
                         for p in pending:
-                            if p.img.stamp_ns <= st_t[-1]:
+                            if p.img.stamp_ns <= newest:
                                 frame = resolve(p)
                                 if frame is not None:
                                     yield frame
@@ -992,7 +509,7 @@ class Recording:
                     stats.backwards(depth)
                 last_depth_stamp = img.stamp_ns
                 item = _Pending(index, img, codec, message.log_time)
-                if st_t and st_t[-1] >= img.stamp_ns:
+                if len(states) and states.newest_ns >= img.stamp_ns:
                     frame = resolve(item)
                     if frame is not None:
                         yield frame
@@ -1046,35 +563,3 @@ def _raw_message(channel: Channel, message: Any) -> RawMessage:
         publish_time=message.publish_time,
         channel_metadata=dict(channel.metadata),
     )
-
-
-def _tf_chain(
-    static: dict[str, tuple[str, np.ndarray]],
-    dynamic: dict[str, tuple[str, np.ndarray, int]],
-    base: str,
-    camera: str,
-) -> np.ndarray | None:
-    """T_base_camera through the TF tree (child -> parent edges), or None where not connected."""
-    edges: dict[str, tuple[str, np.ndarray]] = {c: (p, T) for c, (p, T, _) in dynamic.items()}
-    edges.update(static)
-
-    def ancestors(frame: str) -> list[tuple[str, np.ndarray]]:
-        out = [(frame, np.eye(4))]
-        seen = {frame}
-        T = np.eye(4)
-        while frame in edges:
-            parent, T_parent_frame = edges[frame]
-            if parent in seen:
-                break
-            T = T_parent_frame @ T
-            out.append((parent, T))
-            seen.add(parent)
-            frame = parent
-        return out
-
-    up_base = dict(ancestors(base))
-    for frame, T_a_camera in ancestors(camera):
-        if frame in up_base:
-            T_a_base = up_base[frame]
-            return np.linalg.inv(T_a_base) @ T_a_camera
-    return None

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..camera import CameraIntrinsics
+from ..transforms import quaternion_from_matrix
 
 __all__ = ["ROS2_SCHEMAS", "Ros2Encoder", "stamp_fields"]
 
@@ -69,12 +70,6 @@ def stamp_fields(stamp: float) -> dict[str, int]:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-def _matrix_to_quaternion_xyzw(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat().tolist()
-
-
 class Ros2Encoder:
     """Serialises the ROS 2 messages of ``ROS2_SCHEMAS`` to CDR bytes."""
 
@@ -127,7 +122,7 @@ class Ros2Encoder:
         out = []
         for parent, child, T in transforms:
             x, y, z = (float(v) for v in T[:3, 3])
-            qx, qy, qz, qw = _matrix_to_quaternion_xyzw(T[:3, :3])
+            qx, qy, qz, qw = quaternion_from_matrix(T).tolist()
             out.append({
                 "header": {"stamp": stamp_fields(stamp), "frame_id": parent},
                 "child_frame_id": child,

@@ -126,9 +126,10 @@ def run_demo(out_dir, scenarios=("exp1", "exp2"), *, progress=None) -> list[Demo
 def _replay_difference(simulated, filtered) -> float:
     """max |d_filtered - d_loop| over the frames both hold (matched by log time), m."""
     from ..evaluate import read_json_topic
+    from ..io.schemas import TOPICS
 
-    t_loop, loop = read_json_topic(simulated, "/mjca/distance")
-    t_filt, filt = read_json_topic(filtered, "/mjca/distance")
+    t_loop, loop = read_json_topic(simulated, TOPICS["distance"])
+    t_filt, filt = read_json_topic(filtered, TOPICS["distance"])
     by_time = {round(t, 6): m["min_distance_m"] for t, m in zip(t_loop, loop)}
     worst = 0.0
     for t, m in zip(t_filt, filt):

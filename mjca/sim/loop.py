@@ -31,6 +31,8 @@ import trimesh
 
 from ..camera import CameraIntrinsics
 from ..control import ControlParams, Controller, HoldTask, PolygonTask
+from ..errors import InputError
+from ..io.schemas import CLEARANCE_SCHEMA, SIM_TOPICS
 from ..params import dataclass_from_table
 from ..pipeline import Pipeline
 from ..robot import Robot
@@ -42,39 +44,9 @@ from .truth import envelope_clearance, mesh_clearance
 
 __all__ = ["SimulationSummary", "ClosedLoop", "simulate", "CLEARANCE_SCHEMA", "SIM_TOPICS"]
 
-SIM_TOPICS = {
-    "depth": "/kinect2/sd/image_depth",
-    "camera_info": "/kinect2/sd/camera_info",
-    "joints": "/joint_states",
-    "tf_static": "/tf_static",
-    "obstacles": "/sim/obstacles",
-    "clearance": "/sim/clearance",
-}
 CAMERA_FRAME = "kinect2_ir_optical_frame"
 #: The recording's clock at scenario time 0, s: ROS treats a zero stamp as unset.
 SIM_EPOCH = 1.0
-
-#: ``/sim/clearance``: the ground truth at every control step.
-CLEARANCE_SCHEMA = {
-    "title": "mjca.SimClearance",
-    "description": "Ground truth of a simulated session at one control step",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-        },
-        "clearance_m": {"type": "number", "description": "Obstacle surfaces to envelope capsules, m; null without obstacles"},
-        "nearest_obstacle": {"type": "integer", "description": "Index of the nearest obstacle, -1 without obstacles"},
-        "mesh_clearance_m": {"type": "number", "description": "Obstacle surfaces to collision meshes, m (null when far)"},
-        "collision": {"type": "boolean", "description": "An obstacle touches the robot's collision meshes"},
-        "static_clearance_m": {"type": "number", "description": "Clearance to a robot that stayed at q0, m"},
-        "ee_error_m": {"type": "number", "description": "End-effector to the task's desired point, m"},
-        "end_effector": {"type": "array", "items": {"type": "number"}},
-        "task": {"type": "string", "description": "hold or polygon"},
-        "state": {"type": "string", "description": "The controller's state"},
-    },
-}
 
 # Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 _MESH_CHECK_DISTANCE = 0.25
@@ -125,8 +97,8 @@ class ClosedLoop:
         try:
             self.q0 = robot.home if scenario.q0 is None else robot.check_q(scenario.q0, "robot.q0")
             self.T_base_camera = look_at(scenario.camera.position, scenario.camera.look_at)
-        except ValueError as exc:
-            raise ValueError(f"{source}: {exc}") from None
+        except ValueError as exc:  # the scenario's q0 or camera
+            raise InputError(f"{source}: {exc}") from None
         self.intrinsics = CameraIntrinsics.kinect_v2()
         self.pipeline_params = scenario.pipeline
         self.pipeline = Pipeline(robot, self.intrinsics, self.T_base_camera, scenario.pipeline)

@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from ..params import PipelineParams, dataclass_from_table, load_toml_table
+from ..errors import InputError
+from ..params import PipelineParams, check_known_keys, dataclass_from_table, load_toml_table
 
 __all__ = [
     "ObstacleSpec",
@@ -49,6 +50,17 @@ __all__ = [
 ]
 
 SHAPES = ("sphere", "capsule", "box")
+#: The keys of a scenario TOML, and of its tables ([pipeline] and [control] are checked by
+#: their parameter classes, [[obstacles]] by ``ObstacleSpec``).
+SCENARIO_KEYS = ("name", "duration", "seed", "robot", "camera", "task", "obstacles", "scene", "sim", "pipeline",
+                 "control")
+SCENARIO_TABLE_KEYS = {
+    "robot": ("config", "q0"),
+    "camera": ("position", "look_at", "noise", "rate", "latency", "noise_scale"),
+    "task": ("type", "center", "radius", "sides", "normal", "period"),
+    "scene": ("floor", "walls"),
+    "sim": ("control_rate", "velocity_lag"),
+}
 
 
 def bundled_scenarios() -> list[str]:
@@ -61,9 +73,9 @@ def _vector(value: Any, n: int, where: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{where} must be {n} numbers, got {value!r}") from None
+        raise InputError(f"{where} must be {n} numbers, got {value!r}") from None
     if arr.shape != (n,) or not np.isfinite(arr).all():
-        raise ValueError(f"{where} must be {n} finite numbers, got {value!r}")
+        raise InputError(f"{where} must be {n} finite numbers, got {value!r}")
     return arr
 
 
@@ -73,13 +85,13 @@ def _number(table: dict, key: str, where: str, default: float | None = None, pos
     name = f"{where} {key}" if where.endswith(":") else f"{where}.{key}"
     if key not in table:
         if default is None:
-            raise ValueError(f"{where.rstrip(':')}: missing key {key!r}")
+            raise InputError(f"{where.rstrip(':')}: missing key {key!r}")
         return float(default)
     value = table[key]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
+        raise InputError(f"{name} must be a finite number, got {value!r}")
     if positive and value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
+        raise InputError(f"{name} must be > 0, got {value!r}")
     return float(value)
 
 
@@ -134,18 +146,17 @@ class ObstacleSpec:
 
     @classmethod
     def from_table(cls, table: dict, where: str) -> "ObstacleSpec":
+        if not isinstance(table, dict):
+            raise InputError(f"{where} must be a table, got {table!r}")
         shape = table.get("shape")
         if shape not in SHAPES:
-            raise ValueError(f"{where}.shape must be one of {SHAPES}, got {shape!r}")
-        known = {"shape", "path", "name", "radius", "length", "axis", "size"}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}")
+            raise InputError(f"{where}.shape must be one of {SHAPES}, got {shape!r}")
+        check_known_keys(table, ("shape", "path", "name", "radius", "length", "axis", "size"), where)
         path = np.asarray(table.get("path", []), dtype=np.float64)
         if path.ndim != 2 or path.shape[1] != 4 or len(path) < 1 or not np.isfinite(path).all():
-            raise ValueError(f"{where}.path must be rows of [t, x, y, z], got {table.get('path')!r}")
+            raise InputError(f"{where}.path must be rows of [t, x, y, z], got {table.get('path')!r}")
         if (np.diff(path[:, 0]) <= 0).any():
-            raise ValueError(f"{where}.path times must increase, got {path[:, 0].tolist()}")
+            raise InputError(f"{where}.path times must increase, got {path[:, 0].tolist()}")
         kwargs: dict[str, Any] = dict(shape=shape, path=path, name=str(table.get("name", "")))
         if shape in ("sphere", "capsule"):
             kwargs["radius"] = _number(table, "radius", where)
@@ -153,12 +164,12 @@ class ObstacleSpec:
             kwargs["length"] = _number(table, "length", where)
             axis = _vector(table.get("axis", [0.0, 0.0, 1.0]), 3, f"{where}.axis")
             if np.linalg.norm(axis) < 1e-9:
-                raise ValueError(f"{where}.axis must not be zero")
+                raise InputError(f"{where}.axis must not be zero")
             kwargs["axis"] = axis / np.linalg.norm(axis)
         if shape == "box":
             size = _vector(table.get("size"), 3, f"{where}.size")
             if (size <= 0).any():
-                raise ValueError(f"{where}.size must be > 0, got {size.tolist()}")
+                raise InputError(f"{where}.size must be > 0, got {size.tolist()}")
             kwargs["size"] = size
         return cls(**kwargs)
 
@@ -219,16 +230,16 @@ class Scenario:
     @classmethod
     def from_toml(cls, path: str | Path) -> "Scenario":
         path = Path(path)
-        raw = load_toml_table(path)
+        raw = load_toml_table(path, "scenario")
         return cls.from_dict(raw, path)
 
     @classmethod
     def from_dict(cls, raw: dict, source: Path | None = None) -> "Scenario":
         where = str(source) if source else "scenario"
-        known = {"name", "duration", "seed", "robot", "camera", "task", "obstacles", "scene", "sim", "pipeline", "control"}
-        unknown = sorted(set(raw) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}")
+        check_known_keys(raw, SCENARIO_KEYS, where)
+        for table, keys in SCENARIO_TABLE_KEYS.items():
+            if table in raw:
+                check_known_keys(raw[table], keys, where, table)
         robot = raw.get("robot", {})
         config = str(robot.get("config", "panda"))
         if source is not None and (config.endswith(".toml") or "/" in config):
@@ -236,10 +247,10 @@ class Scenario:
         q0 = None if "q0" not in robot else np.asarray(robot["q0"], dtype=np.float64)
         cam = raw.get("camera")
         if not isinstance(cam, dict):
-            raise ValueError(f"{where}: missing table [camera] (position, look_at)")
+            raise InputError(f"{where}: missing table [camera] (position, look_at)")
         noise = cam.get("noise", "kinect_v2")
         if noise not in ("kinect_v2", "none"):
-            raise ValueError(f"{where}: camera.noise must be 'kinect_v2' or 'none', got {noise!r}")
+            raise InputError(f"{where}: camera.noise must be 'kinect_v2' or 'none', got {noise!r}")
         camera = CameraSpec(
             position=_vector(cam.get("position"), 3, f"{where}: camera.position"),
             look_at=_vector(cam.get("look_at"), 3, f"{where}: camera.look_at"),
@@ -256,7 +267,7 @@ class Scenario:
             tw = f"{where}: task"
             sides = task_raw.get("sides", 6)
             if isinstance(sides, bool) or not isinstance(sides, int) or sides < 3:
-                raise ValueError(f"{tw}.sides must be an integer >= 3, got {sides!r}")
+                raise InputError(f"{tw}.sides must be an integer >= 3, got {sides!r}")
             task = TaskSpec(
                 "polygon",
                 center=_vector(task_raw.get("center"), 3, f"{tw}.center"),
@@ -266,7 +277,7 @@ class Scenario:
                 period=_number(task_raw, "period", tw),
             )
         else:
-            raise ValueError(f"{where}: task.type must be 'hold' or 'polygon', got {kind!r}")
+            raise InputError(f"{where}: task.type must be 'hold' or 'polygon', got {kind!r}")
         obstacles = tuple(
             ObstacleSpec.from_table(o, f"{where}: obstacles[{i}]") for i, o in enumerate(raw.get("obstacles", []))
         )
@@ -275,7 +286,7 @@ class Scenario:
         pipeline = dataclass_from_table(PipelineParams, raw.get("pipeline", {}), f"{where}: [pipeline]")
         seed = raw.get("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int):
-            raise ValueError(f"{where}: seed must be an integer, got {seed!r}")
+            raise InputError(f"{where}: seed must be an integer, got {seed!r}")
         return cls(
             name=str(raw.get("name", source.stem if source else "scenario")),
             duration=_number(raw, "duration", f"{where}:"),
@@ -303,7 +314,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             return Scenario.from_toml(p)
     path = Path(text)
     if not path.is_file():
-        raise ValueError(
+        raise InputError(
             f"scenario {text!r} is neither a bundled one ({', '.join(bundled_scenarios())}) nor an existing file"
         )
     return Scenario.from_toml(path)
