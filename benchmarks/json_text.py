@@ -111,6 +111,28 @@ class HandBuiltJsonWriter(SessionWriter):
         ).encode()
 
 
+_SPENT = [0.0]  # s in the JSON text methods, of the current run
+
+
+def timed(cls):
+    """``cls`` with its three JSON text methods timed into ``_SPENT`` (the same for both)."""
+    from time import perf_counter
+
+    def wrap(name):
+        method = getattr(cls, name)
+
+        def call(self, *args):
+            t0 = perf_counter()
+            out = method(self, *args)
+            _SPENT[0] += perf_counter() - t0
+            return out
+
+        return call
+
+    return type(f"Timed{cls.__name__}", (cls,), {n: wrap(n) for n in ("_distance_json", "_joint_forces_json",
+                                                                      "_command_json")})
+
+
 def messages_digest(path: Path) -> str:
     from mcap.reader import make_reader
 
@@ -121,14 +143,15 @@ def messages_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def run_once(recording: Path, out: Path, writer_class) -> tuple[float, int]:
-    """(loop ms per frame, frames) of one filter session with ``writer_class``."""
-    mjca.session.SessionWriter = writer_class  # the class FilterSession makes its writer of
+def run_once(recording: Path, out: Path, writer_class) -> tuple[float, float, int]:
+    """(loop ms per frame, JSON text ms per frame, frames) of one filter session with ``writer_class``."""
+    mjca.session.SessionWriter = timed(writer_class)  # the class FilterSession makes its writer of
+    _SPENT[0] = 0.0
     try:
         summary = mjca.session.filter_recording(recording, out)
     finally:
         mjca.session.SessionWriter = SessionWriter
-    return 1e3 * summary.elapsed_s / summary.frames, summary.frames
+    return 1e3 * summary.elapsed_s / summary.frames, 1e3 * _SPENT[0] / summary.frames, summary.frames
 
 
 def main(argv=None) -> int:
@@ -141,24 +164,31 @@ def main(argv=None) -> int:
     rec = recording(args.seconds)
     variants = {"json.dumps (as written)": SessionWriter, "hand-built text (before the split)": HandBuiltJsonWriter}
     times: dict[str, list[float]] = {name: [] for name in variants}
+    json_times: dict[str, list[float]] = {name: [] for name in variants}
     digests: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
         run_once(rec, Path(tmp) / "warm.mcap", SessionWriter)  # compile, load the models
+        frames = 0
         for k in range(args.runs):
             for name, cls in (variants.items() if k % 2 == 0 else reversed(variants.items())):
                 out = Path(tmp) / f"{k}.mcap"
-                ms, frames = run_once(rec, out, cls)
+                ms, json_ms, frames = run_once(rec, out, cls)
                 times[name].append(ms)
+                json_times[name].append(json_ms)
                 digests.setdefault(name, messages_digest(out))
                 out.unlink()
     same = len(set(digests.values())) == 1
-    print(f"mjca filter on {rec.name} ({frames} frames, 17 commands a frame), loop time per frame, "
-          f"{args.runs} runs of each, alternating:")
-    for name, values in times.items():
-        print(f"  {name:36s} median {statistics.median(values):.3f} ms  "
-              f"(min {min(values):.3f}, max {max(values):.3f})")
-    a, b = (statistics.median(v) for v in times.values())
-    print(f"  hand-built text saves {a - b:+.3f} ms per frame ({100 * (a - b) / a:+.1f} %)")
+    print(f"mjca filter on {rec.name} ({frames} frames, 17 commands a frame), ms per frame, {args.runs} runs "
+          "of each, alternating: the loop (all of it) and, inside it, the JSON text (2 frame messages and "
+          "17 commands):")
+    for name in variants:
+        loop, text = times[name], json_times[name]
+        print(f"  {name:36s} loop median {statistics.median(loop):.3f} (min {min(loop):.3f}, max {max(loop):.3f}); "
+              f"JSON text median {statistics.median(text):.4f} (min {min(text):.4f})")
+    a, b = (statistics.median(v) for v in json_times.values())
+    la, lb = (statistics.median(v) for v in times.values())
+    print(f"  hand-built text saves {a - b:.4f} ms of JSON text per frame: {100 * (a - b) / la:.2f} % of the "
+          f"loop's {la:.3f} ms (the loops' medians differ by {la - lb:+.3f} ms, within their spread)")
     print(f"  outputs the same bytes: {'yes' if same else 'NO'}")
     return 0 if same else 1
 

@@ -99,21 +99,30 @@ def quaternion_xyzw_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def quaternion_between(a, b) -> np.ndarray:
-    """The unit quaternion (x, y, z, w) of the shortest rotation taking direction ``a`` onto ``b``.
+    """The unit quaternion (x, y, z, w) of the shortest rotation taking direction ``a`` onto ``b``
+    ((3,) each, any length).
 
     A zero (or non-finite) ``b`` gives the identity; ``b`` opposite to ``a`` gives a half turn
-    about an axis perpendicular to ``a``. Never NaN.
+    about an axis perpendicular to ``a``. Never NaN. ``ValueError`` for a zero or non-finite ``a``.
     """
+    # Called a few times per frame by the writer: scalar arithmetic where numpy's would cost
+    # more than the numbers, and numpy's own dot products (BLAS) where a sum has more than two
+    # terms, so the results are those of the vector formulation bit for bit
+    # (tests/test_transforms_quaternions.py holds it to that).
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
-    if not (np.isfinite(na) and na > 1e-300):
+    if a.shape != (3,) or b.shape != (3,):
+        raise ValueError(f"quaternion_between: a and b must be 3-vectors, got shapes {a.shape}, {b.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        na, nb = math.sqrt(a.dot(a)), math.sqrt(b.dot(b))  # np.linalg.norm
+    if not (math.isfinite(na) and na > 1e-300):
         raise ValueError(f"quaternion_between: a must be a non-zero finite vector, got {a.tolist()}")
-    if not (np.isfinite(nb) and nb > 1e-12 * max(1.0, na)):
+    if not (math.isfinite(nb) and nb > 1e-12 * max(1.0, na)):
         return np.array([0.0, 0.0, 0.0, 1.0])
     a, b = a / na, b / nb
-    q = np.append(np.cross(a, b), 1.0 + float(a @ b))
-    norm = float(np.linalg.norm(q))
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    q = np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0, 1.0 + float(a @ b)))  # np.cross
+    norm = math.sqrt(q.dot(q))
     if norm < 1e-9:  # opposite: a half turn about any axis perpendicular to a
         other = np.eye(3)[int(np.argmin(np.abs(a)))]
         axis = np.cross(a, other)
@@ -122,21 +131,41 @@ def quaternion_between(a, b) -> np.ndarray:
 
 
 def quaternion_from_matrix(rotation) -> np.ndarray:
-    """The unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation (or the rotation part of (4, 4))."""
-    m = np.asarray(rotation, dtype=np.float64)[:3, :3]
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    """The unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation (or the rotation part of a
+    (4, 4) transform). Shepperd's method: the largest of the trace and the diagonal terms picks
+    the branch, so no division is by a small number.
+
+    The matrix is not checked: one that is no rotation gives a meaningless quaternion, or a
+    ``ValueError`` where a divisor is zero or NaN on the way.
+    """
+    # Scalar arithmetic on Python floats (the writer calls it for every link of every frame);
+    # the norm is numpy's dot, as np.linalg.norm forms it.
+    m = np.asarray(rotation, dtype=np.float64)
+    if m.ndim != 2 or m.shape[0] < 3 or m.shape[1] < 3:
+        raise ValueError(f"quaternion_from_matrix: a (3, 3) or (4, 4) matrix is needed, got shape {m.shape}")
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m[:3, :3].tolist()
+    trace = m00 + m11 + m22
     if trace > 0.0:
         s = 2.0 * math.sqrt(1.0 + trace)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
-        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0))
-        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
     else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+        if m00 > m11 and m00 > m22:
+            s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        elif m11 > m22:
+            s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        else:
+            s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        if not s > 0.0:
+            raise ValueError(f"quaternion_from_matrix: not a rotation: {m[:3, :3].tolist()}")
+        if m00 > m11 and m00 > m22:
+            q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+        elif m11 > m22:
+            q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
+        else:
+            q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    v = np.array(q)
+    norm = math.sqrt(v.dot(v))
+    if not norm > 0.0:
+        raise ValueError(f"quaternion_from_matrix: not a rotation: {m[:3, :3].tolist()}")
+    v /= norm
+    return -v if v[3] < 0 else v

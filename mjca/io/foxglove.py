@@ -228,7 +228,7 @@ class FoxgloveScenes:
             middles = (0.5 * (a + b)).tolist()
             for k, (position, orientation, size) in enumerate(tpl.cylinders):
                 d = axes[k]
-                length = float(np.linalg.norm(d))
+                length = math.sqrt(d.dot(d))  # np.linalg.norm
                 quaternion = quaternion_between(_Z, d).tolist()
                 position.x, position.y, position.z = middles[k]
                 orientation.x, orientation.y, orientation.z, orientation.w = quaternion
@@ -326,7 +326,7 @@ class FoxgloveScenes:
         joints = skeleton.tolist()
         for k in range(min(len(joints), len(forces))):
             f = forces[k]
-            length = force_scale * float(np.linalg.norm(f))
+            length = force_scale * math.sqrt(f.dot(f))  # np.linalg.norm
             if not (math.isfinite(length) and length > 1e-9):
                 continue
             drawn.append((joints[k], quaternion_between(_X, f).tolist(), length))

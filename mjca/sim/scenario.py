@@ -23,7 +23,8 @@ Optional keys mjca adds: ``[camera]`` ``latency`` (s, default one camera period)
 (Hz, 30), ``noise_scale`` (1: the Kinect V2 noise model as measured; 3: three times worse); ``[scene]`` ``floor`` (true), ``walls`` (false: a room's back and side walls);
 ``[sim]`` ``control_rate`` (Hz, 500), ``velocity_lag`` (s, the arm's first-order lag, 0.02);
 ``[pipeline]`` and ``[control]`` tables with any ``PipelineParams`` / ``ControlParams`` field.
-An obstacle's ``name`` is optional.
+An obstacle's ``name`` is optional. Any other key or table is an ``InputError`` naming the key,
+its table and the file; so is every value out of its range.
 """
 
 from __future__ import annotations
