@@ -35,10 +35,10 @@ from ..params import dataclass_from_table
 from ..pipeline import Pipeline
 from ..robot import Robot
 from ..transforms import look_at
-from .noise import KinectV2Noise, to_millimetres
-from .render import DepthRenderer, robot_meshes_base
+from .noise import KinectV2Noise, NoiseDraws, to_millimetres
+from .render import DepthRenderer, MeshGroup, SceneRenderer, posed_vertices, robot_meshes_base
 from .scenario import ObstacleSpec, Scenario
-from .truth import envelope_clearance, mesh_clearance
+from .truth import GroundTruth, envelope_clearance, mesh_clearance
 
 __all__ = ["SimulationSummary", "ClosedLoop", "simulate", "CLEARANCE_SCHEMA", "SIM_TOPICS"]
 
@@ -115,10 +115,16 @@ class ClosedLoop:
     Args:
         scenario: the parsed ``Scenario``.
         robot: optional pre-loaded robot (must be the scenario's).
+        reference: render, add noise and compute the ground truth the plain way (every mesh
+            into a new scene and every ray cast per frame, the noise model in numpy, the
+            clearances obstacle by obstacle in Python): the definition the fast path (the
+            default: ``SceneRenderer``, ``KinectV2Noise.noisy_millimetres``, ``GroundTruth``)
+            is held to. Both give the same depth images and clearances.
     """
 
-    def __init__(self, scenario: Scenario, robot: Robot | None = None):
+    def __init__(self, scenario: Scenario, robot: Robot | None = None, *, reference: bool = False):
         self.scenario = scenario
+        self.reference = bool(reference)
         self.robot = robot or Robot.load(scenario.robot)
         robot = self.robot
         source = scenario.source or scenario.name
@@ -147,6 +153,16 @@ class ClosedLoop:
         self.static_meshes = _static_meshes(scenario)
         self.skeleton0 = robot.skeleton_points(self.q0)
         self.dt = 1.0 / self.control_rate
+        if not self.reference:
+            self._scene = SceneRenderer(self.intrinsics, self.T_base_camera, self.static_meshes, static_index=1)
+            self._truth = GroundTruth(robot, scenario.obstacles, self.q0, _MESH_CHECK_DISTANCE)
+            self._links = list(robot.collision_meshes)
+            parts = [(link, part) for link in self._links for part in robot.collision_meshes[link]]
+            self._part_links = [link for link, _ in parts]
+            self._part_vertices = [np.asarray(part.vertices, dtype=np.float64) for _, part in parts]
+            self._part_faces = [np.asarray(part.faces) for _, part in parts]
+            self._surfaces = [o.surface() for o in scenario.obstacles]
+            self._draws = None  # the noise's draws, made a frame ahead from the first frame on
 
     @property
     def control_rate(self) -> float:
@@ -154,6 +170,13 @@ class ClosedLoop:
 
     def render(self, q: np.ndarray, t: float) -> np.ndarray:
         """(H, W) uint16 mm depth of the scene at (q, t), noise applied."""
+        if not self.reference:
+            depth, cosine = self._scene.render(self._mesh_groups(q, t))
+            if self.noise is not None:
+                if self._draws is None:
+                    self._draws = NoiseDraws(self.rng, depth.shape)
+                return self.noise.noisy_millimetres(depth, cosine, self._draws)
+            return to_millimetres(depth)
         meshes = robot_meshes_base(self.robot, q) + self.static_meshes
         meshes += [o.mesh(t) for o in self.scenario.obstacles]
         depth, cosine = self.renderer.render(meshes, self.T_base_camera, with_incidence=True)
@@ -161,8 +184,28 @@ class ClosedLoop:
             depth = self.noise.apply(depth, cosine, self.rng)
         return to_millimetres(depth)
 
+    def _mesh_groups(self, q: np.ndarray, t: float) -> list[MeshGroup]:
+        """The robot and each obstacle as the meshes ``render``'s reference poses, base frame."""
+        poses = self.robot.link_poses(q, self._links)
+        groups = [MeshGroup([posed_vertices(v, poses[link]) for v, link in zip(self._part_vertices, self._part_links)],
+                            self._part_faces)]
+        for obstacle, surface in zip(self.scenario.obstacles, self._surfaces):
+            shift = np.eye(4)  # ObstacleSpec.mesh: apply_translation's matrix
+            shift[:3, 3] = obstacle.center(t)
+            groups.append(MeshGroup([posed_vertices(surface.vertices, shift)], [surface.faces]))
+        return groups
+
+    def truth(self, q: np.ndarray, t: float) -> tuple[float, int, float | None, float, np.ndarray]:
+        """``clearance(q, t)`` and the (3,) end-effector point at q, base frame, m."""
+        if not self.reference:
+            best, nearest, mesh, static, skeleton = self._truth.clearance(q, t)
+            return best, nearest, mesh, static, skeleton[-1]
+        return (*self.clearance(q, t), self.robot.end_effector(q))
+
     def clearance(self, q: np.ndarray, t: float) -> tuple[float, int, float | None, float]:
         """(clearance, nearest obstacle, mesh clearance or None, static clearance) at (q, t), m."""
+        if not self.reference:
+            return self._truth.clearance(q, t)[:4]
         skeleton = self.robot.skeleton_points(q)
         best, nearest, static = math.inf, -1, math.inf
         for i, obstacle in enumerate(self.scenario.obstacles):
@@ -228,6 +271,7 @@ def simulate(
     *,
     robot: Robot | None = None,
     progress: Callable[[float], None] | None = None,
+    reference: bool = False,
 ) -> SimulationSummary:
     """Run a scenario in closed loop and record it to ``out_path`` (an MCAP file).
 
@@ -237,12 +281,14 @@ def simulate(
     Args:
         scenario: the ``Scenario``. out_path: the output MCAP. robot: optional pre-loaded robot.
         progress: called with the fraction done (0..1) about ten times a simulated second.
+        reference: the plain renderer, noise and ground truth (``ClosedLoop``'s reference):
+            the same recording, slower.
     """
     from ..io.output import SessionWriter, check_output_path
     from ..io.ros2_write import ROS2_SCHEMAS, Ros2Encoder
 
     out_path = check_output_path(out_path)
-    loop = ClosedLoop(scenario, robot)
+    loop = ClosedLoop(scenario, robot, reference=reference)
     robot, controller, pipeline = loop.robot, loop.controller, loop.pipeline
     base = robot.urdf.base_link
     dt = loop.dt
@@ -304,11 +350,10 @@ def simulate(
             command = controller.step(stamp, q, q_stamp=stamp)
             state = command.state
             writer.write_command(stamp, names, command.qd, state)
-            clearance, nearest, mesh, static = loop.clearance(q, t)
+            clearance, nearest, mesh, static, ee = loop.truth(q, t)
             touching = mesh is not None and mesh <= 0.0
             collision |= touching
             min_clearance = min(min_clearance, clearance)
-            ee = robot.end_effector(q)
             error = float(np.linalg.norm(ee - loop.task.desired(command.task_time)))
             sec, nsec = divmod(int(round(stamp * 1e9)), 1_000_000_000)
             writer.write_json(SIM_TOPICS["clearance"], "mjca.SimClearance", CLEARANCE_SCHEMA, {

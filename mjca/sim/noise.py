@@ -16,6 +16,10 @@ Where the numbers come from:
   random drop-outs (``dropout_probability``, 0.3 %).
 - Quantisation: the driver publishes uint16 millimetres; ``to_millimetres`` rounds.
 Lateral noise (about one pixel) is not modelled.
+
+``KinectV2Noise.apply`` then ``to_millimetres`` is the model as written (the reference);
+``KinectV2Noise.noisy_millimetres`` gives the same uint16 image from the same generator state
+in one compiled pass (``mjca.sim._sim_kernels``), drawing the same numbers in the same order.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["KinectV2Noise", "to_millimetres"]
+__all__ = ["KinectV2Noise", "NoiseDraws", "to_millimetres"]
 
 
 def to_millimetres(depth_m: np.ndarray) -> np.ndarray:
@@ -86,3 +90,80 @@ class KinectV2Noise:
         grazing = cos_incidence < np.cos(np.deg2rad(self.max_incidence_deg))
         dropped = rng.random(z.shape) < self.dropout_probability
         return np.where(hit & ~grazing & ~dropped, noisy, 0.0)
+
+    def noisy_millimetres(self, depth_m: np.ndarray, cos_incidence: np.ndarray, rng) -> np.ndarray:
+        """(H, W) uint16 mm: ``to_millimetres(self.apply(depth_m, cos_incidence, rng))``, the
+        same numbers from the same draws, faster.
+
+        Args:
+            depth_m: (H, W) exact depth, m (0: nothing hit). cos_incidence: (H, W) |cos| of
+                the incidence angle.
+            rng: the generator (advanced as ``apply`` advances it), or a ``NoiseDraws`` of it
+                (its draws made ahead, in the same order).
+        """
+        from ._sim_kernels import noisy_millimetres
+
+        z = np.asarray(depth_m, dtype=np.float64)
+        if np.shape(cos_incidence) != z.shape or z.ndim != 2:
+            raise ValueError(f"depth and cosines must be (H, W) alike, got {z.shape} and {np.shape(cos_incidence)}")
+        draws = rng if isinstance(rng, NoiseDraws) else NoiseDraws(rng, z.shape, ahead=False)
+        normal, fly, mix, drop = draws.next(z.shape)
+        # the reference's transcendental functions, with its dtypes (numpy's own SIMD versions)
+        theta = np.minimum(np.arccos(np.clip(cos_incidence, 0.0, 1.0)), np.deg2rad(self.max_incidence_deg))
+        z15 = z**1.5
+        out = np.empty(z.shape, dtype=np.uint16)
+        noisy_millimetres(z, np.ascontiguousarray(cos_incidence), np.asarray(theta, dtype=np.float64), z15,
+                          normal, fly, mix, drop, float(self.scale), float(self.edge_jump),
+                          float(self.flying_probability), float(self.dropout_probability),
+                          float(np.cos(np.deg2rad(self.max_incidence_deg))), out)
+        return out
+
+
+class NoiseDraws:
+    """The generator's draws for ``KinectV2Noise`` frame after frame, made one frame ahead.
+
+    A frame takes, in ``apply``'s order, ``standard_normal``, ``random``, ``uniform(0.1, 0.9)``
+    and ``random`` of its shape. With ``ahead`` the next frame's four are drawn in a thread
+    while the caller works on the present one (numpy's generators release the GIL while they
+    fill arrays), so the stream is the very one ``apply`` would take; the generator then runs
+    one frame ahead of what was consumed.
+
+    Args:
+        rng: the generator, used by nothing else meanwhile. shape: (H, W) of the frames.
+    """
+
+    def __init__(self, rng: np.random.Generator, shape: tuple[int, int], *, ahead: bool = True):
+        self.rng = rng
+        self.shape = tuple(shape)
+        self.ahead = bool(ahead)
+        self._thread = None
+        self._result: list = []
+        if self.ahead:
+            self._start()
+
+    def _draw(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        rng = self.rng
+        normal = rng.standard_normal(shape)
+        fly = rng.random(shape)
+        mix = rng.uniform(0.1, 0.9, shape)
+        return normal, fly, mix, rng.random(shape)
+
+    def _start(self) -> None:
+        import threading
+
+        result = self._result = []
+        self._thread = threading.Thread(target=lambda: result.append(self._draw(self.shape)), daemon=True)
+        self._thread.start()
+
+    def next(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(normal, flying, mix, dropout) draws of the next frame, each (H, W) float64."""
+        if tuple(shape) != self.shape:
+            raise ValueError(f"these draws are for frames of shape {self.shape}, got {tuple(shape)}")
+        if not self.ahead:
+            return self._draw(self.shape)
+        self._thread.join()
+        if not self._result:
+            raise RuntimeError("drawing the noise failed")
+        draws = self._result[0]
+        self._start()
+        return draws

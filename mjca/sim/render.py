@@ -3,19 +3,47 @@
 Rays leave the camera through the pixel centres at integer (u, v) (SPEC 1), along each pixel's
 undistorted ray, so that ``mjca.depth_to_points`` of a rendered image lands exactly on the
 surfaces that were rendered. The image holds z-depth (along the optical axis), not ray range.
+
+Two renderers give the same image:
+
+- ``DepthRenderer.render``: every mesh into one new scene, every ray cast (the reference);
+- ``SceneRenderer``: a fixed camera over static meshes (floor, walls) and moving groups (the
+  robot, each obstacle). The rays are formed once, and the static meshes' hits are cast once.
+  Each frame builds the reference's scene (the same meshes, added in the same order) but casts
+  only the rays that can reach a moving group: those through the bounding box of its
+  vertices' projections, a few pixels wider; every other ray can only hit the static meshes.
+  Embree's answer for a ray does not depend on which other rays are cast with it, so each
+  cast ray gets the reference's hit, ties between triangles included (the triangle a ray
+  through a shared edge reports depends on the scene's BVH: hence the whole scene).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import open3d as o3d
 import trimesh
+from trimesh import transformations as _tf
+from trimesh import util as _tm_util
 
 from ..camera import CameraIntrinsics
 from ..robot import Robot
 from ..transforms import check_transform
 
-__all__ = ["DepthRenderer", "robot_meshes_base"]
+__all__ = ["DepthRenderer", "SceneRenderer", "MeshGroup", "robot_meshes_base", "posed_vertices"]
+
+
+_IDENTITY4 = np.eye(4)
+
+
+def posed_vertices(vertices: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """(V, 3) float64 vertices moved by a (4, 4) transform, the very numbers
+    ``trimesh.Trimesh.apply_transform`` gives (its near-identity shortcut included), m."""
+    matrix = np.asarray(matrix, order="C", dtype=np.float64)
+    if _tm_util.allclose(matrix, _IDENTITY4, 1e-8):
+        return np.asarray(vertices, dtype=np.float64)
+    return _tf.transform_points(vertices, matrix=matrix)
 
 
 def robot_meshes_base(robot: Robot, q: np.ndarray) -> list[trimesh.Trimesh]:
@@ -78,3 +106,137 @@ class DepthRenderer:
         normals = hits["primitive_normals"].numpy()
         cosine = np.abs(np.einsum("ij,ij->i", normals, directions))
         return depth, np.where(hit, cosine, 0.0).reshape(shape).astype(np.float32)
+
+
+@dataclass
+class MeshGroup:
+    """Triangle meshes that move together (the robot, one obstacle), posed in the base frame.
+
+    Attributes:
+        vertices: per mesh, (V, 3) float64 vertices, base frame, m.
+        faces: per mesh, (F, 3) integer vertex indices.
+    """
+
+    vertices: list
+    faces: list
+
+
+class SceneRenderer:
+    """A fixed camera's depth images of static meshes and moving ``MeshGroup`` s.
+
+    ``render(groups)`` gives what ``DepthRenderer.render(meshes, T_base_camera,
+    with_incidence=True)`` gives for ``meshes`` = the groups' meshes with the static ones
+    inserted before group ``static_index`` (the reference's order), faster (see the module).
+
+    Args:
+        intrinsics: the camera. T_base_camera: (4, 4) its optical frame in the base frame.
+        static_meshes: trimesh meshes that never move (floor, walls), base frame, m.
+        static_index: where the static meshes come among the groups in the scene.
+        margin_px: pixels added on each side of a group's projected bounding box.
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
+                 static_meshes: list[trimesh.Trimesh] = (), *, static_index: int = 0, margin_px: int = 3):
+        T = check_transform(T_base_camera, "T_base_camera")
+        self.intrinsics = intrinsics
+        self.T_base_camera = T
+        self.static_index = int(static_index)
+        self.margin_px = int(margin_px)
+        reference = DepthRenderer(intrinsics)
+        self._z_per_range = reference._z_per_range
+        # the rays exactly as DepthRenderer.render forms them
+        origins = np.broadcast_to(T[:3, 3], reference._directions_camera.shape)
+        self._directions = reference._directions_camera @ T[:3, :3].T
+        self._rays = np.ascontiguousarray(np.hstack([origins, self._directions]).astype(np.float32))
+        self._R_camera_base = T[:3, :3].T
+        self._t_base_camera = T[:3, 3].copy()
+        rays = intrinsics.rays
+        # per column and row, the range of the rays' normalised coordinates (distortion bends them)
+        self._col_x = (rays[..., 0].min(axis=0), rays[..., 0].max(axis=0))
+        self._row_y = (rays[..., 1].min(axis=1), rays[..., 1].max(axis=1))
+        self._static = [(o3d.core.Tensor(np.asarray(m.vertices, dtype=np.float32)),
+                         o3d.core.Tensor(np.asarray(m.faces, dtype=np.uint32))) for m in static_meshes]
+        n = self._rays.shape[0]
+        if self._static:
+            scene = o3d.t.geometry.RaycastingScene()
+            for vertices, faces in self._static:
+                scene.add_triangles(vertices, faces)
+            hits = scene.cast_rays(o3d.core.Tensor(self._rays))
+            t_static, n_static = hits["t_hit"].numpy(), hits["primitive_normals"].numpy()
+        else:
+            t_static = np.full(n, np.inf, dtype=np.float32)
+            n_static = np.zeros((n, 3), dtype=np.float32)
+        depth, cosine = self._finish(t_static, n_static, self._directions, self._z_per_range)
+        shape = (intrinsics.height, intrinsics.width)
+        self._depth_static, self._cos_static = depth.reshape(shape), cosine.reshape(shape)
+        self._faces: dict[tuple[int, int], o3d.core.Tensor] = {}
+        self._face_arrays: dict[tuple[int, int], np.ndarray] = {}
+        self.rays_cast = 0
+
+    @staticmethod
+    def _finish(t_hit32: np.ndarray, normals: np.ndarray, directions: np.ndarray, z_per_range: np.ndarray):
+        """(N,) float32 z-depth and |cos| of hits: ``DepthRenderer.render``'s formulas."""
+        t_hit = t_hit32.astype(np.float64)
+        hit = np.isfinite(t_hit)
+        depth = np.where(hit, t_hit * z_per_range, 0.0).astype(np.float32)
+        cosine = np.abs(np.einsum("ij,ij->i", normals, directions))
+        return depth, np.where(hit, cosine, 0.0).astype(np.float32)
+
+    def _pixel_box(self, vertices: np.ndarray) -> tuple[int, int, int, int] | None:
+        """(v0, v1, u0, u1): the pixels whose rays can hit these vertices' triangles (None: all)."""
+        p = (vertices - self._t_base_camera) @ self._R_camera_base.T
+        z = p[:, 2]
+        if not z.min() > 1e-6:  # a vertex behind the camera: no projection bounds the hull
+            return None
+        x, y = p[:, 0] / z, p[:, 1] / z
+        cols = np.flatnonzero((self._col_x[1] >= x.min()) & (self._col_x[0] <= x.max()))
+        rows = np.flatnonzero((self._row_y[1] >= y.min()) & (self._row_y[0] <= y.max()))
+        if cols.size == 0 or rows.size == 0:
+            return (0, 0, 0, 0)
+        m, h, w = self.margin_px, self.intrinsics.height, self.intrinsics.width
+        return (max(0, rows[0] - m), min(h, rows[-1] + 1 + m), max(0, cols[0] - m), min(w, cols[-1] + 1 + m))
+
+    def reachable_rays(self, groups: list[MeshGroup]) -> np.ndarray:
+        """Flat indices (ascending) of the pixels whose rays can hit a group's triangles."""
+        mask = np.zeros((self.intrinsics.height, self.intrinsics.width), dtype=bool)
+        for group in groups:
+            for vertices in group.vertices:
+                box = self._pixel_box(np.asarray(vertices, dtype=np.float64))
+                if box is None:
+                    return np.arange(self._rays.shape[0])
+                v0, v1, u0, u1 = box
+                mask[v0:v1, u0:u1] = True
+        return np.flatnonzero(mask)
+
+    def _face_tensor(self, i: int, k: int, faces) -> o3d.core.Tensor:
+        known = self._face_arrays.get((i, k))
+        if known is None or known is not faces and not (known.shape == np.shape(faces) and np.array_equal(known, faces)):
+            array = np.ascontiguousarray(faces, dtype=np.uint32)
+            self._face_arrays[(i, k)] = faces if isinstance(faces, np.ndarray) else array
+            self._faces[(i, k)] = o3d.core.Tensor(array)
+        return self._faces[(i, k)]
+
+    def render(self, groups: list[MeshGroup]) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) float32 z-depth (m, 0 where nothing is hit) and (H, W) float32 |cos| of the
+        incidence angle (0 where nothing is hit) of the static meshes and the groups."""
+        depth, cosine = self._depth_static.copy(), self._cos_static.copy()
+        rays = self.reachable_rays(groups)
+        if rays.size == 0:
+            return depth, cosine
+        scene = o3d.t.geometry.RaycastingScene()
+        for i, group in enumerate(groups):
+            if i == self.static_index:
+                for vertices, faces in self._static:
+                    scene.add_triangles(vertices, faces)
+            for k, (vertices, faces) in enumerate(zip(group.vertices, group.faces)):
+                scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)), self._face_tensor(i, k, faces))
+        if self.static_index >= len(groups):
+            for vertices, faces in self._static:
+                scene.add_triangles(vertices, faces)
+        hits = scene.cast_rays(o3d.core.Tensor(self._rays[rays]))
+        self.rays_cast += int(rays.size)
+        d, c = self._finish(hits["t_hit"].numpy(), hits["primitive_normals"].numpy(), self._directions[rays],
+                            self._z_per_range[rays])
+        depth.reshape(-1)[rays] = d
+        cosine.reshape(-1)[rays] = c
+        return depth, cosine

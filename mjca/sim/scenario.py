@@ -120,17 +120,17 @@ class ObstacleSpec:
 
     def mesh(self, t: float) -> trimesh.Trimesh:
         """The obstacle's surface at time t, base frame, m."""
-        c = self.center(t)
+        return self.surface().apply_translation(self.center(t))
+
+    def surface(self) -> trimesh.Trimesh:
+        """The obstacle's surface centred on the base frame's origin (``mesh`` translates it), m."""
         if self.shape == "sphere":
-            mesh = trimesh.creation.icosphere(subdivisions=4, radius=self.radius)
-        elif self.shape == "capsule":
+            return trimesh.creation.icosphere(subdivisions=4, radius=self.radius)
+        if self.shape == "capsule":
             mesh = trimesh.creation.capsule(height=self.length, radius=self.radius, count=[32, 32])
             z = np.array([0.0, 0.0, 1.0])
-            mesh.apply_transform(trimesh.geometry.align_vectors(z, self.axis))
-        else:
-            mesh = trimesh.creation.box(extents=self.size)
-        mesh.apply_translation(c)
-        return mesh
+            return mesh.apply_transform(trimesh.geometry.align_vectors(z, self.axis))
+        return trimesh.creation.box(extents=self.size)
 
     @classmethod
     def from_table(cls, table: dict, where: str) -> "ObstacleSpec":

@@ -4,6 +4,10 @@
   surfaces (the skeleton capsules of radius R_k), the quantity the pipeline estimates.
 - Collision: whether an obstacle touches the robot's collision meshes (the envelope links'
   closed collision parts, posed by forward kinematics).
+
+The functions below are the definitions (the reference); ``GroundTruth`` evaluates them at
+every control step of a simulation, compiled (``mjca.sim._sim_kernels``) and with what does
+not change between steps prepared once, to the reference's numbers within rounding (1e-12 m).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ __all__ = [
     "segment_box_distance",
     "envelope_clearance",
     "mesh_clearance",
+    "GroundTruth",
 ]
 
 
@@ -102,37 +107,62 @@ def envelope_clearance(obstacle: ObstacleSpec, t: float, skeleton: np.ndarray, r
     return float(best), best_k
 
 
-def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray, samples: int = 41) -> float:
+def _box_surface_grid(size: np.ndarray) -> np.ndarray:
+    """(P, 3) points on the surface of a box of edges ``size`` centred at 0, a 1 cm grid, m."""
+    half = 0.5 * size
+    grids = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / 0.01)) + 1)) for h in half]
+    faces = []
+    for axis in range(3):
+        others = [grids[j] for j in range(3) if j != axis]
+        u, v = np.meshgrid(*others, indexing="ij")
+        for sign in (-1.0, 1.0):
+            pts = np.empty((u.size, 3))
+            pts[:, axis] = sign * half[axis]
+            pts[:, [j for j in range(3) if j != axis]] = np.column_stack([u.ravel(), v.ravel()])
+            faces.append(pts)
+    return np.vstack(faces)
+
+
+def _probes(obstacle: ObstacleSpec, t: float, samples: int, box_grid: np.ndarray | None):
+    """(P, 3) points of the obstacle probed against the meshes (base frame, m) and the radius
+    to take off their signed distances, m (``mesh_clearance``)."""
+    if obstacle.shape == "box":
+        grid = _box_surface_grid(obstacle.size) if box_grid is None else box_grid
+        return grid + obstacle.center(t), 0.0
+    if obstacle.shape == "sphere":
+        return obstacle.center(t)[None], obstacle.radius
+    p0, p1 = obstacle.segment(t)
+    return p0 + np.linspace(0.0, 1.0, samples)[:, None] * (p1 - p0), obstacle.radius
+
+
+def _box_touches_meshes(obstacle: ObstacleSpec, t: float, robot: Robot, poses: dict, q: np.ndarray) -> bool:
+    """Whether a vertex of the robot's collision meshes lies in the box at t."""
+    if any(link not in poses for link in robot.collision_meshes):
+        poses = {**poses, **robot.link_poses(q, [k for k in robot.collision_meshes if k not in poses])}
+    for link, meshes in robot.collision_meshes.items():
+        T = poses[link]
+        for mesh in meshes:
+            v = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+            if (point_box_distance(v, obstacle.center(t), obstacle.size) <= 0).any():
+                return True
+    return False
+
+
+def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray, samples: int = 41,
+                   *, poses: dict | None = None, box_grid: np.ndarray | None = None) -> float:
     """Clearance (m) between the obstacle and the robot's collision meshes at (t, q); <= 0: contact.
 
     Sphere: exact (the mesh's signed distance at the centre minus the radius). Capsule: the
     axis sampled at ``samples`` points (error below (length / samples)^2 / 8r). Box: the
     box's surface sampled on a 1 cm grid and the meshes' vertices tested inside the box.
     Parts whose bounding sphere is farther than the best clearance so far are not queried.
+    ``poses`` (the envelope links' ``robot.link_poses`` at q) and ``box_grid``
+    (``_box_surface_grid`` of the box) may be handed in where they are known already.
     """
     parts = _envelope_parts(robot)
-    poses = robot.link_poses(q, sorted({p.link for p in parts}))
-    if obstacle.shape == "box":
-        half = 0.5 * obstacle.size
-        grids = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / 0.01)) + 1)) for h in half]
-        faces = []
-        for axis in range(3):
-            others = [grids[j] for j in range(3) if j != axis]
-            u, v = np.meshgrid(*others, indexing="ij")
-            for sign in (-1.0, 1.0):
-                pts = np.empty((u.size, 3))
-                pts[:, axis] = sign * half[axis]
-                pts[:, [j for j in range(3) if j != axis]] = np.column_stack([u.ravel(), v.ravel()])
-                faces.append(pts)
-        probes = np.vstack(faces) + obstacle.center(t)
-        radius = 0.0
-    elif obstacle.shape == "sphere":
-        probes = obstacle.center(t)[None]
-        radius = obstacle.radius
-    else:
-        p0, p1 = obstacle.segment(t)
-        probes = p0 + np.linspace(0.0, 1.0, samples)[:, None] * (p1 - p0)
-        radius = obstacle.radius
+    if poses is None:
+        poses = robot.link_poses(q, sorted({p.link for p in parts}))
+    probes, radius = _probes(obstacle, t, samples, box_grid)
     best = np.inf
     for part in parts:
         T = poses[part.link]
@@ -142,11 +172,120 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
         p_link = (probes - T[:3, 3]) @ T[:3, :3]
         signed = part.scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32))).numpy()
         best = min(best, float(signed.min()) - radius)
-    if obstacle.shape == "box" and best > 0:
-        for link, meshes in robot.collision_meshes.items():
-            T = poses[link]
-            for mesh in meshes:
-                v = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
-                if (point_box_distance(v, obstacle.center(t), obstacle.size) <= 0).any():
-                    return 0.0
+    if obstacle.shape == "box" and best > 0 and _box_touches_meshes(obstacle, t, robot, poses, q):
+        return 0.0
     return best
+
+
+#: Mesh clearance is computed where the capsules are this close (m); farther, no contact.
+MESH_CHECK_DISTANCE = 0.25
+
+
+class GroundTruth:
+    """The clearances of one scenario's obstacles at every control step.
+
+    ``clearance(q, t)`` gives what ``mjca.sim.loop.ClosedLoop.clearance`` defines (the
+    reference: ``envelope_clearance`` and ``mesh_clearance`` obstacle by obstacle), with the
+    robot's skeleton at q beside it: ``(clearance, nearest, mesh clearance or None, static
+    clearance, skeleton)``. The obstacles' paths and shapes, the skeleton at q0 and the boxes'
+    surface grids are prepared once; the envelope clearances of all obstacles, for the moving
+    robot and the robot held at q0, are one compiled call.
+
+    Args:
+        robot: the robot. obstacles: the scenario's obstacles. q0: (n_q,) the start, rad.
+        mesh_check_distance: envelope clearance (m) under which the meshes are checked.
+    """
+
+    def __init__(self, robot: Robot, obstacles, q0: np.ndarray, mesh_check_distance: float = MESH_CHECK_DISTANCE):
+        from . import _sim_kernels as K
+
+        self.robot = robot
+        self.obstacles = tuple(obstacles)
+        self.mesh_check_distance = float(mesh_check_distance)
+        self._K = K
+        n = len(self.obstacles)
+        self._radii = np.ascontiguousarray(robot.radii, dtype=np.float64)
+        self._skeleton0 = np.ascontiguousarray(robot.skeleton_points(q0), dtype=np.float64)
+        codes = {"sphere": K.SPHERE, "capsule": K.CAPSULE, "box": K.BOX}
+        self._shapes = np.array([codes[o.shape] for o in self.obstacles], dtype=np.int64)
+        self._halves = np.zeros((n, 3))
+        self._radius = np.zeros(n)
+        self._box_half = np.zeros((n, 3))
+        for i, o in enumerate(self.obstacles):
+            self._halves[i] = 0.5 * o.length * o.axis  # ObstacleSpec.segment's
+            self._radius[i] = o.radius
+            self._box_half[i] = 0.5 * np.asarray(o.size)
+        paths = [np.asarray(o.path, dtype=np.float64) for o in self.obstacles]
+        self._starts = np.cumsum([0] + [len(p) for p in paths]).astype(np.int64)
+        self._times = np.ascontiguousarray(np.concatenate([p[:, 0] for p in paths]) if paths else np.zeros(0))
+        self._coords = np.ascontiguousarray(np.concatenate([p[:, 1:] for p in paths]) if paths else np.zeros((0, 3)))
+        self._grids = {i: _box_surface_grid(o.size) for i, o in enumerate(self.obstacles) if o.shape == "box"}
+        self._parts = _envelope_parts(robot)
+        self._links = sorted({p.link for p in self._parts})
+        self._part_centers = np.array([p.center_link for p in self._parts]).reshape(-1, 3)
+        self._part_radii = np.array([p.radius for p in self._parts])
+        self._centers = np.zeros((n, 3))
+        self._moving = np.zeros(n)
+        self._static = np.zeros(n)
+
+    def envelope(self, skeleton: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """((O,) clearances to the skeleton's capsules, (O,) to the capsules at q0), m, at t."""
+        K = self._K
+        K.obstacle_centers(float(t), self._times, self._coords, self._starts, self._centers)
+        K.envelope_clearances(skeleton, self._radii, self._shapes, self._centers, self._halves, self._radius,
+                              self._box_half, self._moving)
+        K.envelope_clearances(self._skeleton0, self._radii, self._shapes, self._centers, self._halves, self._radius,
+                              self._box_half, self._static)
+        return self._moving, self._static
+
+    def clearance(self, q: np.ndarray, t: float):
+        """(clearance, nearest obstacle, mesh clearance or None, static clearance, (n+1, 3)
+        skeleton at q): the reference's figures at (q, t), m."""
+        skeleton = self.robot.skeleton_points(q)
+        if not self.obstacles:
+            return np.inf, -1, None, np.inf, skeleton
+        moving, static = self.envelope(np.ascontiguousarray(skeleton), t)
+        nearest = int(np.argmin(moving))  # the first of equals, as the reference's strict <
+        best = float(moving[nearest])
+        if not best < np.inf:
+            nearest = -1
+        mesh = None
+        if nearest >= 0 and best < self.mesh_check_distance:
+            poses = self.robot.link_poses(q, self._links)
+            mesh = min(self._mesh_clearance(i, t, q, poses) for i in range(len(self.obstacles))
+                       if moving[i] < self.mesh_check_distance)
+        return best, nearest, mesh, float(static.min()), skeleton
+
+    def _mesh_clearance(self, i: int, t: float, q: np.ndarray, poses: dict) -> float:
+        """``mesh_clearance`` of obstacle i: the minimum over the envelope parts and the probes
+        of the signed distance minus the radius, as there, with fewer queries. A probe's
+        distance to a part's bounding sphere bounds its signed distance from below, so a
+        (part, probe) pair whose bound exceeds a value already found cannot be the minimum:
+        the nearest pair is queried first, then only the pairs that could still be lower."""
+        obstacle = self.obstacles[i]
+        probes, radius = _probes(obstacle, t, 41, self._grids.get(i))
+        parts = self._parts
+        rotations = np.stack([poses[p.link][:3, :3] for p in parts])
+        translations = np.stack([poses[p.link][:3, 3] for p in parts])
+        centers = np.einsum("pij,pj->pi", rotations, self._part_centers) + translations
+        # (parts, probes) lower bounds of signed distance - radius
+        bounds = np.sqrt(((probes[None, :, :] - centers[:, None, :]) ** 2).sum(axis=2))
+        bounds -= (self._part_radii + radius)[:, None]
+        k0, j0 = np.unravel_index(int(np.argmin(bounds)), bounds.shape)
+
+        def query(k: int, rows: np.ndarray) -> float:
+            p_link = (probes[rows] - translations[k]) @ rotations[k]
+            signed = parts[k].scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32))).numpy()
+            return float(signed.min()) - radius
+
+        best = query(k0, np.array([j0]))
+        for k in np.argsort(bounds.min(axis=1), kind="stable"):
+            rows = np.flatnonzero(bounds[k] <= best)
+            if rows.size:
+                best = min(best, query(k, rows))
+        if obstacle.shape == "box" and best > 0:
+            # a vertex inside the box needs its part's bounding sphere to reach the box
+            reach = point_box_distance(centers, obstacle.center(t), obstacle.size) - self._part_radii <= 0
+            if reach.any() and _box_touches_meshes(obstacle, t, self.robot, poses, q):
+                return 0.0
+        return best

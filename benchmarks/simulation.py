@@ -1,0 +1,227 @@
+"""The simulator's speed: real-time factor per stage and in total, fast path beside the reference.
+
+    .venv/bin/python benchmarks/simulation.py exp1 exp2 fast        # prints a markdown table
+    .venv/bin/python benchmarks/simulation.py exp1 --duration 3     # the first 3 s only
+
+``mjca.sim.loop.simulate`` runs a scenario with its stages timed from outside: the methods that
+make up each stage are wrapped with ``time.perf_counter`` clocks (exclusive time: a stage called
+inside another counts for itself only), so the library is timed exactly as it runs:
+
+- rendering: ``ClosedLoop.render`` (posing the meshes, ray casting), the noise excluded;
+- noise: ``KinectV2Noise.apply`` and ``to_millimetres`` (the fast path's fused kernel);
+- ground truth: ``ClosedLoop.truth`` (the clearances and the end-effector point);
+- pipeline: ``Pipeline.process``; control: ``Controller.step`` and ``update``;
+- writing: the ``SessionWriter`` and ``Ros2Encoder`` calls, the obstacles' scene and the close;
+- other: the rest of the loop (the arm's integration, the clearance message's dict, Python).
+
+The real-time factor of a stage is simulated seconds over that stage's wall seconds (the total's
+is simulated over the whole loop's); ``setup`` (``ClosedLoop``: robot, pipeline, numba kernels
+from their cache) is reported apart. The two paths run one after the other in this process, each
+on the same scenario and seed, and their recordings are compared (depth images and clearances).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import os
+import sys
+import tempfile
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+STAGES = ("rendering", "noise", "ground truth", "pipeline", "control", "writing", "other")
+
+
+class StageClock:
+    """Exclusive wall time per stage: nested timed calls are charged to their own stage."""
+
+    def __init__(self):
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+        self.calls = dict.fromkeys(STAGES, 0)
+        self._stack: list[list[float]] = []
+
+    def wrap(self, stage: str, func):
+        perf = time.perf_counter
+        stack, seconds, calls = self._stack, self.seconds, self.calls
+
+        def timed(*args, **kwargs):
+            frame = [0.0]  # time spent in nested timed calls
+            stack.append(frame)
+            t0 = perf()
+            try:
+                return func(*args, **kwargs)
+            finally:
+                elapsed = perf() - t0
+                stack.pop()
+                seconds[stage] += elapsed - frame[0]
+                calls[stage] += 1
+                if stack:
+                    stack[-1][0] += elapsed
+
+        timed.__wrapped__ = func
+        return timed
+
+
+def _patches(clock: StageClock):
+    """(owner, attribute, stage) of every timed callable."""
+    import mjca.sim.loop as loop_module
+    from mjca.control import Controller
+    from mjca.io.output import SessionWriter
+    from mjca.io.ros2_write import Ros2Encoder
+    from mjca.pipeline import Pipeline
+    from mjca.sim import noise as noise_module
+    from mjca.sim.loop import ClosedLoop
+
+    out = [
+        (ClosedLoop, "render", "rendering"),
+        (noise_module.KinectV2Noise, "apply", "noise"),
+        (loop_module, "to_millimetres", "noise"),
+        (ClosedLoop, "truth", "ground truth"),
+        (ClosedLoop, "clearance", "ground truth"),
+        (Pipeline, "process", "pipeline"),
+        (Controller, "step", "control"),
+        (Controller, "update", "control"),
+        (loop_module, "_obstacle_scene", "writing"),
+    ]
+    for name in ("noisy_millimetres",):  # the fast path's fused noise kernel, where it exists
+        if hasattr(noise_module.KinectV2Noise, name):
+            out.append((noise_module.KinectV2Noise, name, "noise"))
+    for name in ("write_frame", "write_command", "write_json", "write_proto", "write_raw", "__exit__"):
+        out.append((SessionWriter, name, "writing"))
+    for name in ("depth_image", "camera_info", "joint_state", "tf_message"):
+        out.append((Ros2Encoder, name, "writing"))
+    return out
+
+
+def timed_simulation(scenario, out_path: Path, *, reference: bool) -> dict:
+    """Simulate ``scenario`` into ``out_path`` with every stage timed; the path's figures."""
+    import mjca.sim.loop as loop_module
+    clock = StageClock()
+    setup = [0.0]
+    init = loop_module.ClosedLoop.__init__
+
+    def timed_init(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        init(self, *args, **kwargs)
+        setup[0] += time.perf_counter() - t0
+
+    with ExitStack() as stack:
+        saved = []
+        for owner, name, stage in _patches(clock):
+            original = owner.__dict__[name] if name in owner.__dict__ else getattr(owner, name)
+            saved.append((owner, name, original))
+            setattr(owner, name, clock.wrap(stage, original))
+        saved.append((loop_module.ClosedLoop, "__init__", init))
+        loop_module.ClosedLoop.__init__ = timed_init
+        stack.callback(lambda: [setattr(o, n, f) for o, n, f in saved])
+        kwargs = {"reference": reference} if "reference" in inspect.signature(loop_module.simulate).parameters else {}
+        t0 = time.perf_counter()
+        summary = loop_module.simulate(scenario, out_path, **kwargs)
+        total = time.perf_counter() - t0
+    loop_s = total - setup[0]
+    seconds = dict(clock.seconds)
+    seconds["other"] = loop_s - sum(v for k, v in seconds.items() if k != "other")
+    return {"total_s": total, "setup_s": setup[0], "loop_s": loop_s, "stages": seconds, "calls": clock.calls,
+            "frames": summary.frames, "steps": summary.steps, "duration": scenario.duration,
+            "min_clearance_m": summary.min_clearance_m}
+
+
+def compare_recordings(fast: Path, reference: Path) -> dict:
+    """Largest depth difference (mm) and clearance difference (m) between two recordings."""
+    from mjca.evaluate import read_json_topic
+
+    def depths(path):
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            return [np.frombuffer(bytes(m.data), dtype="<u2").astype(np.int32)
+                    for _, _, _, m in reader.iter_decoded_messages(topics=["/kinect2/sd/image_depth"])]
+
+    worst_mm = 0
+    a, b = depths(fast), depths(reference)
+    if len(a) != len(b):
+        return {"depth_mm": float("inf"), "clearance_m": float("inf")}
+    for x, y in zip(a, b):
+        worst_mm = max(worst_mm, int(np.abs(x - y).max()))
+    _, ca = read_json_topic(fast, "/sim/clearance")
+    _, cb = read_json_topic(reference, "/sim/clearance")
+    worst = 0.0
+    for x, y in zip(ca, cb):
+        for key in ("clearance_m", "mesh_clearance_m", "static_clearance_m", "ee_error_m"):
+            if (x[key] is None) != (y[key] is None):
+                worst = float("inf")
+            elif x[key] is not None:
+                worst = max(worst, abs(x[key] - y[key]))
+    return {"depth_mm": worst_mm, "clearance_m": worst if len(ca) == len(cb) else float("inf")}
+
+
+def run(names, duration: float | None = None, paths=("fast", "reference")) -> list[dict]:
+    from mjca.sim.scenario import load_scenario
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            scenario = load_scenario(name)
+            if duration is not None:
+                scenario = dataclasses.replace(scenario, duration=min(duration, scenario.duration))
+            outputs = {}
+            for path in paths:
+                out = Path(tmp) / f"{name}-{path}.mcap"
+                print(f"simulating {name} ({scenario.duration:g} s), {path} path ...", file=sys.stderr, flush=True)
+                row = timed_simulation(scenario, out, reference=path == "reference")
+                row.update(scenario=name, path=path)
+                print(f"  {row['loop_s']:.1f} s loop, real-time factor {scenario.duration / row['loop_s']:.2f}",
+                      file=sys.stderr, flush=True)
+                rows.append(row)
+                outputs[path] = out
+            if len(outputs) == 2:
+                rows[-2]["difference"] = compare_recordings(outputs["fast"], outputs["reference"])
+    return rows
+
+
+def table(rows: list[dict]) -> list[str]:
+    """Markdown: one row per scenario and path, the real-time factor per stage and in total."""
+    head = "| scenario | path | simulated, s | loop wall, s | **real-time factor** | " + " | ".join(
+        STAGES) + " | setup, s |"
+    lines = [head, "| --- | --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in STAGES) + " | ---: |"]
+    for r in rows:
+        d = r["duration"]
+        cells = []
+        for stage in STAGES:
+            s = r["stages"][stage]
+            cells.append(f"{d / s:.3g} ({100 * s / r['loop_s']:.0f} %)" if s > 1e-9 else "-")
+        lines.append(f"| {r['scenario']} | {r['path']} | {d:g} | {r['loop_s']:.1f} | **{d / r['loop_s']:.2f}** | "
+                     + " | ".join(cells) + f" | {r['setup_s']:.1f} |")
+    return lines
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("scenarios", nargs="*", default=["exp1", "exp2", "fast"])
+    parser.add_argument("--duration", type=float, default=None, help="simulate only the first seconds")
+    parser.add_argument("--path", choices=("both", "fast", "reference"), default="both")
+    args = parser.parse_args(argv)
+    paths = ("fast", "reference") if args.path == "both" else (args.path,)
+    load = os.getloadavg()
+    rows = run(args.scenarios, args.duration, paths)
+    print("\n".join(table(rows)))
+    for r in rows:
+        if "difference" in r:
+            print(f"{r['scenario']}: fast vs reference: depth {r['difference']['depth_mm']} mm, "
+                  f"clearances {r['difference']['clearance_m']:.3g} m")
+    print(f"load average before {load[0]:.2f}, after {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
