@@ -10,13 +10,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
 import click
 
 from ._interrupt import EXIT_INTERRUPTED, StopRequest, exit_if_interrupt
+from ._progress import Progress, quiet_option
 
 __all__ = ["BadInput", "ProcessingFailure", "COMMANDS", "EXIT_INTERRUPTED"]
 
@@ -193,8 +193,9 @@ second Ctrl-C stops at once).
               help="Write every control step's command, or the one at each frame.")
 @click.option("--robot-meshes", type=click.Choice(["visual", "collision", "none"]), default="visual",
               help="Robot models in the output for Foxglove.")
+@quiet_option
 def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
-                   intrinsics, config, control_rate, commands, robot_meshes, **pipeline):
+                   intrinsics, config, control_rate, commands, robot_meshes, quiet, **pipeline):
     from mjca.io import RecordingError
     from mjca.session import FilterSession, session_params
 
@@ -223,19 +224,15 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
             return "no output was written" + (f" ({out} is left as it was)" if out.is_file() else "")
         return f"{out} keeps the {s.frames} frames done (metadata complete = false)"
 
-    done = [0]
     try:
-        with StopRequest() as stop:
-            if sys.stderr.isatty():  # a progress bar for people; nothing in logs and pipes
-                with click.progressbar(length=max(1, s.depth_messages), label="frames", file=sys.stderr) as bar:
-                    def progress(read: int, total: int) -> None:
-                        bar.update(read - done[0])
-                        done[0] = read
-                        stop.check()
+        with StopRequest() as stop, Progress("frames", quiet=quiet) as shown:
+            shown.stage(f"filter {Path(s.input).name}", s.depth_messages)
 
-                    session.run(progress)
-            else:
-                session.run(lambda read, total: stop.check())
+            def progress(read: int, total: int) -> None:
+                shown.update(read, total)
+                stop.check()
+
+            session.run(progress)
     except BaseException as exc:
         exit_if_interrupt(exc, f"interrupted: {kept()}")
         if isinstance(exc, RecordingError):
@@ -365,15 +362,19 @@ def _cell(value: Any) -> str:
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per file (a list for several).")
 @click.option("--rho", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
               help="Danger distance for perception_error_p95_m, m.  [default: the file's, else 0.30]")
-def evaluate_command(files, as_json, rho):
+@quiet_option
+def evaluate_command(files, as_json, rho, quiet):
     from mjca.evaluate import evaluate_file
 
     figures = []
-    for file in files:
-        try:
-            figures.append(evaluate_file(file, rho=rho).to_dict())
-        except (ValueError, OSError) as exc:
-            raise _bad_input(exc) from None
+    with Progress("files", quiet=quiet or len(files) < 2) as shown:  # one file is quick
+        shown.stage("evaluate", len(files))
+        for file in files:
+            try:
+                figures.append(evaluate_file(file, rho=rho).to_dict())
+            except (ValueError, OSError) as exc:
+                raise _bad_input(exc) from None
+            shown.update(len(figures))
     if as_json:
         out = figures[0] if len(figures) == 1 else figures
         click.echo(json.dumps(out, indent=2, allow_nan=False))

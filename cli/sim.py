@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import click
 
 from ._interrupt import StopRequest, exit_if_interrupt
+from ._progress import Progress, quiet_option
 from .recordings import BadInput, ProcessingFailure
 
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
@@ -28,15 +28,12 @@ Examples:
 """
 
 
-def _progress_bar(label: str):
-    return click.progressbar(length=1000, label=label, file=sys.stderr) if sys.stderr.isatty() else None
-
-
 @click.command("simulate", help=_SIMULATE_HELP)
 @click.argument("scenario")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, show_default=False,
               help="Output MCAP.  [default: <scenario name>.mcap in the current folder]")
-def simulate_command(scenario: str, output: Path | None) -> None:
+@quiet_option
+def simulate_command(scenario: str, output: Path | None, quiet: bool) -> None:
     from mjca.io.output import OutputPathError
     from mjca.sim.loop import simulate
     from mjca.sim.scenario import load_scenario
@@ -46,23 +43,19 @@ def simulate_command(scenario: str, output: Path | None) -> None:
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"
-    bar = _progress_bar(f"simulating {spec.name}")
-    done = [0]
+    shown = Progress("frames", quiet=quiet)
+    frames = int(spec.duration / spec.camera.period) + 1  # the camera frames simulate takes
     stop = StopRequest()
 
     def progress(fraction: float) -> None:
-        if bar is not None:
-            step = int(1000 * fraction) - done[0]
-            if step > 0:
-                bar.update(step)
-                done[0] += step
+        shown.update(round(fraction * frames))
         stop.check()
 
     try:
-        if bar is not None:
-            bar.__enter__()
+        shown.stage(f"simulate {spec.name}", frames)
         with stop:
             summary = simulate(spec, out, progress=progress)
+        shown.update(frames)
     except BaseException as exc:
         exit_if_interrupt(exc, f"\ninterrupted: the steps simulated so far are in {out} (complete = false)")
         if isinstance(exc, (OutputPathError, ValueError)):
@@ -72,8 +65,7 @@ def simulate_command(scenario: str, output: Path | None) -> None:
         # report, keep what was written
         raise ProcessingFailure(f"simulation of {spec.name} failed: {exc}") from None
     finally:
-        if bar is not None:
-            bar.__exit__(None, None, None)
+        shown.close()
     clearance = "none" if not math.isfinite(summary.min_clearance_m) else f"{summary.min_clearance_m:.3f} m"
     click.echo(f"{out}: {summary.frames} frames, {summary.steps} control steps; closest true clearance "
                f"{clearance}, collision {'yes' if summary.collision else 'no'}, "
@@ -93,7 +85,8 @@ def _metric(value, unit: str = "m", scale: float = 1.0, digits: int = 3) -> str:
               help="Folder for the recordings, filtered files and plots.")
 @click.option("--scenario", "scenarios", multiple=True, default=("exp1", "exp2"),
               help="Scenario(s) to run (repeat the option for several).")
-def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
+@quiet_option
+def demo_command(out_dir: Path, scenarios: tuple[str, ...], quiet: bool) -> None:
     """Reproduce the paper's two experiments in simulation and print their figures.
 
     For each scenario (default: exp1 and exp2, SPEC 8): simulate it in closed loop, filter the
@@ -102,25 +95,14 @@ def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
     """
     from mjca.sim.demo import PAPER_FIGURES, run_demo
 
-    current = {"stage": None, "bar": None, "done": 0}
+    shown = Progress("frames", quiet=quiet)
     stop = StopRequest()
 
-    def progress(stage: str, fraction: float) -> None:
+    def progress(stage: str, done: int, total: int) -> None:
         stop.check()
-        if not sys.stderr.isatty():
-            if stage != current["stage"]:
-                click.echo(f"{stage} ...", err=True)
-                current["stage"] = stage
-            return
-        if stage != current["stage"]:
-            if current["bar"] is not None:
-                current["bar"].__exit__(None, None, None)
-            current.update(stage=stage, bar=click.progressbar(length=1000, label=stage, file=sys.stderr), done=0)
-            current["bar"].__enter__()
-        step = int(1000 * fraction) - current["done"]
-        if step > 0:
-            current["bar"].update(step)
-            current["done"] += step
+        if stage != shown.label:
+            shown.stage(stage, total)
+        shown.update(done, total)
 
     try:
         with stop:
@@ -131,8 +113,7 @@ def demo_command(out_dir: Path, scenarios: tuple[str, ...]) -> None:
             raise BadInput(str(exc)) from None
         raise
     finally:
-        if current["bar"] is not None:
-            current["bar"].__exit__(None, None, None)
+        shown.close()
     rows = [("figure", *[r.scenario for r in runs])]
 
     def row(label, key, unit="m", scale=1.0, digits=3, paper=True):

@@ -96,3 +96,7 @@ def test_demo_on_one_short_scenario_simulates_filters_scores_and_plots(tmp_path)
     assert len(filt) == len(loop) == 10
     worst = max(abs(a["min_distance_m"] - b["min_distance_m"]) for a, b in zip(loop, filt))
     assert rows["filter replay |d difference|"] == f"{worst:.9f} m" and worst < 1e-9
+    # progress on stderr (not a terminal here: a line as each stage ends), the table on stdout
+    assert re.search(r"^simulate tiny: 10/10 frames \(100 %\) in ", result.stderr, re.M), result.stderr
+    assert re.search(r"^filter tiny: 10/10 frames \(100 %\) in ", result.stderr, re.M), result.stderr
+    assert "frames/s" not in result.stdout

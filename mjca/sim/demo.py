@@ -94,8 +94,9 @@ def run_demo(out_dir, scenarios=("exp1", "exp2"), *, progress=None) -> list[Demo
     """Simulate each scenario, filter its recording as a real one, evaluate and plot it.
 
     Writes ``<out_dir>/<name>.mcap`` (the closed loop's recording), ``<name>.mjca.mcap`` (what
-    ``mjca filter`` makes of it) and ``<name>-plots/``. ``progress(stage, fraction)`` is called
-    with stage "simulate <name>" or "filter <name>".
+    ``mjca filter`` makes of it) and ``<name>-plots/``. ``progress(stage, done, total)`` is
+    called with stage "simulate <name>" or "filter <name>" and the frames done of its total
+    (for the simulation, the camera frames its fraction done stands for).
     """
     from ..evaluate import evaluate_file
     from ..plot import plot_session
@@ -111,11 +112,15 @@ def run_demo(out_dir, scenarios=("exp1", "exp2"), *, progress=None) -> list[Demo
         simulated = out / f"{scenario.name}.mcap"
         filtered = out / f"{scenario.name}.mjca.mcap"
         stage = f"simulate {scenario.name}"
-        simulate(scenario, simulated, progress=None if progress is None else (lambda f, s=stage: progress(s, f)))
+        frames = int(scenario.duration / scenario.camera.period) + 1
+        simulate(scenario, simulated,
+                 progress=None if progress is None else (lambda f, s=stage, n=frames: progress(s, round(f * n), n)))
+        if progress is not None:
+            progress(stage, frames, frames)
         stage = f"filter {scenario.name}"
         filter_recording(
             simulated, filtered, robot=scenario.robot, params=scenario.pipeline, robot_meshes="none",
-            progress=None if progress is None else (lambda done, total, s=stage: progress(s, done / max(total, 1))),
+            progress=None if progress is None else (lambda done, total, s=stage: progress(s, done, total)),
         )
         figures = evaluate_file(simulated).to_dict()
         plots = plot_session(simulated, out / f"{scenario.name}-plots")
