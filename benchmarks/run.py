@@ -24,6 +24,12 @@ What it measures, all in one run on this machine:
    takes several minutes to simulate), all outputs written: frames per second and peak
    resident memory of the ``mjca filter`` process (``getrusage(RUSAGE_CHILDREN)`` in a small
    parent process of its own). Skipped, with a note, where ``mjca filter --help`` does not work.
+7. **mjca simulate**: the real-time factor (simulated seconds per wall second) of exp1, exp2
+   and fast, per stage (rendering, noise, ground truth, pipeline, control, writing) and in
+   total, the fast path beside the reference path (``simulate(reference=True)``, today's plain
+   code) in the same run, their recordings compared; and the fast path on one core
+   (``taskset -c 0``). See ``benchmarks/simulation.py``; ``--simulation-only`` runs this
+   section alone and replaces it in an existing RESULTS.md.
 
 Medians, 95th and 99th percentiles of per-call wall times (``time.perf_counter``) after a
 warm-up pass. Shared machines are noisy: the load average before and after is reported, and
@@ -546,12 +552,80 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
     return "\n".join(lines)
 
 
+SIM_SCENARIOS = ("exp1", "exp2", "fast")
+SIM_HEADING = "## mjca simulate"
+
+
+def simulation_benchmark(quick: bool) -> dict:
+    """Section 7's measurements: the three scenarios on both paths, then one core."""
+    import simulation
+
+    duration = 3.0 if quick else None
+    load = os.getloadavg()
+    rows = simulation.run(SIM_SCENARIOS, duration)
+    print("  one core (taskset -c 0) ...", flush=True)
+    single = simulation.one_core(SIM_SCENARIOS[0], duration)
+    return {"rows": rows, "one_core": single, "load": (load, os.getloadavg()), "duration": duration}
+
+
+def simulation_report(sim: dict) -> list[str]:
+    import simulation
+
+    rows = list(sim["rows"])
+    if sim["one_core"] is not None:
+        rows.append(sim["one_core"])
+    (l0, l1) = sim["load"]
+    lines = [
+        SIM_HEADING,
+        "",
+        "The closed loop of `mjca simulate` (`mjca.sim.loop.simulate`: 500 Hz control, ground truth at every "
+        "control step, 30 Hz Kinect V2 frames rendered with noise, the pipeline, the recording written) on bundled "
+        "scenarios" + (f" (their first {sim['duration']:g} s: quick run)" if sim["duration"] else "")
+        + ", the fast path (the default) and the reference path (`simulate(..., reference=True)`: every mesh into a "
+        "new Open3D scene and every ray cast per frame, the noise model in numpy, the clearances obstacle by obstacle "
+        "in Python: the code before the fast path) one after the other in this process. Real-time factor: simulated "
+        "seconds over wall seconds of the loop (above 1: faster than real time); per stage, simulated seconds over "
+        "the stage's own seconds, with its share of the loop in brackets (`benchmarks/simulation.py` times each "
+        "stage's calls with `perf_counter`; writing is `SessionWriter` and the ROS 2 encoding, other is the loop's "
+        "own Python). Set-up: `ClosedLoop` (robot, pipeline, kernels from their cache, the static hits). "
+        f"Load average (1 min) {l0[0]:.2f} before, {l1[0]:.2f} after"
+        + (" -- a shared machine: other jobs ran beside this one, so the absolute figures are low; the ratios "
+           "between the paths come from the same run" if max(l0[0], l1[0]) > 1.0 else "") + ".",
+        "",
+        *simulation.table(rows),
+        "",
+    ]
+    for r in sim["rows"]:
+        if "difference" in r:
+            ref = next(x for x in sim["rows"] if x["scenario"] == r["scenario"] and x["path"] == "reference")
+            lines.append(f"- {r['scenario']}: the fast path {ref['loop_s'] / r['loop_s']:.1f}x the reference's speed; "
+                         f"recordings compared: depth images differ by at most {r['difference']['depth_mm']} mm, "
+                         f"clearances by at most {r['difference']['clearance_m']:.2g} m "
+                         f"(`tests/test_sim_speed_equivalence.py` holds them equal).")
+    lines.append("")
+    return lines
+
+
+def _splice(path: Path, section: list[str]) -> str:
+    """RESULTS.md with its simulation section replaced (or appended)."""
+    text = path.read_text() if path.is_file() else "# mjca benchmarks\n"
+    head, found, rest = text.partition(SIM_HEADING)
+    tail = ""
+    if found:
+        after = rest.split("\n## ", 1)
+        tail = "\n## " + after[1] if len(after) == 2 else ""
+    return head.rstrip("\n") + "\n\n" + "\n".join(section).rstrip("\n") + "\n" + tail
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions; no 60 s recording")
     parser.add_argument("--reps", type=int, default=None, help="passes over the frame set (default 10, quick 2)")
     parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md", help="the markdown file to write")
     parser.add_argument("--no-filter", action="store_true", help="skip the mjca filter benchmark")
+    parser.add_argument("--no-simulation", action="store_true", help="skip the mjca simulate benchmark")
+    parser.add_argument("--simulation-only", action="store_true",
+                        help="only the mjca simulate benchmark, replacing its section in --out")
     args = parser.parse_args(argv)
     args.t0 = time.perf_counter()
     args.reps = args.reps or (2 if args.quick else 10)
@@ -562,6 +636,11 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     info = machine()
     print(f"mjca benchmarks on {info['cpu']} ({info['cores']} cores), load {load_before[0]:.2f}", flush=True)
+    if args.simulation_only:
+        print("mjca simulate: both paths ...", flush=True)
+        args.out.write_text(_splice(args.out, simulation_report(simulation_benchmark(args.quick))))
+        print(f"wrote {args.out} (its {SIM_HEADING!r} section)")
+        return 0
 
     loop = ClosedLoop(benchmark_scenario(10.0))
     depth, qs, _ = rendered_frames(loop)
@@ -590,7 +669,13 @@ def main(argv=None) -> int:
                 print(f"  {filt[name]['line']}; peak RSS {filt[name]['peak_rss_mb']:.0f} MB", flush=True)
             path = recording(10)
             filt["10 s (reference)"] = dict(run_filter(path, Path(models_cache), "reference"), backend="reference")
+    sim = None
+    if not args.no_simulation:
+        print("mjca simulate: both paths ...", flush=True)
+        sim = simulation_benchmark(args.quick)
     text = report(args, info, (load_before, os.getloadavg()), {"n": len(depth)}, stage, ctl, first, filt, started)
+    if sim is not None:
+        text = text.rstrip("\n") + "\n\n" + "\n".join(simulation_report(sim))
     args.out.write_text(text)
     print(f"wrote {args.out}")
     return 0

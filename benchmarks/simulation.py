@@ -191,8 +191,8 @@ def run(names, duration: float | None = None, paths=("fast", "reference")) -> li
 
 def table(rows: list[dict]) -> list[str]:
     """Markdown: one row per scenario and path, the real-time factor per stage and in total."""
-    head = "| scenario | path | simulated, s | loop wall, s | **real-time factor** | " + " | ".join(
-        STAGES) + " | setup, s |"
+    head = ("| scenario | path | simulated, s | loop wall, s | **real-time factor** | "
+            + " | ".join(STAGES) + " | set-up, s |")
     lines = [head, "| --- | --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in STAGES) + " | ---: |"]
     for r in rows:
         d = r["duration"]
@@ -205,15 +205,40 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
+def one_core(name: str, duration: float | None = None) -> dict | None:
+    """The fast path on one core (``taskset -c 0``) in a fresh process; None without taskset."""
+    import json
+    import shutil
+    import subprocess
+
+    if shutil.which("taskset") is None:
+        return None
+    cmd = ["taskset", "-c", "0", sys.executable, str(Path(__file__).resolve()), name, "--path", "fast", "--json"]
+    if duration is not None:
+        cmd += ["--duration", str(duration)]
+    run = subprocess.run(cmd, capture_output=True, text=True)
+    if run.returncode != 0:
+        raise RuntimeError(run.stderr)
+    row = json.loads(run.stdout.strip().splitlines()[-1])[0]
+    row["path"] = "fast, one core (`taskset -c 0`)"
+    return row
+
+
 def main(argv=None) -> int:
+    import json
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("scenarios", nargs="*", default=["exp1", "exp2", "fast"])
     parser.add_argument("--duration", type=float, default=None, help="simulate only the first seconds")
     parser.add_argument("--path", choices=("both", "fast", "reference"), default="both")
+    parser.add_argument("--json", action="store_true", help="print the rows as JSON (one line)")
     args = parser.parse_args(argv)
     paths = ("fast", "reference") if args.path == "both" else (args.path,)
     load = os.getloadavg()
     rows = run(args.scenarios, args.duration, paths)
+    if args.json:
+        print(json.dumps(rows))
+        return 0
     print("\n".join(table(rows)))
     for r in rows:
         if "difference" in r:

@@ -279,7 +279,9 @@ class GroundTruth:
             return float(signed.min()) - radius
 
         best = query(k0, np.array([j0]))
-        for k in np.argsort(bounds.min(axis=1), kind="stable"):
+        bounds[k0, j0] = np.inf  # queried
+        near = np.flatnonzero((bounds <= best).any(axis=1))
+        for k in near[np.argsort(bounds[near].min(axis=1), kind="stable")]:
             rows = np.flatnonzero(bounds[k] <= best)
             if rows.size:
                 best = min(best, query(k, rows))
