@@ -134,6 +134,3 @@ def remove_robot(
     """
     return SelfFilter(robot, padding)(points_base, q)
 
-
-# The name mjca.sim.truth imports (kept until it takes the public one).
-_envelope_parts = envelope_parts
