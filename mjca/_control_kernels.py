@@ -75,7 +75,7 @@ def damped_pinv(jac, mu2):
 
 @njit(cache=True, nogil=True)
 def limit_velocity(qd, q, lower, upper, vmax, margin, hold_time):
-    """``mjca.control.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by the caller)."""
+    """``mjca.control.filters.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by the caller)."""
     n = qd.shape[0]
     ratio = 0.0
     for i in range(n):

@@ -1,0 +1,408 @@
+"""The motion controller of SPEC 7 (the paper's Fig. 7): forces in, joint velocity commands out.
+
+A ``Controller`` runs at the control rate (default 500 Hz). Depth frames arrive at the camera
+rate (30 Hz) through ``Controller.update``; their repulsive joint forces and minimum distance
+are held until the next frame. Every ``Controller.step`` turns the held forces, the task's
+attractive force and the measured joint state into a joint velocity command::
+
+    tau_rep = sum_j J_j(q)^T F_j                           (SPEC 7; J_j LOCAL_WORLD_ALIGNED)
+    F_att   = V_att tanh(|e| / rho_att) e / |e|  +  D_x (v_des - J_ee qd)
+    tau_att = J_ee(q)^T F_att                              (task and return states only)
+    qdd_raw = M(q)^-1 (k tau_rep + tau_att) - d (qd - qd_ff) + N qdd_posture
+    qdd     = jerk_limit(acceleration_limit(SavitzkyGolay(qdd_raw)))
+    qd     <- velocity_and_position_limits(qd + qdd dt)
+
+with the virtual inertia M(q) / k against the repulsion, mass-proportional damping d, the
+velocity feed-forward qd_ff = J_ee^+ v_des (task state) and a null-space posture spring
+N qdd_posture (off in avoid). Why each gain is what it is: ``docs/control.md``. The state
+machine is ``mjca.control.states``; the limits ``mjca.control.filters``.
+
+Repulsive torques are applied in every state (they are zero while d >= rho with the pipeline's
+rho), so an obstacle is never ignored. The controller's ``rho`` should equal the pipeline's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..distance import skeleton_distance
+from .filters import SavitzkyGolay
+from .params import ControlParams, _number
+from .states import StateMachine, watchdog_reason
+from .tasks import _task_vector
+
+__all__ = ["Command", "Controller", "repulsive_torque"]
+
+
+def repulsive_torque(robot, q, forces) -> np.ndarray:
+    """(n_q,) joint torque tau = sum_j J_j(q)^T F_j of forces at the skeleton joints, N m.
+
+    Args:
+        robot: a ``mjca.Robot``.
+        q: (n_q,) configuration, rad.
+        forces: (n+1, 3) force at each skeleton joint J_0 ... J_n, base frame, N (a
+            ``JointForces`` is accepted too: its ``.forces``).
+
+    J_j is the joint point's 3 x n_q position Jacobian (``LOCAL_WORLD_ALIGNED``), so tau is
+    the generalised force whose virtual work tau . dq equals sum_j F_j . dJ_j.
+    """
+    q = robot.check_q(q, "q")
+    f = _check_forces(robot, forces)
+    return np.einsum("jkn,jk->n", robot.skeleton_jacobians(q), f)
+
+
+def _check_forces(robot, forces) -> np.ndarray:
+    f = np.asarray(getattr(forces, "forces", forces), dtype=np.float64)
+    n = len(robot.skeleton_frames)
+    if f.shape != (n, 3):
+        raise ValueError(f"forces must have shape ({n}, 3) (one per skeleton joint), got {f.shape}")
+    if not np.isfinite(f).all():
+        raise ValueError("forces must be finite")
+    return f
+
+
+
+@dataclass(frozen=True)
+class Command:
+    """One control step's output. Every array is finite; ``qd`` is what to send.
+
+    Attributes:
+        qd: (n_q,) joint velocity command, rad/s (exactly zero when ``state`` is "stopped").
+        state: "task", "avoid", "return" or "stopped".
+        t: the step's time, s.
+        task_time: the task's time, s (frozen outside the task state).
+        min_distance: the held minimum obstacle distance d_e, m; None when no obstacle point
+            (or no frame) was seen.
+        target: (3,) the attractive target (task or return state), base frame, m; else None.
+        end_effector: (3,) the measured end-effector point, base frame, m.
+        error: |target - end_effector|, m (0 without a target).
+        qdd: (n_q,) the smoothed, limited joint acceleration integrated this step, rad/s^2.
+        f_att: (3,) the attractive force (with damping), base frame, N.
+        tau_att: (n_q,) J_ee^T f_att, N m.
+        tau_rep: (n_q,) sum_j J_j^T F_j of the held repulsive forces, N m.
+        avoid_entries: how many times avoid has been entered so far.
+        reason: why the command is "stopped" ("" otherwise).
+    """
+
+    qd: np.ndarray
+    state: str
+    t: float
+    task_time: float
+    min_distance: float | None
+    target: np.ndarray | None
+    end_effector: np.ndarray
+    error: float
+    qdd: np.ndarray
+    f_att: np.ndarray
+    tau_att: np.ndarray
+    tau_rep: np.ndarray
+    avoid_entries: int
+    reason: str = ""
+
+
+
+class Controller:
+    """The motion controller of SPEC 7 (see the module docstring for the design).
+
+    Args:
+        robot: a ``mjca.Robot``.
+        task: a ``HoldTask``, ``PolygonTask``, ``TrajectoryTask`` or anything with
+            ``desired(task_time)`` and ``velocity(task_time)`` ((3,), base frame).
+        params: ``ControlParams`` (defaults when None).
+
+    Use: call ``update(frame_result, stamp)`` whenever a frame's result arrives (30 Hz) and
+    ``step(t, q, q_stamp)`` at the control rate; send ``Command.qd``.
+
+    A step's numbers are computed by compiled kernels (``mjca._control_kernels``, numba,
+    held to numpy restatements by the tests). Building a ``Controller`` loads them from
+    numba's on-disk cache (about 0.15 s) and runs them once, so the first step is as fast as
+    the others; the first ``Controller`` ever built on a machine compiles them into that
+    cache (about 7 s).
+    """
+
+    def __init__(self, robot, task, params: ControlParams | None = None):
+        if params is None:
+            params = ControlParams()
+        if not isinstance(params, ControlParams):
+            raise ValueError(f"params must be a ControlParams, got {type(params).__name__}")
+        for method in ("desired", "velocity"):
+            if not callable(getattr(task, method, None)):
+                raise ValueError(f"task must have a {method}(task_time) method, got {task!r}")
+        self.robot = robot
+        self.task = task
+        self.params = params
+        nq = robot.nq
+        from .. import _control_kernels  # numba: loaded (or compiled, once) with the first Controller
+
+        self._kernels = _control_kernels
+        self._vmax = params.velocity_scale * np.asarray(robot.velocity_limits, dtype=np.float64)
+        if self._vmax.shape != (nq,) or not np.isfinite(self._vmax).all() or (self._vmax <= 0).any():
+            raise ValueError(f"robot.velocity_limits must be {nq} finite values > 0, got {robot.velocity_limits}")
+        self._filter = SavitzkyGolay(params.savgol_window, params.savgol_order, nq)
+        self._bounds = np.ascontiguousarray(np.stack([robot.lower, robot.upper, self._vmax]), dtype=np.float64)
+        gains = {
+            "inertia_scale": params.inertia_scale, "v_att": params.v_att, "rho_att": params.rho_att,
+            "cartesian_damping": params.cartesian_damping, "pinv_damping2": params.pinv_damping**2,
+            "posture_gain": params.posture_gain, "joint_damping": params.joint_damping,
+            "acceleration_limit": params.acceleration_limit, "jerk_limit": params.jerk_limit,
+            # the command may be held until the watchdog would stop: no joint passes a limit before
+            "position_margin": params.position_margin, "hold_time": params.watchdog_timeout,
+        }
+        self._gains = np.array([float(gains[name]) for name in _control_kernels.GAINS])
+        self._zero3 = np.zeros(3)  # never written: keeps the kernel's argument types (writable arrays) fixed
+        self._n_joints = len(robot.skeleton_frames)
+        # Held frame
+        self._forces = np.zeros((self._n_joints, 3))
+        self._distance = math.inf
+        self._frame_stamp: float | None = None
+        self._blind_frames = 0  # frames without a valid depth pixel since the held one
+        self._obstacles: np.ndarray | None = None
+        self.states = StateMachine(params)
+        self._q_posture: np.ndarray | None = None
+        self._t_prev: float | None = None
+        self._qd = np.zeros(nq)
+        self._qdd = np.zeros(nq)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or, the first time on a machine, compile) the step's kernels now, on scratch
+        state, so that the first real step is as fast as the others."""
+        robot, kernels, nq = self.robot, self._kernels, self.robot.nq
+        q = 0.5 * (robot.lower + robot.upper)
+        skeleton, jac_world, mass_upper = robot.pinocchio_pass(q)
+        jacobians, mass = kernels.skeleton_dynamics(
+            jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper
+        )
+        w = self._filter.window
+        kernels.control_core(
+            mass, jacobians, np.zeros((self._n_joints, 3)), skeleton[-1].copy(), q, np.zeros(nq), np.zeros(nq),
+            q.copy(), skeleton[-1].copy(), np.zeros(3), True, True, self._gains, np.zeros(w),
+            np.zeros((w, nq)), 0, self._bounds, self.params.dt,
+        )
+
+    # -- read-only views ------------------------------------------------------------------
+
+    @property
+    def mode(self) -> str:
+        """The state machine's state ("task", "avoid" or "return"; the watchdog's "stopped"
+        is reported in ``Command.state`` only)."""
+        return self.states.mode
+
+    @property
+    def task_time(self) -> float:
+        return self.states.task_time
+
+    @property
+    def avoid_entries(self) -> int:
+        return self.states.avoid_entries
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def update(self, frame_result, stamp: float | None = None) -> None:
+        """Take a frame's result; its forces and distance are held until the next one.
+
+        Args:
+            frame_result: any object with ``forces`` (a ``JointForces``, or an (n+1, 3)
+                array: force per skeleton joint, base frame, N) and ``distance`` (a
+                ``DistanceResult``, or a float: minimum envelope distance, m, inf without
+                obstacles). Optional: ``obstacles`` ((M, 3) obstacle points, base frame, m)
+                for the way-back check; else ``distance.obstacle_point`` is used.
+            stamp: the frame's time, s (the image's stamp; default ``frame_result.stamp``).
+
+        A frame whose ``counts`` (a ``FrameResult``'s) say it had no valid depth pixel
+        (``counts["valid"] == 0``: the camera blocked or blind, or float depth not in metres)
+        is no sensor data, and its "no obstacle" is not believed: it is not taken, the held
+        frame keeps ageing, and a camera that stays blind stops the arm after
+        ``watchdog_timeout``, as a silent one does; the stop's reason says so.
+
+        Raises:
+            ValueError: wrong shapes, non-finite forces, a NaN distance or stamp. The held
+                frame is discarded first, so the next ``step`` stops (safety first).
+        """
+        counts = getattr(frame_result, "counts", None)
+        if isinstance(counts, Mapping) and counts.get("valid", 1) == 0:
+            self._blind_frames += 1
+            return
+        self._frame_stamp = None  # until this frame is known good
+        self.states.new_frame()
+        if not hasattr(frame_result, "forces") or not hasattr(frame_result, "distance"):
+            raise ValueError(f"frame_result must have 'forces' and 'distance', got {type(frame_result).__name__}")
+        if stamp is None:
+            stamp = getattr(frame_result, "stamp", None)
+            if stamp is None:
+                raise ValueError("stamp must be given (frame_result has no stamp)")
+        stamp = _number("stamp", stamp)
+        forces = _check_forces(self.robot, frame_result.forces)
+        dist_obj = frame_result.distance
+        try:
+            distance = float(getattr(dist_obj, "distance", dist_obj))
+        except (TypeError, ValueError):
+            raise ValueError(f"frame_result.distance must be a DistanceResult or a number, got {dist_obj!r}") from None
+        if math.isnan(distance) or distance == -math.inf:
+            raise ValueError(f"frame_result.distance must not be NaN or -inf, got {distance!r}")
+        points = getattr(frame_result, "obstacles", None)
+        if points is None:
+            nearest = getattr(dist_obj, "obstacle_point", None)
+            points = None if nearest is None else np.asarray(nearest, dtype=np.float64).reshape(1, 3)
+        else:
+            points = np.asarray(points, dtype=np.float64)
+            if points.size == 0:
+                points = np.empty((0, 3))
+            elif points.ndim != 2 or points.shape[1] != 3:
+                raise ValueError(f"frame_result.obstacles must have shape (M, 3), got {points.shape}")
+        if points is not None and not np.isfinite(points).all():
+            raise ValueError("frame_result.obstacles must be finite")
+        self._forces = forces.copy()
+        self._distance = distance
+        self._obstacles = points
+        self._frame_stamp = stamp
+        self._blind_frames = 0
+
+    def step(self, t: float, q, q_stamp: float | None = None) -> Command:
+        """One control step: the joint velocity command for the measured configuration q.
+
+        Args:
+            t: now, s (strictly increasing from call to call).
+            q: (n_q,) measured joint positions, rad.
+            q_stamp: the time q was measured, s (default t).
+
+        Returns:
+            A ``Command``. Watchdog (SPEC 7): when no frame has arrived yet, or the held
+            frame's stamp or q_stamp is more than ``watchdog_timeout`` away from t, or the
+            controller was not stepped for longer than that, the command is exactly zero at
+            this very step and the state "stopped" (the robot's own controller brakes); the
+            integrator and filter memory is reset so that the restart is smooth. Stale or
+            absent sensing means stop, so the controller is stopped until the first frame.
+            A non-finite value anywhere inside (e.g. from the task) also gives a zero,
+            "stopped" command.
+
+        Raises:
+            ValueError: q not (n_q,) or not finite, t or q_stamp not finite, t not
+                increasing.
+        """
+        q = self.robot.check_q(q, "q")
+        t = _number("t", t)
+        q_stamp = t if q_stamp is None else _number("q_stamp", q_stamp)
+        if self._t_prev is not None and t <= self._t_prev:
+            raise ValueError(f"t must increase from step to step, got {t!r} after {self._t_prev!r}")
+        h = self.params.dt if self._t_prev is None else t - self._t_prev
+        self._t_prev = t
+        reason = watchdog_reason(t, self._frame_stamp, q_stamp, h, self.params.watchdog_timeout, self._blind_frames)
+        if reason:
+            return self._stop(t, q, reason)
+        try:
+            with np.errstate(all="ignore"):
+                command = self._control(t, q, h)
+        except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError, OverflowError):
+            return self._stop(t, q, "numerical failure")
+        except (ValueError, TypeError) as exc:  # a task giving a non-finite or malformed point, among others
+            return self._stop(t, q, f"invalid value inside the controller: {exc}")
+        except Exception as exc:  # noqa: BLE001 -- whatever fails inside (a task's bug), the arm stops
+            return self._stop(t, q, f"error inside the controller: {type(exc).__name__}: {exc}")
+        if command is None:
+            return self._stop(t, q, "non-finite value inside the controller")
+        return command
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _reset_motion(self) -> None:
+        self._qd[:] = 0.0
+        self._qdd[:] = 0.0
+        self._filter.reset(0.0)
+
+    def _stop(self, t: float, q: np.ndarray, reason: str) -> Command:
+        self._reset_motion()
+        self.states.stop()
+        nq = self.robot.nq
+        try:
+            ee = self.robot.end_effector(q)
+        except ValueError:  # pragma: no cover - q was validated
+            ee = np.zeros(3)
+        if not np.isfinite(ee).all():  # pragma: no cover
+            ee = np.zeros(3)
+        return Command(
+            qd=np.zeros(nq),
+            state="stopped",
+            t=t,
+            task_time=self.states.task_time,
+            min_distance=self._min_distance(),
+            target=None,
+            end_effector=ee,
+            error=0.0,
+            qdd=np.zeros(nq),
+            f_att=np.zeros(3),
+            tau_att=np.zeros(nq),
+            tau_rep=np.zeros(nq),
+            avoid_entries=self.states.avoid_entries,
+            reason=reason,
+        )
+
+    def _min_distance(self) -> float | None:
+        return self._distance if math.isfinite(self._distance) else None
+
+    def _pause_clear(self, q_pause: np.ndarray | None) -> bool:
+        """The held frame's obstacle points are rho + hysteresis clear of the skeleton at q_pause."""
+        if q_pause is None or self._obstacles is None or len(self._obstacles) == 0:
+            return True
+        p = self.params
+        skeleton = self.robot.skeleton_points(q_pause)
+        return bool(skeleton_distance(self._obstacles, skeleton, self.robot.radii).distance >= p.rho + p.hysteresis)
+
+    def _control(self, t: float, q: np.ndarray, h: float) -> Command | None:
+        p = self.params
+        robot = self.robot
+        kernels = self._kernels
+        if self._q_posture is None:
+            self._q_posture = q.copy()
+        skeleton, jac_world, mass_upper = robot.pinocchio_pass(q)
+        # (n+1, 3, nq) LOCAL_WORLD_ALIGNED Jacobians and M(q): = robot.dynamics(q), compiled
+        jacobians, mass = kernels.skeleton_dynamics(
+            jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper
+        )
+        ee = skeleton[-1]
+
+        # -- state machine
+        states = self.states
+
+        def at_target() -> bool:
+            offset = _task_vector("desired", self.task.desired(states.task_time)) - ee
+            v_ee = jacobians[-1] @ self._qd
+            return (
+                math.sqrt(float(offset @ offset)) <= p.return_tolerance
+                and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
+            )
+
+        mode = states.step(t, h, self._distance, q, self._pause_clear, at_target)
+
+        # -- forces, torques, smoothing and limits (SPEC 7; the module docstring's equations)
+        attract = mode != "avoid"
+        feedforward = mode == "task" and p.feedforward
+        target = _task_vector("desired", self.task.desired(states.task_time)) if attract else None
+        v_des = _task_vector("velocity", self.task.velocity(states.task_time)) if feedforward else self._zero3
+        sg_row, sg_buffer, sg_slot = self._filter.advance()
+        ok, qd, qdd, f_att, tau_att, tau_rep, error = kernels.control_core(
+            mass, jacobians, self._forces, ee, q, self._qd, self._qdd, self._q_posture,
+            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains,
+            sg_row, sg_buffer, sg_slot, self._bounds, h,
+        )
+        if not ok or not math.isfinite(states.task_time):
+            return None
+        return Command(
+            qd=qd,
+            state=mode,
+            t=t,
+            task_time=self.states.task_time,
+            min_distance=self._min_distance(),
+            target=target,
+            end_effector=ee,
+            error=error,
+            qdd=qdd,
+            f_att=f_att,
+            tau_att=tau_att,
+            tau_rep=tau_rep,
+            avoid_entries=self.states.avoid_entries,
+        )

@@ -1,0 +1,144 @@
+"""Smoothing and limits of the joint motion (SPEC 7): the causal Savitzky-Golay filter over qdd,
+and the velocity and position limits on a command (numpy; ``mjca._control_kernels`` holds the
+compiled twins that ``Controller`` runs)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .params import _integer
+
+__all__ = ["savgol_coefficients", "SavitzkyGolay", "limit_joint_velocity"]
+
+
+def savgol_coefficients(window: int, order: int) -> np.ndarray:
+    """(window,) coefficients of the causal Savitzky-Golay filter, oldest sample first.
+
+    The least-squares polynomial of degree ``order`` through the last ``window`` samples
+    (at times -(window-1) ... 0, in samples), evaluated at the newest (time 0): the first row
+    of the pseudo-inverse of the Vandermonde matrix. y = coefficients @ x with x the window
+    oldest-first; equal to ``scipy.signal.savgol_coeffs(window, order, pos=window-1,
+    use="dot")``. They sum to 1 and pass every polynomial of degree <= order unchanged.
+
+    Raises:
+        ValueError: order < 0, or window < order + 1.
+    """
+    order = _integer("order", order, 0)
+    window = _integer("window", window, 1)
+    if window < order + 1:
+        raise ValueError(f"window must be >= order + 1 = {order + 1}, got {window}")
+    # Scaled times keep the Vandermonde matrix well conditioned for long windows.
+    scale = max(window - 1, 1)
+    times = (np.arange(window, dtype=np.float64) - (window - 1)) / scale
+    vander = np.vander(times, order + 1, increasing=True)  # (window, order + 1)
+    # Evaluating at time 0 picks the constant term: the first row of pinv(vander).
+    return np.linalg.pinv(vander)[0].copy()
+
+
+class SavitzkyGolay:
+    """Causal Savitzky-Golay filter over (dim,) vectors, one sample per ``push``.
+
+    A ring buffer of the last ``window`` samples; no allocation per sample. Before ``window``
+    samples have arrived, the missing older ones are the value given to ``reset`` (zero by
+    default: a controller at rest).
+
+    Args:
+        window: W, the number of samples fitted (odd, > order). order: the polynomial's
+            degree. dim: the length of each sample vector (the controller: n_q joint
+            accelerations, rad/s^2; the filter is unit-agnostic).
+    """
+
+    def __init__(self, window: int, order: int, dim: int):
+        self.coefficients = savgol_coefficients(window, order)
+        self.window = len(self.coefficients)
+        self.dim = _integer("dim", dim, 1)
+        # Row p: the coefficients in ring order when the newest sample sits at index p.
+        w = self.window
+        self._table = np.empty((w, w))
+        for p in range(w):
+            # ring index (p - (w-1) + j) mod w holds the j-th oldest sample
+            self._table[p, (p + 1 + np.arange(w)) % w] = self.coefficients
+        self._buffer = np.zeros((w, self.dim))
+        self._out = np.zeros(self.dim)
+        self._newest = w - 1
+
+    def reset(self, value: np.ndarray | float = 0.0) -> None:
+        """Forget the history: every past sample becomes ``value`` ((dim,) or a scalar)."""
+        self._buffer[:] = value
+        self._newest = self.window - 1
+
+    def advance(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """Make room for the newest sample, for a caller that writes it and filters itself
+        (the compiled control step): (coefficient row (window,) in ring order, the ring
+        buffer (window, dim), the slot to write); the filtered value is then
+        ``row @ buffer`` once ``buffer[slot]`` holds the sample, which is what ``push`` does."""
+        self._newest = (self._newest + 1) % self.window
+        return self._table[self._newest], self._buffer, self._newest
+
+    def push(self, sample: np.ndarray) -> np.ndarray:
+        """Add the newest (dim,) sample and return the filtered value at it, (dim,).
+
+        The returned array is reused by the next call: copy it to keep it. Raises
+        ``ValueError`` for a wrong shape or a non-finite value (the history is unchanged).
+        """
+        value = np.asarray(sample, dtype=np.float64)
+        if value.shape not in ((self.dim,), ()) or not np.isfinite(value).all():
+            raise ValueError(f"sample must be ({self.dim},) finite values, got {value.tolist()}")
+        self._newest = (self._newest + 1) % self.window
+        self._buffer[self._newest] = value
+        np.dot(self._table[self._newest], self._buffer, out=self._out)
+        return self._out
+
+
+
+def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, hold_time: float) -> np.ndarray:
+    """Velocity and position limits on a joint velocity command, (n_q,) rad/s.
+
+    1. The whole vector is scaled down (direction kept) so that |qd_i| <= velocity_limits_i.
+    2. Per joint, the velocity towards a position limit is at most
+       velocity_limits_i * clip(s / margin, 0, 1) and s / hold_time, s being the distance to
+       that limit (rad): full speed outside the margin, linear braking inside it, zero at (or
+       past) the limit. So q + qd t never passes a limit for any t <= hold_time, and a joint at
+       a limit is never pushed further; motion away from a limit is not restricted.
+
+    Args:
+        qd, q, lower, upper: (n_q,) the command (rad/s), the joint positions and their limits
+            (rad); finite, lower <= upper.
+        velocity_limits: (n_q,) rad/s, > 0.
+        margin: the braking zone before each limit, rad, > 0.
+        hold_time: the longest the command may be held, s, > 0. ``Controller`` uses its
+            ``watchdog_timeout``: a command held until the watchdog would stop never takes a
+            joint past a limit, even when the next step comes late.
+
+    Raises:
+        ValueError: a shape, a non-finite value, lower > upper, or a limit, margin or
+            hold_time not > 0, naming it.
+    """
+    qd = np.asarray(qd, dtype=np.float64)
+    arrays = {"qd": qd, "q": q, "lower": lower, "upper": upper, "velocity_limits": velocity_limits}
+    arrays = {name: np.asarray(value, dtype=np.float64) for name, value in arrays.items()}
+    for name, value in arrays.items():
+        if value.ndim != 1 or value.shape != qd.shape:
+            raise ValueError(f"{name} must have shape {qd.shape} like qd, got {value.shape}")
+        if not np.isfinite(value).all():
+            raise ValueError(f"{name} must be finite, got {value.tolist()}")
+    qd, q, lower, upper, vmax = arrays.values()
+    if (vmax <= 0).any():
+        raise ValueError(f"velocity_limits must be > 0, got {vmax.tolist()}")
+    if (lower > upper).any():
+        raise ValueError(f"lower must be <= upper, got lower {lower.tolist()} and upper {upper.tolist()}")
+    for name, value in (("margin", margin), ("hold_time", hold_time)):
+        if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    ratio = float((np.abs(qd) / vmax).max()) if qd.size else 0.0
+    out = qd / ratio if ratio > 1.0 else qd.copy()
+    up = np.maximum(upper - q, 0.0)
+    down = np.maximum(q - lower, 0.0)
+    cap_up = np.minimum(vmax * np.minimum(up / margin, 1.0), up / hold_time)
+    cap_down = np.minimum(vmax * np.minimum(down / margin, 1.0), down / hold_time)
+    np.minimum(out, cap_up, out=out)
+    np.maximum(out, -cap_down, out=out)
+    return out
+

@@ -1,0 +1,153 @@
+"""The motion controller's parameters, ``ControlParams`` (SPEC 7), and the checks of numbers
+that the package's other rooms share.
+
+Why each default is what it is (the admittance design and the experiments that chose it):
+``docs/control.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..params import TomlParams
+
+__all__ = ["ControlParams"]
+
+
+def _number(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    f = float(value)
+    if not math.isfinite(f):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and f <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if nonnegative and f < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return f
+
+
+def _integer(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _vector3(name: str, value: Any) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}") from None
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+
+@dataclass(frozen=True)
+class ControlParams(TomlParams):
+    """Every tunable number of the motion controller, SPEC 7 (SI units: s, m, N, rad).
+
+    Rates and watchdog:
+        control_rate: command rate, Hz (500: dt = 0.002 s).
+        watchdog_timeout: the oldest frame (forces) or joint state a command may come from, s.
+    State machine:
+        rho: safe distance, m: avoid is entered when the minimum distance d < rho (the
+            pipeline's rho of eq. (6)).
+        hysteresis: avoid is left only when d >= rho + hysteresis, m.
+        clear_time: ... without a break for this long, s.
+        return_tolerance: the task resumes when the end-effector is this near the pause
+            point, m (1 mm).
+        return_speed_tolerance: ... and slower than this, m/s.
+    Admittance (see the module docstring for why these values):
+        inertia_scale: k, the virtual inertia is M(q) / k (dimensionless).
+        joint_damping: d, 1/s; D = d M(q) / k (mass-proportional damping).
+        v_att: V_att, the attractive force's saturation, N.
+        rho_att: the attractive force's distance scale, m (stiffness v_att / rho_att near 0).
+        cartesian_damping: D_x, end-effector damping in the attractive force, N s/m.
+        feedforward: add the task's desired velocity as feed-forward (task state).
+        posture_gain: w_p^2 of the null-space posture spring, 1/s^2 (0 switches it off).
+        pinv_damping: damping mu of the pseudo-inverse J^T (J J^T + mu^2 I)^-1, m/rad.
+    Smoothing and limits:
+        savgol_window, savgol_order: causal Savitzky-Golay filter over qdd (W = 9, order 2).
+        jerk_limit: the largest rate of change of any joint's qdd, rad/s^3 (a step of length
+            h changes qdd by at most jerk_limit * h). 1000 rad/s^3 is below the Panda's own
+            limits (3750-10000 rad/s^3) and takes qdd from 0 to the acceleration limit in
+            7.5 ms. The whole change vector is scaled, keeping its direction.
+        acceleration_limit: the largest |qdd| of any joint, rad/s^2 (7.5: the Panda's
+            smallest joint limit). The whole vector is scaled, keeping its direction.
+        velocity_scale: fraction of the URDF velocity limits allowed (the whole vector is
+            scaled, keeping its direction). 0.9, by ``exp2``: whole-body avoidance of an
+            obstacle at the forearm saturated joint 3 at 0.5 (closest clearance 0.103 m at
+            k = 8); at 0.9 it reached 0.155 m.
+        position_margin: within this distance of a position limit, rad, the velocity towards
+            the limit is scaled down linearly, to zero at the limit.
+    """
+
+    TOML_TABLE = "control"
+
+    control_rate: float = 500.0
+    watchdog_timeout: float = 0.1
+    rho: float = 0.30
+    hysteresis: float = 0.05
+    clear_time: float = 0.1
+    return_tolerance: float = 0.001
+    return_speed_tolerance: float = 0.01
+    inertia_scale: float = 8.0
+    joint_damping: float = 30.0
+    v_att: float = 30.0
+    rho_att: float = 0.03
+    cartesian_damping: float = 30.0
+    feedforward: bool = True
+    posture_gain: float = 100.0
+    pinv_damping: float = 0.01
+    savgol_window: int = 9
+    savgol_order: int = 2
+    jerk_limit: float = 1000.0
+    acceleration_limit: float = 7.5
+    velocity_scale: float = 0.9
+    position_margin: float = 0.1
+
+    def __post_init__(self) -> None:
+        positive = (
+            "control_rate", "watchdog_timeout", "rho", "return_tolerance", "return_speed_tolerance",
+            "inertia_scale", "rho_att", "jerk_limit", "acceleration_limit", "velocity_scale",
+            "position_margin",
+        )  # fmt: skip
+        nonnegative = (
+            "hysteresis", "clear_time", "joint_damping", "v_att", "cartesian_damping", "posture_gain",
+            "pinv_damping",
+        )  # fmt: skip
+        for name in positive:
+            object.__setattr__(self, name, _number(name, getattr(self, name), positive=True))
+        for name in nonnegative:
+            object.__setattr__(self, name, _number(name, getattr(self, name), nonnegative=True))
+        if self.velocity_scale > 1.0:
+            raise ValueError(f"velocity_scale must be in (0, 1], got {self.velocity_scale!r}")
+        if not isinstance(self.feedforward, bool):
+            raise ValueError(f"feedforward must be true or false, got {self.feedforward!r}")
+        _integer("savgol_order", self.savgol_order, 0)
+        _integer("savgol_window", self.savgol_window, 1)
+        if self.savgol_window < self.savgol_order + 1:
+            raise ValueError(
+                f"savgol_window must be >= savgol_order + 1 = {self.savgol_order + 1}, got {self.savgol_window!r}"
+            )
+        if self.watchdog_timeout < self.dt:
+            raise ValueError(
+                f"watchdog_timeout must be at least one control period ({self.dt} s), got {self.watchdog_timeout!r}"
+            )
+
+    @property
+    def dt(self) -> float:
+        """The control period 1 / control_rate, s."""
+        return 1.0 / self.control_rate
+
+
