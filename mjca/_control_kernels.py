@@ -12,13 +12,15 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "GAINS"]
+__all__ = ["solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "GAINS", "BOUNDS"]
 
 # The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).
 GAINS = (
     "inertia_scale", "v_att", "rho_att", "cartesian_damping", "pinv_damping2", "posture_gain",
-    "joint_damping", "acceleration_limit", "jerk_limit", "position_margin", "hold_time",
+    "joint_damping", "position_margin", "hold_time",
 )
+# The rows of ``control_core``'s ``bounds``: per joint (``mjca.control.filters.joint_limits``).
+BOUNDS = ("lower", "upper", "velocity", "acceleration", "jerk")
 
 
 @njit(cache=True, nogil=True)
@@ -77,12 +79,9 @@ def damped_pinv(jac, mu2):
 def limit_velocity(qd, q, lower, upper, vmax, margin, hold_time):
     """``mjca.control.filters.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by the caller)."""
     n = qd.shape[0]
-    ratio = 0.0
-    for i in range(n):
-        ratio = max(ratio, abs(qd[i]) / vmax[i])
     out = np.empty(n)
     for i in range(n):
-        v = qd[i] / ratio if ratio > 1.0 else qd[i]
+        v = min(max(qd[i], -vmax[i]), vmax[i])  # each joint to its own bound
         up = max(upper[i] - q[i], 0.0)
         down = max(q[i] - lower[i], 0.0)
         cap_up = min(vmax[i] * min(up / margin, 1.0), up / hold_time)
@@ -142,17 +141,18 @@ def control_core(
         q_posture: (nq,) null-space posture, rad. target: (3,) attractive target, m (used
             when ``attract``). v_des: (3,) its velocity, m/s (used when ``feedforward``).
         attract: the task or return state. feedforward: the task state, feed-forward on.
-        gains: (11,) in the order of ``GAINS``.
+        gains: (9,) in the order of ``GAINS``.
         sg_row: (W,) Savitzky-Golay coefficients in ring order; sg_buffer: (W, nq) the ring,
             whose slot ``sg_slot`` takes this step's raw acceleration.
-        bounds: (3, nq) lower and upper position limits (rad), velocity limits (rad/s).
+        bounds: (5, nq) in the order of ``BOUNDS``: lower and upper position limits (rad),
+            velocity (rad/s), acceleration (rad/s^2) and jerk (rad/s^3) limits, per joint.
         h: the time since the last step, s.
 
     Returns (ok, qd, qdd, f_att (3,) N, tau_att (nq,) N m, tau_rep (nq,) N m, error m): ok is
     False, and no state is touched, when a value is not finite; qd and qdd are new arrays.
     """
     k_scale, v_att, rho_att, c_damp, mu2, w_posture = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
-    d_joint, a_max, j_max, margin, hold_time = gains[6], gains[7], gains[8], gains[9], gains[10]
+    d_joint, margin, hold_time = gains[6], gains[7], gains[8]
     nf, nq = jacobians.shape[0], jacobians.shape[2]
     j_ee = jacobians[nf - 1]
     tau_rep = np.zeros(nq)
@@ -186,16 +186,15 @@ def control_core(
     if not math.isfinite(qdd_raw.sum()):
         return False, qd_state, qdd_state, f_att, tau_att, tau_rep, error
 
-    # Savitzky-Golay, then the acceleration and jerk limits, then velocity and positions.
+    # Savitzky-Golay, then the acceleration and jerk limits, then velocity and positions;
+    # every limit clips each joint to its own bound (a saturated joint slows no other).
     sg_buffer[sg_slot] = qdd_raw
     qdd = sg_row @ sg_buffer
-    ratio = np.abs(qdd).max() / a_max
-    if ratio > 1.0:
-        qdd /= ratio
-    delta = qdd - qdd_state
-    ratio = np.abs(delta).max() / (j_max * h)
-    if ratio > 1.0:
-        qdd = qdd_state + delta / ratio
+    for i in range(nq):
+        a_max = bounds[3, i]
+        a = min(max(qdd[i], -a_max), a_max)
+        step = bounds[4, i] * h
+        qdd[i] = min(max(a, qdd_state[i] - step), qdd_state[i] + step)
     qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], margin, hold_time)
     # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
     total = qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
@@ -89,6 +89,9 @@ class RobotConfig:
         mesh_links: links whose collision geometry is a self-filter envelope too.
         home: optional (n_q,) configuration, rad.
         source: the TOML file it came from.
+        limits: the ``[limits]`` table's per-joint vectors, in the order of ``arm_joints``:
+            "velocity" (rad/s; replaces the URDF's), "acceleration" (rad/s^2), "jerk"
+            (rad/s^3); a key left out is absent (``parse_limits``).
     """
 
     name: str
@@ -101,6 +104,7 @@ class RobotConfig:
     mesh_links: tuple[str, ...]
     home: tuple[float, ...] | None = None
     source: Path | None = None
+    limits: dict[str, tuple[float, ...]] = field(default_factory=dict)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "RobotConfig":
@@ -148,10 +152,12 @@ class RobotConfig:
         if not math.isfinite(padding) or padding < 0:
             raise ValueError(f"{where}: envelopes.padding must be >= 0 (m), got {padding!r}")
         home = raw.get("home")
+        arm_joints = need(raw, "arm_joints")
+        limits = parse_limits(raw.get("limits", {}), len(arm_joints), where)
         return cls(
             name=str(raw.get("name", source.stem)),
             urdf_path=urdf_path,
-            arm_joints=tuple(str(j) for j in need(raw, "arm_joints")),
+            arm_joints=tuple(str(j) for j in arm_joints),
             fixed_joints={str(k): float(v) for k, v in raw.get("fixed_joints", {}).items()},
             skeleton_frames=frames,
             radii=radii,
@@ -159,7 +165,35 @@ class RobotConfig:
             mesh_links=tuple(str(s) for s in envelopes.get("mesh_links", [])),
             home=None if home is None else tuple(float(v) for v in home),
             source=source,
+            limits=limits,
         )
+
+
+#: The keys of a robot TOML's ``[limits]`` table and their units.
+LIMIT_KEYS = {"velocity": "rad/s", "acceleration": "rad/s^2", "jerk": "rad/s^3"}
+
+
+def parse_limits(table: Any, n_joints: int, where: str) -> dict[str, tuple[float, ...]]:
+    """A robot TOML's ``[limits]`` table: per-joint vectors (one value per arm joint, in the
+    order of ``arm_joints``, each finite and > 0), key -> tuple. ``ValueError`` naming the
+    file and the key for anything else."""
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: 'limits' must be a table ([limits])")
+    unknown = sorted(set(table) - set(LIMIT_KEYS))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) in [limits]: {', '.join(unknown)} (known: {', '.join(LIMIT_KEYS)})")
+    out = {}
+    for key, value in table.items():
+        unit = LIMIT_KEYS[key]
+        ok = isinstance(value, list) and len(value) == n_joints
+        ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        ok = ok and all(math.isfinite(v) and v > 0 for v in value)
+        if not ok:
+            raise ValueError(
+                f"{where}: limits.{key} must be {n_joints} finite numbers > 0 ({unit}, one per arm joint), got {value!r}"
+            )
+        out[key] = tuple(float(v) for v in value)
+    return out
 
 
 class Robot:
@@ -177,7 +211,10 @@ class Robot:
         radii: (n,) envelope radii of the skeleton segments, m.
         padding: self-filter padding, m.
         lower, upper: (n_q,) position limits from the URDF.
-        velocity_limits: (n_q,) velocity limits from the URDF, rad/s.
+        velocity_limits: (n_q,) velocity limits, rad/s: the configuration's
+            ``limits.velocity``, else the URDF's.
+        acceleration_limits, jerk_limits: (n_q,) the configuration's ``limits.acceleration``
+            (rad/s^2) and ``limits.jerk`` (rad/s^3); None where it gives none.
         cache: a dict where later stages keep heavy objects derived from this robot
             (e.g. the self-filter's ray-casting scenes) so they are built once.
     """
@@ -240,6 +277,11 @@ class Robot:
         self.lower = np.asarray(model.lowerPositionLimit)[self._perm].copy()
         self.upper = np.asarray(model.upperPositionLimit)[self._perm].copy()
         self.velocity_limits = np.asarray(model.velocityLimit)[self._perm].copy()
+        if "velocity" in config.limits:
+            self.velocity_limits = np.array(config.limits["velocity"])
+        accel, jerk = config.limits.get("acceleration"), config.limits.get("jerk")
+        self.acceleration_limits = None if accel is None else np.array(accel)
+        self.jerk_limits = None if jerk is None else np.array(jerk)
         self.cache: dict[str, Any] = {}
         self._link_names = {f.name for f in model.frames if f.type == pin.FrameType.BODY}
         for link in config.mesh_links:

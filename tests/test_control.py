@@ -29,6 +29,10 @@ from mjca.forces import joint_forces
 
 DT = 0.002
 EMPTY = np.empty((0, 3))
+# The Panda's own per-joint limits (Franka's data sheet), written out as the oracle of
+# data/robots/panda.toml and mjca.control.filters.joint_limits.
+PANDA_ACCELERATION = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+PANDA_JERK = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0])
 
 
 def frame(forces, distance, obstacles=None):
@@ -330,6 +334,8 @@ def test_control_params_defaults_and_toml_round_trip(tmp_path):
         (dict(velocity_scale=1.5), "velocity_scale"),
         (dict(velocity_scale=0.0), "velocity_scale"),
         (dict(jerk_limit=0.0), "jerk_limit"),
+        (dict(acceleration_limit=-1.0), "acceleration_limit"),
+        (dict(acceleration_limit=float("inf")), "acceleration_limit"),
         (dict(rho=float("nan")), "rho"),
         (dict(hysteresis=-0.01), "hysteresis"),
         (dict(joint_damping=-1.0), "joint_damping"),
@@ -350,9 +356,11 @@ def test_control_params_bad_values(kwargs, name):
 def test_limit_joint_velocity_by_hand():
     lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     vmax = np.array([1.0, 2.0])
-    # Scaled as a whole: (3, 2) -> ratio 3 -> (1, 2/3).
+    # Each joint to its own bound: (3, 2) -> (1, 2); the saturated first joint slows no other.
     out = limit_joint_velocity(np.array([3.0, 2.0]), np.zeros(2), lower, upper, vmax, 0.1, 0.002)
-    np.testing.assert_allclose(out, [1.0, 2.0 / 3.0])
+    np.testing.assert_allclose(out, [1.0, 2.0])
+    out = limit_joint_velocity(np.array([-3.0, 0.5]), np.zeros(2), lower, upper, vmax, 0.1, 0.002)
+    np.testing.assert_allclose(out, [-1.0, 0.5])
     # Inside the margin: the cap towards the limit is vmax * s / margin.
     out = limit_joint_velocity(np.array([1.0, -2.0]), np.array([0.95, -0.98]), lower, upper, vmax, 0.1, 0.002)
     np.testing.assert_allclose(out, [0.5, -0.4])
@@ -416,7 +424,7 @@ def test_commands_finite_and_within_velocity_limits(panda, data):
             assert command_is_finite(cmd)
             assert cmd.state in ("task", "avoid", "return")
             assert np.all(np.abs(cmd.qd) <= vmax * (1 + 1e-12))
-            assert np.all(np.abs(cmd.qdd) <= ctl.params.acceleration_limit * (1 + 1e-12))
+            assert np.all(np.abs(cmd.qdd) <= PANDA_ACCELERATION * (1 + 1e-12))
             nxt = q + cmd.qd * DT
             assert np.all(nxt <= panda.upper + 1e-12) and np.all(nxt >= panda.lower - 1e-12)
             # held until the watchdog would stop (the next step late), still within the limits
@@ -573,6 +581,7 @@ def test_jerk_and_acceleration_bounds_on_a_force_step(panda):
     p = ctl.params
     q = panda.home.copy()
     forces, distance = np.zeros((4, 3)), math.inf
+    amax, jmax = PANDA_ACCELERATION, np.minimum(PANDA_JERK, p.jerk_limit)
     t, previous, deltas, qdds, states = 0.0, np.zeros(7), [], [], []
     for k in range(200):
         if k == 20:  # a step in the repulsive forces: the switch task -> avoid
@@ -583,19 +592,22 @@ def test_jerk_and_acceleration_bounds_on_a_force_step(panda):
             ctl.update(frame(forces, distance), t)
         cmd = ctl.step(t, q)
         states.append(cmd.state)
-        deltas.append(np.abs(cmd.qdd - previous).max())
-        qdds.append(np.abs(cmd.qdd).max())
+        deltas.append(np.abs(cmd.qdd - previous))
+        qdds.append(np.abs(cmd.qdd))
         previous = cmd.qdd
         q = q + cmd.qd * DT
         t += DT
     deltas, qdds = np.array(deltas), np.array(qdds)
     assert compress(states) == ["task", "avoid"]
-    assert np.all(qdds <= p.acceleration_limit * (1 + 1e-12))
-    assert np.all(deltas <= p.jerk_limit * DT * (1 + 1e-9))
+    assert np.all(qdds <= amax * (1 + 1e-12))  # each joint within its own bounds
+    assert np.all(deltas <= jmax * DT * (1 + 1e-9))
     # The bound was active at the switch (so the check above could fail without it) ...
-    assert np.sum(np.isclose(deltas[20:], p.jerk_limit * DT, rtol=1e-9)) >= 2
-    # ... and the arm still reacts within a camera frame: full acceleration by then.
-    assert qdds[20:37].max() == pytest.approx(p.acceleration_limit)
+    assert np.sum(np.isclose(deltas[20:], jmax * DT, rtol=1e-9)) >= 2
+    # ... and the arm still reacts within a camera frame: a joint at its full acceleration by then,
+    at_bound = np.isclose(qdds[20:37], amax, rtol=1e-9)
+    assert at_bound.any()
+    # while a joint not at its bound was not slowed with it (clipped per joint, not scaled).
+    assert (qdds[20:37][at_bound.any(axis=1)] < 0.9 * amax).any()
     assert np.all(qdds[:20] < 1e-9)
 
 
@@ -818,12 +830,13 @@ def _core_numpy(p, robot, mass, jacobians, forces, ee, q, qd, qdd_prev, q_postur
     qdd_raw = np.linalg.solve(mass, p.inertia_scale * tau_rep + tau_att) + qdd_posture - p.joint_damping * (qd - qd_ff)
     coeffs = scipy.signal.savgol_coeffs(p.savgol_window, p.savgol_order, pos=p.savgol_window - 1, use="dot")
     qdd = coeffs @ np.vstack([history, qdd_raw])
-    qdd = qdd / max(1.0, np.abs(qdd).max() / p.acceleration_limit)
-    delta = qdd - qdd_prev
-    qdd = qdd_prev + delta / max(1.0, np.abs(delta).max() / (p.jerk_limit * h))
+    # per joint: the Panda's own acceleration bound, then its jerk bound (capped by jerk_limit)
+    amax, jmax = PANDA_ACCELERATION, np.minimum(PANDA_JERK, p.jerk_limit)
+    qdd = np.minimum(np.maximum(qdd, -amax), amax)
+    qdd = np.minimum(np.maximum(qdd, qdd_prev - jmax * h), qdd_prev + jmax * h)
     vmax = p.velocity_scale * robot.velocity_limits
-    qd_new = limit_joint_velocity(qd + qdd * h, q, robot.lower, robot.upper, vmax, p.position_margin,
-                                  p.watchdog_timeout)
+    qd_new = np.minimum(np.maximum(qd + qdd * h, -vmax), vmax)
+    qd_new = limit_joint_velocity(qd_new, q, robot.lower, robot.upper, vmax, p.position_margin, p.watchdog_timeout)
     return qd_new, qdd, f_att, tau_att, tau_rep, error, qdd_raw
 
 
@@ -836,15 +849,17 @@ def test_compiled_control_core_equals_the_numpy_equations(panda, attract, feedfo
     ctl = Controller(panda, HoldTask(panda.end_effector(panda.home)), p)
     w = p.savgol_window
     coeffs = scipy.signal.savgol_coeffs(w, p.savgol_order, pos=w - 1, use="dot")
-    bounds = np.stack([panda.lower, panda.upper, p.velocity_scale * panda.velocity_limits])
-    limited = 0
+    bounds = np.stack([panda.lower, panda.upper, p.velocity_scale * panda.velocity_limits, PANDA_ACCELERATION,
+                       np.minimum(PANDA_JERK, p.jerk_limit)])
+    np.testing.assert_array_equal(bounds, ctl._bounds)
+    limited = clipped = 0
     for trial in range(60):
         q = rng.uniform(panda.lower, panda.upper)
         skeleton, jacobians, mass = panda.dynamics(q)
         ee = skeleton[-1]
         forces = rng.normal(size=skeleton.shape) * rng.choice([0.0, 5.0, 60.0])
         qd = rng.normal(size=panda.nq) * rng.choice([0.5, 3.0])
-        qdd_prev = rng.normal(size=panda.nq) * 2.0
+        qdd_prev = rng.uniform(-1.0, 1.0, panda.nq) * PANDA_ACCELERATION  # within the bounds, as the state is
         q_posture = q + rng.normal(size=panda.nq) * 0.1
         target = ee + rng.normal(size=3) * rng.choice([0.0, 1e-9, 0.01, 0.3])
         v_des = rng.normal(size=3) * 0.1
@@ -869,7 +884,9 @@ def test_compiled_control_core_equals_the_numpy_equations(panda, attract, feedfo
         np.testing.assert_array_equal(qd_state, qd_new)  # the state moved on
         np.testing.assert_array_equal(qdd_state, qdd)
         limited += not np.allclose(qd_new, qd + qdd * h)
+        clipped += bool(np.isclose(np.abs(qdd), PANDA_ACCELERATION).any())
     assert limited > 0  # some trials reached the velocity or position limits
+    assert clipped > 0  # ... and some the acceleration limits
     # A non-finite value anywhere: not ok, and the state is left alone.
     qd_state = np.zeros(panda.nq)
     ok, *_ = ck.control_core(

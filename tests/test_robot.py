@@ -181,12 +181,17 @@ def test_arm_joints_in_another_order_than_the_urdf(tmp_path, panda, rng):
         '''arm_joints = ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4",
               "panda_joint5", "panda_joint6", "panda_joint7"]''': f"arm_joints = [{names}]",
         "home = [0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785]": f"home = [{home}]",
+        "acceleration = [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]":
+            f"acceleration = [{', '.join(str(v) for v in panda.acceleration_limits[order])}]",
+        "jerk = [7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0]":
+            f"jerk = [{', '.join(str(v) for v in panda.jerk_limits[order])}]",
     })
     shuffled = mjca.Robot.load(path)
     assert shuffled.joint_names == tuple(panda.joint_names[i] for i in order)
     assert not shuffled._identity_order  # the reordering path runs
     np.testing.assert_array_equal(shuffled.lower, panda.lower[order])
     np.testing.assert_array_equal(shuffled.velocity_limits, panda.velocity_limits[order])
+    np.testing.assert_array_equal(shuffled.acceleration_limits, panda.acceleration_limits[order])
     for _ in range(5):
         q = random_q(panda, rng)
         qs = q[order]

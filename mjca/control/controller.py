@@ -9,8 +9,8 @@ attractive force and the measured joint state into a joint velocity command::
     F_att   = V_att tanh(|e| / rho_att) e / |e|  +  D_x (v_des - J_ee qd)
     tau_att = J_ee(q)^T F_att                              (task and return states only)
     qdd_raw = M(q)^-1 (k tau_rep + tau_att) - d (qd - qd_ff) + N qdd_posture
-    qdd     = jerk_limit(acceleration_limit(SavitzkyGolay(qdd_raw)))
-    qd     <- velocity_and_position_limits(qd + qdd dt)
+    qdd     = jerk_limit(acceleration_limit(SavitzkyGolay(qdd_raw)))     (each joint to its own)
+    qd     <- velocity_and_position_limits(qd + qdd dt)                 (each joint to its own)
 
 with the virtual inertia M(q) / k against the repulsion, mass-proportional damping d, the
 velocity feed-forward qd_ff = J_ee^+ v_des (task state) and a null-space posture spring
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..distance import skeleton_distance
-from .filters import SavitzkyGolay
+from .filters import SavitzkyGolay, joint_limits
 from .params import ControlParams, _number
 from .states import StateMachine, watchdog_reason
 from .tasks import _task_vector
@@ -114,6 +114,10 @@ class Controller:
             ``desired(task_time)`` and ``velocity(task_time)`` ((3,), base frame).
         params: ``ControlParams`` (defaults when None).
 
+    Attributes:
+        limits: the ``JointLimits`` every joint is held to (``filters.joint_limits``).
+        states: the ``StateMachine``.
+
     Use: call ``update(frame_result, stamp)`` whenever a frame's result arrives (30 Hz) and
     ``step(t, q, q_stamp)`` at the control rate; send ``Command.qd``.
 
@@ -139,16 +143,16 @@ class Controller:
         from .. import _control_kernels  # numba: loaded (or compiled, once) with the first Controller
 
         self._kernels = _control_kernels
-        self._vmax = params.velocity_scale * np.asarray(robot.velocity_limits, dtype=np.float64)
-        if self._vmax.shape != (nq,) or not np.isfinite(self._vmax).all() or (self._vmax <= 0).any():
-            raise ValueError(f"robot.velocity_limits must be {nq} finite values > 0, got {robot.velocity_limits}")
+        self.limits = joint_limits(robot, params)
         self._filter = SavitzkyGolay(params.savgol_window, params.savgol_order, nq)
-        self._bounds = np.ascontiguousarray(np.stack([robot.lower, robot.upper, self._vmax]), dtype=np.float64)
+        limits = self.limits
+        self._bounds = np.ascontiguousarray(
+            np.stack([robot.lower, robot.upper, limits.velocity, limits.acceleration, limits.jerk]), dtype=np.float64
+        )
         gains = {
             "inertia_scale": params.inertia_scale, "v_att": params.v_att, "rho_att": params.rho_att,
             "cartesian_damping": params.cartesian_damping, "pinv_damping2": params.pinv_damping**2,
             "posture_gain": params.posture_gain, "joint_damping": params.joint_damping,
-            "acceleration_limit": params.acceleration_limit, "jerk_limit": params.jerk_limit,
             # the command may be held until the watchdog would stop: no joint passes a limit before
             "position_margin": params.position_margin, "hold_time": params.watchdog_timeout,
         }

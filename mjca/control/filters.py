@@ -5,12 +5,20 @@ compiled twins that ``Controller`` runs)."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from .params import _integer
+from .params import ControlParams, _integer
 
-__all__ = ["savgol_coefficients", "SavitzkyGolay", "limit_joint_velocity"]
+__all__ = [
+    "savgol_coefficients", "SavitzkyGolay", "JointLimits", "joint_limits", "limit_joint_acceleration",
+    "limit_joint_velocity", "DEFAULT_ACCELERATION_LIMIT",
+]
+
+#: rad/s^2, every joint, for a robot whose configuration gives no acceleration limits (the
+#: Panda's smallest, mjca's single bound before the limits became per joint).
+DEFAULT_ACCELERATION_LIMIT = 7.5
 
 
 def savgol_coefficients(window: int, order: int) -> np.ndarray:
@@ -96,7 +104,8 @@ class SavitzkyGolay:
 def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, hold_time: float) -> np.ndarray:
     """Velocity and position limits on a joint velocity command, (n_q,) rad/s.
 
-    1. The whole vector is scaled down (direction kept) so that |qd_i| <= velocity_limits_i.
+    1. Each joint is clipped to its own bound, |qd_i| <= velocity_limits_i (the others are
+       not slowed).
     2. Per joint, the velocity towards a position limit is at most
        velocity_limits_i * clip(s / margin, 0, 1) and s / hold_time, s being the distance to
        that limit (rad): full speed outside the margin, linear braking inside it, zero at (or
@@ -132,8 +141,7 @@ def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, ho
     for name, value in (("margin", margin), ("hold_time", hold_time)):
         if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    ratio = float((np.abs(qd) / vmax).max()) if qd.size else 0.0
-    out = qd / ratio if ratio > 1.0 else qd.copy()
+    out = np.clip(qd, -vmax, vmax)
     up = np.maximum(upper - q, 0.0)
     down = np.maximum(q - lower, 0.0)
     cap_up = np.minimum(vmax * np.minimum(up / margin, 1.0), up / hold_time)
@@ -142,3 +150,66 @@ def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, ho
     np.maximum(out, -cap_down, out=out)
     return out
 
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """The per-joint bounds the controller holds every joint to, (n_q,) each.
+
+    Attributes:
+        velocity: rad/s (``velocity_scale`` times the robot's).
+        acceleration: rad/s^2. jerk: rad/s^3 (inf where nothing bounds it).
+    """
+
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+
+def joint_limits(robot, params: ControlParams) -> JointLimits:
+    """The per-joint limits of ``robot`` under ``params``: one formula for the controller, the
+    tests and the tools.
+
+    velocity = velocity_scale * robot.velocity_limits; acceleration = min(acceleration_limit,
+    robot.acceleration_limits) joint by joint (either alone where the other is None; neither:
+    ``DEFAULT_ACCELERATION_LIMIT``); jerk = min(jerk_limit, robot.jerk_limits) likewise
+    (neither: unbounded).
+
+    Raises:
+        ValueError: a robot limit that is not (n_q,) finite values > 0.
+    """
+    nq = robot.nq
+
+    def vector(name: str, value) -> np.ndarray | None:
+        if value is None:
+            return None
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.shape != (nq,) or not np.isfinite(arr).all() or (arr <= 0).any():
+            raise ValueError(f"robot.{name} must be {nq} finite values > 0, got {value!r}")
+        return arr
+
+    def capped(own, cap, default: float) -> np.ndarray:
+        if own is None:
+            return np.full(nq, default if cap is None else cap)
+        return own.copy() if cap is None else np.minimum(own, cap)
+
+    velocity = params.velocity_scale * vector("velocity_limits", robot.velocity_limits)
+    acceleration = capped(
+        vector("acceleration_limits", getattr(robot, "acceleration_limits", None)),
+        params.acceleration_limit, DEFAULT_ACCELERATION_LIMIT,
+    )
+    jerk = capped(vector("jerk_limits", getattr(robot, "jerk_limits", None)), params.jerk_limit, math.inf)
+    return JointLimits(velocity, acceleration, jerk)
+
+
+def limit_joint_acceleration(qdd, qdd_previous, acceleration, jerk, h: float) -> np.ndarray:
+    """The acceleration and jerk limits on a joint acceleration, (n_q,) rad/s^2, per joint.
+
+    First |qdd_i| <= acceleration_i, then |qdd_i - qdd_previous_i| <= jerk_i * h (h the step,
+    s). With qdd_previous within the acceleration bounds the result is too (it lies between
+    the two). No joint's clipping changes another's. ``mjca._control_kernels.control_core``
+    does the same, compiled.
+    """
+    qdd = np.clip(np.asarray(qdd, dtype=np.float64), -acceleration, acceleration)
+    step = np.asarray(jerk, dtype=np.float64) * h
+    return np.clip(qdd, qdd_previous - step, qdd_previous + step)

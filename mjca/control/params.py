@@ -67,7 +67,7 @@ class ControlParams(TomlParams):
         return_tolerance: the task resumes when the end-effector is this near the pause
             point, m (1 mm).
         return_speed_tolerance: ... and slower than this, m/s.
-    Admittance (see the module docstring for why these values):
+    Admittance (why these values: ``docs/control.md``):
         inertia_scale: k, the virtual inertia is M(q) / k (dimensionless).
         joint_damping: d, 1/s; D = d M(q) / k (mass-proportional damping).
         v_att: V_att, the attractive force's saturation, N.
@@ -78,16 +78,18 @@ class ControlParams(TomlParams):
         pinv_damping: damping mu of the pseudo-inverse J^T (J J^T + mu^2 I)^-1, m/rad.
     Smoothing and limits:
         savgol_window, savgol_order: causal Savitzky-Golay filter over qdd (W = 9, order 2).
-        jerk_limit: the largest rate of change of any joint's qdd, rad/s^3 (a step of length
-            h changes qdd by at most jerk_limit * h). 1000 rad/s^3 is below the Panda's own
-            limits (3750-10000 rad/s^3) and takes qdd from 0 to the acceleration limit in
-            7.5 ms. The whole change vector is scaled, keeping its direction.
-        acceleration_limit: the largest |qdd| of any joint, rad/s^2 (7.5: the Panda's
-            smallest joint limit). The whole vector is scaled, keeping its direction.
-        velocity_scale: fraction of the URDF velocity limits allowed (the whole vector is
-            scaled, keeping its direction). 0.9, by ``exp2``: whole-body avoidance of an
-            obstacle at the forearm saturated joint 3 at 0.5 (closest clearance 0.103 m at
-            k = 8); at 0.9 it reached 0.155 m.
+        Every limit clips each joint to its own bound; none scales the whole vector (a
+        saturated wrist joint does not slow the shoulder). ``filters.joint_limits`` forms the
+        per-joint bounds from these and the robot's (``Robot.acceleration_limits``,
+        ``jerk_limits``, ``velocity_limits``: its TOML's ``[limits]``, the URDF's velocities).
+        jerk_limit: caps every joint's rate of change of qdd, rad/s^3 (a step of length h
+            changes a joint's qdd by at most its bound times h); None: the robot's own per-joint
+            jerk limits alone. 1000 rad/s^3, below the Panda's own (3750-10000), smooths a
+            state switch: the filter's 21 % overshoot on a step is ironed out.
+        acceleration_limit: caps every joint's |qdd|, rad/s^2; None (default): the robot's own
+            per-joint limits (the Panda's data sheet: 7.5-20 rad/s^2; 7.5 for every joint of a
+            robot whose configuration gives none).
+        velocity_scale: fraction of the robot's per-joint velocity limits allowed (0.9).
         position_margin: within this distance of a position limit, rad, the velocity towards
             the limit is scaled down linearly, to zero at the limit.
     """
@@ -111,16 +113,15 @@ class ControlParams(TomlParams):
     pinv_damping: float = 0.01
     savgol_window: int = 9
     savgol_order: int = 2
-    jerk_limit: float = 1000.0
-    acceleration_limit: float = 7.5
+    jerk_limit: float | None = 1000.0
+    acceleration_limit: float | None = None
     velocity_scale: float = 0.9
     position_margin: float = 0.1
 
     def __post_init__(self) -> None:
         positive = (
             "control_rate", "watchdog_timeout", "rho", "return_tolerance", "return_speed_tolerance",
-            "inertia_scale", "rho_att", "jerk_limit", "acceleration_limit", "velocity_scale",
-            "position_margin",
+            "inertia_scale", "rho_att", "velocity_scale", "position_margin",
         )  # fmt: skip
         nonnegative = (
             "hysteresis", "clear_time", "joint_damping", "v_att", "cartesian_damping", "posture_gain",
@@ -128,6 +129,9 @@ class ControlParams(TomlParams):
         )  # fmt: skip
         for name in positive:
             object.__setattr__(self, name, _number(name, getattr(self, name), positive=True))
+        for name in ("jerk_limit", "acceleration_limit"):  # None: the robot's own limits
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _number(name, getattr(self, name), positive=True))
         for name in nonnegative:
             object.__setattr__(self, name, _number(name, getattr(self, name), nonnegative=True))
         if self.velocity_scale > 1.0:
