@@ -144,6 +144,17 @@ def _pipeline_options(func):
     return func
 
 
+def parameter_options(func):
+    """The parameter options of ``mjca filter`` and ``mjca simulate``: --config FILE.toml, one
+    option per PipelineParams field, and --control-rate (passed as ``config``, the fields'
+    names and ``control_rate``; None where not given)."""
+    func = click.option("--control-rate", type=click.FloatRange(min=0, min_open=True), default=None,
+                        help="Controller rate, Hz.  [default: 500]")(func)
+    func = _pipeline_options(func)
+    return click.option("--config", type=click.Path(path_type=Path), default=None,
+                        help="TOML of PipelineParams ([pipeline]) and ControlParams ([control]), or flat.")(func)
+
+
 _FILTER_HELP = """Run the pipeline and, open-loop, the controller over a recording.
 
 RECORDING is a ROS 2 (rosbag2 MCAP: a .mcap file or a bag folder) or Foxglove recording
@@ -184,17 +195,16 @@ second Ctrl-C stops at once).
 @click.option("--intrinsics", type=click.Path(path_type=Path), default=None,
               help="TOML with the CameraIntrinsics fields (width, height, fx, fy, cx, cy, ...).  "
                    "[default: from CameraInfo]")
-@click.option("--config", type=click.Path(path_type=Path), default=None,
-              help="TOML of PipelineParams ([pipeline]) and ControlParams ([control]), or flat.")
-@_pipeline_options
-@click.option("--control-rate", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Controller rate, Hz.  [default: 500]")
+@parameter_options
+@click.option("--latency", type=click.FloatRange(min=0), default=None, show_default=False,
+              help="Seconds from a frame's stamp until the controller sees its result (the simulator's "
+                   "camera delay).  [default: one camera period, from the frame stamps]")
 @click.option("--commands", type=click.Choice(["step", "frame"]), default="step",
               help="Write every control step's command, or the one at each frame.")
 @click.option("--robot-meshes", type=click.Choice(["visual", "collision", "none"]), default="visual",
               help="Robot models in the output for Foxglove.")
 def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
-                   intrinsics, config, control_rate, commands, robot_meshes, **pipeline):
+                   intrinsics, config, control_rate, latency, commands, robot_meshes, **pipeline):
     from mjca.io import RecordingError
     from mjca.session import FilterSession, session_params
 
@@ -204,6 +214,7 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
             recording, output, robot=robot_name, params=params, control_params=control,
             depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic,
             intrinsics=intrinsics, camera_pose=camera_pose, commands=commands, robot_meshes=robot_meshes,
+            latency=latency,
         )
     except (RecordingError, ValueError, OSError) as exc:
         raise _bad_input(exc) from None
@@ -335,7 +346,8 @@ Each FILE is an MCAP written by mjca filter or mjca simulate. The figures (SI un
 in s from the file's first message): frames, frames_skipped (reason: count),
 min_distance_m, min_distance_time_s, min_distance_segment, time_in_state_s (state: s),
 and, where the file carries a simulation's ground truth (/sim/clearance), min_clearance_m,
-min_clearance_time_s, collision, static_clearance_m, return_error_m, max_tracking_error_m,
+min_clearance_time_s, collision, static_clearance_m, return_error_m, resume_error_max_m,
+max_tracking_error_m,
 perception_error_p95_m, avoid_entries. A figure that does not apply is null (- in the table).
 A truncated or damaged file is scored on its readable part (truncated = true, with a warning).
 

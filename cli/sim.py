@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from ._interrupt import StopRequest, exit_if_interrupt
-from .recordings import BadInput, ProcessingFailure
+from .recordings import BadInput, ProcessingFailure, parameter_options
 
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
 
@@ -20,10 +20,15 @@ taken. The recording holds the inputs as a real capture would (16UC1 depth, Came
 JointState, /tf_static), mjca's outputs (/mjca/...) and the ground truth (/sim/obstacles,
 /sim/clearance), so that `mjca filter`, `replay` and `evaluate` take it like a real session.
 
+Parameters: the defaults, then the scenario's own [pipeline] and [control] tables, then
+--config FILE.toml (as for mjca filter), then the options below, each winning over the one
+before.
+
 \b
 Examples:
   mjca simulate exp1                 # -> ./exp1.mcap
   mjca simulate my_scene.toml -o runs/scene.mcap
+  mjca simulate exp2 --config params.toml --rho 0.35
   mjca evaluate exp1.mcap --json
 """
 
@@ -36,13 +41,15 @@ def _progress_bar(label: str):
 @click.argument("scenario")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, show_default=False,
               help="Output MCAP.  [default: <scenario name>.mcap in the current folder]")
-def simulate_command(scenario: str, output: Path | None) -> None:
+@parameter_options
+def simulate_command(scenario: str, output: Path | None, config: Path | None, control_rate: float | None,
+                     **pipeline) -> None:
     from mjca.io.output import OutputPathError
     from mjca.sim.loop import simulate
-    from mjca.sim.scenario import load_scenario
+    from mjca.sim.scenario import load_scenario, with_parameters
 
     try:
-        spec = load_scenario(scenario)
+        spec = with_parameters(load_scenario(scenario), config, pipeline, {"control_rate": control_rate})
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"

@@ -44,6 +44,7 @@ TRUTH_KEYS = (
     "collision",
     "static_clearance_m",
     "return_error_m",
+    "resume_error_max_m",
     "max_tracking_error_m",
     "perception_error_p95_m",
     "avoid_entries",
@@ -268,6 +269,9 @@ class SessionFigures:
         return_error_m: a hold task's end-effector error at the last ground-truth step, where
             the session ended back in the state "task" (None where it ended in avoid, return or
             stopped: it never returned).
+        resume_error_max_m: the largest end-effector error at the moment a paused task
+            resumed (the first ground-truth step back in "task" after the task had run and
+            paused, any task; None where none resumed): the jump the task resumes with.
         max_tracking_error_m: a moving task's largest end-effector error over the ground-truth
             steps in the state "task".
     """
@@ -288,6 +292,7 @@ class SessionFigures:
     collision: bool | None = None
     static_clearance_m: float | None = None
     return_error_m: float | None = None
+    resume_error_max_m: float | None = None
     max_tracking_error_m: float | None = None
     perception_error_p95_m: float | None = None
     avoid_entries: int | None = None
@@ -380,6 +385,12 @@ def evaluate_file(path: str | Path, rho: float | None = None) -> SessionFigures:
     figures.avoid_entries = _entries(states, "avoid")
     task = truth[-1].get("task")
     errors = np.array([np.nan if m.get("ee_error_m") is None else m["ee_error_m"] for m in truth])
+    ran, resumes = False, []
+    for previous, state, error in zip([None] + states[:-1], states, errors):
+        if state == "task" and previous != "task" and ran and math.isfinite(error):
+            resumes.append(float(error))  # a pause (avoid, stopped) ended: the task resumes here
+        ran |= state == "task"
+    figures.resume_error_max_m = max(resumes) if resumes else None
     if task == "hold":
         if states[-1] == "task":  # back from any avoidance: the error it returned with
             figures.return_error_m = _none_if_inf(errors[-1])

@@ -10,15 +10,22 @@ Choices:
 - **Open loop**: the recorded joint states are the truth; the commands are what the controller
   would have sent, not what moved the arm. The task is to hold the end-effector point of the
   first processed frame (``HoldTask.from_configuration``); a recording carries no task.
+- **Latency**: each frame's result reaches the controller ``latency`` s after its stamp (t_k),
+  at d_k = t_k + latency, as in the simulator (acquisition plus processing). Default: one
+  camera period, the median spacing of the first frames' stamps (``LATENCY_FRAMES``); 0 gives
+  the frame's result to the step at its own stamp (optimistic: no camera is that fast).
 - **Control steps**: the controller runs on a grid at its ``control_rate`` anchored at the
-  first frame's stamp. For each frame k at stamp t_k, first the grid steps strictly between
-  the previous step and t_k, at least half a period from both (at most the last ``watchdog_timeout / dt + 2`` of them, so that a
-  long gap costs no more; the first then sees the gap and stops, as a live controller would)
-  run with what a live controller knows then: frame k-1's forces (held) and joint state
-  (stamped t_{k-1}). Then ``update`` with frame k's result and one step at exactly t_k with
-  frame k's q. No step uses a frame before its stamp. ``commands="step"`` (default) writes
-  every step's command to ``/mjca/joint_command``, ``"frame"`` only the step at each frame.
-  The frame's ``/mjca/distance`` state is the state of its own step.
+  first frame's arrival d_0. For each frame k, first the grid steps strictly between the
+  previous step and d_k, at least half a period from both (at most the last
+  ``watchdog_timeout / dt + 2`` of them, so that a long gap costs no more; the first then sees
+  the gap and stops, as a live controller would) run with what a live controller knows then:
+  the forces of the frames arrived before (held) and the newest joint state stamped at or
+  before the step (a frame's q, stamped t_j). Then ``update`` with frame k's result and one
+  step at exactly d_k. No step uses a frame before its arrival or a joint state before its
+  stamp. ``commands="step"`` (default) writes every step's command to
+  ``/mjca/joint_command``, ``"frame"`` only the step at each arrival.
+  The frame's ``/mjca/distance`` state is the state of the first step that uses the frame
+  (the step at d_k), as in ``mjca simulate``.
 - **Stamps**: a frame whose stamp is not after the previous processed frame's (out of order,
   or repeated) is skipped and counted (``stamp_out_of_order``): the controller's time cannot
   go back. The reader's own count of backwards header stamps per topic is reported too.
@@ -31,7 +38,7 @@ Bad input (a recording that cannot be read, a missing topic or calibration, unkn
 names, an output path that cannot be written) raises a ``ValueError`` naming the file, topic
 or field (``RecordingError``, ``OutputPathError``) from the constructor, before anything is
 written. Once ``run`` writes, an exception (``KeyboardInterrupt`` included) closes the frames
-done so far into a valid MCAP whose metadata says ``complete = "false"``, and propagates;
+done so far (each processed frame still arrives at the controller) into a valid MCAP whose metadata says ``complete = "false"``, and propagates;
 ``FilterSession.summary`` then says what was kept.
 """
 
@@ -80,6 +87,9 @@ PASSTHROUGH_WAITING = 4096
 COMMAND_MODES = ("step", "frame")
 #: The skip reason of a frame whose stamp is not after the previous frame's.
 OUT_OF_ORDER = "stamp_out_of_order"
+#: Frames whose stamps estimate the camera period, the default latency (the median of their
+#: spacings: one dropped frame among them does not double it).
+LATENCY_FRAMES = 5
 
 Progress = Callable[[int, int], None]
 
@@ -175,6 +185,8 @@ class SessionSummary:
         truncated: the recording did not read to its end (salvaged). messages_recovered:
             messages readable in it.
         min_distance_m: the smallest per-frame minimum distance (None: no obstacle point).
+        latency_s: the frames' latency to the controller, s (given, or estimated: one camera
+            period; None before it is known).
         frames_outside_workspace: frames processed without a single point inside the
             workspace crop box, the robot's own included: a camera pose that is wrong (not in
             metres, another camera's) or a camera that looks away.
@@ -201,6 +213,7 @@ class SessionSummary:
     messages_recovered: int = 0
     min_distance_m: float | None = None
     frames_outside_workspace: int = 0
+    latency_s: float | None = None
     complete: bool | None = None
     elapsed_s: float = 0.0
     processing_s: float = 0.0
@@ -247,6 +260,8 @@ class FilterSession:
         commands: "step" (every control step's command) or "frame" (one per frame).
         robot_meshes: the robot's models in the output: "visual", "collision" or "none".
         passthrough_prefix: topics copied through unchanged (default "/sim/").
+        latency: s from a frame's stamp to its result's arrival at the controller (>= 0;
+            None: one camera period, estimated from the frame stamps).
     """
 
     def __init__(
@@ -265,7 +280,15 @@ class FilterSession:
         commands: str = "step",
         robot_meshes: str = "visual",
         passthrough_prefix: str = PASSTHROUGH_PREFIX,
+        latency: float | None = None,
     ):
+        if latency is not None:
+            if isinstance(latency, bool) or not isinstance(latency, (int, float)) or not (
+                math.isfinite(latency) and latency >= 0
+            ):
+                raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency!r}")
+            latency = float(latency)
+        self.latency = latency
         if commands not in COMMAND_MODES:
             raise ValueError(f"commands must be one of {', '.join(COMMAND_MODES)}, got {commands!r}")
         if robot_meshes not in ("visual", "collision", "none"):
@@ -332,6 +355,7 @@ class FilterSession:
             depth_messages=rec.topic(depth).count,
             truncated=rec.truncated,
             messages_recovered=rec.messages_recovered,
+            latency_s=latency,
         )
         self._ran = False
 
@@ -388,10 +412,64 @@ class FilterSession:
         controller: Controller | None = None
         grid0_ns: int | None = None
         last_step_ns: int | None = None
+        last_frame_ns: int | None = None
         last_stamp: float | None = None
-        previous = None  # the previous frame: (q, stamp)
+        latency_ns = None if self.latency is None else round(self.latency * 1e9)
+        arriving: deque = deque()  # (stamp_ns, result) of frames processed, not yet arrived
+        known_q: deque = deque()  # (stamp_ns, q) of the frames read, oldest first
         skipped_here: dict[str, int] = {}
         min_distance = math.inf
+
+        def newest_q(t_ns: int) -> tuple[np.ndarray, float]:
+            """The newest joint state stamped at or before t_ns (the oldest known if none is)."""
+            while len(known_q) > 1 and known_q[1][0] <= t_ns:
+                known_q.popleft()
+            stamp_ns, q = known_q[0]
+            return q, stamp_ns / 1e9
+
+        def step(t_ns: int):
+            q, q_stamp = newest_q(t_ns)
+            return controller.step(t_ns / 1e9, q, q_stamp)
+
+        def arrive(until_ns: float) -> None:
+            """Deliver every frame whose arrival is at or before until_ns, stepping up to it."""
+            nonlocal controller, grid0_ns, last_step_ns, min_distance
+            while arriving and arriving[0][0] + latency_ns <= until_ns:
+                stamp_ns, result = arriving.popleft()
+                arrival_ns = stamp_ns + latency_ns
+                if controller is None:
+                    controller = Controller(robot, HoldTask.from_configuration(robot, result.q), self.control_params)
+                    grid0_ns = arrival_ns
+                else:
+                    # grid steps strictly before this arrival, with what was known then
+                    first = (last_step_ns + dt_ns // 2 - grid0_ns) // dt_ns + 1
+                    last = (arrival_ns - dt_ns // 2 - grid0_ns) // dt_ns
+                    first = max(first, last - max_gap_steps + 1)
+                    for i in range(first, last + 1):
+                        t_ns = grid0_ns + i * dt_ns
+                        command = step(t_ns)
+                        last_step_ns = t_ns
+                        if every_step:
+                            writer.write_command(t_ns / 1e9, names, command.qd, command.state)
+                            summary.commands += 1
+                controller.update(result)
+                command = step(arrival_ns)  # the first step that uses the frame: its state
+                last_step_ns = arrival_ns
+                writer.write_frame(result, command.state)
+                writer.write_command(arrival_ns / 1e9, names, command.qd, command.state)
+                summary.commands += 1
+                summary.frames += 1
+                if math.isfinite(result.distance.distance):
+                    min_distance = min(min_distance, float(result.distance.distance))
+                    summary.min_distance_m = min_distance
+
+        def estimate_latency(final: bool) -> None:
+            """One camera period, the median stamp spacing of the first frames (0 for one frame)."""
+            nonlocal latency_ns
+            if latency_ns is None and (final or len(arriving) >= LATENCY_FRAMES):
+                stamps = np.array([a[0] for a in arriving], dtype=np.int64)
+                latency_ns = int(np.median(np.diff(stamps))) if len(stamps) > 1 else 0
+                summary.latency_s = latency_ns / 1e9
 
         try:
             writer = SessionWriter(
@@ -416,7 +494,7 @@ class FilterSession:
                 try:
                     for frame in self._frames:
                         stamp_ns, stamp = frame.stamp_ns, frame.stamp
-                        if last_step_ns is not None and (stamp_ns <= last_step_ns or stamp <= last_stamp):
+                        if last_frame_ns is not None and (stamp_ns <= last_frame_ns or stamp <= last_stamp):
                             skipped_here[OUT_OF_ORDER] = skipped_here.get(OUT_OF_ORDER, 0) + 1
                         else:
                             if frame.depth.shape != (self.intrinsics.height, self.intrinsics.width):
@@ -430,44 +508,30 @@ class FilterSession:
                             tick = time.perf_counter()
                             result = self.pipeline.process(frame.depth, frame.q, stamp)
                             summary.processing_s += time.perf_counter() - tick
-                            if controller is None:
-                                controller = Controller(
-                                    robot, HoldTask.from_configuration(robot, frame.q), self.control_params
-                                )
-                                grid0_ns = stamp_ns
-                            else:
-                                # grid steps strictly before this frame, with what was known then
-                                first = (last_step_ns + dt_ns // 2 - grid0_ns) // dt_ns + 1
-                                last = (stamp_ns - dt_ns // 2 - grid0_ns) // dt_ns
-                                first = max(first, last - max_gap_steps + 1)
-                                q_prev, stamp_prev = previous
-                                for i in range(first, last + 1):
-                                    t_ns = grid0_ns + i * dt_ns
-                                    command = controller.step(t_ns / 1e9, q_prev, stamp_prev)
-                                    last_step_ns = t_ns
-                                    if every_step:
-                                        writer.write_command(t_ns / 1e9, names, command.qd, command.state)
-                                        summary.commands += 1
-                            controller.update(result)
-                            command = controller.step(stamp, frame.q, stamp)
-                            last_step_ns, last_stamp = stamp_ns, stamp
-                            previous = (frame.q, stamp)
-                            writer.write_frame(result, command.state)
-                            writer.write_command(stamp, names, command.qd, command.state)
-                            summary.commands += 1
-                            summary.frames += 1
+                            last_frame_ns, last_stamp = stamp_ns, stamp
+                            arriving.append((stamp_ns, result))
+                            known_q.append((stamp_ns, frame.q))
                             if result.counts.get("crop", 1) == 0:
                                 summary.frames_outside_workspace += 1
-                            if math.isfinite(result.distance.distance):
-                                min_distance = min(min_distance, float(result.distance.distance))
-                                summary.min_distance_m = min_distance
+                            estimate_latency(final=False)
+                            if latency_ns is not None:
+                                arrive(stamp_ns)  # every joint state up to this stamp is known
                         summary.frames_read = stats.frames_read
                         if progress is not None:
                             progress(stats.frames_read, total)
+                    estimate_latency(final=True)
+                    arrive(math.inf)
                     copy_through(writer, None)
                     summary.frames_read = stats.frames_read
                     if progress is not None:
                         progress(stats.frames_read, max(total, stats.frames_read))
+                except BaseException:
+                    try:  # the frames processed so far still arrive: the frames done are kept
+                        estimate_latency(final=True)
+                        arrive(math.inf)
+                    except Exception:  # noqa: BLE001 -- the first error is the one to report
+                        pass
+                    raise
                 finally:
                     self._frames.close()
                     self._collect(stats, skipped_here)
@@ -560,6 +624,7 @@ class FilterSession:
             "truncated_input": "true" if s.truncated else "false",
             "messages_recovered": str(s.messages_recovered),
             "passthrough_messages": str(s.passthrough),
+            "latency_s": "" if s.latency_s is None else repr(s.latency_s),
             "warnings": json.dumps(s.warnings),
         }
 

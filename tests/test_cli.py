@@ -42,6 +42,31 @@ def test_simulate_writes_a_session_that_evaluate_scores(tmp_path, monkeypatch):
     assert figures["frames"] == 10 and figures["collision"] is False
 
 
+def test_simulate_takes_a_config_and_the_filter_options_over_the_scenarios_tables(tmp_path):
+    from mjca.evaluate import read_metadata
+
+    scenario = tmp_path / "tiny.toml"
+    scenario.write_text(TINY.replace("duration = 0.3", "duration = 0.1")
+                        + "[pipeline]\nvoxel_size = 0.03\nv_max = 40.0\n[control]\njoint_damping = 25.0\n")
+    config = tmp_path / "params.toml"
+    config.write_text("[pipeline]\nv_max = 50.0\nrho = 0.25\n[control]\nposture_gain = 50.0\n")
+    out = tmp_path / "o.mcap"
+    result = CliRunner().invoke(main, ["simulate", str(scenario), "-o", str(out), "--config", str(config),
+                                       "--alpha", "5", "--control-rate", "250"])
+    assert result.exit_code == 0, result.output
+    meta = read_metadata(out)
+    # the scenario's tables, then the file, then the options
+    assert json.loads(meta["pipeline.voxel_size"]) == 0.03  # the scenario's
+    assert json.loads(meta["pipeline.v_max"]) == 50.0  # the config's over the scenario's
+    assert json.loads(meta["pipeline.alpha"]) == 5.0  # the option
+    assert json.loads(meta["control.joint_damping"]) == 25.0 and json.loads(meta["control.posture_gain"]) == 50.0
+    assert json.loads(meta["control.rho"]) == 0.25 == json.loads(meta["pipeline.rho"])  # rho for both
+    assert json.loads(meta["control.control_rate"]) == 250.0 and "26 control steps" in result.output
+    config.write_text("[control]\nno_such_gain = 1.0\n")
+    result = CliRunner().invoke(main, ["simulate", str(scenario), "-o", str(out), "--config", str(config)])
+    assert result.exit_code == 2 and "no_such_gain" in result.output and "params.toml" in result.output
+
+
 def test_simulate_bad_scenario_exits_2(tmp_path):
     result = CliRunner().invoke(main, ["simulate", "no_such_scenario"])
     assert result.exit_code == 2

@@ -99,6 +99,19 @@ def test_options_override_the_config_file(tmp_path, bag):
     assert float(meta["rho"]) == 0.25 and meta["commands"] == "6"
 
 
+def test_latency_option(tmp_path, bag):
+    out = tmp_path / "o.mcap"
+    result = run("filter", bag.folder, "-o", out, *FAST, "--latency", "0.05", "--commands", "frame")
+    assert result.exit_code == 0, result.output
+    assert read_metadata(out)["latency_s"] == "0.05"
+    _, commands = read_json_topic(out, "/mjca/joint_command")
+    stamps = [c["timestamp"]["sec"] * 10**9 + c["timestamp"]["nsec"] for c in commands]
+    # each frame's step 50 ms after its stamp (to the float seconds' resolution at 1.7e9 s)
+    assert np.abs(np.array(stamps) - (np.array(bag.stamps) + 50_000_000)).max() < 1000
+    result = run("filter", bag.folder, "-o", out, "--latency", "-1")
+    assert result.exit_code == 2 and "--latency" in result.output
+
+
 def test_help_shows_every_default_and_examples():
     result = run("filter", "--help")
     assert result.exit_code == 0

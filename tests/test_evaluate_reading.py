@@ -84,6 +84,21 @@ def test_tracking_error_counts_only_task_steps(tmp_path):
     f = evaluate_file(write_session(tmp_path / "s.mcap", steps))
     assert f.max_tracking_error_m == 0.002  # the 50 and 30 mm were in avoid and return
     assert f.return_error_m is None
+    assert f.resume_error_max_m == 0.001  # the step at 300 ms: back in task after the pause
+
+
+def test_resume_error_is_the_largest_error_at_a_resume(tmp_path):
+    steps = [  # the start (return -> task) is no resume; two pauses resume with 0.7 and 0.9 mm
+        truth(0, "return", 0.5, 0.020), truth(10, "task", 0.5, 0.0005), truth(20, "task", 0.5, 0.0001),
+        frame(20, "avoid", 0.2), truth(30, "avoid", 0.2, 0.040), truth(40, "return", 0.4, 0.010),
+        truth(50, "task", 0.4, 0.0007), truth(60, "task", 0.4, 0.0002), truth(70, "stopped", 0.4, 0.0003),
+        truth(80, "return", 0.4, 0.002), truth(90, "task", 0.4, 0.0009), truth(100, "task", 0.4, 0.003),
+    ]
+    f = evaluate_file(write_session(tmp_path / "s.mcap", steps))
+    assert f.resume_error_max_m == 0.0009
+    assert f.return_error_m == 0.003  # its meaning kept: the hold task's error at the last step
+    f = evaluate_file(write_session(tmp_path / "n.mcap", NEVER_RETURNED))
+    assert f.resume_error_max_m is None
 
 
 def test_time_in_state_adds_up_to_the_duration(tmp_path):

@@ -144,22 +144,28 @@ def test_progress_is_reported_per_frame(filtered):
     assert all(total == 6 for _, total in calls)
 
 
-def oracle_commands(panda, direct, q, stamps, params: mjca.ControlParams):
-    """The documented schedule: a grid at the control rate from the first frame; between frames,
-    steps with the previous frame's q; at each frame, update then a step at its stamp (ns)."""
+def oracle_commands(panda, direct, q, stamps, params: mjca.ControlParams, latency_ns: int = PERIOD_NS):
+    """The documented schedule: frame k arrives at its stamp + latency; a grid at the control
+    rate from the first arrival; between arrivals, steps with the newest frame's q stamped at or
+    before the step; at each arrival, update then a step at it (ns)."""
     controller = mjca.Controller(panda, mjca.HoldTask.from_configuration(panda, q), params)
     dt_ns = round(1e9 / params.control_rate)
+    arrivals = [s + latency_ns for s in stamps]
+
+    def q_stamp(t):
+        return max(s for s in stamps if s <= t) / 1e9
+
     out = []
-    for k, (result, stamp) in enumerate(zip(direct, stamps)):
+    for k, (result, arrival) in enumerate(zip(direct, arrivals)):
         if k:
-            t = stamps[0]
-            while t <= stamps[k - 1] + dt_ns // 2:
+            t = arrivals[0]
+            while t <= arrivals[k - 1] + dt_ns // 2:
                 t += dt_ns
-            while t <= stamp - dt_ns // 2:
-                out.append((t, controller.step(t / 1e9, q, direct[k - 1].stamp)))
+            while t <= arrival - dt_ns // 2:
+                out.append((t, controller.step(t / 1e9, q, q_stamp(t))))
                 t += dt_ns
         controller.update(result)
-        out.append((stamp, controller.step(result.stamp, q, result.stamp)))
+        out.append((arrival, controller.step(arrival / 1e9, q, q_stamp(arrival))))
     return out
 
 
@@ -177,16 +183,40 @@ def test_commands_follow_the_documented_schedule(filtered, direct, panda, bag):
         assert message["state"] == command.state
     times = [m[0] for m in topics["/mjca/joint_command"]]
     assert times == sorted(times) and len(set(times)) == len(times)
+    # a frame's state is that of the first step that uses it: the step at its arrival
     frame_states = [m[6]["state"] for m in topics["/mjca/distance"]]
-    at_frames = {t: c.state for t, c in want}
-    assert frame_states == [at_frames[s] for s in bag.stamps]
+    at_steps = {t: c.state for t, c in want}
+    assert frame_states == [at_steps[s + PERIOD_NS] for s in bag.stamps]
     assert "avoid" in frame_states  # 0.12 m < rho
+    # the default latency: one camera period, from the frame stamps
+    assert summary.latency_s == pytest.approx(PERIOD_NS / 1e9, abs=1e-9)
+
+
+@pytest.mark.parametrize("latency_ns", [0, 50_000_000])
+def test_commands_at_a_given_latency(tmp_path, bag, panda, direct, latency_ns):
+    out = tmp_path / "o.mcap"
+    summary = filter_recording(bag.folder, out, robot=panda, robot_meshes="none", latency=latency_ns / 1e9)
+    assert summary.latency_s == latency_ns / 1e9
+    want = oracle_commands(panda, direct, bag.q, bag.stamps, mjca.ControlParams(), latency_ns)
+    topics = read_all(out)
+    got = [m[6] for m in topics["/mjca/joint_command"]]
+    assert len(got) == len(want)
+    for message, (t, command) in zip(got, want):
+        assert abs(message["timestamp"]["sec"] * 10**9 + message["timestamp"]["nsec"] - t) < 1000
+        np.testing.assert_allclose(message["velocity"], command.qd, rtol=0, atol=1e-12)
+        assert message["state"] == command.state
+    at_steps = {t: c.state for t, c in want}
+    assert [m[6]["state"] for m in topics["/mjca/distance"]] == [at_steps[s + latency_ns] for s in bag.stamps]
+    assert read_metadata(out)["latency_s"] == repr(latency_ns / 1e9)
+    with pytest.raises(ValueError, match="latency"):
+        FilterSession(bag.folder, tmp_path / "p.mcap", robot=panda, latency=-0.01)
 
 
 def test_one_command_per_frame(tmp_path, bag, panda, direct):
     summary = filter_recording(bag.folder, tmp_path / "o.mcap", robot=panda, commands="frame", robot_meshes="none")
     topics = read_all(tmp_path / "o.mcap")
-    want = [c for t, c in oracle_commands(panda, direct, bag.q, bag.stamps, mjca.ControlParams()) if t in bag.stamps]
+    want = [c for t, c in oracle_commands(panda, direct, bag.q, bag.stamps, mjca.ControlParams())
+            if t - PERIOD_NS in bag.stamps]  # one command at each frame's arrival
     assert summary.commands == len(topics["/mjca/joint_command"]) == 6
     for message, command in zip(topics["/mjca/joint_command"], want):
         np.testing.assert_allclose(message[6]["velocity"], command.qd, rtol=0, atol=1e-12)
@@ -232,20 +262,24 @@ def test_truncated_recording_is_salvaged(tmp_path, bag, panda):
     assert read_metadata(summary.output)["truncated_input"] == "true"
 
 
-def test_interrupt_keeps_a_valid_partial_output(tmp_path, bag, panda):
+@pytest.mark.parametrize("latency, stop_at, kept", [
+    (0.0, 3, 3),  # each frame arrives at its own stamp
+    (None, 3, 3),  # one camera period: the frames processed still arrive, from the stamps so far
+])
+def test_interrupt_keeps_a_valid_partial_output(tmp_path, bag, panda, latency, stop_at, kept):
     out = tmp_path / "partial.mcap"
-    session = FilterSession(bag.folder, out, robot=panda, robot_meshes="none")
+    session = FilterSession(bag.folder, out, robot=panda, robot_meshes="none", latency=latency)
 
     def progress(done, total):
-        if done == 3:
+        if done == stop_at:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         session.run(progress)
-    assert session.summary.complete is False and session.summary.frames == 3
+    assert session.summary.complete is False and session.summary.frames == kept
     meta = read_metadata(out)
-    assert meta["complete"] == "false" and meta["frames"] == "3"
-    assert len(read_all(out)["/mjca/distance"]) == 3
+    assert meta["complete"] == "false" and meta["frames"] == str(kept)
+    assert len(read_all(out)["/mjca/distance"]) == kept
     assert [p.name for p in tmp_path.iterdir()] == ["partial.mcap"]  # no temporary file left
     with pytest.raises(RuntimeError, match="once"):
         session.run()

@@ -57,10 +57,20 @@ def test_short_scenario_records_inputs_outputs_and_truth(short_run):
 
 
 def test_filter_on_the_recording_reproduces_the_loops_forces(short_run, tmp_path):
+    """At the loop's own latency (its camera delay on the 500 Hz grid) mjca filter gives each
+    frame to the controller at the step the loop did, on the loop's grid of steps."""
     out, summary = short_run
     filtered = tmp_path / "short.mjca.mcap"
-    result = filter_recording(out, filtered, robot_meshes="none")
+    scenario = Scenario.from_dict(SHORT)
+    latency = round(scenario.camera.delay / 0.002) * 0.002  # the loop's delay, in whole ticks
+    result = filter_recording(out, filtered, robot_meshes="none", latency=latency)
     assert result.frames == summary.frames
+    t_loop_cmd, _ = read_json_topic(out, "/mjca/joint_command")
+    t_filt_cmd, _ = read_json_topic(filtered, "/mjca/joint_command")
+    assert len(t_filt_cmd) > summary.frames
+    during = t_filt_cmd[t_filt_cmd <= t_loop_cmd[-1] + 1e-9]  # the filter also gives the last frames their step
+    assert len(t_filt_cmd) - len(during) <= 2 * 17
+    assert set(np.round(during * 1e9).astype(np.int64)) <= set(np.round(t_loop_cmd * 1e9).astype(np.int64))
     t_loop, loop = read_json_topic(out, "/mjca/joint_forces")
     t_filt, filt = read_json_topic(filtered, "/mjca/joint_forces")
     np.testing.assert_array_equal(t_loop, t_filt)
@@ -117,3 +127,20 @@ def test_paper_experiments_meet_their_goals(name, tmp_path):
     else:
         assert f.max_tracking_error_m <= 0.0026
         assert f.avoid_entries == 1
+
+
+def test_a_frames_state_is_that_of_the_first_step_that_uses_it(short_run):
+    """/mjca/distance.state in the loop: the step at the frame's arrival (one camera delay on),
+    not the step before the frame was taken; a frame that never arrived has none."""
+    out, _ = short_run
+    t_frames, frames = read_json_topic(out, "/mjca/distance")
+    t_cmd, commands = read_json_topic(out, "/mjca/joint_command")
+    state_at = {int(round(t * 1e9)): c["state"] for t, c in zip(t_cmd, commands)}
+    delay_ns = round(Scenario.from_dict(SHORT).camera.delay / 0.002) * 2_000_000
+    arrived = [int(round(t * 1e9)) + delay_ns in state_at for t in t_frames]
+    assert sum(arrived) >= len(frames) - 1 and not all(arrived[-1:])  # the last one came too late
+    want = [state_at.get(int(round(t * 1e9)) + delay_ns) for t in t_frames]
+    assert [f["state"] for f in frames] == want
+    # the state changes at the arrival: the frame that sent the arm into avoid says so itself
+    first_avoid = want.index("avoid")
+    assert want[first_avoid - 1] != "avoid" and frames[first_avoid]["min_distance_m"] < 0.30

@@ -16,11 +16,14 @@ The recording holds:
 - the ground truth: ``/sim/obstacles`` (``foxglove.SceneUpdate``, at the camera rate) and
   ``/sim/clearance`` (JSON, every control step).
 The loop perceives exactly the uint16 frame it records, at the joint state it records, so
-``mjca filter`` on the recording reproduces the loop's forces.
+``mjca filter`` on the recording reproduces the loop's forces. A frame's ``/mjca/distance``
+state is the state of the first control step that uses the frame (the step at its arrival,
+``camera.delay`` after it was taken), as in ``mjca filter``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -222,6 +225,17 @@ def _obstacle_scene(obstacles: tuple[ObstacleSpec, ...], t: float, stamp: float,
     return update
 
 
+@contextlib.contextmanager
+def _unarrived_frames(writer, pending: list):
+    """On the way out (the end, an interrupt or an error), the frames taken too late for any
+    control step are written too, with no state: every frame rendered is recorded."""
+    try:
+        yield
+    finally:
+        for _, result in pending:
+            writer.write_frame(result, None)
+
+
 def simulate(
     scenario: Scenario,
     out_path: str | Path,
@@ -258,7 +272,6 @@ def simulate(
     qd = np.zeros(robot.nq)
     pending: list[tuple[int, object]] = []
     min_clearance, collision, frames, steps = math.inf, False, 0, 0
-    state = "stopped"
     metadata = {
         "scenario": scenario.name,
         "scenario_file": str(scenario.source or ""),
@@ -280,7 +293,7 @@ def simulate(
         control_params=loop.control_params,
         input_file=str(scenario.source or scenario.name),
         metadata=metadata,
-    ) as writer:
+    ) as writer, _unarrived_frames(writer, pending):
         raw(writer, SIM_TOPICS["tf_static"], "tf2_msgs/msg/TFMessage",
             encoder.tf_message(SIM_EPOCH, [(base, CAMERA_FRAME, loop.T_base_camera)]), SIM_EPOCH)
         for i in range(n_steps + 1):
@@ -293,16 +306,19 @@ def simulate(
                 raw(writer, SIM_TOPICS["depth"], "sensor_msgs/msg/Image",
                     encoder.depth_image(stamp, CAMERA_FRAME, depth), stamp)
                 result = pipeline.process(depth, q, stamp)
-                writer.write_frame(result, state)
                 writer.write_proto(SIM_TOPICS["obstacles"], _obstacle_scene(scenario.obstacles, t, stamp, base), stamp)
                 pending.append((i + delay_ticks, result))
                 frames += 1
+            arrived = []
             while pending and pending[0][0] <= i:
-                controller.update(pending.pop(0)[1])
+                arrived.append(pending.pop(0)[1])
+                controller.update(arrived[-1])
             raw(writer, SIM_TOPICS["joints"], "sensor_msgs/msg/JointState",
                 encoder.joint_state(stamp, names, q, qd), stamp)
             command = controller.step(stamp, q, q_stamp=stamp)
             state = command.state
+            for result in arrived:  # a frame's state: that of the first step that uses it
+                writer.write_frame(result, state)
             writer.write_command(stamp, names, command.qd, state)
             clearance, nearest, mesh, static = loop.clearance(q, t)
             touching = mesh is not None and mesh <= 0.0

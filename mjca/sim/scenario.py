@@ -307,3 +307,41 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             f"scenario {text!r} is neither a bundled one ({', '.join(bundled_scenarios())}) nor an existing file"
         )
     return Scenario.from_toml(path)
+
+
+def with_parameters(
+    scenario: Scenario,
+    config: str | Path | None = None,
+    pipeline: dict[str, Any] | None = None,
+    control: dict[str, Any] | None = None,
+) -> Scenario:
+    """The scenario with its ``[pipeline]`` and ``[control]`` tables overlaid: first the
+    ``config`` file's (as ``mjca filter --config`` reads it), then the overrides (``None``
+    values ignored), each winning over the one before (``mjca simulate --config``).
+
+    A ``rho`` override (or the config's ``[pipeline]`` rho, where its ``[control]`` gives
+    none) sets the controller's rho too, as for ``mjca filter``. ``ValueError`` naming the
+    file and the parameter for an unknown or bad one.
+    """
+    import dataclasses
+
+    from ..session import load_config
+
+    pipe_table, control_table = load_config(config) if config is not None else ({}, {})
+    where = str(config) if config is not None else "parameters"
+    pipe_over = {k: v for k, v in (pipeline or {}).items() if v is not None}
+    control_over = {k: v for k, v in (control or {}).items() if v is not None}
+    if not (pipe_table or control_table or pipe_over or control_over):
+        return scenario
+    from ..control import ControlParams
+
+    names = {f.name for f in dataclasses.fields(ControlParams)}
+    unknown = sorted(set(control_table) - names)
+    if unknown:  # named here, not later as the scenario's own [control]
+        raise ValueError(f"{where}: [control]: unknown parameter(s) {unknown}; known: {sorted(names)}")
+    base = {f.name: getattr(scenario.pipeline, f.name) for f in dataclasses.fields(PipelineParams)}
+    params = dataclass_from_table(PipelineParams, {**base, **pipe_table, **pipe_over}, where)
+    merged = {**scenario.control, **control_table, **control_over}
+    if "rho" in pipe_over or ("rho" in pipe_table and "rho" not in control_table):
+        merged["rho"] = params.rho
+    return dataclasses.replace(scenario, pipeline=params, control=merged)

@@ -1,0 +1,211 @@
+"""The compiled control step of before the per-joint limits: mjca/_control_kernels.py of commit
+d6f42e1 verbatim below this note (the acceleration, jerk and velocity limits scale the whole
+joint vector). benchmarks/run.py times it beside the current step, in one run, as the yardstick
+of the per-joint limits (within 10 %). Not imported by mjca.
+
+Compiled pieces of one control step (numba, cached on disk like ``mjca._kernels``).
+
+Each equals a numpy expression of ``mjca.control`` (tests hold them together); compiled, a
+step's small-matrix work costs about a microsecond apiece instead of numpy's per-call
+overhead of several.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "GAINS"]
+
+# The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).
+GAINS = (
+    "inertia_scale", "v_att", "rho_att", "cartesian_damping", "pinv_damping2", "posture_gain",
+    "joint_damping", "acceleration_limit", "jerk_limit", "position_margin", "hold_time",
+)
+
+
+@njit(cache=True, nogil=True)
+def solve_spd(a, b):
+    """x with a x = b, a (n, n) symmetric positive definite (Cholesky, no pivoting)."""
+    n = a.shape[0]
+    low = np.zeros((n, n))
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= low[j, k] * low[j, k]
+        if s <= 0.0:
+            return np.full(n, np.nan)  # not positive definite: the caller stops
+        low[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            low[i, j] = s / low[j, j]
+    y = np.empty(n)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= low[i, k] * y[k]
+        y[i] = s / low[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= low[k, i] * x[k]
+        x[i] = s / low[i, i]
+    return x
+
+
+@njit(cache=True, nogil=True)
+def damped_pinv(jac, mu2):
+    """(n, 3) J^T (J J^T + mu2 I)^-1 of a (3, n) Jacobian, by the 3 x 3 adjugate."""
+    a = jac @ jac.T
+    for i in range(3):
+        a[i, i] += mu2
+    inv = np.empty((3, 3))
+    inv[0, 0] = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    inv[0, 1] = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+    inv[0, 2] = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+    inv[1, 0] = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    inv[1, 1] = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+    inv[1, 2] = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+    inv[2, 0] = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    inv[2, 1] = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+    inv[2, 2] = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    det = a[0, 0] * inv[0, 0] + a[0, 1] * inv[1, 0] + a[0, 2] * inv[2, 0]
+    return jac.T @ (inv / det)
+
+
+@njit(cache=True, nogil=True)
+def limit_velocity(qd, q, lower, upper, vmax, margin, hold_time):
+    """``mjca.control.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by the caller)."""
+    n = qd.shape[0]
+    ratio = 0.0
+    for i in range(n):
+        ratio = max(ratio, abs(qd[i]) / vmax[i])
+    out = np.empty(n)
+    for i in range(n):
+        v = qd[i] / ratio if ratio > 1.0 else qd[i]
+        up = max(upper[i] - q[i], 0.0)
+        down = max(q[i] - lower[i], 0.0)
+        cap_up = min(vmax[i] * min(up / margin, 1.0), up / hold_time)
+        cap_down = min(vmax[i] * min(down / margin, 1.0), down / hold_time)
+        out[i] = max(min(v, cap_up), -cap_down)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def skeleton_dynamics(jac_world, points, support, perm, mass_upper):
+    """``Robot.dynamics``' Jacobians and M(q), assembled from one Pinocchio pass.
+
+    Args:
+        jac_world: (6, nv) Pinocchio's ``data.J`` after ``computeJointJacobians`` (WORLD:
+            each column the joint's twist at the base origin, linear part first).
+        points: (nf, 3) the skeleton points, base frame, m.
+        support: (nf, nv) True where Pinocchio joint column v moves point f.
+        perm: (nq,) the Pinocchio column of each joint in the configuration's order.
+        mass_upper: (nv, nv) CRBA's M(q) (its upper triangle is used).
+
+    Returns (jacobians (nf, 3, nq), LOCAL_WORLD_ALIGNED, m/rad; mass (nq, nq), symmetric):
+    a point's velocity is v + w x p, so its column is J_lin + J_ang x p.
+    """
+    nf = points.shape[0]
+    nq = perm.shape[0]
+    jac = np.zeros((nf, 3, nq))
+    for f in range(nf):
+        px, py, pz = points[f, 0], points[f, 1], points[f, 2]
+        for i in range(nq):
+            v = perm[i]
+            if support[f, v]:
+                wx, wy, wz = jac_world[3, v], jac_world[4, v], jac_world[5, v]
+                jac[f, 0, i] = jac_world[0, v] + wy * pz - wz * py
+                jac[f, 1, i] = jac_world[1, v] + wz * px - wx * pz
+                jac[f, 2, i] = jac_world[2, v] + wx * py - wy * px
+    mass = np.empty((nq, nq))
+    for i in range(nq):
+        for k in range(nq):
+            a, b = perm[i], perm[k]
+            mass[i, k] = mass_upper[a, b] if a <= b else mass_upper[b, a]
+    return jac, mass
+
+
+@njit(cache=True, nogil=True)
+def control_core(
+    mass, jacobians, forces, ee, q, qd_state, qdd_state, q_posture, target, v_des,
+    attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h,
+):
+    """One control step's numbers: ``Controller``'s equations (module ``mjca.control``), compiled.
+
+    Args:
+        mass: (nq, nq) M(q). jacobians: (nf, 3, nq) skeleton Jacobians, the last the end
+            effector's, m/rad. forces: (nf, 3) held repulsive forces, N. ee: (3,) the end
+            effector's point, m. q: (nq,) rad.
+        qd_state, qdd_state: (nq,) the last command (rad/s) and acceleration (rad/s^2);
+            overwritten with this step's when it succeeds.
+        q_posture: (nq,) null-space posture, rad. target: (3,) attractive target, m (used
+            when ``attract``). v_des: (3,) its velocity, m/s (used when ``feedforward``).
+        attract: the task or return state. feedforward: the task state, feed-forward on.
+        gains: (11,) in the order of ``GAINS``.
+        sg_row: (W,) Savitzky-Golay coefficients in ring order; sg_buffer: (W, nq) the ring,
+            whose slot ``sg_slot`` takes this step's raw acceleration.
+        bounds: (3, nq) lower and upper position limits (rad), velocity limits (rad/s).
+        h: the time since the last step, s.
+
+    Returns (ok, qd, qdd, f_att (3,) N, tau_att (nq,) N m, tau_rep (nq,) N m, error m): ok is
+    False, and no state is touched, when a value is not finite; qd and qdd are new arrays.
+    """
+    k_scale, v_att, rho_att, c_damp, mu2, w_posture = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
+    d_joint, a_max, j_max, margin, hold_time = gains[6], gains[7], gains[8], gains[9], gains[10]
+    nf, nq = jacobians.shape[0], jacobians.shape[2]
+    j_ee = jacobians[nf - 1]
+    tau_rep = np.zeros(nq)
+    for f in range(nf):
+        for r in range(3):
+            fr = forces[f, r]
+            for i in range(nq):
+                tau_rep[i] += jacobians[f, r, i] * fr
+    f_att = np.zeros(3)
+    qd_ff = np.zeros(nq)
+    qdd_posture = np.zeros(nq)
+    error = 0.0
+    if attract:
+        v_ee = j_ee @ qd_state
+        e = target - ee
+        error = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+        s = error / rho_att
+        # tanh(s) / s, continuous at 0: F = V_att tanh(|e|/rho_att) e/|e| without 0/0.
+        gain = math.tanh(s) / s if s > 1e-6 else 1.0 - s * s / 3.0
+        v_ref = v_des if feedforward else np.zeros(3)
+        f_att = (v_att / rho_att) * gain * e + c_damp * (v_ref - v_ee)
+        j_pinv = damped_pinv(j_ee, mu2)
+        if feedforward:
+            qd_ff = j_pinv @ v_des
+        if w_posture > 0.0:
+            null = np.eye(nq) - j_pinv @ j_ee
+            qdd_posture = null @ (w_posture * (q_posture - q))
+    tau_att = j_ee.T @ f_att
+    qdd_raw = solve_spd(mass, k_scale * tau_rep + tau_att)
+    qdd_raw += qdd_posture - d_joint * (qd_state - qd_ff)
+    if not math.isfinite(qdd_raw.sum()):
+        return False, qd_state, qdd_state, f_att, tau_att, tau_rep, error
+
+    # Savitzky-Golay, then the acceleration and jerk limits, then velocity and positions.
+    sg_buffer[sg_slot] = qdd_raw
+    qdd = sg_row @ sg_buffer
+    ratio = np.abs(qdd).max() / a_max
+    if ratio > 1.0:
+        qdd /= ratio
+    delta = qdd - qdd_state
+    ratio = np.abs(delta).max() / (j_max * h)
+    if ratio > 1.0:
+        qdd = qdd_state + delta / ratio
+    qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], margin, hold_time)
+    # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
+    total = qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum()
+    if not math.isfinite(total):
+        return False, qd_state, qdd_state, f_att, tau_att, tau_rep, error
+    qd_state[:] = qd
+    qdd_state[:] = qdd
+    return True, qd, qdd, f_att, tau_att, tau_rep, error
