@@ -16,7 +16,10 @@ What it measures, all in one run on this machine:
    statistical outlier removal on the whole room's cloud, no crop first, then the same crop,
    self-filter, distance and forces), with the ratios, measured in alternating blocks
    so that all three see the same machine load.
-4. **One controller step** (``Controller.step`` at 500 Hz, forces held), in task and in avoid.
+4. **One controller step** (``Controller.step`` at 500 Hz, forces held), in task and in avoid,
+   with the per-joint limits and, interleaved step by step, with the compiled step of before
+   them (``benchmarks/baseline_control_kernels.py``): the ratio of the medians
+   (``--controller-only`` runs this part alone).
 5. **First calls**: ``import mjca``, building a ``Pipeline`` (numba kernels compiled from an
    empty cache, and loaded from a warm one) and the first frame, in fresh subprocesses.
 6. **mjca filter** over a 10 s and a 60 s recording of the same scene at 30 Hz (simulated
@@ -249,8 +252,28 @@ def time_frames(loop, depth, qs, reps: int, baseline_every: int) -> dict:
     return out
 
 
+def baseline_controller(robot, task, params: ControlParams) -> Controller:
+    """A ``Controller`` whose compiled step is the one of before the per-joint limits
+    (``benchmarks/baseline_control_kernels.py``, the original commit's kernel verbatim: the
+    limits scale the whole joint vector), with that kernel's gains and bounds: the old code path,
+    timed in the same process as the new one."""
+    import types
+
+    import baseline_control_kernels as old
+
+    ctl = Controller(robot, task, params)
+    ctl._kernels = types.SimpleNamespace(skeleton_dynamics=ctl._kernels.skeleton_dynamics, control_core=old.control_core)
+    gains = dict(zip(mjca._control_kernels.GAINS, ctl._gains))
+    gains.update(acceleration_limit=7.5, jerk_limit=1000.0)  # the old defaults: one bound for every joint
+    ctl._gains = np.array([float(gains[name]) for name in old.GAINS])
+    ctl._bounds = np.ascontiguousarray(ctl._bounds[:3])  # lower, upper, velocity
+    ctl._warm_up()
+    return ctl
+
+
 def time_controller(loop, depth, qs, steps: int) -> dict:
-    """Controller.step in task (no obstacle in reach) and avoid (a hand near the wrist)."""
+    """Controller.step in task (no obstacle in reach) and avoid (a hand near the wrist), with
+    the per-joint limits and, interleaved step by step, with the old whole-vector kernel."""
     robot = loop.robot
     pipe = mjca.Pipeline(robot, loop.intrinsics, loop.T_base_camera)
     results = [pipe.process(d, q) for d, q in zip(depth, qs)]
@@ -259,21 +282,57 @@ def time_controller(loop, depth, qs, steps: int) -> dict:
     out = {}
     for name, result in (("task", far), ("avoid", near)):
         q = result.q
-        controller = Controller(robot, HoldTask.from_configuration(robot, q), ControlParams())
-        dt = controller.params.dt
-        samples, states = [], set()
+        task = HoldTask.from_configuration(robot, q)
+        controllers = {"new": Controller(robot, task, ControlParams()),
+                       "old": baseline_controller(robot, task, ControlParams())}
+        dt = controllers["new"].params.dt
+        samples = {k: [] for k in controllers}
+        states = {k: set() for k in controllers}
         for i in range(steps):
             t = (i + 1) * dt
-            if i % 17 == 0:  # a frame every 34 ms, as from a 30 Hz camera
-                controller.update(dataclasses.replace(result, stamp=t), t)
-            t0 = time.perf_counter()
-            command = controller.step(t, q, t)
-            samples.append(time.perf_counter() - t0)
-            states.add(command.state)
-        out[name] = stats(samples[200:])
-        out[name]["states"] = sorted(states)
+            for key in (("new", "old") if i % 2 else ("old", "new")):  # alternate who goes first
+                controller = controllers[key]
+                if i % 17 == 0:  # a frame every 34 ms, as from a 30 Hz camera
+                    controller.update(dataclasses.replace(result, stamp=t), t)
+                t0 = time.perf_counter()
+                command = controller.step(t, q, t)
+                samples[key].append(time.perf_counter() - t0)
+                states[key].add(command.state)
+        out[name] = stats(samples["new"][200:])
+        out[name]["states"] = sorted(states["new"])
         out[name]["distance"] = float(result.distance.distance)
+        out[name]["baseline"] = stats(samples["old"][200:])
+        out[name]["baseline"]["states"] = sorted(states["old"])
+        out[name]["ratio"] = out[name]["median"] / out[name]["baseline"]["median"]
     return out
+
+
+def controller_lines(ctl: dict) -> list[str]:
+    """The controller's section of RESULTS.md."""
+    lines = [
+        "## One controller step",
+        "",
+        "`Controller.step` (500 Hz, the frame's forces held, a new frame every 17 steps), microseconds per call, "
+        "with the per-joint limits and, interleaved step by step in the same run, with the compiled step of before "
+        "them (`benchmarks/baseline_control_kernels.py`: the limits scaled the whole vector):",
+        "",
+        "| state | median | p95 | p99 | min | before: median | ratio of medians |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name in ("task", "avoid"):
+        c = ctl[name]
+        lines.append(f"| {name} (held distance {c['distance']:.3f} m; states seen: {', '.join(c['states'])}) | "
+                     f"{us(c['median'])} | {us(c['p95'])} | {us(c['p99'])} | {us(c['min'])} | "
+                     f"{us(c['baseline']['median'])} | {c['ratio']:.3f} |")
+    worst = max(ctl[n]["median"] for n in ("task", "avoid"))
+    ratio = max(ctl[n]["ratio"] for n in ("task", "avoid"))
+    lines += [
+        "",
+        f"Target: median <= 50 microseconds ({'met' if worst <= 50e-6 else 'NOT met'}: {us(worst)}); "
+        f"per-joint limits within 10 % of the step before them ({'met' if ratio <= 1.10 else 'NOT met'}: "
+        f"ratio {ratio:.3f}).",
+    ]
+    return lines
 
 
 FIRST_CALL = r"""
@@ -470,21 +529,7 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
                          f"{ref_sum / a['median']:.1f}x |")
     lines += [
         "",
-        "## One controller step",
-        "",
-        "`Controller.step` (500 Hz, the frame's forces held, a new frame every 17 steps), microseconds per call:",
-        "",
-        "| state | median | p95 | p99 | min |",
-        "| --- | ---: | ---: | ---: | ---: |",
-    ]
-    for name in ("task", "avoid"):
-        c = ctl[name]
-        lines.append(f"| {name} (held distance {c['distance']:.3f} m; states seen: {', '.join(c['states'])}) | "
-                     f"{us(c['median'])} | {us(c['p95'])} | {us(c['p99'])} | {us(c['min'])} |")
-    worst = max(ctl[n]["median"] for n in ctl)
-    lines += [
-        "",
-        f"Target: median <= 50 microseconds ({'met' if worst <= 50e-6 else 'NOT met'}: {us(worst)}).",
+        *controller_lines(ctl),
         "",
         "## First calls",
         "",
@@ -552,6 +597,9 @@ def main(argv=None) -> int:
     parser.add_argument("--reps", type=int, default=None, help="passes over the frame set (default 10, quick 2)")
     parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md", help="the markdown file to write")
     parser.add_argument("--no-filter", action="store_true", help="skip the mjca filter benchmark")
+    parser.add_argument("--controller-only", action="store_true",
+                        help="time the controller step only (beside the step of before the per-joint limits) "
+                             "and print its table; RESULTS.md is left as it is")
     args = parser.parse_args(argv)
     args.t0 = time.perf_counter()
     args.reps = args.reps or (2 if args.quick else 10)
@@ -565,6 +613,10 @@ def main(argv=None) -> int:
 
     loop = ClosedLoop(benchmark_scenario(10.0))
     depth, qs, _ = rendered_frames(loop)
+    if args.controller_only:
+        ctl = time_controller(loop, depth, qs, 2000 if args.quick else 6000)
+        print("\n".join(controller_lines(ctl)))
+        return 0
     frames_path = CACHE / f"frames-v{FRAME_SET_VERSION}-{N_FRAMES}.npz"
     print(f"{len(depth)} frames; timing the frame path ({args.reps} passes) ...", flush=True)
     stage = time_frames(loop, depth, qs, args.reps, baseline_every=4 if args.quick else 2)
