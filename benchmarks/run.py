@@ -17,8 +17,8 @@ What it measures, all in one run on this machine:
    self-filter, distance and forces), with the ratios, measured in alternating blocks
    so that all three see the same machine load.
 4. **One controller step** (``Controller.step`` at 500 Hz, forces held), in task and in avoid,
-   with the per-joint limits and, interleaved step by step, with the compiled step of before
-   them (``benchmarks/baseline_control_kernels.py``): the ratio of the medians
+   with the per-joint limits and, interleaved step by step, with the controller of before
+   them (``benchmarks/baseline_control.py``, ``baseline_control_kernels.py``): the ratio of the medians
    (``--controller-only`` runs this part alone).
 5. **First calls**: ``import mjca``, building a ``Pipeline`` (numba kernels compiled from an
    empty cache, and loaded from a warm one) and the first frame, in fresh subprocesses.
@@ -252,28 +252,38 @@ def time_frames(loop, depth, qs, reps: int, baseline_every: int) -> dict:
     return out
 
 
-def baseline_controller(robot, task, params: ControlParams) -> Controller:
-    """A ``Controller`` whose compiled step is the one of before the per-joint limits
-    (``benchmarks/baseline_control_kernels.py``, the original commit's kernel verbatim: the
-    limits scale the whole joint vector), with that kernel's gains and bounds: the old code path,
-    timed in the same process as the new one."""
-    import types
+def baseline_controller(robot, task, params: ControlParams):
+    """The controller of before the per-joint limits, whole: ``benchmarks/baseline_control.py``
+    (the original commit's ``mjca/control.py``) running ``benchmarks/baseline_control_kernels.py``
+    (its compiled step: the limits scale the whole joint vector), loaded inside the ``mjca``
+    package so that its relative imports resolve; the old code path, timed in the same process
+    as the new one. Its own ``ControlParams`` (the old defaults, 7.5 rad/s^2 for every joint)."""
+    import importlib.util
 
-    import baseline_control_kernels as old
+    def load(name: str, path: Path, replace: tuple[str, str] | None = None):
+        full = f"mjca.{name}"
+        if full in sys.modules:
+            return sys.modules[full]
+        source = path.read_text()
+        if replace:
+            source = source.replace(*replace)
+        spec = importlib.util.spec_from_loader(full, loader=None, origin=str(path))
+        module = importlib.util.module_from_spec(spec)
+        module.__file__ = str(path)
+        sys.modules[full] = module
+        exec(compile(source, str(path), "exec"), module.__dict__)
+        return module
 
-    ctl = Controller(robot, task, params)
-    ctl._kernels = types.SimpleNamespace(skeleton_dynamics=ctl._kernels.skeleton_dynamics, control_core=old.control_core)
-    gains = dict(zip(mjca._control_kernels.GAINS, ctl._gains))
-    gains.update(acceleration_limit=7.5, jerk_limit=1000.0)  # the old defaults: one bound for every joint
-    ctl._gains = np.array([float(gains[name]) for name in old.GAINS])
-    ctl._bounds = np.ascontiguousarray(ctl._bounds[:3])  # lower, upper, velocity
-    ctl._warm_up()
-    return ctl
+    # compiled afresh (no on-disk cache for a module loaded from source this way)
+    load("_baseline_control_kernels", HERE / "baseline_control_kernels.py", ("cache=True", "cache=False"))
+    old = load("_baseline_control", HERE / "baseline_control.py",
+               ("from . import _control_kernels", "from . import _baseline_control_kernels as _control_kernels"))
+    return old.Controller(robot, task, old.ControlParams(rho=params.rho))
 
 
 def time_controller(loop, depth, qs, steps: int) -> dict:
     """Controller.step in task (no obstacle in reach) and avoid (a hand near the wrist), with
-    the per-joint limits and, interleaved step by step, with the old whole-vector kernel."""
+    the per-joint limits and, interleaved step by step, with the controller of before them."""
     robot = loop.robot
     pipe = mjca.Pipeline(robot, loop.intrinsics, loop.T_base_camera)
     results = [pipe.process(d, q) for d, q in zip(depth, qs)]
@@ -313,8 +323,9 @@ def controller_lines(ctl: dict) -> list[str]:
         "## One controller step",
         "",
         "`Controller.step` (500 Hz, the frame's forces held, a new frame every 17 steps), microseconds per call, "
-        "with the per-joint limits and, interleaved step by step in the same run, with the compiled step of before "
-        "them (`benchmarks/baseline_control_kernels.py`: the limits scaled the whole vector):",
+        "with the per-joint limits and, interleaved step by step in the same run, with the controller of before them "
+        "(`benchmarks/baseline_control.py` and `baseline_control_kernels.py`, the original commit's code: one module, "
+        "the limits scaling the whole vector):",
         "",
         "| state | median | p95 | p99 | min | before: median | ratio of medians |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
