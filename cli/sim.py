@@ -10,6 +10,7 @@ import click
 from ._errors import failure
 from ._interrupt import StopRequest, exit_if_interrupt
 from ._progress import Progress, quiet_option
+from .recordings import parameter_options
 
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
 
@@ -20,10 +21,15 @@ taken. The recording holds the inputs as a real capture would (16UC1 depth, Came
 JointState, /tf_static), mjca's outputs (/mjca/...) and the ground truth (/sim/obstacles,
 /sim/clearance), so that `mjca filter`, `replay` and `evaluate` take it like a real session.
 
+Parameters: the defaults, then the scenario's own [pipeline] and [control] tables, then
+--config FILE.toml (as for mjca filter), then the options below, each winning over the one
+before.
+
 \b
 Examples:
   mjca simulate exp1                 # -> ./exp1.mcap
   mjca simulate my_scene.toml -o runs/scene.mcap
+  mjca simulate exp2 --config params.toml --rho 0.35
   mjca evaluate exp1.mcap --json
 """
 
@@ -32,12 +38,15 @@ Examples:
 @click.argument("scenario")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, show_default=False,
               help="Output MCAP.  [default: <scenario name>.mcap in the current folder]")
+@parameter_options
 @quiet_option
-def simulate_command(scenario: str, output: Path | None, quiet: bool) -> None:
+def simulate_command(scenario: str, output: Path | None, config: Path | None, control_rate: float | None,
+                     quiet: bool, **pipeline) -> None:
     from mjca.sim.loop import simulate
-    from mjca.sim.scenario import load_scenario
+    from mjca.sim.scenario import load_scenario, with_parameters
 
-    spec = load_scenario(scenario)  # an InputError: exit 2 (main's handler)
+    # an InputError (the scenario, --config or an option): exit 2 (main's handler)
+    spec = with_parameters(load_scenario(scenario), config, pipeline, {"control_rate": control_rate})
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"
     shown = Progress("frames", quiet=quiet)
     frames = int(spec.duration / spec.camera.period) + 1  # the camera frames simulate takes

@@ -3,11 +3,19 @@ after the split of ``mjca.io`` (issue 11) must be byte-identical.
 
 The inputs are written by ``rosbags`` and ``mcap`` (tests/recording_fixtures.py) from numpy
 patterns: nothing of mjca makes them, so a change to mjca's renderer or writer cannot move them.
-The digest covers every record of the output in file order: schemas (id, name, encoding, data),
-channels (id, schema, topic, encoding, metadata), messages (channel, sequence, log and publish
-time, data bytes) and the metadata record, with the input folder's path replaced by ``<dir>``
-(the only value that depends on where the test runs) and ``urdf`` (the installed URDF's path)
-left out. What zstd makes of the chunks is not covered (the chunks' content is).
+The digest covers every record of the output, channel by channel in topic order: the channel
+(topic, encoding, metadata, and its schema's name, encoding and data), then its messages in file
+order (sequence, log and publish time, data bytes); then the metadata record. The ids and the
+interleaving of channels are left out: ``mjca filter`` now writes a frame's results when the
+frame arrives, after its latency (issue 10), so copied messages, and their channels, may come
+first in the file. In the metadata the input folder's path is replaced by ``<dir>`` (the only
+value that depends on where the test runs) and ``urdf`` (the installed URDF's path) is left out. What zstd makes of the chunks is not covered (the chunks' content is).
+
+The controller's outputs are left out (``CONTROL_OUTPUTS``): issue 10 changed them on purpose
+after the split (per-joint limits, the frame latency of ``mjca filter``, the state written with a
+frame), so the commands, the ``state`` of ``/mjca/distance`` and the control metadata are held
+by the control and session tests instead. Everything else, perception, scene, models, schemas,
+channels and the rest of the metadata, is still held to d6f42e1 byte for byte.
 
 Run as a script with the code to compare on the path, it prints the digests::
 
@@ -27,7 +35,15 @@ import numpy as np
 
 from recording_fixtures import CAMERA_FRAME, H, W, foxglove_scene, ros_scene, write_bag, write_foxglove
 
-__all__ = ["INPUTS", "output_digest", "write_inputs"]
+__all__ = ["CONTROL_OUTPUTS", "INPUTS", "output_digest", "write_inputs"]
+
+#: What the digest leaves out, as changed on purpose by issue 10 (see the module's docstring):
+#: topics, the key of /mjca/distance, and metadata keys (a trailing "." is a prefix).
+CONTROL_OUTPUTS = {
+    "topics": ("/mjca/joint_command",),
+    "distance_keys": ("state",),
+    "metadata": ("control", "control.", "latency_s"),
+}
 
 #: name -> the options of the filter run (``mjca.session.filter_recording`` keywords).
 INPUTS = {
@@ -62,24 +78,46 @@ def output_digest(path: Path, folder: Path) -> str:
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
-    h = hashlib.sha256()
     where = str(Path(folder).resolve())
+    skipped_meta = CONTROL_OUTPUTS["metadata"]
+
+    def kept_key(key: str) -> bool:
+        return key != "urdf" and not any(key == m or (m.endswith(".") and key.startswith(m)) for m in skipped_meta)
+
+    schemas: dict[int, tuple] = {}
+    channels: dict[int, tuple] = {}
+    messages: dict[str, list] = {}
+    metadata: list = []
     with open(path, "rb") as f:
         for record in StreamReader(f, emit_chunks=False).records:
             if isinstance(record, Schema):
-                item = ("schema", record.id, record.name, record.encoding, record.data.hex())
+                schemas[record.id] = ("schema", record.name, record.encoding, record.data.hex())
             elif isinstance(record, Channel):
-                item = ("channel", record.id, record.schema_id, record.topic, record.message_encoding,
-                        sorted(record.metadata.items()))
+                channels[record.id] = (record.topic, record.schema_id, record.message_encoding,
+                                       sorted(record.metadata.items()))
             elif isinstance(record, Message):
-                item = ("message", record.channel_id, record.sequence, record.log_time, record.publish_time,
-                        record.data.hex())
+                topic = channels[record.channel_id][0]
+                if topic in CONTROL_OUTPUTS["topics"]:
+                    continue
+                data = record.data
+                if topic == "/mjca/distance":
+                    message = json.loads(data)
+                    for key in CONTROL_OUTPUTS["distance_keys"]:
+                        message.pop(key, None)
+                    data = json.dumps(message, sort_keys=True).encode()
+                messages.setdefault(topic, []).append(
+                    ("message", record.sequence, record.log_time, record.publish_time, data.hex())
+                )
             elif isinstance(record, Metadata):
-                values = {k: v.replace(where, "<dir>") for k, v in record.metadata.items() if k != "urdf"}
-                item = ("metadata", record.name, sorted(values.items()))
-            else:
-                continue
+                values = {k: v.replace(where, "<dir>") for k, v in record.metadata.items() if kept_key(k)}
+                metadata.append(("metadata", record.name, sorted(values.items())))
+    h = hashlib.sha256()
+    for topic, schema_id, encoding, channel_metadata in sorted(channels.values(), key=lambda c: c[0]):
+        h.update(json.dumps(("channel", topic, encoding, channel_metadata, schemas.get(schema_id))).encode())
+        for item in messages.get(topic, []):
             h.update(json.dumps(item).encode())
+    for item in metadata:
+        h.update(json.dumps(item).encode())
     return h.hexdigest()
 
 

@@ -20,11 +20,12 @@ import pytest
 
 from output_digest import INPUTS, filter_digests
 
-#: name -> sha256 of the output of d6f42e1 (tests/output_digest.py, run by hand on that commit).
+#: name -> sha256 of the output of d6f42e1 (tests/output_digest.py, run by hand on that commit;
+#: the controller's outputs left out, as issue 10 changed them on purpose: see CONTROL_OUTPUTS).
 BEFORE_SPLIT = {
-    "ros": "008b3a3edc65a86774aa1970c7be596b7a71a2b273a9fd5aa5dd80c5f7bf4e04",
-    "ros_frame_commands": "bdb78dbb8240bee8e2234c6e84a653867eb3bf8e4905b66a98900aae36d92987",
-    "foxglove": "3773630445c79e3a2801c3d5d6c2598f2529dea6603a371dd4ca8bff006de7e7",
+    "ros": "b3372d2e6b1fd902dcad87f03a75654212b40c9b0fc0da7da9e60c858d7e563c",
+    "ros_frame_commands": "92a1c9e981350b154320986f712b15cc50206359f6d9b52d36dbabdaad014179",
+    "foxglove": "d0ac301cb29c8f6e0b4b97ee92f34db2d33d470506c3becf9e50331ab069af58",
 }
 #: The versions the digests were taken with.
 VERSIONS = {

@@ -1,3 +1,8 @@
+# mjca/control.py of commit d6f42e1 verbatim below this note: the controller of before the
+# per-joint limits and the package split (one module; the limits scale the whole joint vector).
+# benchmarks/run.py loads it as mjca._baseline_control, with its kernel module
+# baseline_control_kernels.py as mjca._baseline_control_kernels, and times it beside the
+# current Controller in one run. Not imported by mjca.
 """Motion control, SPEC section 7 (the paper's Fig. 7): forces in, joint velocity commands out.
 
 A ``Controller`` runs at the control rate (default 500 Hz). Depth frames arrive at the camera
