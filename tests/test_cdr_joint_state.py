@@ -23,7 +23,7 @@ from mjca.io import open_recording
 from mjca.io._cdr import JointState, NamesMemo, UnsupportedEncapsulation, decode_joint_state
 from mjca.io._decode import ROS_JOINT_STATE, joint_state_msg
 from mjca.io._source import BadMessage, Channel
-from mjca.io.ros2_write import ROS2_SCHEMAS, Ros2Encoder
+from mjca.io.ros2_write import ROS2_SCHEMAS, Ros2Encoder, stamp_fields
 from recording_fixtures import PANDA_JOINTS, TS, ros_scene, write_bag
 
 TYPE = "sensor_msgs/msg/JointState"
@@ -465,3 +465,56 @@ def test_recording_frames_are_the_same_with_the_generic_decoder(tmp_path, monkey
         np.testing.assert_array_equal(a.q, b.q)
         np.testing.assert_array_equal(a.qd, b.qd)
     assert fast_rec.stats.joint_states_ignored == slow_rec.stats.joint_states_ignored
+
+
+# -- the encoder ------------------------------------------------------------------------------
+
+_GENERIC_JOINT_STATE = serialize_dynamic(TYPE, ROS2_SCHEMAS[TYPE])[TYPE]
+
+
+def _generic_bytes(sec, nanosec, frame_id, names, position, velocity, effort) -> bytes:
+    """mcap_ros2's schema-driven serialiser: the oracle."""
+    return _GENERIC_JOINT_STATE({
+        "header": {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id},
+        "name": list(names),
+        "position": [float(v) for v in position],
+        "velocity": [float(v) for v in velocity],
+        "effort": [float(v) for v in effort],
+    })
+
+
+_floats = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    sec=st.integers(-(2**31), 2**31 - 1),
+    nanosec=st.integers(0, 999_999_999),
+    frame_id=st.text(max_size=7),
+    names=st.lists(st.text(max_size=13), max_size=9),
+    data=st.data(),
+)
+def test_the_encoder_writes_what_the_generic_serialiser_writes(sec, nanosec, frame_id, names, data):
+    # every length of name, frame id and sequence walks the paddings through each alignment
+    position = data.draw(st.lists(_floats, max_size=9))
+    velocity = data.draw(st.lists(_floats, max_size=9))
+    effort = data.draw(st.lists(_floats, max_size=3))
+    ours = cdr.JointStateEncoder(names, frame_id).encode(sec, nanosec, position, velocity, effort)
+    assert ours == _generic_bytes(sec, nanosec, frame_id, names, position, velocity, effort)
+
+
+def test_the_simulators_joint_states_decode_to_what_was_given():
+    rng = np.random.default_rng(3)
+    q, qd = rng.uniform(-2, 2, 7), rng.uniform(-1, 1, 7)
+    encoder = Ros2Encoder()
+    stamp = 1_700_000_000.123456789
+    data = encoder.joint_state(stamp, PANDA_JOINTS, q, qd)
+    time = stamp_fields(stamp)  # the stamp as every other message of the simulator has it
+    assert data == _generic_bytes(time["sec"], time["nanosec"], "", PANDA_JOINTS, q, qd, [])
+    decoded = decode_joint_state(data)
+    assert decoded.name == tuple(PANDA_JOINTS)
+    np.testing.assert_array_equal(decoded.position, q)
+    np.testing.assert_array_equal(decoded.velocity, qd)
+    assert len(decoded.effort) == 0
+    # no velocity given: an empty sequence, as before
+    assert len(decode_joint_state(encoder.joint_state(1.5, PANDA_JOINTS, q)).velocity) == 0

@@ -161,7 +161,12 @@ def test_debug_is_a_global_option_shown_in_help():
 
 
 def _robot_toml(tmp_path: Path, extra: str) -> Path:
-    text = ROBOT_TOML.read_text() + "\n" + extra
+    text = ROBOT_TOML.read_text()
+    if extra.startswith("[limits]"):  # the bundled file has its own [limits]: the extra one replaces it
+        head, _, rest = text.partition("[limits]\n")
+        rest = rest[rest.find("\n[") + 1:] if "\n[" in rest else ""
+        text = head + rest
+    text += "\n" + extra
     path = tmp_path / "robot.toml"
     path.write_text(text)
     return path
@@ -171,7 +176,7 @@ def _robot_toml(tmp_path: Path, extra: str) -> Path:
     "extra, key",
     [
         ("[limitz]\nvelocity = [1.0]\n", "'limitz'"),
-        ("[limits]\nvelocity = [2.0, 2.0, 2.0, 2.0, 2.5, 2.5, 2.5]\nsnap = [1.0]\n", "'snap' in [limits]"),
+        ("[limits]\nsnap = [1.0]\n", "'snap' in [limits]"),
         ("[skeleton.extra]\nx = 1\n", "'extra' in [skeleton]"),
         ("[urdf.more]\n", "'more' in [urdf]"),
     ],
@@ -184,8 +189,12 @@ def test_unknown_keys_in_a_robot_toml_name_the_key_and_the_file(tmp_path, extra,
 
 
 def test_the_limits_table_is_known(tmp_path):
-    path = _robot_toml(tmp_path, "[limits]\nacceleration = [7.5] \njerk = [1000.0]\nvelocity = [2.0]\n")
-    assert mjca.RobotConfig.from_toml(path).name == "panda"
+    path = _robot_toml(tmp_path, "[limits]\nacceleration = [7.5, 7.5, 7.5, 7.5, 9, 9, 9]\n"
+                                 "jerk = [1000.0, 1000, 1000, 1000, 1000, 1000, 1000]\nvelocity = [2.0, 2, 2, 2, 2, 2, 2.5]\n")
+    config = mjca.RobotConfig.from_toml(path)
+    assert config.name == "panda"
+    assert config.limits["acceleration"] == (7.5, 7.5, 7.5, 7.5, 9.0, 9.0, 9.0)
+    assert config.limits["velocity"][-1] == 2.5
 
 
 SCENARIO = """

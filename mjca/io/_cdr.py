@@ -1,4 +1,4 @@
-"""A dedicated decoder for ROS 2 ``sensor_msgs/msg/JointState`` in CDR (XCDR1).
+"""A dedicated decoder and encoder for ROS 2 ``sensor_msgs/msg/JointState`` in CDR (XCDR1).
 
 Robot drivers publish joint states at 500 Hz or more, so a recording holds many more of them
 than of depth images, and mcap_ros2's generic, schema-driven decoder (one Python call per
@@ -24,6 +24,9 @@ The bytes of a message (the CDR encapsulation of rmw_fastrtps, rmw_cyclonedds, r
 
 The schema check ``is_standard_joint_state`` says when a channel's ``ros2msg`` schema has this
 layout; any other JointState definition goes to the generic decoder.
+
+``JointStateEncoder`` writes the same layout (CDR_LE), for the simulator's 500 Hz joint states:
+the part after the stamp that depends only on the names is formed once.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import numpy as np
 
 __all__ = [
     "JointState",
+    "JointStateEncoder",
     "NamesMemo",
     "UnsupportedEncapsulation",
     "decode_joint_state",
@@ -259,3 +263,55 @@ def is_standard_joint_state(schema_name: str, schema_text: str) -> bool:
     """True when a ``ros2msg`` schema is the standard ``sensor_msgs/msg/JointState`` (header,
     string[] name, float64[] position, velocity, effort; comments and spacing aside)."""
     return joint_state_sec_unsigned(schema_name, schema_text) is not None
+
+
+def _cdr_string(text: str, offset: int) -> tuple[bytes, int]:
+    """A CDR string at body offset ``offset`` (aligned to 4 there): its bytes and the new offset."""
+    pad = -offset % 4
+    raw = text.encode() + b"\0"
+    out = b"\0" * pad + struct.pack("<I", len(raw)) + raw
+    return out, offset + len(out)
+
+
+class JointStateEncoder:
+    """Standard ``sensor_msgs/msg/JointState`` messages to CDR_LE bytes, the layout of the module's
+    docstring, byte for byte what mcap_ros2's generic serialiser writes (tests hold it to that).
+
+    ``names`` (the joints) and ``frame_id`` are fixed per encoder; ``encode`` takes the stamp and
+    the values (rad, rad/s, N m), each a sequence of floats (``velocity`` and ``effort`` may be
+    empty).
+    """
+
+    def __init__(self, names, frame_id: str = ""):
+        self.names = tuple(str(n) for n in names)
+        frame, offset = _cdr_string(frame_id, 8)  # after stamp.sec and stamp.nanosec
+        body = [frame, b"\0" * (-offset % 4)]
+        offset += -offset % 4
+        body.append(struct.pack("<I", len(self.names)))
+        offset += 4
+        for name in self.names:
+            raw, offset = _cdr_string(name, offset)
+            body.append(raw)
+        self._after_stamp = b"".join(body)
+        self._offset = offset  # the body offset where position begins
+
+    @staticmethod
+    def _float64s(values, offset: int) -> tuple[bytes, int]:
+        arr = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+        head = b"\0" * (-offset % 4) + struct.pack("<I", arr.size)
+        offset += len(head)
+        if arr.size:
+            head += b"\0" * (-offset % 8)
+            offset += -offset % 8
+        data = arr.tobytes()
+        return head + data, offset + len(data)
+
+    def encode(self, sec: int, nanosec: int, position, velocity=(), effort=()) -> bytes:
+        """The message's bytes (encapsulation header included) for a stamp of ``sec`` s and
+        ``nanosec`` ns; ``position``, ``velocity``, ``effort``: (n,) floats each (n may differ)."""
+        parts = [b"\x00\x01\x00\x00", struct.pack("<iI", sec, nanosec), self._after_stamp]
+        offset = self._offset
+        for values in (position, velocity, effort):
+            raw, offset = self._float64s(values, offset)
+            parts.append(raw)
+        return b"".join(parts)

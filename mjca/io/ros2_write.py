@@ -13,6 +13,7 @@ import numpy as np
 
 from ..camera import CameraIntrinsics
 from ..transforms import quaternion_from_matrix
+from ._cdr import JointStateEncoder
 
 __all__ = ["ROS2_SCHEMAS", "Ros2Encoder", "stamp_fields"]
 
@@ -79,6 +80,7 @@ class Ros2Encoder:
         self._encoders = {}
         for name, text in ROS2_SCHEMAS.items():
             self._encoders[name] = serialize_dynamic(name, text)[name]
+        self._joint_states: dict[tuple[str, ...], JointStateEncoder] = {}
 
     def encode(self, type_name: str, message: dict) -> bytes:
         return self._encoders[type_name](message)
@@ -108,14 +110,15 @@ class Ros2Encoder:
         })
 
     def joint_state(self, stamp: float, names, position, velocity=None) -> bytes:
-        """A ``sensor_msgs/msg/JointState`` (rad, rad/s)."""
-        return self.encode("sensor_msgs/msg/JointState", {
-            "header": {"stamp": stamp_fields(stamp), "frame_id": ""},
-            "name": list(names),
-            "position": [float(v) for v in position],
-            "velocity": [] if velocity is None else [float(v) for v in velocity],
-            "effort": [],
-        })
+        """A ``sensor_msgs/msg/JointState`` (rad, rad/s), through the dedicated encoder of
+        ``_cdr`` (the same bytes as ``encode``'s generic one, at a few per cent of its cost: the
+        simulator writes one per 500 Hz control step)."""
+        key = tuple(names)
+        encoder = self._joint_states.get(key)
+        if encoder is None:
+            encoder = self._joint_states[key] = JointStateEncoder(key)
+        ns = int(round(stamp * 1e9))
+        return encoder.encode(ns // 1_000_000_000, ns % 1_000_000_000, position, () if velocity is None else velocity)
 
     def tf_message(self, stamp: float, transforms: list[tuple[str, str, np.ndarray]]) -> bytes:
         """A ``tf2_msgs/msg/TFMessage`` from (parent, child, (4, 4) T_parent_child) triples."""
