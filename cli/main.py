@@ -10,6 +10,7 @@ from ._errors import failure, set_debug
 from ._interrupt import exit_if_interrupt
 from .recordings import COMMANDS
 from .sim import demo_command, simulate_command
+from .sweep import sweep_command
 
 
 class _Group(click.Group):
@@ -48,6 +49,7 @@ def main(ctx: click.Context, debug: bool) -> None:
       mjca filter session.mcap       # a recording through the pipeline -> session.mjca.mcap
       mjca replay session.mjca.mcap --plot
       mjca evaluate session.mjca.mcap --json
+      mjca sweep exp1 exp2 --set rho=0.25,0.3   # many runs in parallel -> sweep.csv
 
     Exit codes: 0 done, 1 failed (an internal error: one line; --debug shows the traceback),
     2 bad input or usage, 130 interrupted.
@@ -55,7 +57,7 @@ def main(ctx: click.Context, debug: bool) -> None:
     set_debug(ctx, debug)
 
 
-for _command in (*COMMANDS, simulate_command, demo_command):  # filter, replay, evaluate, info, ...
+for _command in (*COMMANDS, simulate_command, demo_command, sweep_command):  # filter, replay, evaluate, info, ...
     main.add_command(_command)
 
 

@@ -328,6 +328,7 @@ A truncated or damaged file is scored on its readable part (truncated = true, wi
 Examples:
   mjca evaluate session.mjca.mcap
   mjca evaluate run1.mcap run2.mcap --json > figures.json
+  mjca evaluate runs/*.mcap --workers 2        # two files at a time, the same output
 """
 
 
@@ -350,16 +351,16 @@ def _cell(value: Any) -> str:
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per file (a list for several).")
 @click.option("--rho", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
               help="Danger distance for perception_error_p95_m, m.  [default: the file's, else 0.30]")
+@click.option("--workers", type=click.IntRange(min=1), default=1,
+              help="Evaluate the files in this many worker processes (a local Dask cluster; 1: here).")
 @quiet_option
-def evaluate_command(files, as_json, rho, quiet):
-    from mjca.evaluate import evaluate_file
+def evaluate_command(files, as_json, rho, workers, quiet):
+    from mjca.batch import evaluate_files
 
-    figures = []
     with Progress("files", quiet=quiet or len(files) < 2) as shown:  # one file is quick
         shown.stage("evaluate", len(files))
-        for file in files:
-            figures.append(evaluate_file(file, rho=rho).to_dict())
-            shown.update(len(figures))
+        figures = evaluate_files(files, rho=rho, workers=min(workers, len(files)),
+                                 progress=lambda done, total: shown.update(done))
     if as_json:
         out = figures[0] if len(figures) == 1 else figures
         click.echo(json.dumps(out, indent=2, allow_nan=False))
