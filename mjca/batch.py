@@ -235,11 +235,7 @@ def sweep_tasks(
             scenario = with_parameters(base, config, pipeline, control)
             if "rho" in pipeline and "control" not in _tables_of("rho", settings):
                 # a pipeline-only rho (``pipeline.rho``) leaves the controller's as it was
-                merged = dict(scenario.control)
-                if "rho" in plain.control:
-                    merged["rho"] = plain.control["rho"]
-                else:
-                    merged.pop("rho", None)
+                merged = {**scenario.control, "rho": plain.control.get("rho", plain.pipeline.rho)}
                 scenario = dataclasses.replace(scenario, control=merged)
             _check_control(scenario)
             row = {s.name: _shown(v) for s, v in zip(settings, combination)}
