@@ -45,6 +45,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = [
+    "Cluster",
     "RESULT_SUFFIXES",
     "Setting",
     "SweepResult",
@@ -54,8 +55,10 @@ __all__ = [
     "parse_setting",
     "run_sweep",
     "run_task",
+    "check_results_path",
     "summary_figure",
     "sweep_tasks",
+    "temporary_runs_dir",
     "write_figure",
     "write_results",
 ]
@@ -277,7 +280,7 @@ def run_task(task: SweepTask) -> dict[str, Any]:
     from .control import ControlParams
     from .evaluate import evaluate_file
     from .session import filter_recording
-    from .sim.demo import _replay_difference
+    from .sim.demo import replay_difference
     from .sim.loop import simulate
 
     scenario = task.scenario
@@ -301,7 +304,7 @@ def run_task(task: SweepTask) -> dict[str, Any]:
         row.update(flatten(figures))
         row["filter.frames"] = summary.frames
         row["filter.min_distance_m"] = summary.min_distance_m
-        row["replay_difference_m"] = _replay_difference(simulated, filtered)
+        row["replay_difference_m"] = replay_difference(simulated, filtered)
         row["error"] = None
     except Exception as exc:  # a run's failure is its row, never the sweep's
         row["error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
@@ -334,7 +337,7 @@ class SweepResult:
         return sum(1 for r in self.rows if r.get("error"))
 
 
-class _Cluster:
+class Cluster:
     """A ``distributed.Client``: on a new ``LocalCluster`` of ``workers`` processes (one
     thread each), or on the scheduler at ``scheduler``. Closes what it started."""
 
@@ -383,7 +386,7 @@ def run_sweep(
     progress: Callable[[int, int, dict[str, Any]], None] | None = None,
     result: SweepResult | None = None,
 ) -> SweepResult:
-    """Run the tasks on a cluster (``_Cluster(workers, scheduler)``), as they complete.
+    """Run the tasks on a cluster (``Cluster(workers, scheduler)``), as they complete.
 
     ``progress(done, total, row)`` is called after each. An interrupt (KeyboardInterrupt, also
     raised by ``progress``) cancels the runs not finished and propagates; the finished ones
@@ -395,7 +398,7 @@ def run_sweep(
     result.total = len(tasks)
     if not tasks:
         return result
-    cluster = _Cluster(workers, scheduler)
+    cluster = Cluster(workers, scheduler)
     futures = []
     try:
         result.workers = cluster.workers
@@ -451,7 +454,7 @@ def evaluate_files(
         return out
     from distributed import as_completed
 
-    cluster = _Cluster(workers, scheduler)
+    cluster = Cluster(workers, scheduler)
     futures = []
     try:
         futures = [cluster.client.submit(_evaluate_one, f, rho, pure=False) for f in files]

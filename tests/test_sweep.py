@@ -222,3 +222,20 @@ def test_a_bare_rho_sets_both_tables_a_prefixed_one_only_its_own(tmp_path):
     assert rhos("pipeline.rho=0.22") == (0.22, 0.30)
     (task,) = sweep_tasks([tmp_path / "tiny.toml"], [parse_setting("crop_lower=[-1,-1,0.05]")], out_dir=tmp_path)
     assert task.scenario.pipeline.crop_lower == (-1, -1, 0.05) and task.settings == {"crop_lower": "[-1, -1, 0.05]"}
+
+
+def test_the_summary_figure_draws_the_worst_case_over_the_other_settings_per_scenario():
+    from mjca.batch import summary_figure
+
+    def row(scenario, rho, voxel, clearance, error=None):
+        return {"scenario": scenario, "rho": rho, "voxel_size": voxel, "min_clearance_m": clearance, "error": error}
+
+    rows = [row("a", 0.3, 0.02, 0.20), row("a", 0.3, 0.03, 0.10), row("a", 0.2, 0.02, 0.15), row("a", 0.2, 0.03, 0.17),
+            row("b", 0.2, 0.02, 0.05), row("b", 0.3, 0.02, 0.01, error="RuntimeError: x"), row("b", 0.3, 0.03, 0.07)]
+    fig = summary_figure(rows, ["rho", "voxel_size"])
+    rho_ax, voxel_ax = fig.axes
+    assert [line.get_label() for line in rho_ax.lines] == ["a", "b"]
+    a, b = rho_ax.lines
+    assert list(a.get_xdata()) == [0.2, 0.3] and list(a.get_ydata()) == [0.15, 0.10]
+    assert list(b.get_ydata()) == [0.05, 0.07]  # the failed run is left out
+    assert list(voxel_ax.lines[0].get_ydata()) == [0.15, 0.10] and rho_ax.get_xlabel() == "rho"

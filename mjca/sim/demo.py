@@ -18,7 +18,7 @@ from ..robot import Robot
 from ..transforms import look_at
 from .render import DepthRenderer, robot_meshes_base
 
-__all__ = ["DemoFrame", "demo_frame"]
+__all__ = ["DemoFrame", "demo_frame", "replay_difference", "run_demo"]
 
 
 @dataclass(frozen=True)
@@ -124,11 +124,11 @@ def run_demo(out_dir, scenarios=("exp1", "exp2"), *, progress=None) -> list[Demo
         )
         figures = evaluate_file(simulated).to_dict()
         plots = plot_session(simulated, out / f"{scenario.name}-plots")
-        runs.append(DemoRun(scenario.name, simulated, filtered, plots, figures, _replay_difference(simulated, filtered)))
+        runs.append(DemoRun(scenario.name, simulated, filtered, plots, figures, replay_difference(simulated, filtered)))
     return runs
 
 
-def _replay_difference(simulated, filtered) -> float:
+def replay_difference(simulated, filtered) -> float:
     """max |d_filtered - d_loop| over the frames both hold (matched by log time), m."""
     from ..evaluate import read_json_topic
     from ..io.schemas import TOPICS
