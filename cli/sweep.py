@@ -37,7 +37,7 @@ Examples:
   mjca sweep exp1 --set rho=0.25,0.3 --set voxel_size=0.02,0.03 -o tune.parquet
   mjca sweep my_scene.toml --set control.joint_damping=20,30,40 --keep runs/
   mjca sweep exp1 --set crop_lower=[-1,-1,0.03],[-1,-1,0.06] --workers 2
-  mjca sweep exp1 --set rho=0.2,0.3 --scheduler tcp://10.0.0.5:8786
+  mjca sweep exp1 --set rho=0.2,0.3 --scheduler tcp://sched-host:8786
 """
 
 
