@@ -173,7 +173,8 @@ class SessionSummary:
         joint_states_ignored: joint-state messages without the robot's joints, malformed or
             stamped 0. depth_mm_converted: 32FC1 frames found in mm and converted.
         truncated: the recording did not read to its end (salvaged). messages_recovered:
-            messages readable in it.
+            messages readable in it. damaged_chunks: damaged chunks skipped (a warning each,
+            naming its offset and the messages lost; the frames of every other chunk are read).
         min_distance_m: the smallest per-frame minimum distance (None: no obstacle point).
         frames_outside_workspace: frames processed without a single point inside the
             workspace crop box, the robot's own included: a camera pose that is wrong (not in
@@ -199,6 +200,7 @@ class SessionSummary:
     depth_mm_converted: int = 0
     truncated: bool = False
     messages_recovered: int = 0
+    damaged_chunks: int = 0
     min_distance_m: float | None = None
     frames_outside_workspace: int = 0
     complete: bool | None = None
@@ -502,6 +504,9 @@ class FilterSession:
                 "were readable; frames after the cut are lost"
             )
             warnings.extend(w for w in stats.warnings if w not in warnings)
+        if stats.damaged_chunks:
+            s.damaged_chunks = stats.damaged_chunks
+            warnings.extend(w for w in stats.warnings if w not in warnings and "damaged chunk" in w)
         if skipped:
             warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)})")
         if s.stamps_backwards:
@@ -558,6 +563,7 @@ class FilterSession:
             "frames_read": str(s.frames_read),
             "stamps_backwards": json.dumps(s.stamps_backwards, sort_keys=True),
             "truncated_input": "true" if s.truncated else "false",
+            "damaged_chunks": str(s.damaged_chunks),
             "messages_recovered": str(s.messages_recovered),
             "passthrough_messages": str(s.passthrough),
             "warnings": json.dumps(s.warnings),

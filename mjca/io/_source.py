@@ -3,12 +3,17 @@
 A recording is one ``.mcap`` file or a rosbag2 folder (``metadata.yaml`` + its ``.mcap``
 files). Every file is opened read-only, once per pass, and closed when the pass ends.
 
-An intact, indexed file (a summary with chunk indexes and statistics) is read through mcap's
-``SeekingReader`` in log-time order, one chunk at a time. Any other file (truncated, no summary,
-not chunked) is read front to back with mcap's ``StreamReader`` until the first error, and its
-messages pass a small reorder buffer (at most ``REORDER_MAX`` messages or ``REORDER_WINDOW_NS``
-of log time) so that they still come in log-time order; a message that the buffer could not put
-in order is counted (``ReadLog.disorder``). Memory stays bounded either way.
+An intact, indexed file (a summary with chunk indexes and statistics) is read chunk by chunk
+from its chunk index in log-time order; any other file (truncated, no summary, not chunked) is
+read front to back, and its messages pass a small reorder buffer (at most ``REORDER_MAX``
+messages or ``REORDER_WINDOW_NS`` of log time) so that they still come in log-time order; a
+message that the buffer could not put in order is counted (``ReadLog.disorder``). Memory stays
+bounded either way.
+
+Damage (``mjca.io._chunks``): every chunk's CRC is checked where the file has one; a chunk that
+does not read is skipped, with a line in ``ReadLog.problems`` naming the file, its offset and
+the messages lost per topic (from the chunk's message index), and reading goes on with the next
+chunk (the chunk index's, or in an unindexed file the next chunk record found).
 """
 
 from __future__ import annotations
@@ -22,14 +27,15 @@ from typing import Any, Callable, Iterable, Iterator
 from mcap.reader import SeekingReader
 from mcap.records import Channel as McapChannel
 from mcap.records import Message, Schema
-from mcap.stream_reader import StreamReader
+
+from ._chunks import RECORD_SIZE_LIMIT, ChunkDamaged, Damage, index_counts, indexed_messages, load_chunk, stream_records
 
 from .errors import RecordingError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 REORDER_MAX = 64
 REORDER_WINDOW_NS = 1_000_000_000
-_RECORD_SIZE_LIMIT = 2**31
+_RECORD_SIZE_LIMIT = RECORD_SIZE_LIMIT
 
 
 class BadMessage(Exception):
@@ -38,20 +44,70 @@ class BadMessage(Exception):
 
 @dataclass
 class ReadLog:
-    """What went wrong while reading one pass: truncation, corruption, disorder."""
+    """What went wrong while reading one pass: truncation, damaged chunks, disorder.
+
+    Attributes:
+        truncated: a file did not read to its end.
+        damaged: damaged stretches skipped (chunks, records).
+        messages_lost: messages known to be lost in them (from the chunk indexes).
+        disorder: messages an unindexed file held too far out of log-time order.
+        problems: one line each (a property: the damage's lines are complete once the pass ends).
+    """
 
     truncated: bool = False
-    problems: list[str] = field(default_factory=list)
     disorder: int = 0
+    damaged: int = 0
+    messages_lost: int = 0
+    _notes: list[str] = field(default_factory=list)
+    _damage: list[tuple[Path, Damage, Callable[[int], str]]] = field(default_factory=list)
 
-    def note(self, path: Path, exc: BaseException) -> None:
+    @property
+    def problems(self) -> list[str]:
+        out = list(self._notes)
+        for path, damage, topic_of in self._damage:
+            text = damage_text(path, damage, topic_of)
+            if text not in out:
+                out.append(text)
+        return out
+
+    def note(self, path: Path, exc: BaseException | str) -> None:
         self.truncated = True
-        detail = str(exc) or ("the file ends inside a record" if type(exc).__name__ == "EndOfFile" else "")
-        text = f"{path}: truncated or corrupt after the last readable message ({type(exc).__name__}" + (
-            f": {detail})" if detail else ")"
-        )
-        if text not in self.problems:
-            self.problems.append(text)
+        if isinstance(exc, str):
+            text = f"{path}: truncated or corrupt after the last readable message ({exc})"
+        else:
+            detail = str(exc) or ("the file ends inside a record" if type(exc).__name__ == "EndOfFile" else "")
+            text = f"{path}: truncated or corrupt after the last readable message ({type(exc).__name__}" + (
+                f": {detail})" if detail else ")"
+            )
+        if text not in self._notes:
+            self._notes.append(text)
+
+    def damage(self, path: Path, damage: Damage, topic_of: Callable[[int], str]) -> None:
+        """A damaged stretch of ``path``; one where reading did not go on is a truncation."""
+        if damage.resumed_at is None and damage.lost is None:
+            self.note(path, f"at offset {damage.offset}: {damage.reason}")
+            return
+        self.damaged += 1
+        self._damage.append((path, damage, topic_of))
+
+    def finish(self) -> None:
+        """Add up the messages lost (call when the pass is over)."""
+        self.messages_lost = sum(d.messages_lost or 0 for _, d, _ in self._damage)
+
+
+def damage_text(path: Path, damage: Damage, topic_of: Callable[[int], str]) -> str:
+    """One line: the file, the damaged chunk's offset, what is wrong and the messages lost."""
+    if damage.lost is None:
+        lost = "the messages in it are lost (how many is unknown: no message index)"
+    else:
+        per_topic: dict[str, int] = {}
+        for channel_id, count in damage.lost.items():
+            topic = topic_of(channel_id)
+            per_topic[topic] = per_topic.get(topic, 0) + count
+        detail = ", ".join(f"{t} {n}" for t, n in sorted(per_topic.items()) if n)
+        lost = f"{damage.messages_lost} messages lost" + (f" ({detail})" if detail else "")
+    where = "" if damage.resumed_at is None else f", reading went on at offset {damage.resumed_at}"
+    return f"{path}: damaged chunk at offset {damage.offset} skipped ({damage.reason}): {lost}{where}"
 
 
 @dataclass(eq=False)
@@ -243,6 +299,9 @@ class McapFile:
         self.start_ns: int | None = None
         self.end_ns: int | None = None
         self._channels: dict[int, Channel] = {}
+        self._chunk_indexes: list = []
+        self._size = 0
+        self.checked = False
         self._index()
 
     @property
@@ -260,7 +319,7 @@ class McapFile:
                 raise RecordingError(
                     f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)"
                 )
-            size = stream.seek(0, 2)
+            size = self._size = stream.seek(0, 2)
             tail = b""
             if size >= 2 * len(MCAP_MAGIC):
                 stream.seek(size - len(MCAP_MAGIC))
@@ -280,6 +339,7 @@ class McapFile:
 
     def _use_summary(self, summary) -> None:
         self.indexed = True
+        self._chunk_indexes = list(summary.chunk_indexes)
         for channel_id, raw in summary.channels.items():
             schema = summary.schemas.get(raw.schema_id) if raw.schema_id else None
             channel = Channel(raw.topic, raw.message_encoding, schema, dict(raw.metadata))
@@ -306,6 +366,33 @@ class McapFile:
         if log.truncated:
             self.truncated = True
         self.problems.extend(log.problems)
+        self.checked = True
+
+    def _topic_of(self, channel_id: int) -> str:
+        channel = self._channels.get(channel_id)
+        return channel.topic if channel is not None else f"channel {channel_id}"
+
+    def check_chunks(self) -> None:
+        """Read every chunk of an indexed file (its CRC checked) and note the damaged ones in
+        ``problems``, their messages taken off ``counts`` (an unindexed file was read through
+        when it was opened)."""
+        if self.checked:
+            return
+        self.checked = True
+        log = ReadLog()
+        with open(self.path, "rb") as stream:
+            for index in self._chunk_indexes:
+                try:
+                    load_chunk(stream, index, self._size)
+                except ChunkDamaged as exc:
+                    damage = Damage(index.chunk_start_offset, str(exc), index_counts(stream, index, self._size))
+                    damage.resumed_at = index.chunk_start_offset + index.chunk_length
+                    log.damage(self.path, damage, self._topic_of)
+                    for channel_id, count in (damage.lost or {}).items():
+                        topic = self._topic_of(channel_id)
+                        if topic in self.counts:
+                            self.counts[topic] = max(0, self.counts[topic] - count)
+        self.problems.extend(p for p in log.problems if p not in self.problems)
 
     def messages(self, topics: set[str] | None, log: ReadLog) -> Iterator[tuple[Channel, Message]]:
         """(channel, message) of ``topics`` (None: all) in log-time order, until the end or an error."""
@@ -316,55 +403,58 @@ class McapFile:
         return _reorder(self._stream(topics, log), log)
 
     def _indexed(self, topics: set[str] | None, log: ReadLog) -> Iterator[tuple[Channel, Message]]:
-        with open(self.path, "rb") as stream:
-            reader = SeekingReader(stream, record_size_limit=_RECORD_SIZE_LIMIT)
-            iterator = reader.iter_messages(topics=None if topics is None else sorted(topics), log_time_order=True)
-            while True:
-                try:
-                    _schema, raw, message = next(iterator)
-                except StopIteration:
-                    return
-                except Exception as exc:  # a corrupt chunk: stop there, as for a truncated file
-                    log.note(self.path, exc)
-                    return
-                channel = self._channels.get(raw.id)
-                if channel is None:
-                    continue
-                yield channel, message
+        ids = None if topics is None else {i for i, c in self._channels.items() if c.topic in topics}
+        ends = {c.chunk_start_offset: c.chunk_start_offset + c.chunk_length for c in self._chunk_indexes}
+
+        def on_damage(damage: Damage) -> None:
+            damage.resumed_at = ends.get(damage.offset)
+            log.damage(self.path, damage, self._topic_of)
+
+        try:
+            with open(self.path, "rb") as stream:
+                for message in indexed_messages(stream, self._chunk_indexes, ids, self._size, on_damage):
+                    channel = self._channels.get(message.channel_id)
+                    if channel is not None:
+                        yield channel, message
+        finally:
+            log.finish()
 
     def _stream(
         self, topics: set[str] | None, log: ReadLog, channels_out: dict[str, Channel] | None = None
     ) -> Iterator[tuple[Channel, Message]]:
-        """Messages in file order, front to back, stopping quietly (noted in ``log``) at the
-        first unreadable record: what a truncated file still holds."""
+        """Messages in file order, front to back, damaged chunks skipped and the end of what
+        is readable noted in ``log``: what a truncated or damaged file still holds."""
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
-        with open(self.path, "rb") as stream:
-            records = StreamReader(stream, record_size_limit=_RECORD_SIZE_LIMIT).records
-            while True:
-                try:
-                    record = next(records)
-                except StopIteration:
-                    return
-                except Exception as exc:  # truncated or corrupt: keep what was read
-                    log.note(self.path, exc)
-                    return
-                if isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is None or (topics is not None and channel.topic not in topics):
-                        continue
-                    yield channel, record
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, McapChannel):
-                    old = channels.get(record.id)
-                    if old is not None and old.topic == record.topic:
-                        continue
-                    schema = schemas.get(record.schema_id) if record.schema_id else None
-                    channel = Channel(record.topic, record.message_encoding, schema, dict(record.metadata))
-                    channels[record.id] = channel
-                    if channels_out is not None:
-                        channels_out.setdefault(record.topic, channel)
+
+        def topic_of(channel_id: int) -> str:
+            channel = channels.get(channel_id) or self._channels.get(channel_id)
+            return channel.topic if channel is not None else f"channel {channel_id}"
+
+        try:
+            with open(self.path, "rb") as stream:
+                size = stream.seek(0, 2)
+                on_damage = lambda damage: log.damage(self.path, damage, topic_of)  # noqa: E731
+                for record in stream_records(stream, size, on_damage):
+                    if isinstance(record, Message):
+                        channel = channels.get(record.channel_id)
+                        if channel is None or (topics is not None and channel.topic not in topics):
+                            continue
+                        yield channel, record
+                    elif isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, McapChannel):
+                        old = channels.get(record.id)
+                        if old is not None and old.topic == record.topic:
+                            continue
+                        schema = schemas.get(record.schema_id) if record.schema_id else None
+                        channel = Channel(record.topic, record.message_encoding, schema, dict(record.metadata))
+                        channels[record.id] = channel
+                        self._channels.setdefault(record.id, channel)
+                        if channels_out is not None:
+                            channels_out.setdefault(record.topic, channel)
+        finally:
+            log.finish()
 
 
 def _reorder(items: Iterable[tuple[Channel, Message]], log: ReadLog) -> Iterator[tuple[Channel, Message]]:

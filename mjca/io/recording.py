@@ -149,7 +149,8 @@ def info(
     """``RecordingInfo`` of a recording; roles that cannot be resolved carry their error instead
     of raising it. A file that is not a recording still raises ``RecordingError``."""
     rec = Recording(
-        path, depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic, strict=False
+        path, depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic, strict=False,
+        check_chunks=True,
     )
     return rec.info()
 
@@ -176,9 +177,16 @@ class Recording(TopicRoles):
         camera_info_topic: str | None = None,
         joints_topic: str | None = None,
         strict: bool = True,
+        check_chunks: bool = False,
     ):
         self.path = Path(path)
         self._files = [McapFile(p) for p in find_mcap_files(self.path)]
+        if check_chunks:  # every chunk read and its CRC checked now (``info``): damage shows
+            for file in self._files:
+                file.check_chunks()
+        self.damaged_chunks = sum(
+            1 for f in self._files for p in f.problems if ": damaged chunk at offset " in p
+        )
         self.files = tuple(f.path for f in self._files)
         self._problems: list[str] = [p for f in self._files for p in f.problems]
         self.truncated = any(f.truncated for f in self._files)
@@ -278,6 +286,7 @@ class Recording(TopicRoles):
             truncated=self.truncated,
             messages_recovered=self.messages_recovered,
             warnings=tuple(self._problems),
+            damaged_chunks=self.damaged_chunks,
         )
 
     def __repr__(self) -> str:
@@ -526,6 +535,8 @@ class Recording(TopicRoles):
         finally:
             stats.truncated = stats.truncated or log.truncated
             stats.log_time_disorder += log.disorder
+            stats.damaged_chunks += log.damaged
+            stats.messages_lost += log.messages_lost
             stats.warnings.extend(p for p in log.problems if p not in stats.warnings)
 
     # ------------------------------------------------------------------ passthrough

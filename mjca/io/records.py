@@ -45,7 +45,9 @@ class RecordingStats:
         log_time_disorder: messages an unindexed file held too far out of log-time order.
         truncated: the recording did not read to its end (a warning: what was readable is used).
         messages_recovered: messages readable in the recording (all of them, unless truncated).
-        warnings: one line each, e.g. where a file was cut.
+        damaged_chunks: damaged chunks (or records) skipped; reading went on after each.
+        messages_lost: messages known to be lost in them (from the chunk indexes).
+        warnings: one line each, e.g. where a file was cut, each damaged chunk's offset.
     """
 
     frames_read: int = 0
@@ -58,6 +60,8 @@ class RecordingStats:
     log_time_disorder: int = 0
     truncated: bool = False
     messages_recovered: int = 0
+    damaged_chunks: int = 0
+    messages_lost: int = 0
     warnings: list[str] = field(default_factory=list)
 
     def skip(self, reason: str) -> None:
@@ -127,6 +131,7 @@ class RecordingInfo:
     truncated: bool
     messages_recovered: int
     warnings: tuple[str, ...]
+    damaged_chunks: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)

@@ -1,0 +1,208 @@
+"""Damaged recordings, impossible inputs and signals, end to end through ``mjca``.
+
+Every recording is written here by ``rosbags`` (``session_fixtures.demo_messages``), then,
+where a case needs chunk CRCs and many chunks, rewritten by ``mcap``'s own writer (small
+chunks, CRCs on), and damaged byte by byte. Each case checks its exit code, its one line
+(naming the file, topic, field or offset) and its output; every output must pass the ``mcap``
+library's CRC-checking reader.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap.stream_reader import breakup_chunk, StreamReader
+from mcap.records import Chunk, Message
+
+from mjca.evaluate import read_metadata
+from mjca_cli.main import main
+from recording_fixtures import write_bag
+from session_fixtures import DEPTH_TOPIC, demo_messages
+
+FAST = ["--robot-meshes", "none"]
+N_FRAMES = 30
+
+
+def run(*args):
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert "Traceback" not in result.output, result.output
+    return result
+
+
+def error_line(result, code, *words) -> str:
+    assert result.exit_code == code, result.output
+    errors = [line for line in result.stderr.splitlines() if line.startswith("Error:")]
+    assert len(errors) == 1, result.stderr
+    for word in words:
+        assert word in errors[0], errors[0]
+    return errors[0]
+
+
+def valid_mcap(path: Path) -> int:
+    """Messages in ``path``, read by mcap's own reader with every CRC checked."""
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        n = sum(1 for _ in reader.iter_messages())
+    with open(path, "rb") as stream:  # the data section's CRC, front to back
+        n_stream = sum(1 for r in StreamReader(stream, validate_crcs=True).records if isinstance(r, Message))
+    assert n == n_stream
+    return n
+
+
+def frame_stamps(path: Path) -> list[int]:
+    """The header stamps (ms: the output's stamps went through float seconds) of the frames in an mjca output, read by mcap and json."""
+    with open(path, "rb") as stream:
+        texts = [m.data for _, _, m in make_reader(stream).iter_messages(topics=["/mjca/distance"])]
+    return [round(((t := json.loads(x)["timestamp"])["sec"] * 10**9 + t["nsec"]) / 1e6) for x in texts]
+
+
+def rewrite(src: Path, dst: Path, chunk_size: int = 40_000, compression: str = "zstd") -> Path:
+    """``src`` rewritten by mcap's writer: small chunks, with CRCs (rosbags writes none)."""
+    from mcap.writer import CompressionType, Writer
+
+    kind = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
+    with open(src, "rb") as stream, open(dst, "wb") as out:
+        writer = Writer(out, chunk_size=chunk_size, compression=kind)
+        writer.start(profile="ros2", library="test")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                )
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    return dst
+
+
+def chunk_indexes(path: Path):
+    with open(path, "rb") as stream:
+        return sorted(make_reader(stream).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+def chunk_messages(path: Path, index) -> list[tuple[str, int]]:
+    """(topic, log_time) of the messages in one intact chunk, by mcap's own code."""
+    with open(path, "rb") as stream:
+        topics = {i: c.topic for i, c in make_reader(stream).get_summary().channels.items()}
+        stream.seek(index.chunk_start_offset)
+        records = list(StreamReader(stream, skip_magic=True, emit_chunks=True).records)[:1]
+    assert isinstance(records[0], Chunk)
+    return [(topics[r.channel_id], r.log_time) for r in breakup_chunk(records[0], validate_crc=True)
+            if isinstance(r, Message)]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory, panda):
+    bag = demo_messages(panda, N_FRAMES, sim=False)
+    folder = tmp_path_factory.mktemp("damage")
+    path = write_bag(folder / "session", bag.messages)
+    crc = rewrite(path, folder / "crc.mcap")
+    return bag, path, crc
+
+
+def expected_frames(bag, lost: list[tuple[str, int]]) -> set[int]:
+    """The stamps (ms) of the frames that can be processed when ``lost`` messages are gone: every
+    depth frame not lost whose joint states either side (within 50 ms) are not lost either."""
+    lost_images = {t - 8_000_000 for topic, t in lost if topic == DEPTH_TOPIC}
+    lost_states = {t - 1_000_000 for topic, t in lost if topic == "/joint_states"}
+    states = sorted(t - 1_000_000 for topic, t, _ in bag.messages if topic == "/joint_states")
+    states = [t for t in states if t not in lost_states]
+    out = set()
+    for stamp in bag.stamps:
+        if stamp in lost_images:
+            continue
+        before = [t for t in states if t <= stamp]
+        after = [t for t in states if t >= stamp]
+        if before and after and stamp - before[-1] <= 50_000_000 and after[0] - stamp <= 50_000_000:
+            out.add(round(stamp / 1e6))
+    return out
+
+
+# ----------------------------------------------------------------------------- 1, 2: damaged chunks
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_a_damaged_middle_chunk_costs_only_its_own_frames(demo, tmp_path, compression):
+    bag, path, _ = demo
+    source = rewrite(path, tmp_path / "crc.mcap", compression=compression)
+    indexes = chunk_indexes(source)
+    assert len(indexes) >= 5
+    middle = indexes[len(indexes) // 2]
+    lost = chunk_messages(source, middle)
+    assert any(topic == DEPTH_TOPIC for topic, _ in lost)
+    data = bytearray(source.read_bytes())
+    data[middle.chunk_start_offset + middle.chunk_length - 300] ^= 0x01  # one bit of the chunk's data
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    before = hashlib.sha256(data).hexdigest()
+
+    out = tmp_path / "out.mcap"
+    result = run("filter", damaged, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    warning = [line for line in result.stderr.splitlines() if "damaged chunk" in line]
+    assert len(warning) == 1, result.stderr
+    assert str(damaged) in warning[0] and f"offset {middle.chunk_start_offset}" in warning[0]
+    assert f"{len(lost)} messages lost" in warning[0]
+    if compression == "none":
+        assert "CRC" in warning[0]
+    assert hashlib.sha256(damaged.read_bytes()).hexdigest() == before  # the input is never modified
+    # every frame outside the damaged chunk is processed
+    want = expected_frames(bag, lost)
+    assert len(want) >= N_FRAMES - sum(t == DEPTH_TOPIC for t, _ in lost) - 1
+    assert set(frame_stamps(out)) == want
+    valid_mcap(out)
+    meta = read_metadata(out)
+    assert meta["complete"] == "true" and meta["damaged_chunks"] == "1"
+
+    info = run("info", damaged)
+    assert info.exit_code == 0
+    assert any(f"damaged chunk at offset {middle.chunk_start_offset}" in line for line in info.stderr.splitlines())
+    depth_row = [line for line in info.stdout.splitlines() if line.startswith(DEPTH_TOPIC)]
+    assert f" {N_FRAMES - sum(t == DEPTH_TOPIC for t, _ in lost)} " in depth_row[0]
+
+
+def test_a_damaged_chunk_length_in_an_unindexed_file_is_scanned_past(demo, tmp_path):
+    bag, _, source = demo
+    indexes = chunk_indexes(source)
+    middle, last = indexes[len(indexes) // 2], indexes[-1]
+    lost = chunk_messages(source, middle)
+    data = bytearray(source.read_bytes())[: last.chunk_start_offset + last.chunk_length + 3]  # no summary
+    struct.pack_into("<Q", data, middle.chunk_start_offset + 1, 2**40)  # the chunk's length: garbage
+    damaged = tmp_path / "cut.mcap"
+    damaged.write_bytes(bytes(data))
+    out = tmp_path / "out.mcap"
+    result = run("filter", damaged, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    warning = [line for line in result.stderr.splitlines() if "damaged chunk" in line]
+    assert len(warning) == 1 and f"offset {middle.chunk_start_offset}" in warning[0], result.stderr
+    assert f"reading went on at offset {indexes[len(indexes) // 2 + 1].chunk_start_offset}" in warning[0]
+    assert set(frame_stamps(out)) == expected_frames(bag, lost)
+    valid_mcap(out)
+
+
+def test_an_indexed_file_whose_chunk_index_points_at_garbage(demo, tmp_path):
+    bag, _, source = demo
+    indexes = chunk_indexes(source)
+    target = indexes[-2]
+    lost = chunk_messages(source, target)
+    data = bytearray(source.read_bytes())
+    data[target.chunk_start_offset] = 0x42  # the chunk's opcode
+    damaged = tmp_path / "bad-opcode.mcap"
+    damaged.write_bytes(bytes(data))
+    out = tmp_path / "out.mcap"
+    result = run("filter", damaged, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    warning = [line for line in result.stderr.splitlines() if "damaged chunk" in line]
+    assert f"offset {target.chunk_start_offset}" in warning[0] and "opcode 0x42" in warning[0], result.stderr
+    assert set(frame_stamps(out)) == expected_frames(bag, lost)
+    valid_mcap(out)
