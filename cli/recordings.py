@@ -178,8 +178,11 @@ second Ctrl-C stops at once).
               help="Write every control step's command, or the one at each frame.")
 @click.option("--robot-meshes", type=click.Choice(["visual", "collision", "none"]), default="visual",
               help="Robot models in the output for Foxglove.")
+@click.option("--joint-limit-tolerance", type=click.FloatRange(min=0), default=0.1,
+              help="A joint state this far beyond the URDF's position limits, rad (m), is still taken; "
+                   "a frame farther out is skipped (joint_limits).")
 def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
-                   intrinsics, config, control_rate, commands, robot_meshes, **pipeline):
+                   intrinsics, config, control_rate, commands, robot_meshes, joint_limit_tolerance, **pipeline):
     from mjca.session import FilterSession, session_params
 
     try:
@@ -188,6 +191,7 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
             recording, output, robot=robot_name, params=params, control_params=control,
             depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic,
             intrinsics=intrinsics, camera_pose=camera_pose, commands=commands, robot_meshes=robot_meshes,
+            joint_limit_tolerance=joint_limit_tolerance,
         )
     except BaseException as exc:
         exit_if_interrupt(exc, "interrupted before any frame was written")
@@ -226,15 +230,10 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
         raise failure(exc, f"processing failed after {s.frames} frames", kept()) from None
     for warning in s.warnings:
         _warn(warning)
-    if s.frames == 0:
-        raise BadInput(
-            f"{s.input}: no frame could be processed of {s.frames_read} read "
-            f"(skipped: {_counts(s.frames_skipped)}); {s.output} holds no frames"
-        )
     rate = s.frames_per_second
     distance = "no obstacle point" if s.min_distance_m is None else f"minimum distance {s.min_distance_m:.4f} m"
     click.echo(
-        f"wrote {s.output}: {s.frames} frames ({s.skipped} skipped), {s.commands} commands, "
+        f"wrote {s.output}: {s.frames} frames ({s.skipped_text}), {s.commands} commands, "
         f"{s.passthrough} /sim messages copied; {distance}; "
         f"{s.elapsed_s:.1f} s" + (f", {rate:.1f} frames/s" if rate else "")
     )

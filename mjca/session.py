@@ -22,8 +22,14 @@ Choices:
 - **Stamps**: a frame whose stamp is not after the previous processed frame's (out of order,
   or repeated) is skipped and counted (``stamp_out_of_order``): the controller's time cannot
   go back. The reader's own count of backwards header stamps per topic is reported too.
-- **Size**: a depth frame whose size differs from the intrinsics' is bad input
-  (``RecordingError``), not a skip: every frame after it would differ too.
+- **Per-frame defects skip, never abort**: a frame whose size differs from the intrinsics'
+  (``size_mismatch``), whose joint state is outside the URDF's position limits by more than
+  ``joint_limit_tolerance`` (``joint_limits``; NaN never reaches here), or that the reader
+  skips (``bad_image``, ``bad_encoding``, ...) is counted per reason (``frames_skipped``) and
+  the first of each reason kept with its stamp and a one-line detail (``frames_skipped_first``).
+- **No empty output**: where no frame could be processed, ``run`` writes nothing (a file
+  already at the output path is left as it was) and raises ``RecordingError`` naming the
+  reasons and the first skipped frame.
 - **Streaming**: frames and passthrough messages are read in two concurrent passes and
   interleaved by log time; nothing is kept per frame, so memory stays bounded.
 
@@ -53,7 +59,7 @@ from .camera import CameraIntrinsics
 from .control import ControlParams, Controller, HoldTask
 from .errors import InputError, OutputPathError
 from .io import RecordingError, SessionWriter, check_output_path, load_camera_pose, load_intrinsics, open_recording
-from .io.records import RawMessage
+from .io.records import RawMessage, note_skip
 from .io.schemas import PASSTHROUGH_PREFIX
 from .params import PipelineParams, dataclass_from_table, load_toml_table
 from .pipeline import Pipeline
@@ -80,6 +86,13 @@ PASSTHROUGH_WAITING = 4096
 COMMAND_MODES = ("step", "frame")
 #: The skip reason of a frame whose stamp is not after the previous frame's.
 OUT_OF_ORDER = "stamp_out_of_order"
+#: The skip reason of a frame whose size is not the intrinsics'.
+SIZE_MISMATCH = "size_mismatch"
+#: The skip reason of a frame whose joint state is outside the URDF's limits (+ the tolerance).
+JOINT_LIMITS = "joint_limits"
+#: Default ``joint_limit_tolerance``: rad (m for a prismatic joint) beyond the URDF's limits
+#: that a recorded joint state may be (encoder noise, a joint resting on its stop).
+JOINT_LIMIT_TOLERANCE = 0.1
 
 Progress = Callable[[int, int], None]
 
@@ -167,7 +180,10 @@ class SessionSummary:
         depth_messages: messages on the depth topic (readable ones, for a truncated file).
         frames_read: depth messages read. frames: frames processed and written.
         frames_skipped: reason -> count (the reader's ``zero_stamp``, ``no_joint_state``,
-            ``bad_image``, ``empty_depth``, and ``stamp_out_of_order``).
+            ``bad_image``, ``bad_encoding``, ``empty_depth``, and ``stamp_out_of_order``,
+            ``size_mismatch``, ``joint_limits``).
+        frames_skipped_first: reason -> the first frame skipped for it, ``{"stamp": s or
+            None, "detail": one line}``.
         commands: joint velocity commands written. passthrough: ``/sim/...`` messages copied.
         stamps_backwards: topic -> header stamps earlier than the topic's previous one.
         joint_states_ignored: joint-state messages without the robot's joints, malformed or
@@ -193,6 +209,7 @@ class SessionSummary:
     frames_read: int = 0
     frames: int = 0
     frames_skipped: dict[str, int] = field(default_factory=dict)
+    frames_skipped_first: dict[str, dict[str, Any]] = field(default_factory=dict)
     commands: int = 0
     passthrough: int = 0
     stamps_backwards: dict[str, int] = field(default_factory=dict)
@@ -211,6 +228,21 @@ class SessionSummary:
     @property
     def skipped(self) -> int:
         return sum(self.frames_skipped.values())
+
+    @property
+    def first_skip(self) -> str:
+        """The first skipped frame of the most frequent reason, on one line ("" when none)."""
+        if not self.frames_skipped:
+            return ""
+        reason = max(sorted(self.frames_skipped), key=lambda r: self.frames_skipped[r])
+        first = self.frames_skipped_first.get(reason, {})
+        at = "" if first.get("stamp") is None else f" at {first['stamp']:.3f} s"
+        return f"{reason}{at}" + (f": {first['detail']}" if first.get("detail") else "")
+
+    @property
+    def skipped_text(self) -> str:
+        """``"N skipped"``, with the first example where there are any."""
+        return f"{self.skipped} skipped" + (f", first {self.first_skip}" if self.skipped else "")
 
     @property
     def frames_per_second(self) -> float | None:
@@ -249,6 +281,8 @@ class FilterSession:
         commands: "step" (every control step's command) or "frame" (one per frame).
         robot_meshes: the robot's models in the output: "visual", "collision" or "none".
         passthrough_prefix: topics copied through unchanged (default "/sim/").
+        joint_limit_tolerance: rad (m for a prismatic joint, >= 0) a joint state may be beyond
+            the URDF's position limits; a frame farther out is skipped (``joint_limits``).
     """
 
     def __init__(
@@ -267,6 +301,7 @@ class FilterSession:
         commands: str = "step",
         robot_meshes: str = "visual",
         passthrough_prefix: str = PASSTHROUGH_PREFIX,
+        joint_limit_tolerance: float = JOINT_LIMIT_TOLERANCE,
     ):
         if commands not in COMMAND_MODES:
             raise InputError(f"commands must be one of {', '.join(COMMAND_MODES)}, got {commands!r}")
@@ -283,6 +318,10 @@ class FilterSession:
         self.commands = commands
         self.robot_meshes = robot_meshes
         self.passthrough_prefix = str(passthrough_prefix)
+        tol = joint_limit_tolerance
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol < 0:
+            raise InputError(f"joint_limit_tolerance must be a finite number >= 0, got {tol!r}")
+        self.joint_limit_tolerance = float(tol)
 
         self.recording_path = Path(os.fspath(recording))
         self.output_path = check_output_path(default_output_path(recording) if output is None else output)
@@ -393,7 +432,30 @@ class FilterSession:
         last_stamp: float | None = None
         previous = None  # the previous frame: (q, stamp)
         skipped_here: dict[str, int] = {}
+        first_here: dict[str, dict[str, Any]] = {}
         min_distance = math.inf
+        lower = robot.lower - self.joint_limit_tolerance
+        upper = robot.upper + self.joint_limit_tolerance
+        size = (self.intrinsics.height, self.intrinsics.width)
+
+        def defect(frame) -> tuple[str, str] | None:
+            """(reason, detail) of a frame that cannot be processed, or None."""
+            if frame.depth.shape != size:
+                return SIZE_MISMATCH, (
+                    f"{rec.path}: depth topic {summary.topics['depth']!r}: frame {frame.index} is "
+                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}, the intrinsics ({self.intrinsics_source}) "
+                    f"are for {size[1]}x{size[0]}"
+                )
+            bad = np.flatnonzero((frame.q < lower) | (frame.q > upper))
+            if bad.size:
+                j = int(bad[0])
+                return JOINT_LIMITS, (
+                    f"{rec.path}: joint-state topic {summary.topics['joints']!r}: frame {frame.index}: "
+                    f"{names[j]} = {frame.q[j]:.6g}, outside its URDF limits [{robot.lower[j]:.6g}, "
+                    f"{robot.upper[j]:.6g}] by more than joint_limit_tolerance {self.joint_limit_tolerance:g}"
+                    + (f" ({bad.size} joints out)" if bad.size > 1 else "")
+                )
+            return None
 
         try:
             writer = SessionWriter(
@@ -418,16 +480,16 @@ class FilterSession:
                 try:
                     for frame in self._frames:
                         stamp_ns, stamp = frame.stamp_ns, frame.stamp
+                        problem = None
                         if last_step_ns is not None and (stamp_ns <= last_step_ns or stamp <= last_stamp):
-                            skipped_here[OUT_OF_ORDER] = skipped_here.get(OUT_OF_ORDER, 0) + 1
+                            problem = OUT_OF_ORDER, (
+                                f"frame {frame.index}: stamp {stamp:.6f} s, not after the previous frame's "
+                                f"{last_stamp:.6f} s")
                         else:
-                            if frame.depth.shape != (self.intrinsics.height, self.intrinsics.width):
-                                raise RecordingError(
-                                    f"{rec.path}: depth topic {summary.topics['depth']!r}: frame {frame.index} is "
-                                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}, the intrinsics "
-                                    f"({self.intrinsics_source}) are for "
-                                    f"{self.intrinsics.width}x{self.intrinsics.height}"
-                                )
+                            problem = defect(frame)
+                        if problem is not None:
+                            note_skip(skipped_here, first_here, problem[0], stamp_ns, problem[1])
+                        else:
                             copy_through(writer, frame.log_time_ns)
                             tick = time.perf_counter()
                             result = self.pipeline.process(frame.depth, frame.q, stamp)
@@ -470,9 +532,11 @@ class FilterSession:
                     summary.frames_read = stats.frames_read
                     if progress is not None:
                         progress(stats.frames_read, max(total, stats.frames_read))
+                    if summary.frames == 0:
+                        raise RecordingError(self._nothing_processed(stats, skipped_here, first_here))
                 finally:
                     self._frames.close()
-                    self._collect(stats, skipped_here)
+                    self._collect(stats, skipped_here, first_here)
                     if not writer.closed:
                         writer.update_metadata(self._final_metadata())
             summary.complete = writer.complete
@@ -485,12 +549,19 @@ class FilterSession:
 
     # -- internals ----------------------------------------------------------------------------
 
-    def _collect(self, stats, skipped_here: Mapping[str, int]) -> None:
+    def _nothing_processed(self, stats, skipped_here: Mapping[str, int], first_here: Mapping[str, dict]) -> str:
+        self._collect(stats, skipped_here, first_here)
+        s = self.summary
+        why = f" (skipped: {_counts(s.frames_skipped)}; first {s.first_skip})" if s.frames_skipped else ""
+        return f"{self.recording_path}: no frame could be processed of {s.frames_read} read{why}"
+
+    def _collect(self, stats, skipped_here: Mapping[str, int], first_here: Mapping[str, dict] | None = None) -> None:
         s = self.summary
         skipped = dict(stats.skipped)
         for reason, count in skipped_here.items():
             skipped[reason] = skipped.get(reason, 0) + count
         s.frames_skipped = skipped
+        s.frames_skipped_first = {**stats.skipped_first, **(first_here or {})}
         s.frames_read = stats.frames_read
         s.stamps_backwards = dict(stats.stamps_backwards)
         s.joint_states_ignored = stats.joint_states_ignored
@@ -508,7 +579,7 @@ class FilterSession:
             s.damaged_chunks = stats.damaged_chunks
             warnings.extend(w for w in stats.warnings if w not in warnings and "damaged chunk" in w)
         if skipped:
-            warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)})")
+            warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)}); first {s.first_skip}")
         if s.stamps_backwards:
             warnings.append(f"header stamps going backwards: {_counts(s.stamps_backwards)}")
         if stats.log_time_disorder:
@@ -542,6 +613,7 @@ class FilterSession:
         return {
             "rho": repr(self.params.rho),
             "max_state_age": repr(self.params.max_state_age),
+            "joint_limit_tolerance": repr(self.joint_limit_tolerance),
             "depth_topic": t["depth"] or "",
             "camera_info_topic": t["camera_info"] or "",
             "joints_topic": t["joints"] or "",
@@ -560,6 +632,7 @@ class FilterSession:
         s = self.summary
         return {
             "frames_skipped": json.dumps(s.frames_skipped, sort_keys=True),
+            "frames_skipped_first": json.dumps(s.frames_skipped_first, sort_keys=True),
             "frames_read": str(s.frames_read),
             "stamps_backwards": json.dumps(s.stamps_backwards, sort_keys=True),
             "truncated_input": "true" if s.truncated else "false",

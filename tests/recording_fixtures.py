@@ -23,6 +23,9 @@ TS = get_typestore(Stores.ROS2_HUMBLE)
 _T = TS.types
 
 PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+# the Panda URDF's position limits, rad (a little inside), so that mjca filter takes every state
+PANDA_LOWER = np.array([-2.8, -1.7, -2.8, -3.0, -2.8, 0.0, -2.8])
+PANDA_UPPER = np.array([2.8, 1.7, 2.8, -0.1, 2.8, 3.7, 2.8])
 T0_NS = 1_700_000_000 * 10**9 + 123_000_000
 IMAGE_PERIOD_NS = 33_333_333
 STATE_PERIOD_NS = 10_000_000
@@ -201,7 +204,7 @@ def ros_scene(
             scene.messages.append((info_topic, stamp + 8_000_000, info))
     n_states = int((n_images * IMAGE_PERIOD_NS + 100_000_000) // STATE_PERIOD_NS)
     stamps = T0_NS - 50_000_000 + STATE_PERIOD_NS * np.arange(n_states, dtype=np.int64)
-    states = rng.uniform(-2.0, 2.0, size=(n_states, 7))
+    states = rng.uniform(PANDA_LOWER, PANDA_UPPER, size=(n_states, 7))  # inside the URDF's limits
     velocities = rng.uniform(-1.0, 1.0, size=(n_states, 7))
     order = rng.permutation(7)  # the names in the message, shuffled against the robot's
     keep = [k for k, s in enumerate(stamps) if not (drop_states and drop_states(int(s)))]

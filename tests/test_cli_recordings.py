@@ -310,7 +310,7 @@ def test_unsupported_image_encoding(tmp_path, panda):
                    "'mono16'", DEPTH_TOPIC)
 
 
-def test_unsupported_encoding_mid_way_keeps_the_frames_done(tmp_path, panda):
+def test_unsupported_encoding_mid_way_skips_that_frame_only(tmp_path, panda):
     messages, k = [], 0
     for topic, t, msg in demo_messages(panda, 4).messages:
         if topic == DEPTH_TOPIC:
@@ -320,9 +320,14 @@ def test_unsupported_encoding_mid_way_keeps_the_frames_done(tmp_path, panda):
             k += 1
         messages.append((topic, t, msg))
     path = write_bag(tmp_path / "midway", messages)
-    line = one_line_error(run("filter", path, *FAST), 2, "mono16", "keeps the 2 frames")
-    assert "complete = false" in line
-    assert read_metadata(tmp_path / "midway" / "midway.mjca.mcap")["complete"] == "false"
+    result = run("filter", path, *FAST)
+    assert result.exit_code == 0, result.output
+    assert "3 frames (1 skipped, first bad_encoding at 1700000000.567 s: frame 2: " in result.stdout
+    assert "'mono16'" in result.stdout
+    meta = read_metadata(tmp_path / "midway" / "midway.mjca.mcap")
+    assert meta["complete"] == "true" and json.loads(meta["frames_skipped"]) == {"bad_encoding": 1}
+    first = json.loads(meta["frames_skipped_first"])["bad_encoding"]
+    assert first["stamp"] == pytest.approx(1700000000.5 + 2 * 0.033333333) and "mono16" in first["detail"]
 
 
 def test_no_camera_info_needs_intrinsics(tmp_path, panda):
@@ -378,7 +383,7 @@ def test_empty_depth_frames(tmp_path, panda):
     result = run("filter", some.folder, *FAST)
     assert result.exit_code == 0, result.output
     assert "warning: 1 of 3 frames skipped (empty_depth 1)" in result.stderr
-    assert "2 frames (1 skipped)" in result.stdout
+    assert "2 frames (1 skipped, first empty_depth at 1700000000.533 s: frame 1: no valid pixel" in result.stdout
     nan = write_demo_bag(tmp_path / "allnan", panda, 2,
                          depth_for=lambda i, r: np.full(r.depth.shape, np.nan, np.float32))
     one_line_error(run("filter", nan.folder, *FAST), 2, "allnan", "no frame could be processed", "empty_depth 2")

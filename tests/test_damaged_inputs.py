@@ -206,3 +206,112 @@ def test_an_indexed_file_whose_chunk_index_points_at_garbage(demo, tmp_path):
     assert f"offset {target.chunk_start_offset}" in warning[0] and "opcode 0x42" in warning[0], result.stderr
     assert set(frame_stamps(out)) == expected_frames(bag, lost)
     valid_mcap(out)
+
+
+# ----------------------------------------------------------------------------- 3, 4, 7: per-frame defects
+
+
+def with_changes(panda, n=8, *, depth=None, state=None):
+    """A demo bag's messages with the depth message of frame i replaced by ``depth(i, msg)``
+    (None: left out) and each joint state by ``state(msg)``."""
+    from recording_fixtures import ros_image
+    from session_fixtures import CAMERA_FRAME
+
+    bag = demo_messages(panda, n, sim=False)
+    out, k = [], 0
+    for topic, t, msg in bag.messages:
+        if topic == DEPTH_TOPIC:
+            if depth is not None:
+                stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+                msg = depth(k, stamp, msg, lambda arr, **kw: ros_image(stamp, CAMERA_FRAME, arr, **kw))
+            k += 1
+        elif topic == "/joint_states" and state is not None:
+            msg = state(msg)
+        if msg is not None:
+            out.append((topic, t, msg))
+    return bag, out
+
+
+def test_one_frame_of_another_size_is_skipped_not_the_end(tmp_path, panda):
+    def depth(i, stamp, msg, image):
+        return image(np.full((424, 500), 900, np.uint16)) if i == 3 else msg
+
+    bag, messages = with_changes(panda, depth=depth)
+    path = write_bag(tmp_path / "odd", messages)
+    out = tmp_path / "out.mcap"
+    result = run("filter", path, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    line = [x for x in result.stdout.splitlines() if x.startswith("wrote")][0]
+    assert "7 frames (1 skipped, first size_mismatch at 1700000000.600 s: " in line
+    assert "frame 3 is 500x424, the intrinsics (camera info topic /kinect2/sd/camera_info) are for 512x424" in line
+    meta = read_metadata(out)
+    assert json.loads(meta["frames_skipped"]) == {"size_mismatch": 1}
+    first = json.loads(meta["frames_skipped_first"])["size_mismatch"]
+    assert first["stamp"] == pytest.approx(bag.stamps[3] / 1e9) and "500x424" in first["detail"]
+    assert set(frame_stamps(out)) == {round(s / 1e6) for i, s in enumerate(bag.stamps) if i != 3}
+    valid_mcap(out)
+
+
+def test_a_bad_step_is_skipped_with_its_reason(tmp_path, panda):
+    def depth(i, stamp, msg, image):
+        if i == 5:
+            msg.step = 100  # less than a row of 512 16-bit pixels
+        return msg
+
+    bag, messages = with_changes(panda, depth=depth)
+    path = write_bag(tmp_path / "step", messages)
+    out = tmp_path / "out.mcap"
+    result = run("filter", path, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    assert "first bad_image at 1700000000.667 s: frame 5: '16UC1' image (512x424, step 100," in result.stdout
+    first = json.loads(read_metadata(out)["frames_skipped_first"])
+    assert list(first) == ["bad_image"] and first["bad_image"]["stamp"] == pytest.approx(bag.stamps[5] / 1e9)
+    assert len(frame_stamps(out)) == 7
+    valid_mcap(out)
+
+
+def joint4(value, when=lambda stamp: True):
+    """A joint-state editor: panda_joint4 set to ``value`` where ``when(stamp)``."""
+    def edit(msg):
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if when(stamp):
+            msg.position[list(msg.name).index("panda_joint4")] = value
+        return msg
+    return edit
+
+
+def test_impossible_joint_states_are_skipped_and_counted(tmp_path, panda):
+    from session_fixtures import T0_NS, PERIOD_NS
+
+    # frames 2 and 3 (and only they) see states 1000 rad beyond joint 4's limits
+    bad = (T0_NS + 2 * PERIOD_NS - 20_000_000, T0_NS + 3 * PERIOD_NS + 20_000_000)
+    bag, messages = with_changes(panda, state=joint4(1000.0, lambda s: bad[0] <= s <= bad[1]))
+    path = write_bag(tmp_path / "joints", messages)
+    out = tmp_path / "out.mcap"
+    result = run("filter", path, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    line = [x for x in result.stdout.splitlines() if x.startswith("wrote")][0]
+    assert "6 frames (2 skipped, first joint_limits at 1700000000.567 s: " in line
+    assert "joint-state topic '/joint_states': frame 2: panda_joint4 = " in line and "URDF limits [-3.0718, -0.0698]" in line
+    assert set(frame_stamps(out)) == {round(s / 1e6) for i, s in enumerate(bag.stamps) if i not in (2, 3)}
+    assert json.loads(read_metadata(out)["frames_skipped"]) == {"joint_limits": 2}
+    valid_mcap(out)
+    # the tolerance is a parameter
+    wide = run("filter", path, "-o", tmp_path / "wide.mcap", *FAST, "--joint-limit-tolerance", "2000")
+    assert wide.exit_code == 0 and "8 frames (0 skipped)" in wide.stdout, wide.output
+
+
+def test_every_frame_impossible_is_exit_2_and_no_output(tmp_path, panda):
+    bag, messages = with_changes(panda, state=joint4(-1000.0))
+    path = write_bag(tmp_path / "all", messages)
+    out = tmp_path / "out.mcap"
+    result = run("filter", path, "-o", out, *FAST)
+    line = error_line(result, 2, str(path), "no frame could be processed of 8 read", "joint_limits 8",
+                      "panda_joint4 = -1000", "no output was written")
+    assert not out.exists() and not list(tmp_path.glob(".out.mcap.partial-*"))
+    # an existing file of the output's name is left as it was
+    out.write_bytes(b"earlier")
+    result = run("filter", path, "-o", out, *FAST)
+    assert "is left as it was" in error_line(result, 2, "joint_limits 8")
+    assert out.read_bytes() == b"earlier"
+    assert len(result.stderr.strip().splitlines()) <= 2, result.stderr  # the start line and the error

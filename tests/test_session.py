@@ -332,13 +332,14 @@ def test_session_params_layers(tmp_path):
         session_params(None, {"voxel_size": -1.0})
 
 
-def test_a_frame_of_the_wrong_size_is_bad_input(tmp_path, panda, bag):
+def test_frames_of_the_wrong_size_are_skipped_and_none_left_is_bad_input(tmp_path, panda, bag):
     small = write_demo_bag(tmp_path / "small", panda, 2)
     i = bag.intrinsics
     (tmp_path / "k.toml").write_text(f"width = 320\nheight = 240\nfx = {i.fx}\nfy = {i.fy}\ncx = 160\ncy = 120\n")
     session = FilterSession(small.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none",
                             intrinsics=tmp_path / "k.toml")
-    with pytest.raises(RecordingError, match=r"frame 0 is 512x424.*320x240"):
+    with pytest.raises(RecordingError, match=r"no frame could be processed of 2 read \(skipped: size_mismatch 2; "
+                                             r"first size_mismatch at .*frame 0 is 512x424.*320x240"):
         session.run()
     # nothing was written before the error: no output (an empty one would hide an earlier file)
     assert not (tmp_path / "o.mcap").exists() and not list(tmp_path.glob(".o.mcap.partial-*"))
@@ -425,12 +426,13 @@ def test_a_foxglove_recording_is_filtered_too(tmp_path, panda):
 
 
 def test_copied_messages_held_back_are_bounded(tmp_path, panda, bag, monkeypatch):
-    """Where frames do not come (here all of them are empty), copied messages do not pile up
-    in memory: beyond PASSTHROUGH_WAITING the oldest are written at once, and all arrive."""
+    """Where frames do not come (here all but the last are empty), copied messages do not pile
+    up in memory: beyond PASSTHROUGH_WAITING the oldest are written at once, and all arrive."""
     import mjca.session as session_module
 
     monkeypatch.setattr(session_module, "PASSTHROUGH_WAITING", 2)
-    empty = write_demo_bag(tmp_path / "empty", panda, 6, depth_for=lambda i, render: np.zeros_like(render.depth))
+    empty = write_demo_bag(tmp_path / "empty", panda, 6,
+                           depth_for=lambda i, render: np.zeros_like(render.depth) if i < 5 else render.depth)
     session = FilterSession(empty.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none")
     held = []
     hold = session._hold_passthrough
@@ -443,7 +445,7 @@ def test_copied_messages_held_back_are_bounded(tmp_path, panda, bag, monkeypatch
         panda.joint_names, session.params.max_state_age, passthrough=session.passthrough_topics, on_passthrough=watch
     )
     summary = session.run()
-    assert summary.frames == 0 and summary.passthrough == 6
+    assert summary.frames == 1 and summary.passthrough == 6
     assert max(held) == 2
     with open(empty.path, "rb") as f:
         written = sorted(bytes(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/sim/note"]))

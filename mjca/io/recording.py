@@ -32,8 +32,10 @@ Synchronisation: messages are taken in log-time order. Joint states are matched 
 name and interpolated linearly to each image's header stamp between the states either side of
 it, when both are within ``max_state_age`` of it (a state at exactly the stamp is used as is;
 ``mjca.io.sync``); otherwise the frame is skipped and counted, never guessed. Skip reasons, checked in this order:
-``zero_stamp`` (header stamp 0), ``no_joint_state``, ``bad_image`` (a malformed image message),
-``empty_depth`` (no valid pixel: all zero or NaN). Joint-state messages lacking some of the
+``bad_image`` (a malformed image message), ``bad_encoding`` (a frame in an unsupported
+encoding, on a topic whose first frame is supported), ``zero_stamp`` (header stamp 0),
+``no_joint_state``, ``empty_depth`` (no valid pixel: all zero or NaN); the first frame of each
+reason is kept with its stamp and a one-line detail (``stats.skipped_first``). Joint-state messages lacking some of the
 robot's joints (a gripper's own states on ``/joint_states``), malformed, or stamped 0 are
 ignored and counted (``stats.joint_states_ignored``). Header stamps going backwards are counted
 per topic, not fatal. An image waits for a joint state at or after its stamp for at most
@@ -434,15 +436,19 @@ class Recording(TopicRoles):
             t = p.img.stamp_ns
             state = states.at(t)
             if state is None:
-                stats.skip("no_joint_state")
+                stats.skip("no_joint_state", t, f"frame {p.index}: no joint states on {joints!r} within "
+                           f"max_state_age {age_ns / 1e9:g} s either side of its stamp")
                 return None
             q, qd = state
             image, converted = decode_depth(p.img, p.codec)
             if image is None:
-                stats.skip("bad_image")
+                img = p.img
+                shape = f"{img.width}x{img.height}, step {img.step}, " if img.kind == "raw" else ""
+                stats.skip("bad_image", t, f"frame {p.index}: {img.encoding!r} image ({shape}{len(img.data)} bytes) "
+                           "does not decode")
                 return None
             if not has_valid_depth(image):
-                stats.skip("empty_depth")
+                stats.skip("empty_depth", t, f"frame {p.index}: no valid pixel (all 0 or NaN)")
                 return None
             if converted:
                 stats.depth_mm_converted += 1
@@ -505,14 +511,18 @@ class Recording(TopicRoles):
                 index = stats.frames_read - 1
                 try:
                     img = image_msg(depth_type, channel.decode(message.data))
-                except BadMessage:
-                    stats.skip("bad_image")
+                except BadMessage as exc:
+                    stats.skip("bad_image", None, f"frame {index} (log time {message.log_time / 1e9:.3f} s): {exc}")
                     continue
                 codec = depth_codec(img)
                 if codec is None or codec == "rvl":
-                    raise self._unsupported(depth, img.encoding)
+                    # one frame in another encoding: skipped (a topic all in it fails at open)
+                    stats.skip("bad_encoding", img.stamp_ns or None,
+                               f"frame {index}: unsupported depth image encoding {img.encoding!r} on {depth!r}")
+                    continue
                 if img.stamp_ns == 0:
-                    stats.skip("zero_stamp")
+                    stats.skip("zero_stamp", None, f"frame {index} (log time {message.log_time / 1e9:.3f} s): "
+                               "header stamp 0")
                     continue
                 if last_depth_stamp is not None and img.stamp_ns < last_depth_stamp:
                     stats.backwards(depth)

@@ -7,7 +7,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RawMessage", "RecordingInfo", "RecordingStats", "SyncedFrame", "TopicInfo"]
+__all__ = ["RawMessage", "RecordingInfo", "RecordingStats", "SyncedFrame", "TopicInfo", "note_skip"]
+
+
+def note_skip(counts: dict[str, int], first: dict[str, dict[str, Any]], reason: str, stamp_ns: int | None,
+              detail: str) -> None:
+    """Count one frame skipped for ``reason`` in ``counts``; keep the first one of each reason
+    in ``first`` as ``{"stamp": s (None: unknown), "detail": detail}``."""
+    counts[reason] = counts.get(reason, 0) + 1
+    if reason not in first:
+        first[reason] = {"stamp": None if stamp_ns is None else stamp_ns / 1e9, "detail": detail}
 
 
 @dataclass(frozen=True)
@@ -37,7 +46,9 @@ class RecordingStats:
     Attributes:
         frames_read: depth messages read. frames_yielded: frames handed out.
         skipped: reason -> frames skipped (``zero_stamp``, ``no_joint_state``, ``bad_image``,
-            ``empty_depth``).
+            ``bad_encoding``, ``empty_depth``).
+        skipped_first: reason -> the first frame skipped for it: ``{"stamp": s or None,
+            "detail": one line}``.
         stamps_backwards: topic -> header stamps earlier than the topic's previous one.
         joint_states_read: joint-state messages used. joint_states_ignored: joint-state
             messages without all the robot's joints, malformed or stamped 0.
@@ -53,6 +64,7 @@ class RecordingStats:
     frames_read: int = 0
     frames_yielded: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
+    skipped_first: dict[str, dict[str, Any]] = field(default_factory=dict)
     stamps_backwards: dict[str, int] = field(default_factory=dict)
     joint_states_read: int = 0
     joint_states_ignored: int = 0
@@ -64,8 +76,9 @@ class RecordingStats:
     messages_lost: int = 0
     warnings: list[str] = field(default_factory=list)
 
-    def skip(self, reason: str) -> None:
-        self.skipped[reason] = self.skipped.get(reason, 0) + 1
+    def skip(self, reason: str, stamp_ns: int | None = None, detail: str = "") -> None:
+        """Count a frame skipped for ``reason``; the first one's stamp and ``detail`` are kept."""
+        note_skip(self.skipped, self.skipped_first, reason, stamp_ns, detail)
 
     def backwards(self, topic: str) -> None:
         self.stamps_backwards[topic] = self.stamps_backwards.get(topic, 0) + 1
