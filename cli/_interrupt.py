@@ -6,6 +6,9 @@ exception set`` instead, which reads as a processing failure (exit 1) rather tha
 (exit 130). So the long commands (``filter``, ``simulate``, ``demo``) take the first Ctrl-C as a
 request: their progress callback raises ``KeyboardInterrupt`` at the next frame boundary, where
 the library closes what it finished. A second Ctrl-C raises at once, as Python would.
+
+SIGTERM is the same request (``cli._signals.Terminated``, a ``KeyboardInterrupt``), ending with
+exit code 143 instead of 130.
 """
 
 from __future__ import annotations
@@ -16,9 +19,9 @@ import threading
 
 import click
 
-__all__ = ["EXIT_INTERRUPTED", "StopRequest", "exit_if_interrupt", "is_interrupt"]
+from ._signals import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, exit_code, raise_terminated
 
-EXIT_INTERRUPTED = 130
+__all__ = ["EXIT_INTERRUPTED", "EXIT_TERMINATED", "StopRequest", "Terminated", "exit_if_interrupt", "is_interrupt"]
 
 
 def is_interrupt(exc: BaseException) -> bool:
@@ -41,36 +44,48 @@ def is_interrupt(exc: BaseException) -> bool:
 
 
 def exit_if_interrupt(exc: BaseException, message: str) -> None:
-    """If ``exc`` is an interrupt (``is_interrupt``), say ``message`` on stderr and exit 130."""
+    """If ``exc`` is an interrupt (``is_interrupt``), say ``message`` on stderr and exit 130
+    (143 for SIGTERM, where the message's first "interrupted" says "terminated (SIGTERM)")."""
     if is_interrupt(exc):
+        code = exit_code(exc)
+        if code == EXIT_TERMINATED:
+            message = message.replace("interrupted", "terminated (SIGTERM)", 1)
         click.echo(message, err=True)
-        sys.exit(EXIT_INTERRUPTED)
+        sys.exit(code)
 
 
 class StopRequest:
-    """A context manager that defers the first SIGINT to ``check()``.
+    """A context manager that defers the first SIGINT or SIGTERM to ``check()``.
 
     Outside the main thread (where Python does not deliver signals) it changes nothing.
     """
 
     def __init__(self) -> None:
         self.requested = False
+        self.terminated = False  # the request was a SIGTERM
         self._previous = None
+        self._previous_term = None
         self._installed = False
+
+    def _error(self) -> KeyboardInterrupt:
+        return Terminated() if self.terminated else KeyboardInterrupt()
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
-            raise KeyboardInterrupt
+            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
         self.requested = True
+        self.terminated = signum == signal.SIGTERM
 
     def check(self) -> None:
-        """Raise ``KeyboardInterrupt`` if a stop was requested: call it between frames."""
+        """Raise ``KeyboardInterrupt`` (``Terminated`` for SIGTERM) if a stop was requested:
+        call it between frames."""
         if self.requested:
-            raise KeyboardInterrupt
+            raise self._error()
 
     def __enter__(self) -> StopRequest:  # noqa: PYI034 -- not meant to be subclassed
         if threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous_term = signal.signal(signal.SIGTERM, self._handle)
             self._installed = True
         return self
 
@@ -78,4 +93,6 @@ class StopRequest:
         if self._installed:
             previous = self._previous if self._previous is not None else signal.default_int_handler
             signal.signal(signal.SIGINT, previous)
+            term = self._previous_term
+            signal.signal(signal.SIGTERM, term if term is not None else raise_terminated)
             self._installed = False

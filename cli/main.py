@@ -50,7 +50,8 @@ def main(ctx: click.Context, debug: bool) -> None:
       mjca evaluate session.mjca.mcap --json
 
     Exit codes: 0 done, 1 failed (an internal error: one line; --debug shows the traceback),
-    2 bad input or usage, 130 interrupted.
+    2 bad input or usage, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM); an interrupted
+    or terminated filter or simulate keeps the frames done (metadata complete = false).
     """
     set_debug(ctx, debug)
 

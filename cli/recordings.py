@@ -149,9 +149,11 @@ Examples:
   mjca filter cap.mcap --config params.toml --no-flying-pixels
 
 Exit codes: 0 done (also for a salvaged truncated recording, with a warning), 1 the
-processing failed, 2 bad input or usage, 130 interrupted (Ctrl-C: the frame under way is
-finished and the frames done are kept in the output, its metadata says complete = false; a
-second Ctrl-C stops at once).
+processing failed, 2 bad input or usage (also: no frame could be processed; then no
+output is written), 130 interrupted (Ctrl-C: the frame under way is finished and the frames
+done are kept in the output, its metadata says complete = false; a second Ctrl-C stops at
+once), 143 terminated (SIGTERM: the same). A damaged chunk of the recording is skipped with a
+warning naming its offset and the messages lost; every other chunk is read.
 """
 
 

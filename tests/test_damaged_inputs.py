@@ -11,6 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 import struct
 from pathlib import Path
 
@@ -315,3 +320,74 @@ def test_every_frame_impossible_is_exit_2_and_no_output(tmp_path, panda):
     assert "is left as it was" in error_line(result, 2, "joint_limits 8")
     assert out.read_bytes() == b"earlier"
     assert len(result.stderr.strip().splitlines()) <= 2, result.stderr  # the start line and the error
+
+
+# ----------------------------------------------------------------------------- 5: signals
+
+
+def _mjca(*args, env_extra=None):
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
+    exe = Path(sys.executable).with_name("mjca")
+    return subprocess.Popen([str(exe), *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+
+
+def test_sigterm_closes_the_frames_done_and_exits_143(tmp_path, panda):
+    from session_fixtures import write_demo_bag
+
+    bag = write_demo_bag(tmp_path / "long", panda, 60, sim=False)
+    out = tmp_path / "long.mjca.mcap"
+    # 50 kHz control: about 1650 controller steps a frame, so that the run lasts some seconds
+    process = _mjca("filter", bag.folder, *FAST, "--control-rate", "50000")
+    try:
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".long.mjca.mcap.partial-*")) and process.poll() is None:
+            assert time.monotonic() < deadline, "the output was never started"
+            time.sleep(0.02)
+        time.sleep(0.5)  # some frames done, most to come
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 143, stderr
+    assert "Traceback" not in stderr
+    ending = [line for line in stderr.splitlines() if line.startswith("terminated (SIGTERM):")]
+    assert len(ending) == 1 and "complete = false" in ending[0], stderr
+    meta = read_metadata(out)
+    kept = int(meta["frames"])
+    assert meta["complete"] == "false" and 1 <= kept < 60 and f"keeps the {kept} frames" in ending[0]
+    assert len(frame_stamps(out)) == kept
+    valid_mcap(out)
+    assert not list(tmp_path.glob(".long.mjca.mcap.partial-*"))  # no hidden file left
+
+
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
+                                             (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+def test_a_signal_while_the_libraries_import_is_one_line(tmp_path, sig, code, word):
+    """The signal arrives while ``mjca`` imports (held there by a module on PYTHONPATH that
+    sleeps when imported, after mjca_cli's own first lines ran)."""
+    (tmp_path / "slow_import.py").write_text("import time, sys\nsys.stderr.write('importing\\n')\n"
+                                             "sys.stderr.flush()\ntime.sleep(30)\n")
+    (tmp_path / "sitecustomize.py").write_text(
+        "import builtins\n_real = builtins.__import__\n"
+        "def _imp(name, *a, **k):\n"
+        "    if name == 'mjca':\n"
+        "        builtins.__import__ = _real\n"
+        "        import slow_import\n"
+        "    return _real(name, *a, **k)\n"
+        "builtins.__import__ = _imp\n"
+    )
+    path = os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])
+    process = _mjca("info", tmp_path / "none.mcap", env_extra={"PYTHONPATH": path})
+    try:
+        line = process.stderr.readline()  # "importing": the libraries are loading
+        assert line.strip() == "importing", line
+        process.send_signal(sig)
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == code, stderr
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines() == [f"mjca: {word} while starting; nothing was written"]
