@@ -183,8 +183,12 @@ warning naming its offset and the messages lost; every other chunk is read.
 @click.option("--joint-limit-tolerance", type=click.FloatRange(min=0), default=0.1,
               help="A joint state this far beyond the URDF's position limits, rad (m), is still taken; "
                    "a frame farther out is skipped (joint_limits).")
+@click.option("--reorder-window", type=click.FloatRange(min=0), default=0.5,
+              help="Frames out of header-stamp order by up to this much, s, are put back in order "
+                   "(0: as they come); later ones are skipped (stamp_out_of_order).")
 def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
-                   intrinsics, config, control_rate, commands, robot_meshes, joint_limit_tolerance, **pipeline):
+                   intrinsics, config, control_rate, commands, robot_meshes, joint_limit_tolerance, reorder_window,
+                   **pipeline):
     from mjca.session import FilterSession, session_params
 
     try:
@@ -193,7 +197,7 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
             recording, output, robot=robot_name, params=params, control_params=control,
             depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic,
             intrinsics=intrinsics, camera_pose=camera_pose, commands=commands, robot_meshes=robot_meshes,
-            joint_limit_tolerance=joint_limit_tolerance,
+            joint_limit_tolerance=joint_limit_tolerance, reorder_window=reorder_window,
         )
     except BaseException as exc:
         exit_if_interrupt(exc, "interrupted before any frame was written")
@@ -308,7 +312,7 @@ def replay_command(file, plot, out_dir, show, rho, dpi):
 
 _EVALUATE_HELP = """Score processed sessions: distances, time in each controller state, ground truth.
 
-Each FILE is an MCAP written by mjca filter or mjca simulate. The figures (SI units, times
+Each FILE is an MCAP written by mjca filter or mjca simulate (a folder: its .mcap files). The figures (SI units, times
 in s from the file's first message): frames, frames_skipped (reason: count),
 min_distance_m, min_distance_time_s, min_distance_segment, time_in_state_s (state: s),
 and, where the file carries a simulation's ground truth (/sim/clearance), min_clearance_m,
@@ -343,14 +347,15 @@ def _cell(value: Any) -> str:
 @click.option("--rho", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
               help="Danger distance for perception_error_p95_m, m.  [default: the file's, else 0.30]")
 def evaluate_command(files, as_json, rho):
-    from mjca.evaluate import evaluate_file
+    from mjca.evaluate import evaluate_file, session_files
 
     figures = []
-    for file in files:
+    for file in session_files(files):  # a folder: its .mcap files
         figures.append(evaluate_file(file, rho=rho).to_dict())
     if as_json:
         out = figures[0] if len(figures) == 1 else figures
         click.echo(json.dumps(out, indent=2, allow_nan=False))
+        _evaluate_warnings(figures)
         return
     keys = [k for k in figures[0] if k != "file"]
     names = [Path(f["file"]).name for f in figures]
@@ -360,6 +365,10 @@ def evaluate_command(files, as_json, rho):
     click.echo("  ".join([" " * width] + [n.ljust(w) for n, w in zip(names, widths)]).rstrip())
     for key, row in zip(keys, cells):
         click.echo("  ".join([key.ljust(width)] + [c.ljust(w) for c, w in zip(row, widths)]).rstrip())
+    _evaluate_warnings(figures)
+
+
+def _evaluate_warnings(figures: list[dict[str, Any]]) -> None:
     for f in figures:
         if f["frames"] == 0:
             _warn(f"{f['file']}: no /mjca/distance messages: not a file written by mjca filter or simulate")

@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from .io.schemas import SIM_TOPICS, TOPICS
 
 __all__ = [
     "FrameRecord",
+    "session_files",
     "SessionFigures",
     "SessionFile",
     "TRUTH_KEYS",
@@ -76,6 +77,26 @@ def _open_reader(path: Path):
     except Exception as exc:
         handle.close()
         raise InputError(f"{path}: cannot read MCAP: {exc}") from None
+
+
+def session_files(paths: Iterable[str | Path]) -> list[Path]:
+    """The files to evaluate: each path, a folder standing for its ``.mcap`` files (sorted by
+    name, not recursive). ``InputError`` naming a path that does not exist or a folder
+    without ``.mcap`` files."""
+    out: list[Path] = []
+    for given in paths:
+        path = Path(given)
+        if path.is_dir():
+            found = sorted(p for p in path.glob("*.mcap") if p.is_file())
+            if not found:
+                raise InputError(f"{path}: a folder without .mcap files (evaluate takes MCAP files written by "
+                                 "mjca filter or simulate, or folders of them)")
+            out.extend(found)
+        elif not path.exists():
+            raise InputError(f"{path}: no such file or folder")
+        else:
+            out.append(path)
+    return out
 
 
 class SessionFile:
@@ -133,7 +154,7 @@ class SessionFile:
                     "is not valid JSON"
                 ) from None
             yield channel.topic, message.log_time, decoded
-        if log.truncated:  # an indexed file with a damaged chunk: what came before it is kept
+        if log.truncated or log.damaged:  # a damaged chunk: the figures are from the rest
             self.truncated = True
 
     def json_topic(self, topic: str) -> tuple[np.ndarray, list[dict[str, Any]]]:

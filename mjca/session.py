@@ -19,9 +19,11 @@ Choices:
   frame k's q. No step uses a frame before its stamp. ``commands="step"`` (default) writes
   every step's command to ``/mjca/joint_command``, ``"frame"`` only the step at each frame.
   The frame's ``/mjca/distance`` state is the state of its own step.
-- **Stamps**: a frame whose stamp is not after the previous processed frame's (out of order,
-  or repeated) is skipped and counted (``stamp_out_of_order``): the controller's time cannot
-  go back. The reader's own count of backwards header stamps per topic is reported too.
+- **Stamps**: frames are put in header-stamp order within ``reorder_window`` (s, default
+  0.5; ``mjca.io.sync.reorder_by_stamp``), so that frames logged out of order are all taken. A
+  frame whose stamp is still not after the previous processed frame's (out of order by more
+  than the window, or repeated) is skipped and counted (``stamp_out_of_order``): the
+  controller's time cannot go back. The reader's own count of backwards header stamps per topic is reported too.
 - **Per-frame defects skip, never abort**: a frame whose size differs from the intrinsics'
   (``size_mismatch``), whose joint state is outside the URDF's position limits by more than
   ``joint_limit_tolerance`` (``joint_limits``; NaN never reaches here), or that the reader
@@ -61,6 +63,7 @@ from .errors import InputError, OutputPathError
 from .io import RecordingError, SessionWriter, check_output_path, load_camera_pose, load_intrinsics, open_recording
 from .io.records import RawMessage, note_skip
 from .io.schemas import PASSTHROUGH_PREFIX
+from .io.sync import reorder_by_stamp
 from .params import PipelineParams, dataclass_from_table, load_toml_table
 from .pipeline import Pipeline
 from .robot import Robot
@@ -90,6 +93,8 @@ OUT_OF_ORDER = "stamp_out_of_order"
 SIZE_MISMATCH = "size_mismatch"
 #: The skip reason of a frame whose joint state is outside the URDF's limits (+ the tolerance).
 JOINT_LIMITS = "joint_limits"
+#: Default ``reorder_window``: s of header stamps within which frames are put in stamp order.
+REORDER_WINDOW = 0.5
 #: Default ``joint_limit_tolerance``: rad (m for a prismatic joint) beyond the URDF's limits
 #: that a recorded joint state may be (encoder noise, a joint resting on its stop).
 JOINT_LIMIT_TOLERANCE = 0.1
@@ -281,6 +286,8 @@ class FilterSession:
         commands: "step" (every control step's command) or "frame" (one per frame).
         robot_meshes: the robot's models in the output: "visual", "collision" or "none".
         passthrough_prefix: topics copied through unchanged (default "/sim/").
+        reorder_window: s (>= 0); frames out of header-stamp order by up to this much are put
+            back in order (0: taken as they come).
         joint_limit_tolerance: rad (m for a prismatic joint, >= 0) a joint state may be beyond
             the URDF's position limits; a frame farther out is skipped (``joint_limits``).
     """
@@ -302,6 +309,7 @@ class FilterSession:
         robot_meshes: str = "visual",
         passthrough_prefix: str = PASSTHROUGH_PREFIX,
         joint_limit_tolerance: float = JOINT_LIMIT_TOLERANCE,
+        reorder_window: float = REORDER_WINDOW,
     ):
         if commands not in COMMAND_MODES:
             raise InputError(f"commands must be one of {', '.join(COMMAND_MODES)}, got {commands!r}")
@@ -322,6 +330,10 @@ class FilterSession:
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol < 0:
             raise InputError(f"joint_limit_tolerance must be a finite number >= 0, got {tol!r}")
         self.joint_limit_tolerance = float(tol)
+        window = reorder_window
+        if isinstance(window, bool) or not isinstance(window, (int, float)) or not math.isfinite(window) or window < 0:
+            raise InputError(f"reorder_window must be a finite number of seconds >= 0, got {window!r}")
+        self.reorder_window = float(window)
 
         self.recording_path = Path(os.fspath(recording))
         self.output_path = check_output_path(default_output_path(recording) if output is None else output)
@@ -353,12 +365,12 @@ class FilterSession:
         self._passthrough: deque[RawMessage] = deque()
         self._writer: SessionWriter | None = None
         # Checks the joint-state topic and the robot's joint names now; reads nothing yet.
-        self._frames = rec.frames(
+        self._frames = reorder_by_stamp(rec.frames(
             self.robot.joint_names,
             self.params.max_state_age,
             passthrough=self.passthrough_topics,
             on_passthrough=self._hold_passthrough,
-        )
+        ), round(self.reorder_window * 1e9))
         self.pipeline = Pipeline(self.robot, self.intrinsics, self.T_base_camera, self.params)
         depth = rec.roles["depth"]
         self.summary = SessionSummary(
@@ -526,8 +538,8 @@ class FilterSession:
                                 min_distance = min(min_distance, float(result.distance.distance))
                                 summary.min_distance_m = min_distance
                         summary.frames_read = stats.frames_read
-                        if progress is not None:
-                            progress(stats.frames_read, total)
+                        if progress is not None:  # the frames held back for their order are still to do
+                            progress(stats.frames_read - getattr(self._frames, "held", 0), total)
                     copy_through(writer, None)
                     summary.frames_read = stats.frames_read
                     if progress is not None:
@@ -614,6 +626,7 @@ class FilterSession:
             "rho": repr(self.params.rho),
             "max_state_age": repr(self.params.max_state_age),
             "joint_limit_tolerance": repr(self.joint_limit_tolerance),
+            "reorder_window": repr(self.reorder_window),
             "depth_topic": t["depth"] or "",
             "camera_info_topic": t["camera_info"] or "",
             "joints_topic": t["joints"] or "",

@@ -404,6 +404,9 @@ def test_timestamps_out_of_order_are_reported(tmp_path, panda):
     result = run("filter", bag.folder, *FAST)
     assert result.exit_code == 0, result.output
     assert f"header stamps going backwards: {DEPTH_TOPIC} 1" in result.stderr
+    assert "4 frames (0 skipped)" in result.stdout  # put back in stamp order
+    result = run("filter", bag.folder, *FAST, "--reorder-window", "0")
+    assert result.exit_code == 0, result.output
     assert "stamp_out_of_order 1" in result.stderr
 
 

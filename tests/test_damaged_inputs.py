@@ -391,3 +391,66 @@ def test_a_signal_while_the_libraries_import_is_one_line(tmp_path, sig, code, wo
     assert process.returncode == code, stderr
     assert "Traceback" not in stderr
     assert stderr.strip().splitlines() == [f"mjca: {word} while starting; nothing was written"]
+
+
+# ----------------------------------------------------------------------------- 8, 9: paths and order
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory, panda):
+    bag = demo_messages(panda, 4, sim=False)
+    return bag, write_bag(tmp_path_factory.mktemp("small") / "small", bag.messages)
+
+
+@pytest.mark.parametrize("where", ["/proc/refused.mcap", "FILE/out.mcap", "MISSING/out.mcap"])
+def test_an_output_path_that_cannot_be_written_is_exit_2(small, tmp_path, where):
+    _, path = small
+    (tmp_path / "FILE").write_text("a file where a folder is expected")
+    out = where.replace("FILE", str(tmp_path / "FILE")).replace("MISSING", str(tmp_path / "missing"))
+    result = run("filter", path, "-o", out, *FAST)
+    error_line(result, 2, repr(out))
+    assert not Path(out).exists()
+
+
+def test_frames_logged_out_of_order_are_taken_in_stamp_order(tmp_path, panda):
+    from session_fixtures import PERIOD_NS, T0_NS
+
+    n = 20
+    swap = [i + 1 if i % 2 == 0 else i - 1 for i in range(n)]  # logged pairwise swapped: 1, 0, 3, 2, ...
+    bag = demo_messages(panda, n, sim=False, stamp_for=lambda i: T0_NS + swap[i] * PERIOD_NS)
+    path = write_bag(tmp_path / "order", bag.messages)
+    out = tmp_path / "out.mcap"
+    result = run("filter", path, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    assert f"{n} frames (0 skipped)" in result.stdout
+    assert frame_stamps(out) == [round((T0_NS + k * PERIOD_NS) / 1e6) for k in range(n)]
+    valid_mcap(out)
+    narrow = run("filter", path, "-o", tmp_path / "narrow.mcap", *FAST, "--reorder-window", "0")
+    assert f"{n // 2} frames ({n // 2} skipped, first stamp_out_of_order" in narrow.stdout, narrow.output
+
+
+def test_evaluate_a_folder_takes_its_mcap_files(small, tmp_path):
+    _, path = small
+    folder = tmp_path / "outputs"
+    folder.mkdir()
+    for name in ("b.mcap", "a.mcap"):
+        assert run("filter", path, "-o", folder / name, *FAST).exit_code == 0
+    (folder / "notes.txt").write_text("not a recording")
+    result = run("evaluate", folder, "--json")
+    assert result.exit_code == 0, result.output
+    figures = json.loads(result.stdout)
+    assert [Path(f["file"]).name for f in figures] == ["a.mcap", "b.mcap"]
+    assert all(f["frames"] == 4 for f in figures)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    error_line(run("evaluate", empty), 2, str(empty), "a folder without .mcap files")
+    error_line(run("evaluate", tmp_path / "nothing"), 2, str(tmp_path / "nothing"), "no such file or folder")
+
+
+def test_evaluate_json_on_a_raw_recording_warns_like_the_table(small):
+    _, path = small
+    for args in ([], ["--json"]):
+        result = run("evaluate", path, *args)
+        assert result.exit_code == 0, result.output
+        assert f"warning: {path}: no /mjca/distance messages: not a file written by mjca filter or simulate" \
+            in result.stderr

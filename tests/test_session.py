@@ -14,7 +14,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 
 import mjca
-from mjca.evaluate import evaluate_file, read_metadata
+from mjca.evaluate import evaluate_file, read_metadata, read_json_topic
 from mjca.io import RecordingError
 from mjca.io.output import TOPICS, OutputPathError
 from mjca.session import (
@@ -209,10 +209,16 @@ def test_empty_frames_are_skipped_and_counted(tmp_path, panda):
     assert evaluate_file(tmp_path / "o.mcap").frames_skipped == {"empty_depth": 2}
 
 
-def test_stamps_out_of_order_are_counted_and_skipped(tmp_path, panda):
+def test_stamps_out_of_order_are_put_in_order_within_the_window(tmp_path, panda):
     order = [0, 1, 3, 2, 4, 5]  # frame 3 is stamped before frame 2 but logged after it
     bag = write_demo_bag(tmp_path / "disorder", panda, 6, stamp_for=lambda i: T0_NS + order[i] * PERIOD_NS)
-    summary = filter_recording(bag.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none")
+    summary = filter_recording(bag.folder, tmp_path / "in.mcap", robot=panda, robot_meshes="none")
+    assert summary.frames == 6 and summary.frames_skipped == {}
+    stamps = [m["timestamp"]["sec"] + m["timestamp"]["nsec"] * 1e-9
+              for m in read_json_topic(tmp_path / "in.mcap", "/mjca/distance")[1]]
+    assert np.allclose(stamps, [(T0_NS + k * PERIOD_NS) / 1e9 for k in range(6)], atol=1e-6)  # in stamp order
+    # without the window, the frame that came late is skipped
+    summary = filter_recording(bag.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none", reorder_window=0)
     assert summary.stamps_backwards == {DEPTH_TOPIC: 1}
     assert summary.frames_skipped == {"stamp_out_of_order": 1} and summary.frames == 5
     assert any("backwards" in w and DEPTH_TOPIC in w for w in summary.warnings)

@@ -108,3 +108,27 @@ def test_the_age_limit_is_inclusive_on_both_sides():
     np.testing.assert_allclose(buffer.at(AGE)[0], [0.5], rtol=0, atol=1e-15)  # AGE from both
     assert buffer.at(AGE + 1) is None  # AGE + 1 ns after the first
     assert buffer.at(AGE - 1) is None  # AGE + 1 ns before the second
+
+
+def test_reorder_by_stamp_sorts_within_the_window_and_holds_a_bounded_number():
+    from types import SimpleNamespace
+
+    from mjca.io.sync import reorder_by_stamp
+
+    rng = np.random.default_rng(3)
+    stamps = np.arange(200) * 10 + rng.integers(-40, 41, 200)  # jitter of up to 40 ns
+    frames = [SimpleNamespace(stamp_ns=int(t), index=i) for i, t in enumerate(stamps)]
+    ordered = reorder_by_stamp(iter(frames), 81)
+    out = []
+    for frame in ordered:
+        assert ordered.held <= 256
+        out.append(frame.stamp_ns)
+    assert out == sorted(int(t) for t in stamps)  # a window of twice the jitter puts all in order
+    narrow = [f.stamp_ns for f in reorder_by_stamp(iter(frames), 0)]
+    assert narrow == [int(t) for t in stamps]  # 0: as they come
+    capped = reorder_by_stamp(iter(frames), 10**9, max_frames=5)
+    got = []
+    for frame in capped:
+        assert capped.held <= 6
+        got.append(frame.stamp_ns)
+    assert sorted(got) == sorted(int(t) for t in stamps)

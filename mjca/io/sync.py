@@ -7,15 +7,73 @@ exactly the stamp is used as is), otherwise None: the frame is skipped, never gu
 stays bounded however long the recording: states older than ``window_ns`` before the newest one
 are dropped (in batches, so that dropping costs little), and never more than ``max_states``
 are kept.
+
+``reorder_by_stamp`` puts frames that come out of header-stamp order (their log times out of
+order, a camera driver's queue) back in stamp order, within a bounded window.
 """
 
 from __future__ import annotations
 
 import bisect
+import heapq
+from typing import Any, Iterator
 
 import numpy as np
 
-__all__ = ["JointStateBuffer"]
+__all__ = ["JointStateBuffer", "REORDER_MAX_FRAMES", "reorder_by_stamp"]
+
+#: Frames held back at most by ``reorder_by_stamp``, whatever the window (memory stays bounded).
+REORDER_MAX_FRAMES = 256
+
+
+class reorder_by_stamp:  # noqa: N801 -- used as a function that returns an iterator
+    """``frames`` (objects with ``stamp_ns`` and ``index``) in header-stamp order: each is held
+    back until a frame stamped ``window_ns`` later has come, or ``max_frames`` are held. A frame
+    later than that (more than the window out of order) comes where it is, and the caller sees
+    its stamp go back. ``window_ns`` 0 changes nothing. ``held``: frames held back now;
+    ``close()`` closes ``frames``."""
+
+    def __init__(self, frames: Iterator[Any], window_ns: int, max_frames: int = REORDER_MAX_FRAMES):
+        if window_ns < 0 or max_frames < 1:
+            raise ValueError(f"window_ns must be >= 0 and max_frames >= 1, got {window_ns}, {max_frames}")
+        self._frames = frames
+        self._source = iter(frames)
+        self.window_ns = int(window_ns)
+        self.max_frames = int(max_frames)
+        self._heap: list[tuple[int, int, Any]] = []
+        self._newest: int | None = None
+        self._ended = False
+
+    @property
+    def held(self) -> int:
+        return len(self._heap)
+
+    def __iter__(self) -> "reorder_by_stamp":
+        return self
+
+    def __next__(self) -> Any:
+        heap = self._heap
+        while not self._ended:
+            if heap and (heap[0][0] <= self._newest - self.window_ns or len(heap) > self.max_frames):
+                return heapq.heappop(heap)[2]
+            try:
+                frame = next(self._source)
+            except StopIteration:
+                self._ended = True
+                break
+            if self.window_ns == 0 and not heap:
+                return frame
+            heapq.heappush(heap, (frame.stamp_ns, frame.index, frame))
+            self._newest = frame.stamp_ns if self._newest is None else max(self._newest, frame.stamp_ns)
+        if heap:
+            return heapq.heappop(heap)[2]
+        raise StopIteration
+
+    def close(self) -> None:
+        self._heap.clear()
+        close = getattr(self._frames, "close", None)
+        if close is not None:
+            close()
 
 
 class JointStateBuffer:
