@@ -454,3 +454,45 @@ def test_evaluate_json_on_a_raw_recording_warns_like_the_table(small):
         assert result.exit_code == 0, result.output
         assert f"warning: {path}: no /mjca/distance messages: not a file written by mjca filter or simulate" \
             in result.stderr
+
+
+# ----------------------------------------------------------------------------- 6: messages that name the fault
+
+
+def test_nan_in_camera_info_is_named_not_all_zero(tmp_path, panda):
+    from session_fixtures import INFO_TOPIC
+
+    bag = demo_messages(panda, 3, sim=False)
+    messages = []
+    for topic, t, msg in bag.messages:
+        if topic == INFO_TOPIC:
+            msg.k[0] = float("nan")
+            msg.p[0] = float("nan")
+        messages.append((topic, t, msg))
+    path = write_bag(tmp_path / "nan", messages)
+    result = run("filter", path, "-o", tmp_path / "out.mcap", *FAST)
+    line = error_line(result, 2, str(path), INFO_TOPIC, "K holds non-finite values (K[0] = nan)")
+    assert "all zero" not in line and not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize("quaternion, why", [((0.0, 0.0, 0.0, 0.0), "its quaternion is zero"),
+                                             ((float("nan"), 0.0, 0.0, 1.0), "its quaternion is not finite")])
+def test_a_bad_tf_quaternion_is_named_not_frames_none(tmp_path, panda, quaternion, why):
+    from recording_fixtures import ros_tf
+    from session_fixtures import CAMERA_FRAME
+
+    bag = demo_messages(panda, 3, sim=False)
+    base = panda.urdf.base_link
+    messages = [(topic, t, ros_tf([(0, base, CAMERA_FRAME, (0.5, 0.0, 1.0), quaternion)]) if topic == "/tf_static"
+                 else msg) for topic, t, msg in bag.messages]
+    path = write_bag(tmp_path / "tf", messages)
+    result = run("filter", path, "-o", tmp_path / "out.mcap", *FAST)
+    error_line(result, 2, str(path), "/tf_static", f"1 transform(s) left out: {base} -> {CAMERA_FRAME}: {why}")
+
+
+def test_a_file_of_only_the_magic_says_so(tmp_path):
+    path = tmp_path / "magic.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n")
+    for command in ("filter", "info"):
+        line = error_line(run(command, path), 2, str(path), "only the MCAP magic (8 bytes)")
+        assert "depth" not in line

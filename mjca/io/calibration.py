@@ -162,15 +162,24 @@ def intrinsics_from_camera_info(cal, *, rectified: bool, where: str,
 
     Raises ``RecordingError`` for a calibration of zeros, an unsupported distortion, no size.
     """
-    k_ok = len(cal.K) == 9 and cal.K[0] > 0 and cal.K[4] > 0
-    p_ok = len(cal.P) == 12 and cal.P[0] > 0 and cal.P[5] > 0
+    k_ok = _positive(cal.K, 9, (0, 4))
+    p_ok = _positive(cal.P, 12, (0, 5))
     if rectified and p_ok:
         fx, fy, cx, cy = cal.P[0], cal.P[5], cal.P[2], cal.P[6]
     elif k_ok:
         fx, fy, cx, cy = cal.K[0], cal.K[4], cal.K[2], cal.K[5]
     else:
-        zero = "P and K" if rectified else "K"
-        raise RecordingError(f"{where}: no calibration ({zero} all zero); {INTRINSICS_HINT}")
+        for name, values in (("P", cal.P), ("K", cal.K)) if rectified else (("K", cal.K),):
+            bad = [i for i, v in enumerate(values) if not math.isfinite(v)]
+            if bad:  # NaN or inf: a broken calibration, not a missing one
+                raise RecordingError(
+                    f"{where}: {name} holds non-finite values ({name}[{bad[0]}] = {values[bad[0]]}); "
+                    f"{INTRINSICS_HINT}"
+                )
+        if all(v == 0 for v in (*cal.K, *(cal.P if rectified else ()))):
+            zero = "P and K" if rectified else "K"
+            raise RecordingError(f"{where}: no calibration ({zero} all zero); {INTRINSICS_HINT}")
+        raise RecordingError(f"{where}: K's focal lengths are not > 0 (K = {list(cal.K)}); {INTRINSICS_HINT}")
     distortion = (0.0,) * 5 if rectified else plumb_bob_distortion(cal.distortion_model, cal.D, where)
     width, height = cal.width, cal.height
     if width <= 0 or height <= 0:
@@ -181,6 +190,12 @@ def intrinsics_from_camera_info(cal, *, rectified: bool, where: str,
         return CameraIntrinsics(width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy, distortion=distortion)
     except ValueError as exc:
         raise RecordingError(f"{where}: {exc}") from None
+
+
+def _positive(values, size: int, focal: tuple[int, int]) -> bool:
+    """A matrix of ``size`` values, finite, whose two focal lengths are > 0."""
+    return (len(values) == size and all(math.isfinite(v) for v in values)
+            and values[focal[0]] > 0 and values[focal[1]] > 0)
 
 
 class TfTree:
@@ -194,19 +209,36 @@ class TfTree:
         self.stamp_ns = int(stamp_ns)
         self._static: dict[str, tuple[str, np.ndarray]] = {}
         self._dynamic: dict[str, tuple[str, np.ndarray, int]] = {}
+        #: transforms left out, one line each (the first few): why the chain may be missing
+        self.rejected: list[str] = []
+        self.rejected_count = 0
+
+    def _reject(self, parent: str, child: str, why: str) -> bool:
+        self.rejected_count += 1
+        if len(self.rejected) < 3:
+            self.rejected.append(f"{parent or '?'} -> {child or '?'}: {why}")
+        return False
 
     def add(self, parent: str, child: str, translation, rotation_xyzw, stamp_ns: int, *, static: bool) -> bool:
         """Take one transform (translation (3,) m, unit quaternion (x, y, z, w)); one without both
         frame names, or not finite, is left out (returns False)."""
         if not parent or not child:
-            return False
+            return self._reject(parent, child, "a frame name is empty")
+        q = np.asarray(rotation_xyzw, dtype=np.float64)
+        t = np.asarray(translation, dtype=np.float64)
+        if not np.isfinite(q).all():
+            return self._reject(parent, child, f"its quaternion is not finite ({q.tolist()})")
+        if not np.isfinite(t).all():
+            return self._reject(parent, child, f"its translation is not finite ({t.tolist()})")
+        if float(np.linalg.norm(q)) < 1e-9:
+            return self._reject(parent, child, "its quaternion is zero")
         try:
-            rotation = quaternion_xyzw_to_matrix(np.array(rotation_xyzw))
-            T = make_transform(rotation, np.array(translation))
-        except ValueError:
-            return False
+            rotation = quaternion_xyzw_to_matrix(q)
+            T = make_transform(rotation, t)
+        except ValueError as exc:
+            return self._reject(parent, child, str(exc))
         if not np.isfinite(T).all():
-            return False
+            return self._reject(parent, child, "not finite")
         if static:
             self._static[child] = (parent, T)
         else:

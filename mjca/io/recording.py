@@ -186,6 +186,8 @@ class Recording(TopicRoles):
         if check_chunks:  # every chunk read and its CRC checked now (``info``): damage shows
             for file in self._files:
                 file.check_chunks()
+        if not any(f.topic_channels for f in self._files):
+            raise RecordingError(_why_empty(self.path, self._files))
         self.damaged_chunks = sum(
             1 for f in self._files for p in f.problems if ": damaged chunk at offset " in p
         )
@@ -367,9 +369,11 @@ class Recording(TopicRoles):
         found = tree.chain(base, camera)
         if found is not None:
             return found
+        rejected = (f"; {tree.rejected_count} transform(s) left out: {'; '.join(tree.rejected)}"
+                    if tree.rejected_count else "")
         raise RecordingError(
             f"{self.path}: no TF chain from base frame {base!r} to camera frame {camera!r} in "
-            f"{', '.join(self.tf_topics)} (frames: {', '.join(tree.frames()) or 'none'}); {CAMERA_POSE_HINT}"
+            f"{', '.join(self.tf_topics)} (frames: {', '.join(tree.frames()) or 'none'}{rejected}); {CAMERA_POSE_HINT}"
         )
 
     # ------------------------------------------------------------------ frames
@@ -570,6 +574,22 @@ class Recording(TopicRoles):
         finally:
             self.stats.truncated = self.stats.truncated or log.truncated
             self.stats.warnings.extend(p for p in log.problems if p not in self.stats.warnings)
+
+
+def _why_empty(path: Path, files: list[McapFile]) -> str:
+    """Why a recording holds no topic at all: one line naming the file."""
+    file = files[0]
+    size = file.path.stat().st_size
+    if size <= 8:
+        what = f"only the MCAP magic ({size} bytes), no record"
+    elif file.truncated:
+        what = f"truncated ({size} bytes) before its first channel or message"
+        if file.problems:
+            what += f": {file.problems[0].split(': ', 1)[-1]}"
+    else:
+        what = f"an intact MCAP ({size} bytes) without channels or messages"
+    where = str(file.path) if len(files) == 1 else f"{path} ({len(files)} files, none with a topic; the first)"
+    return f"{where}: no messages: {what}"
 
 
 def _raw_message(channel: Channel, message: Any) -> RawMessage:
