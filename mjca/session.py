@@ -290,6 +290,7 @@ class FilterSession:
             back in order (0: taken as they come).
         joint_limit_tolerance: rad (m for a prismatic joint, >= 0) a joint state may be beyond
             the URDF's position limits; a frame farther out is skipped (``joint_limits``).
+            ``math.inf`` checks nothing.
     """
 
     def __init__(
@@ -327,8 +328,8 @@ class FilterSession:
         self.robot_meshes = robot_meshes
         self.passthrough_prefix = str(passthrough_prefix)
         tol = joint_limit_tolerance
-        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol < 0:
-            raise InputError(f"joint_limit_tolerance must be a finite number >= 0, got {tol!r}")
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or math.isnan(tol) or tol < 0:
+            raise InputError(f"joint_limit_tolerance must be a number >= 0 (inf: no check), got {tol!r}")
         self.joint_limit_tolerance = float(tol)
         window = reorder_window
         if isinstance(window, bool) or not isinstance(window, (int, float)) or not math.isfinite(window) or window < 0:
@@ -454,7 +455,7 @@ class FilterSession:
             """(reason, detail) of a frame that cannot be processed, or None."""
             if frame.depth.shape != size:
                 return SIZE_MISMATCH, (
-                    f"{rec.path}: depth topic {summary.topics['depth']!r}: frame {frame.index} is "
+                    f"depth topic {summary.topics['depth']!r}: frame {frame.index} is "
                     f"{frame.depth.shape[1]}x{frame.depth.shape[0]}, the intrinsics ({self.intrinsics_source}) "
                     f"are for {size[1]}x{size[0]}"
                 )
@@ -462,7 +463,7 @@ class FilterSession:
             if bad.size:
                 j = int(bad[0])
                 return JOINT_LIMITS, (
-                    f"{rec.path}: joint-state topic {summary.topics['joints']!r}: frame {frame.index}: "
+                    f"joint-state topic {summary.topics['joints']!r}: frame {frame.index}: "
                     f"{names[j]} = {frame.q[j]:.6g}, outside its URDF limits [{robot.lower[j]:.6g}, "
                     f"{robot.upper[j]:.6g}] by more than joint_limit_tolerance {self.joint_limit_tolerance:g}"
                     + (f" ({bad.size} joints out)" if bad.size > 1 else "")

@@ -7,7 +7,9 @@ The digest covers every record of the output in file order: schemas (id, name, e
 channels (id, schema, topic, encoding, metadata), messages (channel, sequence, log and publish
 time, data bytes) and the metadata record, with the input folder's path replaced by ``<dir>``
 (the only value that depends on where the test runs) and ``urdf`` (the installed URDF's path)
-left out. What zstd makes of the chunks is not covered (the chunks' content is).
+left out, and so are the metadata keys issue 18 added (``NEW_METADATA``: the code before the
+split wrote none of them). The filter runs check no joint limits (``joint_limit_tolerance``
+inf: the code before had no such check, and the scenes' random states go beyond the Panda's). What zstd makes of the chunks is not covered (the chunks' content is).
 
 Run as a script with the code to compare on the path, it prints the digests::
 
@@ -19,7 +21,9 @@ Run as a script with the code to compare on the path, it prints the digests::
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -27,7 +31,10 @@ import numpy as np
 
 from recording_fixtures import CAMERA_FRAME, H, W, foxglove_scene, ros_scene, write_bag, write_foxglove
 
-__all__ = ["INPUTS", "output_digest", "write_inputs"]
+__all__ = ["INPUTS", "NEW_METADATA", "output_digest", "write_inputs"]
+
+#: Metadata keys written since the digests were taken (issue 18), left out of the digest.
+NEW_METADATA = ("frames_skipped_first", "damaged_chunks", "joint_limit_tolerance", "reorder_window")
 
 #: name -> the options of the filter run (``mjca.session.filter_recording`` keywords).
 INPUTS = {
@@ -75,12 +82,20 @@ def output_digest(path: Path, folder: Path) -> str:
                 item = ("message", record.channel_id, record.sequence, record.log_time, record.publish_time,
                         record.data.hex())
             elif isinstance(record, Metadata):
-                values = {k: v.replace(where, "<dir>") for k, v in record.metadata.items() if k != "urdf"}
+                values = {k: v.replace(where, "<dir>") for k, v in record.metadata.items() if k != "urdf" and k not in NEW_METADATA}
                 item = ("metadata", record.name, sorted(values.items()))
             else:
                 continue
             h.update(json.dumps(item).encode())
     return h.hexdigest()
+
+
+def _takes_options() -> bool:
+    """Whether this mjca's FilterSession takes ``joint_limit_tolerance`` (the code before the
+    split, run by hand, does not)."""
+    from mjca.session import FilterSession
+
+    return "joint_limit_tolerance" in inspect.signature(FilterSession).parameters
 
 
 def filter_digests(folder: Path) -> dict[str, str]:
@@ -98,6 +113,8 @@ def filter_digests(folder: Path) -> dict[str, str]:
         if rho is not None:
             options["params"] = mjca.PipelineParams(rho=rho)
             options["control_params"] = mjca.ControlParams(rho=rho)
+        if _takes_options():
+            options["joint_limit_tolerance"] = math.inf
         summary = filter_recording(inputs[name], target, **options)
         if summary.frames == 0:
             raise RuntimeError(f"filter {name}: no frame processed ({summary.frames_skipped})")

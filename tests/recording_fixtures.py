@@ -23,9 +23,8 @@ TS = get_typestore(Stores.ROS2_HUMBLE)
 _T = TS.types
 
 PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
-# the Panda URDF's position limits, rad (a little inside), so that mjca filter takes every state
-PANDA_LOWER = np.array([-2.8, -1.7, -2.8, -3.0, -2.8, 0.0, -2.8])
-PANDA_UPPER = np.array([2.8, 1.7, 2.8, -0.1, 2.8, 3.7, 2.8])
+#: (low, high) inside the Panda URDF's position limits, rad: states mjca filter takes
+PANDA_LIMITS = (np.array([-2.8, -1.7, -2.8, -3.0, -2.8, 0.0, -2.8]), np.array([2.8, 1.7, 2.8, -0.1, 2.8, 3.7, 2.8]))
 T0_NS = 1_700_000_000 * 10**9 + 123_000_000
 IMAGE_PERIOD_NS = 33_333_333
 STATE_PERIOD_NS = 10_000_000
@@ -184,11 +183,13 @@ def ros_scene(
     tf: bool = True,
     depth_for=depth_pattern,
     seed: int = 7,
+    state_range=(-2.0, 2.0),
 ) -> Scene:
     """Depth images at 30 Hz, joint states at 100 Hz with shuffled names, CameraInfo, TF.
 
     encode(stamp, frame, depth) -> message (default: a 16UC1 Image). drop_states(stamp) -> True
-    leaves that joint state out.
+    leaves that joint state out. state_range: (low, high) of the random joint states, rad
+    (scalars or (7,) each; the default goes beyond the Panda's limits: ``PANDA_LIMITS`` not).
     """
     rng = np.random.default_rng(seed)
     scene = Scene(depth_topic=depth_topic, info_topic=info_topic or "")
@@ -204,7 +205,7 @@ def ros_scene(
             scene.messages.append((info_topic, stamp + 8_000_000, info))
     n_states = int((n_images * IMAGE_PERIOD_NS + 100_000_000) // STATE_PERIOD_NS)
     stamps = T0_NS - 50_000_000 + STATE_PERIOD_NS * np.arange(n_states, dtype=np.int64)
-    states = rng.uniform(PANDA_LOWER, PANDA_UPPER, size=(n_states, 7))  # inside the URDF's limits
+    states = rng.uniform(*state_range, size=(n_states, 7))
     velocities = rng.uniform(-1.0, 1.0, size=(n_states, 7))
     order = rng.permutation(7)  # the names in the message, shuffled against the robot's
     keep = [k for k, s in enumerate(stamps) if not (drop_states and drop_states(int(s)))]

@@ -13,7 +13,7 @@ import mjca.evaluate
 import mjca.session
 from mjca.errors import InputError, MjcaError, OutputPathError, RecordingError
 from mjca_cli.main import main
-from recording_fixtures import ros_scene, write_bag
+from recording_fixtures import PANDA_LIMITS, ros_scene, write_bag
 
 ROBOT_TOML = Path(mjca.__file__).parent.parent / "data" / "robots" / "panda.toml"
 
@@ -40,7 +40,7 @@ def assert_one_line(result, code: int, *words: str) -> str:
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
     """A small ROS 2 recording (rosbags, numpy depth patterns) mjca filter takes."""
-    return write_bag(tmp_path_factory.mktemp("errors") / "rec", ros_scene(n_images=3).messages)
+    return write_bag(tmp_path_factory.mktemp("errors") / "rec", ros_scene(n_images=3, state_range=PANDA_LIMITS).messages)
 
 
 # -- the tree ----------------------------------------------------------------------------------

@@ -416,14 +416,20 @@ def test_raw_input_frames_written_by_hand_still_decode(tmp_path, panda, bag):
 
 def test_a_foxglove_recording_is_filtered_too(tmp_path, panda):
     from mjca.io import JOINT_STATE_SCHEMA
-    from recording_fixtures import foxglove_scene, write_foxglove
+    from recording_fixtures import foxglove_scene, interpolate, write_foxglove
 
     scene, messages = foxglove_scene(json_schema=JOINT_STATE_SCHEMA)
     path = write_foxglove(tmp_path / "fox.mcap", messages)
     summary = filter_recording(path, robot=panda, robot_meshes="none")
     assert summary.output == str(tmp_path / "fox.mjca.mcap")
-    kept = [t for t in scene.image_stamps if t is not None]
-    assert summary.frames == len(kept) == 8 and summary.topics["depth"] == "/camera/depth"
+    images = [t for t in scene.image_stamps if t is not None]
+    assert len(images) == 8 and summary.topics["depth"] == "/camera/depth"
+    # the scene's random states go beyond the Panda's limits: a frame whose state (the scene's,
+    # interpolated by hand) is more than 0.1 rad out is skipped
+    lo, hi = panda.lower - 0.1, panda.upper + 0.1
+    kept = [t for t in images if ((q := interpolate(scene, t)[0]) >= lo).all() and (q <= hi).all()]
+    assert 0 < len(kept) < 8
+    assert summary.frames == len(kept) and summary.frames_skipped == {"joint_limits": 8 - len(kept)}
     out = read_all(summary.output)
     written = [m for m in messages if m[0] == "/sim/obstacles"]
     assert [(m[0], m[1], json.loads(m[5])) for m in out["/sim/obstacles"]] == [
