@@ -101,6 +101,8 @@ def _read_at(stream: BinaryIO, offset: int, size: int) -> bytes:
 def index_counts(stream: BinaryIO, index: ChunkIndex, file_size: int) -> dict[int, int] | None:
     """channel id -> messages in the chunk, from its message index records (None: unreadable)."""
     counts: dict[int, int] = {}
+    if not index.message_index_offsets:  # a file written without message indexes
+        return None
     try:
         for channel_id, offset in index.message_index_offsets.items():
             head = _read_at(stream, offset, _PREFIX)
