@@ -52,7 +52,8 @@ def main(ctx: click.Context, debug: bool) -> None:
       mjca sweep exp1 exp2 --set rho=0.25,0.3   # many runs in parallel -> sweep.csv
 
     Exit codes: 0 done, 1 failed (an internal error: one line; --debug shows the traceback),
-    2 bad input or usage, 130 interrupted.
+    2 bad input or usage, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM); an interrupted
+    or terminated filter or simulate keeps the frames done (metadata complete = false).
     """
     set_debug(ctx, debug)
 

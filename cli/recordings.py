@@ -160,9 +160,11 @@ Examples:
   mjca filter cap.mcap --config params.toml --no-flying-pixels
 
 Exit codes: 0 done (also for a salvaged truncated recording, with a warning), 1 the
-processing failed, 2 bad input or usage, 130 interrupted (Ctrl-C: the frame under way is
-finished and the frames done are kept in the output, its metadata says complete = false; a
-second Ctrl-C stops at once).
+processing failed, 2 bad input or usage (also: no frame could be processed; then no
+output is written), 130 interrupted (Ctrl-C: the frame under way is finished and the frames
+done are kept in the output, its metadata says complete = false; a second Ctrl-C stops at
+once), 143 terminated (SIGTERM: the same). A damaged chunk of the recording is skipped with a
+warning naming its offset and the messages lost; every other chunk is read.
 """
 
 
@@ -188,9 +190,16 @@ second Ctrl-C stops at once).
               help="Write every control step's command, or the one at each frame.")
 @click.option("--robot-meshes", type=click.Choice(["visual", "collision", "none"]), default="visual",
               help="Robot models in the output for Foxglove.")
+@click.option("--joint-limit-tolerance", type=click.FloatRange(min=0), default=0.1,
+              help="A joint state this far beyond the URDF's position limits, rad (m), is still taken; "
+                   "a frame farther out is skipped (joint_limits).")
+@click.option("--reorder-window", type=click.FloatRange(min=0), default=0.5,
+              help="Frames out of header-stamp order by up to this much, s, are put back in order "
+                   "(0: as they come); later ones are skipped (stamp_out_of_order).")
 @quiet_option
 def filter_command(recording, output, robot_name, depth_topic, camera_info_topic, joints_topic, camera_pose,
-                   intrinsics, config, control_rate, latency, commands, robot_meshes, quiet, **pipeline):
+                   intrinsics, config, control_rate, latency, commands, robot_meshes, joint_limit_tolerance,
+                   reorder_window, quiet, **pipeline):
     from mjca.session import FilterSession, session_params
 
     try:
@@ -199,7 +208,7 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
             recording, output, robot=robot_name, params=params, control_params=control,
             depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic,
             intrinsics=intrinsics, camera_pose=camera_pose, commands=commands, robot_meshes=robot_meshes,
-            latency=latency,
+            latency=latency, joint_limit_tolerance=joint_limit_tolerance, reorder_window=reorder_window,
         )
     except BaseException as exc:
         exit_if_interrupt(exc, "interrupted before any frame was written")
@@ -234,15 +243,10 @@ def filter_command(recording, output, robot_name, depth_topic, camera_info_topic
         raise failure(exc, f"processing failed after {s.frames} frames", kept()) from None
     for warning in s.warnings:
         _warn(warning)
-    if s.frames == 0:
-        raise BadInput(
-            f"{s.input}: no frame could be processed of {s.frames_read} read "
-            f"(skipped: {_counts(s.frames_skipped)}); {s.output} holds no frames"
-        )
     rate = s.frames_per_second
     distance = "no obstacle point" if s.min_distance_m is None else f"minimum distance {s.min_distance_m:.4f} m"
     click.echo(
-        f"wrote {s.output}: {s.frames} frames ({s.skipped} skipped), {s.commands} commands, "
+        f"wrote {s.output}: {s.frames} frames ({s.skipped_text}), {s.commands} commands, "
         f"{s.passthrough} /sim messages copied; {distance}; "
         f"{s.elapsed_s:.1f} s" + (f", {rate:.1f} frames/s" if rate else "")
     )
@@ -315,7 +319,7 @@ def replay_command(file, plot, out_dir, show, rho, dpi):
 
 _EVALUATE_HELP = """Score processed sessions: distances, time in each controller state, ground truth.
 
-Each FILE is an MCAP written by mjca filter or mjca simulate. The figures (SI units, times
+Each FILE is an MCAP written by mjca filter or mjca simulate (a folder: its .mcap files). The figures (SI units, times
 in s from the file's first message): frames, frames_skipped (reason: count),
 min_distance_m, min_distance_time_s, min_distance_segment, time_in_state_s (state: s),
 and, where the file carries a simulation's ground truth (/sim/clearance), min_clearance_m,
@@ -356,7 +360,9 @@ def _cell(value: Any) -> str:
 @quiet_option
 def evaluate_command(files, as_json, rho, workers, quiet):
     from mjca.batch import evaluate_files
+    from mjca.evaluate import session_files
 
+    files = session_files(files)  # a folder: its .mcap files
     with Progress("files", quiet=quiet or len(files) < 2) as shown:  # one file is quick
         shown.stage("evaluate", len(files))
         figures = evaluate_files(files, rho=rho, workers=min(workers, len(files)),
@@ -364,6 +370,7 @@ def evaluate_command(files, as_json, rho, workers, quiet):
     if as_json:
         out = figures[0] if len(figures) == 1 else figures
         click.echo(json.dumps(out, indent=2, allow_nan=False))
+        _evaluate_warnings(figures)
         return
     keys = [k for k in figures[0] if k != "file"]
     names = [Path(f["file"]).name for f in figures]
@@ -373,6 +380,10 @@ def evaluate_command(files, as_json, rho, workers, quiet):
     click.echo("  ".join([" " * width] + [n.ljust(w) for n, w in zip(names, widths)]).rstrip())
     for key, row in zip(keys, cells):
         click.echo("  ".join([key.ljust(width)] + [c.ljust(w) for c, w in zip(row, widths)]).rstrip())
+    _evaluate_warnings(figures)
+
+
+def _evaluate_warnings(figures: list[dict[str, Any]]) -> None:
     for f in figures:
         if f["frames"] == 0:
             _warn(f"{f['file']}: no /mjca/distance messages: not a file written by mjca filter or simulate")

@@ -26,11 +26,19 @@ Choices:
   ``/mjca/joint_command``, ``"frame"`` only the step at each arrival.
   The frame's ``/mjca/distance`` state is the state of the first step that uses the frame
   (the step at d_k), as in ``mjca simulate``.
-- **Stamps**: a frame whose stamp is not after the previous processed frame's (out of order,
-  or repeated) is skipped and counted (``stamp_out_of_order``): the controller's time cannot
-  go back. The reader's own count of backwards header stamps per topic is reported too.
-- **Size**: a depth frame whose size differs from the intrinsics' is bad input
-  (``RecordingError``), not a skip: every frame after it would differ too.
+- **Stamps**: frames are put in header-stamp order within ``reorder_window`` (s, default
+  0.5; ``mjca.io.sync.reorder_by_stamp``), so that frames logged out of order are all taken. A
+  frame whose stamp is still not after the previous processed frame's (out of order by more
+  than the window, or repeated) is skipped and counted (``stamp_out_of_order``): the
+  controller's time cannot go back. The reader's own count of backwards header stamps per topic is reported too.
+- **Per-frame defects skip, never abort**: a frame whose size differs from the intrinsics'
+  (``size_mismatch``), whose joint state is outside the URDF's position limits by more than
+  ``joint_limit_tolerance`` (``joint_limits``; NaN never reaches here), or that the reader
+  skips (``bad_image``, ``bad_encoding``, ...) is counted per reason (``frames_skipped``) and
+  the first of each reason kept with its stamp and a one-line detail (``frames_skipped_first``).
+- **No empty output**: where no frame could be processed, ``run`` writes nothing (a file
+  already at the output path is left as it was) and raises ``RecordingError`` naming the
+  reasons and the first skipped frame.
 - **Streaming**: frames and passthrough messages are read in two concurrent passes and
   interleaved by log time; nothing is kept per frame, so memory stays bounded.
 
@@ -60,8 +68,9 @@ from .camera import CameraIntrinsics
 from .control import ControlParams, Controller, HoldTask
 from .errors import InputError, OutputPathError
 from .io import RecordingError, SessionWriter, check_output_path, load_camera_pose, load_intrinsics, open_recording
-from .io.records import RawMessage
+from .io.records import RawMessage, note_skip
 from .io.schemas import PASSTHROUGH_PREFIX
+from .io.sync import reorder_by_stamp
 from .params import PipelineParams, dataclass_from_table, load_toml_table
 from .pipeline import Pipeline
 from .robot import Robot
@@ -90,6 +99,15 @@ OUT_OF_ORDER = "stamp_out_of_order"
 #: Frames whose stamps estimate the camera period, the default latency (the median of their
 #: spacings: one dropped frame among them does not double it).
 LATENCY_FRAMES = 5
+#: The skip reason of a frame whose size is not the intrinsics'.
+SIZE_MISMATCH = "size_mismatch"
+#: The skip reason of a frame whose joint state is outside the URDF's limits (+ the tolerance).
+JOINT_LIMITS = "joint_limits"
+#: Default ``reorder_window``: s of header stamps within which frames are put in stamp order.
+REORDER_WINDOW = 0.5
+#: Default ``joint_limit_tolerance``: rad (m for a prismatic joint) beyond the URDF's limits
+#: that a recorded joint state may be (encoder noise, a joint resting on its stop).
+JOINT_LIMIT_TOLERANCE = 0.1
 
 Progress = Callable[[int, int], None]
 
@@ -177,13 +195,17 @@ class SessionSummary:
         depth_messages: messages on the depth topic (readable ones, for a truncated file).
         frames_read: depth messages read. frames: frames processed and written.
         frames_skipped: reason -> count (the reader's ``zero_stamp``, ``no_joint_state``,
-            ``bad_image``, ``empty_depth``, and ``stamp_out_of_order``).
+            ``bad_image``, ``bad_encoding``, ``empty_depth``, and ``stamp_out_of_order``,
+            ``size_mismatch``, ``joint_limits``).
+        frames_skipped_first: reason -> the first frame skipped for it, ``{"stamp": s or
+            None, "detail": one line}``.
         commands: joint velocity commands written. passthrough: ``/sim/...`` messages copied.
         stamps_backwards: topic -> header stamps earlier than the topic's previous one.
         joint_states_ignored: joint-state messages without the robot's joints, malformed or
             stamped 0. depth_mm_converted: 32FC1 frames found in mm and converted.
         truncated: the recording did not read to its end (salvaged). messages_recovered:
-            messages readable in it.
+            messages readable in it. damaged_chunks: damaged chunks skipped (a warning each,
+            naming its offset and the messages lost; the frames of every other chunk are read).
         min_distance_m: the smallest per-frame minimum distance (None: no obstacle point).
         latency_s: the frames' latency to the controller, s (given, or estimated: one camera
             period; None before it is known).
@@ -204,6 +226,7 @@ class SessionSummary:
     frames_read: int = 0
     frames: int = 0
     frames_skipped: dict[str, int] = field(default_factory=dict)
+    frames_skipped_first: dict[str, dict[str, Any]] = field(default_factory=dict)
     commands: int = 0
     passthrough: int = 0
     stamps_backwards: dict[str, int] = field(default_factory=dict)
@@ -211,6 +234,7 @@ class SessionSummary:
     depth_mm_converted: int = 0
     truncated: bool = False
     messages_recovered: int = 0
+    damaged_chunks: int = 0
     min_distance_m: float | None = None
     frames_outside_workspace: int = 0
     latency_s: float | None = None
@@ -222,6 +246,21 @@ class SessionSummary:
     @property
     def skipped(self) -> int:
         return sum(self.frames_skipped.values())
+
+    @property
+    def first_skip(self) -> str:
+        """The first skipped frame of the most frequent reason, on one line ("" when none)."""
+        if not self.frames_skipped:
+            return ""
+        reason = max(sorted(self.frames_skipped), key=lambda r: self.frames_skipped[r])
+        first = self.frames_skipped_first.get(reason, {})
+        at = "" if first.get("stamp") is None else f" at {first['stamp']:.3f} s"
+        return f"{reason}{at}" + (f": {first['detail']}" if first.get("detail") else "")
+
+    @property
+    def skipped_text(self) -> str:
+        """``"N skipped"``, with the first example where there are any."""
+        return f"{self.skipped} skipped" + (f", first {self.first_skip}" if self.skipped else "")
 
     @property
     def frames_per_second(self) -> float | None:
@@ -262,6 +301,11 @@ class FilterSession:
         passthrough_prefix: topics copied through unchanged (default "/sim/").
         latency: s from a frame's stamp to its result's arrival at the controller (>= 0;
             None: one camera period, estimated from the frame stamps).
+        reorder_window: s (>= 0); frames out of header-stamp order by up to this much are put
+            back in order (0: taken as they come).
+        joint_limit_tolerance: rad (m for a prismatic joint, >= 0) a joint state may be beyond
+            the URDF's position limits; a frame farther out is skipped (``joint_limits``).
+            ``math.inf`` checks nothing.
     """
 
     def __init__(
@@ -281,12 +325,14 @@ class FilterSession:
         robot_meshes: str = "visual",
         passthrough_prefix: str = PASSTHROUGH_PREFIX,
         latency: float | None = None,
+        joint_limit_tolerance: float = JOINT_LIMIT_TOLERANCE,
+        reorder_window: float = REORDER_WINDOW,
     ):
         if latency is not None:
             if isinstance(latency, bool) or not isinstance(latency, (int, float)) or not (
                 math.isfinite(latency) and latency >= 0
             ):
-                raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency!r}")
+                raise InputError(f"latency must be a finite number of seconds >= 0, got {latency!r}")
             latency = float(latency)
         self.latency = latency
         if commands not in COMMAND_MODES:
@@ -304,6 +350,14 @@ class FilterSession:
         self.commands = commands
         self.robot_meshes = robot_meshes
         self.passthrough_prefix = str(passthrough_prefix)
+        tol = joint_limit_tolerance
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or math.isnan(tol) or tol < 0:
+            raise InputError(f"joint_limit_tolerance must be a number >= 0 (inf: no check), got {tol!r}")
+        self.joint_limit_tolerance = float(tol)
+        window = reorder_window
+        if isinstance(window, bool) or not isinstance(window, (int, float)) or not math.isfinite(window) or window < 0:
+            raise InputError(f"reorder_window must be a finite number of seconds >= 0, got {window!r}")
+        self.reorder_window = float(window)
 
         self.recording_path = Path(os.fspath(recording))
         self.output_path = check_output_path(default_output_path(recording) if output is None else output)
@@ -335,12 +389,12 @@ class FilterSession:
         self._passthrough: deque[RawMessage] = deque()
         self._writer: SessionWriter | None = None
         # Checks the joint-state topic and the robot's joint names now; reads nothing yet.
-        self._frames = rec.frames(
+        self._frames = reorder_by_stamp(rec.frames(
             self.robot.joint_names,
             self.params.max_state_age,
             passthrough=self.passthrough_topics,
             on_passthrough=self._hold_passthrough,
-        )
+        ), round(self.reorder_window * 1e9))
         self.pipeline = Pipeline(self.robot, self.intrinsics, self.T_base_camera, self.params)
         depth = rec.roles["depth"]
         self.summary = SessionSummary(
@@ -418,7 +472,30 @@ class FilterSession:
         arriving: deque = deque()  # (stamp_ns, result) of frames processed, not yet arrived
         known_q: deque = deque()  # (stamp_ns, q) of the frames read, oldest first
         skipped_here: dict[str, int] = {}
+        first_here: dict[str, dict[str, Any]] = {}
         min_distance = math.inf
+        lower = robot.lower - self.joint_limit_tolerance
+        upper = robot.upper + self.joint_limit_tolerance
+        size = (self.intrinsics.height, self.intrinsics.width)
+
+        def defect(frame) -> tuple[str, str] | None:
+            """(reason, detail) of a frame that cannot be processed, or None."""
+            if frame.depth.shape != size:
+                return SIZE_MISMATCH, (
+                    f"depth topic {summary.topics['depth']!r}: frame {frame.index} is "
+                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}, the intrinsics ({self.intrinsics_source}) "
+                    f"are for {size[1]}x{size[0]}"
+                )
+            bad = np.flatnonzero((frame.q < lower) | (frame.q > upper))
+            if bad.size:
+                j = int(bad[0])
+                return JOINT_LIMITS, (
+                    f"joint-state topic {summary.topics['joints']!r}: frame {frame.index}: "
+                    f"{names[j]} = {frame.q[j]:.6g}, outside its URDF limits [{robot.lower[j]:.6g}, "
+                    f"{robot.upper[j]:.6g}] by more than joint_limit_tolerance {self.joint_limit_tolerance:g}"
+                    + (f" ({bad.size} joints out)" if bad.size > 1 else "")
+                )
+            return None
 
         def newest_q(t_ns: int) -> tuple[np.ndarray, float]:
             """The newest joint state stamped at or before t_ns (the oldest known if none is)."""
@@ -494,16 +571,16 @@ class FilterSession:
                 try:
                     for frame in self._frames:
                         stamp_ns, stamp = frame.stamp_ns, frame.stamp
+                        problem = None
                         if last_frame_ns is not None and (stamp_ns <= last_frame_ns or stamp <= last_stamp):
-                            skipped_here[OUT_OF_ORDER] = skipped_here.get(OUT_OF_ORDER, 0) + 1
+                            problem = OUT_OF_ORDER, (
+                                f"frame {frame.index}: stamp {stamp:.6f} s, not after the previous frame's "
+                                f"{last_stamp:.6f} s")
                         else:
-                            if frame.depth.shape != (self.intrinsics.height, self.intrinsics.width):
-                                raise RecordingError(
-                                    f"{rec.path}: depth topic {summary.topics['depth']!r}: frame {frame.index} is "
-                                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}, the intrinsics "
-                                    f"({self.intrinsics_source}) are for "
-                                    f"{self.intrinsics.width}x{self.intrinsics.height}"
-                                )
+                            problem = defect(frame)
+                        if problem is not None:
+                            note_skip(skipped_here, first_here, problem[0], stamp_ns, problem[1])
+                        else:
                             copy_through(writer, frame.log_time_ns)
                             tick = time.perf_counter()
                             result = self.pipeline.process(frame.depth, frame.q, stamp)
@@ -517,14 +594,16 @@ class FilterSession:
                             if latency_ns is not None:
                                 arrive(stamp_ns)  # every joint state up to this stamp is known
                         summary.frames_read = stats.frames_read
-                        if progress is not None:
-                            progress(stats.frames_read, total)
+                        if progress is not None:  # the frames held back for their order are still to do
+                            progress(stats.frames_read - getattr(self._frames, "held", 0), total)
                     estimate_latency(final=True)
                     arrive(math.inf)
                     copy_through(writer, None)
                     summary.frames_read = stats.frames_read
                     if progress is not None:
                         progress(stats.frames_read, max(total, stats.frames_read))
+                    if summary.frames == 0:
+                        raise RecordingError(self._nothing_processed(stats, skipped_here, first_here))
                 except BaseException:
                     try:  # the frames processed so far still arrive: the frames done are kept
                         estimate_latency(final=True)
@@ -534,7 +613,7 @@ class FilterSession:
                     raise
                 finally:
                     self._frames.close()
-                    self._collect(stats, skipped_here)
+                    self._collect(stats, skipped_here, first_here)
                     if not writer.closed:
                         writer.update_metadata(self._final_metadata())
             summary.complete = writer.complete
@@ -547,12 +626,19 @@ class FilterSession:
 
     # -- internals ----------------------------------------------------------------------------
 
-    def _collect(self, stats, skipped_here: Mapping[str, int]) -> None:
+    def _nothing_processed(self, stats, skipped_here: Mapping[str, int], first_here: Mapping[str, dict]) -> str:
+        self._collect(stats, skipped_here, first_here)
+        s = self.summary
+        why = f" (skipped: {_counts(s.frames_skipped)}; first {s.first_skip})" if s.frames_skipped else ""
+        return f"{self.recording_path}: no frame could be processed of {s.frames_read} read{why}"
+
+    def _collect(self, stats, skipped_here: Mapping[str, int], first_here: Mapping[str, dict] | None = None) -> None:
         s = self.summary
         skipped = dict(stats.skipped)
         for reason, count in skipped_here.items():
             skipped[reason] = skipped.get(reason, 0) + count
         s.frames_skipped = skipped
+        s.frames_skipped_first = {**stats.skipped_first, **(first_here or {})}
         s.frames_read = stats.frames_read
         s.stamps_backwards = dict(stats.stamps_backwards)
         s.joint_states_ignored = stats.joint_states_ignored
@@ -566,8 +652,11 @@ class FilterSession:
                 "were readable; frames after the cut are lost"
             )
             warnings.extend(w for w in stats.warnings if w not in warnings)
+        if stats.damaged_chunks:
+            s.damaged_chunks = stats.damaged_chunks
+            warnings.extend(w for w in stats.warnings if w not in warnings and "damaged chunk" in w)
         if skipped:
-            warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)})")
+            warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)}); first {s.first_skip}")
         if s.stamps_backwards:
             warnings.append(f"header stamps going backwards: {_counts(s.stamps_backwards)}")
         if stats.log_time_disorder:
@@ -601,6 +690,8 @@ class FilterSession:
         return {
             "rho": repr(self.params.rho),
             "max_state_age": repr(self.params.max_state_age),
+            "joint_limit_tolerance": repr(self.joint_limit_tolerance),
+            "reorder_window": repr(self.reorder_window),
             "depth_topic": t["depth"] or "",
             "camera_info_topic": t["camera_info"] or "",
             "joints_topic": t["joints"] or "",
@@ -619,9 +710,11 @@ class FilterSession:
         s = self.summary
         return {
             "frames_skipped": json.dumps(s.frames_skipped, sort_keys=True),
+            "frames_skipped_first": json.dumps(s.frames_skipped_first, sort_keys=True),
             "frames_read": str(s.frames_read),
             "stamps_backwards": json.dumps(s.stamps_backwards, sort_keys=True),
             "truncated_input": "true" if s.truncated else "false",
+            "damaged_chunks": str(s.damaged_chunks),
             "messages_recovered": str(s.messages_recovered),
             "passthrough_messages": str(s.passthrough),
             "latency_s": "" if s.latency_s is None else repr(s.latency_s),

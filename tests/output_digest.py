@@ -16,6 +16,9 @@ after the split (per-joint limits, the frame latency of ``mjca filter``, the sta
 frame), so the commands, the ``state`` of ``/mjca/distance`` and the control metadata are held
 by the control and session tests instead. Everything else, perception, scene, models, schemas,
 channels and the rest of the metadata, is still held to d6f42e1 byte for byte.
+The metadata keys issue 18 added (``NEW_METADATA``) are left out as well (the code before the
+split wrote none of them), and the filter runs check no joint limits (``joint_limit_tolerance``
+inf: the code before had no such check, and the scenes' random states go beyond the Panda's).
 
 Run as a script with the code to compare on the path, it prints the digests::
 
@@ -27,7 +30,9 @@ Run as a script with the code to compare on the path, it prints the digests::
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -35,7 +40,7 @@ import numpy as np
 
 from recording_fixtures import CAMERA_FRAME, H, W, foxglove_scene, ros_scene, write_bag, write_foxglove
 
-__all__ = ["CONTROL_OUTPUTS", "INPUTS", "output_digest", "write_inputs"]
+__all__ = ["CONTROL_OUTPUTS", "INPUTS", "NEW_METADATA", "output_digest", "write_inputs"]
 
 #: What the digest leaves out, as changed on purpose by issue 10 (see the module's docstring):
 #: topics, the key of /mjca/distance, and metadata keys (a trailing "." is a prefix).
@@ -44,6 +49,9 @@ CONTROL_OUTPUTS = {
     "distance_keys": ("state",),
     "metadata": ("control", "control.", "latency_s"),
 }
+
+#: Metadata keys written since the digests were taken (issue 18), left out of the digest.
+NEW_METADATA = ("frames_skipped_first", "damaged_chunks", "joint_limit_tolerance", "reorder_window")
 
 #: name -> the options of the filter run (``mjca.session.filter_recording`` keywords).
 INPUTS = {
@@ -79,7 +87,7 @@ def output_digest(path: Path, folder: Path) -> str:
     from mcap.stream_reader import StreamReader
 
     where = str(Path(folder).resolve())
-    skipped_meta = CONTROL_OUTPUTS["metadata"]
+    skipped_meta = CONTROL_OUTPUTS["metadata"] + NEW_METADATA
 
     def kept_key(key: str) -> bool:
         return key != "urdf" and not any(key == m or (m.endswith(".") and key.startswith(m)) for m in skipped_meta)
@@ -121,6 +129,14 @@ def output_digest(path: Path, folder: Path) -> str:
     return h.hexdigest()
 
 
+def _takes_options() -> bool:
+    """Whether this mjca's FilterSession takes ``joint_limit_tolerance`` (the code before the
+    split, run by hand, does not)."""
+    from mjca.session import FilterSession
+
+    return "joint_limit_tolerance" in inspect.signature(FilterSession).parameters
+
+
 def filter_digests(folder: Path) -> dict[str, str]:
     """Write the inputs in ``folder``, filter each (what ``mjca filter`` runs), digest each output."""
     import mjca
@@ -136,6 +152,8 @@ def filter_digests(folder: Path) -> dict[str, str]:
         if rho is not None:
             options["params"] = mjca.PipelineParams(rho=rho)
             options["control_params"] = mjca.ControlParams(rho=rho)
+        if _takes_options():
+            options["joint_limit_tolerance"] = math.inf
         summary = filter_recording(inputs[name], target, **options)
         if summary.frames == 0:
             raise RuntimeError(f"filter {name}: no frame processed ({summary.frames_skipped})")

@@ -14,7 +14,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 
 import mjca
-from mjca.evaluate import evaluate_file, read_metadata
+from mjca.evaluate import evaluate_file, read_metadata, read_json_topic
 from mjca.io import RecordingError
 from mjca.io.output import TOPICS, OutputPathError
 from mjca.session import (
@@ -239,10 +239,16 @@ def test_empty_frames_are_skipped_and_counted(tmp_path, panda):
     assert evaluate_file(tmp_path / "o.mcap").frames_skipped == {"empty_depth": 2}
 
 
-def test_stamps_out_of_order_are_counted_and_skipped(tmp_path, panda):
+def test_stamps_out_of_order_are_put_in_order_within_the_window(tmp_path, panda):
     order = [0, 1, 3, 2, 4, 5]  # frame 3 is stamped before frame 2 but logged after it
     bag = write_demo_bag(tmp_path / "disorder", panda, 6, stamp_for=lambda i: T0_NS + order[i] * PERIOD_NS)
-    summary = filter_recording(bag.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none")
+    summary = filter_recording(bag.folder, tmp_path / "in.mcap", robot=panda, robot_meshes="none")
+    assert summary.frames == 6 and summary.frames_skipped == {}
+    stamps = [m["timestamp"]["sec"] + m["timestamp"]["nsec"] * 1e-9
+              for m in read_json_topic(tmp_path / "in.mcap", "/mjca/distance")[1]]
+    assert np.allclose(stamps, [(T0_NS + k * PERIOD_NS) / 1e9 for k in range(6)], atol=1e-6)  # in stamp order
+    # without the window, the frame that came late is skipped
+    summary = filter_recording(bag.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none", reorder_window=0)
     assert summary.stamps_backwards == {DEPTH_TOPIC: 1}
     assert summary.frames_skipped == {"stamp_out_of_order": 1} and summary.frames == 5
     assert any("backwards" in w and DEPTH_TOPIC in w for w in summary.warnings)
@@ -366,13 +372,14 @@ def test_session_params_layers(tmp_path):
         session_params(None, {"voxel_size": -1.0})
 
 
-def test_a_frame_of_the_wrong_size_is_bad_input(tmp_path, panda, bag):
+def test_frames_of_the_wrong_size_are_skipped_and_none_left_is_bad_input(tmp_path, panda, bag):
     small = write_demo_bag(tmp_path / "small", panda, 2)
     i = bag.intrinsics
     (tmp_path / "k.toml").write_text(f"width = 320\nheight = 240\nfx = {i.fx}\nfy = {i.fy}\ncx = 160\ncy = 120\n")
     session = FilterSession(small.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none",
                             intrinsics=tmp_path / "k.toml")
-    with pytest.raises(RecordingError, match=r"frame 0 is 512x424.*320x240"):
+    with pytest.raises(RecordingError, match=r"no frame could be processed of 2 read \(skipped: size_mismatch 2; "
+                                             r"first size_mismatch at .*frame 0 is 512x424.*320x240"):
         session.run()
     # nothing was written before the error: no output (an empty one would hide an earlier file)
     assert not (tmp_path / "o.mcap").exists() and not list(tmp_path.glob(".o.mcap.partial-*"))
@@ -443,14 +450,20 @@ def test_raw_input_frames_written_by_hand_still_decode(tmp_path, panda, bag):
 
 def test_a_foxglove_recording_is_filtered_too(tmp_path, panda):
     from mjca.io import JOINT_STATE_SCHEMA
-    from recording_fixtures import foxglove_scene, write_foxglove
+    from recording_fixtures import foxglove_scene, interpolate, write_foxglove
 
     scene, messages = foxglove_scene(json_schema=JOINT_STATE_SCHEMA)
     path = write_foxglove(tmp_path / "fox.mcap", messages)
     summary = filter_recording(path, robot=panda, robot_meshes="none")
     assert summary.output == str(tmp_path / "fox.mjca.mcap")
-    kept = [t for t in scene.image_stamps if t is not None]
-    assert summary.frames == len(kept) == 8 and summary.topics["depth"] == "/camera/depth"
+    images = [t for t in scene.image_stamps if t is not None]
+    assert len(images) == 8 and summary.topics["depth"] == "/camera/depth"
+    # the scene's random states go beyond the Panda's limits: a frame whose state (the scene's,
+    # interpolated by hand) is more than 0.1 rad out is skipped
+    lo, hi = panda.lower - 0.1, panda.upper + 0.1
+    kept = [t for t in images if ((q := interpolate(scene, t)[0]) >= lo).all() and (q <= hi).all()]
+    assert 0 < len(kept) < 8
+    assert summary.frames == len(kept) and summary.frames_skipped == {"joint_limits": 8 - len(kept)}
     out = read_all(summary.output)
     written = [m for m in messages if m[0] == "/sim/obstacles"]
     assert [(m[0], m[1], json.loads(m[5])) for m in out["/sim/obstacles"]] == [
@@ -459,12 +472,13 @@ def test_a_foxglove_recording_is_filtered_too(tmp_path, panda):
 
 
 def test_copied_messages_held_back_are_bounded(tmp_path, panda, bag, monkeypatch):
-    """Where frames do not come (here all of them are empty), copied messages do not pile up
-    in memory: beyond PASSTHROUGH_WAITING the oldest are written at once, and all arrive."""
+    """Where frames do not come (here all but the last are empty), copied messages do not pile
+    up in memory: beyond PASSTHROUGH_WAITING the oldest are written at once, and all arrive."""
     import mjca.session as session_module
 
     monkeypatch.setattr(session_module, "PASSTHROUGH_WAITING", 2)
-    empty = write_demo_bag(tmp_path / "empty", panda, 6, depth_for=lambda i, render: np.zeros_like(render.depth))
+    empty = write_demo_bag(tmp_path / "empty", panda, 6,
+                           depth_for=lambda i, render: np.zeros_like(render.depth) if i < 5 else render.depth)
     session = FilterSession(empty.folder, tmp_path / "o.mcap", robot=panda, robot_meshes="none")
     held = []
     hold = session._hold_passthrough
@@ -477,7 +491,7 @@ def test_copied_messages_held_back_are_bounded(tmp_path, panda, bag, monkeypatch
         panda.joint_names, session.params.max_state_age, passthrough=session.passthrough_topics, on_passthrough=watch
     )
     summary = session.run()
-    assert summary.frames == 0 and summary.passthrough == 6
+    assert summary.frames == 1 and summary.passthrough == 6
     assert max(held) == 2
     with open(empty.path, "rb") as f:
         written = sorted(bytes(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/sim/note"]))

@@ -32,8 +32,10 @@ Synchronisation: messages are taken in log-time order. Joint states are matched 
 name and interpolated linearly to each image's header stamp between the states either side of
 it, when both are within ``max_state_age`` of it (a state at exactly the stamp is used as is;
 ``mjca.io.sync``); otherwise the frame is skipped and counted, never guessed. Skip reasons, checked in this order:
-``zero_stamp`` (header stamp 0), ``no_joint_state``, ``bad_image`` (a malformed image message),
-``empty_depth`` (no valid pixel: all zero or NaN). Joint-state messages lacking some of the
+``bad_image`` (a malformed image message), ``bad_encoding`` (a frame in an unsupported
+encoding, on a topic whose first frame is supported), ``zero_stamp`` (header stamp 0),
+``no_joint_state``, ``empty_depth`` (no valid pixel: all zero or NaN); the first frame of each
+reason is kept with its stamp and a one-line detail (``stats.skipped_first``). Joint-state messages lacking some of the
 robot's joints (a gripper's own states on ``/joint_states``), malformed, or stamped 0 are
 ignored and counted (``stats.joint_states_ignored``). Header stamps going backwards are counted
 per topic, not fatal. An image waits for a joint state at or after its stamp for at most
@@ -149,7 +151,8 @@ def info(
     """``RecordingInfo`` of a recording; roles that cannot be resolved carry their error instead
     of raising it. A file that is not a recording still raises ``RecordingError``."""
     rec = Recording(
-        path, depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic, strict=False
+        path, depth_topic=depth_topic, camera_info_topic=camera_info_topic, joints_topic=joints_topic, strict=False,
+        check_chunks=True,
     )
     return rec.info()
 
@@ -176,9 +179,18 @@ class Recording(TopicRoles):
         camera_info_topic: str | None = None,
         joints_topic: str | None = None,
         strict: bool = True,
+        check_chunks: bool = False,
     ):
         self.path = Path(path)
         self._files = [McapFile(p) for p in find_mcap_files(self.path)]
+        if check_chunks:  # every chunk read and its CRC checked now (``info``): damage shows
+            for file in self._files:
+                file.check_chunks()
+        if not any(f.topic_channels for f in self._files):
+            raise RecordingError(_why_empty(self.path, self._files))
+        self.damaged_chunks = sum(
+            1 for f in self._files for p in f.problems if ": damaged chunk at offset " in p
+        )
         self.files = tuple(f.path for f in self._files)
         self._problems: list[str] = [p for f in self._files for p in f.problems]
         self.truncated = any(f.truncated for f in self._files)
@@ -278,6 +290,7 @@ class Recording(TopicRoles):
             truncated=self.truncated,
             messages_recovered=self.messages_recovered,
             warnings=tuple(self._problems),
+            damaged_chunks=self.damaged_chunks,
         )
 
     def __repr__(self) -> str:
@@ -356,9 +369,11 @@ class Recording(TopicRoles):
         found = tree.chain(base, camera)
         if found is not None:
             return found
+        rejected = (f"; {tree.rejected_count} transform(s) left out: {'; '.join(tree.rejected)}"
+                    if tree.rejected_count else "")
         raise RecordingError(
             f"{self.path}: no TF chain from base frame {base!r} to camera frame {camera!r} in "
-            f"{', '.join(self.tf_topics)} (frames: {', '.join(tree.frames()) or 'none'}); {CAMERA_POSE_HINT}"
+            f"{', '.join(self.tf_topics)} (frames: {', '.join(tree.frames()) or 'none'}{rejected}); {CAMERA_POSE_HINT}"
         )
 
     # ------------------------------------------------------------------ frames
@@ -425,15 +440,19 @@ class Recording(TopicRoles):
             t = p.img.stamp_ns
             state = states.at(t)
             if state is None:
-                stats.skip("no_joint_state")
+                stats.skip("no_joint_state", t, f"frame {p.index}: no joint states on {joints!r} within "
+                           f"max_state_age {age_ns / 1e9:g} s either side of its stamp")
                 return None
             q, qd = state
             image, converted = decode_depth(p.img, p.codec)
             if image is None:
-                stats.skip("bad_image")
+                img = p.img
+                shape = f"{img.width}x{img.height}, step {img.step}, " if img.kind == "raw" else ""
+                stats.skip("bad_image", t, f"frame {p.index}: {img.encoding!r} image ({shape}{len(img.data)} bytes) "
+                           "does not decode")
                 return None
             if not has_valid_depth(image):
-                stats.skip("empty_depth")
+                stats.skip("empty_depth", t, f"frame {p.index}: no valid pixel (all 0 or NaN)")
                 return None
             if converted:
                 stats.depth_mm_converted += 1
@@ -496,14 +515,18 @@ class Recording(TopicRoles):
                 index = stats.frames_read - 1
                 try:
                     img = image_msg(depth_type, channel.decode(message.data))
-                except BadMessage:
-                    stats.skip("bad_image")
+                except BadMessage as exc:
+                    stats.skip("bad_image", None, f"frame {index} (log time {message.log_time / 1e9:.3f} s): {exc}")
                     continue
                 codec = depth_codec(img)
                 if codec is None or codec == "rvl":
-                    raise self._unsupported(depth, img.encoding)
+                    # one frame in another encoding: skipped (a topic all in it fails at open)
+                    stats.skip("bad_encoding", img.stamp_ns or None,
+                               f"frame {index}: unsupported depth image encoding {img.encoding!r} on {depth!r}")
+                    continue
                 if img.stamp_ns == 0:
-                    stats.skip("zero_stamp")
+                    stats.skip("zero_stamp", None, f"frame {index} (log time {message.log_time / 1e9:.3f} s): "
+                               "header stamp 0")
                     continue
                 if last_depth_stamp is not None and img.stamp_ns < last_depth_stamp:
                     stats.backwards(depth)
@@ -526,6 +549,8 @@ class Recording(TopicRoles):
         finally:
             stats.truncated = stats.truncated or log.truncated
             stats.log_time_disorder += log.disorder
+            stats.damaged_chunks += log.damaged
+            stats.messages_lost += log.messages_lost
             stats.warnings.extend(p for p in log.problems if p not in stats.warnings)
 
     # ------------------------------------------------------------------ passthrough
@@ -549,6 +574,22 @@ class Recording(TopicRoles):
         finally:
             self.stats.truncated = self.stats.truncated or log.truncated
             self.stats.warnings.extend(p for p in log.problems if p not in self.stats.warnings)
+
+
+def _why_empty(path: Path, files: list[McapFile]) -> str:
+    """Why a recording holds no topic at all: one line naming the file."""
+    file = files[0]
+    size = file.path.stat().st_size
+    if size <= 8:
+        what = f"only the MCAP magic ({size} bytes), no record"
+    elif file.truncated:
+        what = f"truncated ({size} bytes) before its first channel or message"
+        if file.problems:
+            what += f": {file.problems[0].split(': ', 1)[-1]}"
+    else:
+        what = f"an intact MCAP ({size} bytes) without channels or messages"
+    where = str(file.path) if len(files) == 1 else f"{path} ({len(files)} files, none with a topic; the first)"
+    return f"{where}: no messages: {what}"
 
 
 def _raw_message(channel: Channel, message: Any) -> RawMessage:
