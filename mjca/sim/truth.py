@@ -217,6 +217,29 @@ def _box_touches_meshes(obstacle: ObstacleSpec, t: float, robot: Robot, poses: d
     return False
 
 
+#: Rays that vote on the sign of a distance found negative (odd). Open3D counts one ray's
+#: crossings by default, and a ray through a triangle edge or vertex flips the sign: the
+#: family's scenario family0_01 read -0.201 m for a probe 0.201 m outside panda_link5's mesh,
+#: a collision for one 2 ms step between two of 0.186 m. Five rays vote it back outside.
+SIGN_VOTES = 5
+
+
+def signed_distance(scene, p_link: np.ndarray, nthreads: int = 0) -> np.ndarray:
+    """(P,) signed distances (m, negative inside) of (P, 3) points to a closed mesh's scene.
+
+    One ray decides the sign, as Open3D's default; the points found inside are asked again
+    with ``SIGN_VOTES`` rays, so an edge hit cannot make a contact. Points outside keep the
+    one-ray value (the distance itself does not depend on the rays), so they cost nothing more.
+    """
+    query = o3d.core.Tensor(np.ascontiguousarray(p_link, dtype=np.float32))
+    signed = scene.compute_signed_distance(query, nthreads=nthreads).numpy()
+    inside = np.flatnonzero(signed < 0)
+    if inside.size:
+        again = o3d.core.Tensor(np.ascontiguousarray(p_link[inside], dtype=np.float32))
+        signed[inside] = scene.compute_signed_distance(again, nthreads=nthreads, nsamples=SIGN_VOTES).numpy()
+    return signed
+
+
 def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray, samples: int = 41,
                    *, poses: dict | None = None, box_grid: np.ndarray | None = None) -> float:
     """Clearance (m) between the obstacle and the robot's collision meshes at (t, q); <= 0: contact.
@@ -239,7 +262,7 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
         if np.linalg.norm(probes - center, axis=1).min() - part.radius - radius > best:
             continue
         p_link = (probes - T[:3, 3]) @ T[:3, :3]
-        signed = part.scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32))).numpy()
+        signed = signed_distance(part.scene, p_link)
         best = min(best, float(signed.min()) - radius)
     if obstacle.shape == "box" and best > 0 and _box_touches_meshes(obstacle, t, robot, poses, q):
         return 0.0
@@ -368,8 +391,7 @@ class GroundTruth:
 
         def query(k: int, rows: np.ndarray) -> float:
             p_link = (probes[rows] - translations[k]) @ rotations[k]
-            signed = parts[k].scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32)), nthreads=1).numpy()
-            return float(signed.min()) - radius
+            return float(signed_distance(parts[k].scene, p_link, nthreads=1).min()) - radius
 
         best = query(k0, np.array([j0]))
         bounds[k0, j0] = np.inf  # queried
