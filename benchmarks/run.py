@@ -64,10 +64,10 @@ CACHE = HERE / ".cache"
 sys.path.insert(0, str(HERE))
 
 import mjca  # noqa: E402
-from mjca import _kernels as K  # noqa: E402
 from mjca.cloud import crop_mask  # noqa: E402
 from mjca.control import ControlParams, Controller, HoldTask  # noqa: E402
 from mjca.sim.loop import ClosedLoop, simulate  # noqa: E402
+import image_stage_kernels as K  # noqa: E402
 from scenario import benchmark_scenario, frame_configurations  # noqa: E402
 
 FRAME_SET_VERSION = 1
@@ -224,29 +224,32 @@ def time_frames(loop, depth, qs, reps: int, baseline_every: int) -> dict:
     # the fused pass's three stages, each alone (the flying-pixel filter with the conversion to
     # metres; deprojection of every kept pixel, as if there were no crop; the crop of those)
     keep = np.zeros((intr.height, intr.width), dtype=np.uint8)
+    z_padded = np.zeros((intr.height + 2, intr.width + 2))  # the border stays 0: no neighbour
+    cloud_out = np.empty((intr.height * intr.width, 3))  # every kept pixel, no crop
+    rays = np.ascontiguousarray(intr.rays)
     no_lower = np.zeros_like(f._z_lower)
     no_upper = np.full_like(f._z_upper, np.inf)
     masks, clouds = [], []
     for d, _ in frames:
         arr, scale = f._depth_scale(d)
-        K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, f._z)
-        K.flying_mask(f._z, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
-        masks.append((f._z.copy(), keep.copy()))
-        n = K.deproject(f._z, f._rays, keep, f._rotation, f._translation, f._cloud)
-        clouds.append(f._cloud[:n].copy())
-    cropped = np.empty_like(f._cloud)
+        K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, z_padded)
+        K.flying_mask(z_padded, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
+        masks.append((z_padded.copy(), keep.copy()))
+        n = K.deproject(z_padded, rays, keep, f._rotation, f._translation, cloud_out)
+        clouds.append(cloud_out[:n].copy())
+    cropped = np.empty_like(cloud_out)
     K.crop(clouds[0], len(clouds[0]), f._lower, f._upper, cropped)  # load it before timing it
     split = {"flying_pixels": [], "deproject": [], "crop": []}
     for rep in range(reps):
         for d, _ in frames:
             arr, scale = f._depth_scale(d)
             t0 = perf()
-            K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, f._z)
-            K.flying_mask(f._z, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
+            K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, z_padded)
+            K.flying_mask(z_padded, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
             split["flying_pixels"].append(perf() - t0)
         for z, mask in masks:
             t0 = perf()
-            K.deproject(z, f._rays, mask, f._rotation, f._translation, f._cloud)
+            K.deproject(z, rays, mask, f._rotation, f._translation, cloud_out)
             split["deproject"].append(perf() - t0)
         for cloud in clouds:
             t0 = perf()

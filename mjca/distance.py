@@ -170,8 +170,8 @@ def shadow_offsets(points: np.ndarray, viewpoint: np.ndarray, occlusion_depth: f
 def project_payloads(points: np.ndarray, offsets: np.ndarray | None, payloads: PosedPayloads) -> SegmentProjection:
     """(N, 3) validated points (or the segments O_i -> O_i + offsets[i]) measured to the
     surfaces of P posed payloads: a ``SegmentProjection`` of P columns (the module docstring;
-    compiled, ``mjca._kernels.project_payloads``)."""
-    from ._kernels import project_payloads as kernel
+    compiled, ``mjca._kernels.payload.project_payloads``)."""
+    from ._kernels.payload import project_payloads as kernel
 
     def arg(a, dtype=np.float64):  # one compiled signature: writable, contiguous (copied only if not)
         return np.require(a, dtype=dtype, requirements=("C", "W"))
@@ -209,9 +209,9 @@ def project_onto_segments(
     segment O_i -> O_i + offsets[i] where ``offsets`` ((N, 3), m) is given, else with a depth
     > 0 for its shadow (``shadow_offsets``), else for itself. ``payloads``: P more columns,
     the distances to the payloads' surfaces (``project_payloads``). The loops are compiled
-    (``mjca._kernels.project`` and ``project_extended``; numba, loaded on first use).
+    (``mjca._kernels.skeleton.project`` and ``project_extended``; numba, loaded on first use).
     """
-    from ._kernels import project, project_extended
+    from ._kernels.skeleton import project, project_extended
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
     joints = np.ascontiguousarray(skeleton_points, dtype=np.float64)
@@ -301,10 +301,10 @@ def distance_result(points: np.ndarray, r: np.ndarray, proj: SegmentProjection) 
 
     ``obstacle_point`` is ``proj.obstacle[i, k]`` (the point, or its shadow's nearest point). Per point the nearest segment (the first on ties), then the nearest point (the first on
     ties); P_e = P + R_k (O - P) / |O - P|, or P itself for a point on the axis (any direction
-    is as near). Compiled (``mjca._kernels.nearest_point``). A projection with payload columns
+    is as near). Compiled (``mjca._kernels.skeleton.nearest_point``). A projection with payload columns
     beyond the n radii takes R = 0 for them.
     """
-    from ._kernels import nearest_point
+    from ._kernels.skeleton import nearest_point
 
     r = np.asarray(r, dtype=np.float64)
     extra = proj.envelope_distance.shape[1] - r.shape[0]

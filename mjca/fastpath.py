@@ -10,7 +10,8 @@ pixel rounds differently than the reference's matrix product), the same distance
 hash map's; here a voxel comes out where its first point does), so an index such as
 ``JointForces.nearest_index`` names the same point at another position.
 
-Stage by stage (the kernels are in ``mjca._kernels``, compiled by numba and cached on disk):
+Stage by stage (the kernels are in ``mjca._kernels``, one module per stage, compiled by numba and cached
+on disk):
 
 - **Image pass**: one pass over the depth image, row by row through a ring of three rows:
   metres and validity, the flying-pixel test of ``mjca.camera.flying_pixel_mask`` (branch-free,
@@ -33,13 +34,13 @@ Stage by stage (the kernels are in ``mjca._kernels``, compiled by numba and cach
   Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
   padding; a hull plane beyond the padding; a triangle within it; inside a convex part) and
   asks the reference's Open3D ``RaycastingScene`` (single-threaded) about the few it cannot
-  decide, so the result is Open3D's (see ``mjca._kernels.mesh_parts``).
+  decide, so the result is Open3D's (see ``mjca._kernels.selffilter.mesh_parts``).
 - **Kinematics**: one Pinocchio forward-kinematics call per frame for the skeleton and every
   envelope link.
 - **Distance and forces**: the code of ``mjca.distance`` and ``mjca.forces`` itself (their
   loops are compiled kernels too), on one shared point-segment projection, so the numbers
   are those of ``skeleton_distance`` and ``joint_forces`` on the same obstacle points, the
-  carried payloads' surfaces included (segments n + p, ``mjca._kernels.project_payloads``).
+  carried payloads' surfaces included (segments n + p, ``mjca._kernels.payload.project_payloads``).
 
 Every per-frame buffer is allocated once (the per-point ones grow to the largest cloud seen)
 and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
@@ -48,19 +49,21 @@ two threads. The arrays a ``FrameResult`` holds are its own.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import open3d as o3d
 
-from . import _kernels as K
+from ._kernels import image as image_kernels
+from ._kernels import knn as knn_kernels
+from ._kernels import selffilter as selffilter_kernels
+from ._kernels import skeleton as skeleton_kernels
+from ._kernels import voxel as voxel_kernels
+from ._kernels.neighbours import capped_neighbour_counts
 from .camera import CameraIntrinsics, depth_to_metres
-from ._neighbour_kernels import capped_neighbour_counts
 from .distance import DistanceResult, distance_result, check_points, project_onto_segments
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
 from .robot import Robot
-from .selffilter import envelope_parts
+from .selffilter import envelope_parts, query_parts
 
 __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"]
 
@@ -118,9 +121,9 @@ def _voxelize(
         return scratch.voxels[:0]
     if anchor is None:
         lo = np.empty(3)
-        K.min_bound(points, n, lo)
+        voxel_kernels.min_bound(points, n, lo)
         anchor = lo - voxel_size * 0.5
-    m = K.voxel_centroids(
+    m = voxel_kernels.voxel_centroids(
         points, n, anchor, voxel_size, scratch.table_keys, scratch.table_slots, scratch.sums, scratch.counts,
         scratch.voxels,
     )
@@ -160,13 +163,13 @@ def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scra
     k = min(int(neighbors), n)
     out = scratch.d[:n]
     work = np.empty(max(k, 16))
-    if not K.mean_knn_distances(
+    if not knn_kernels.mean_knn_distances(
         points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
         scratch.buf, work, out,
     ):
         # a point outside the grid: a grid for this cloud's own bounding box
         grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell)
-        K.mean_knn_distances(
+        knn_kernels.mean_knn_distances(
             points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
             scratch.buf, work, out,
         )
@@ -175,7 +178,7 @@ def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scra
 
 def _outlier_keep(d: np.ndarray, std_ratio: float, two_sided: bool) -> np.ndarray:
     keep = np.empty(d.shape[0], dtype=np.bool_)
-    K.outlier_keep(d, float(std_ratio), bool(two_sided), keep)
+    knn_kernels.outlier_keep(d, float(std_ratio), bool(two_sided), keep)
     return keep
 
 
@@ -254,7 +257,7 @@ def crop_intervals(rays, rotation, translation, lower, upper) -> tuple[np.ndarra
 
 
 class _Parts:
-    """The self-filter's collision parts, packed for ``mjca._kernels.mesh_parts``.
+    """The self-filter's collision parts, packed for ``mjca._kernels.selffilter.mesh_parts``.
 
     Per part (the reference's order): its Open3D scene, its link, bounding sphere (centre in
     the link frame, radius + padding), link-frame box grown by the padding, its vertices as
@@ -324,7 +327,6 @@ class FastFrame:
         self._upper = np.array(params.crop_upper, dtype=np.float64)
         self._anchor = self._lower.copy() if params.voxel_anchor == "crop" else None
         self._rays = np.ascontiguousarray(intrinsics.rays)
-        self._z = np.zeros((h + 2, w + 2))  # (stage timings) the border stays 0: no neighbour
         self._ring = np.zeros((3, w + 2))
         self._keep_row = np.zeros(8 * ((w + 7) // 8), dtype=np.uint8)
         self._column = np.zeros(w + 2, dtype=np.int64)
@@ -339,8 +341,6 @@ class FastFrame:
         self._pin = pin
         self._model = robot.model
         self._data = robot.model.createData()
-        order = [robot.model.names[i] for i in range(1, robot.model.njoints)]
-        self._perm = np.array([order.index(name) for name in robot.joint_names])
         self._qp = np.empty(robot.nq)
         self._skeleton_ids = [robot.model.getFrameId(f) for f in robot.skeleton_frames]
         self._radii = np.ascontiguousarray(robot.radii, dtype=np.float64)
@@ -380,7 +380,7 @@ class FastFrame:
         p = self.params
         arr, scale = self._depth_scale(depth)
         intr = self.intrinsics
-        valid, kept, n = K.image_to_cloud(
+        valid, kept, n = image_kernels.image_to_cloud(
             arr, scale, intr.min_depth, intr.max_depth, self._rays, self._rotation, self._translation,
             self._lower, self._upper, self._z_lower, self._z_upper,
             p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
@@ -407,7 +407,7 @@ class FastFrame:
     def isolated_mask(self, points: np.ndarray, radius: float, min_neighbors: int) -> np.ndarray:
         """``mjca.isolated_point_mask``'s result: True for the points with at least
         ``min_neighbors`` others within ``radius``, counted on a grid and only up to
-        ``min_neighbors`` (``mjca._neighbour_kernels``): a furnished room's thousands of
+        ``min_neighbors`` (``mjca._kernels.neighbours``): a furnished room's thousands of
         obstacle points cost what a bare cell's few dozen do, per point."""
         n = points.shape[0]
         if min_neighbors == 0 or n == 0:
@@ -422,7 +422,7 @@ class FastFrame:
         Pinocchio as ``Robot.skeleton_points`` and ``Robot.link_poses`` use it (the same
         numbers); the poses are a reused buffer.
         """
-        self._qp[self._perm] = q
+        self.robot.pinocchio_q(q, self._qp)
         self._pin.framesForwardKinematics(self._model, self._data, self._qp)
         oMf = self._data.oMf
         skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
@@ -446,14 +446,14 @@ class FastFrame:
             return inside
         points = np.ascontiguousarray(points)
         if self.capsules:
-            K.capsule_mask(points, skeleton, self._radii, self.padding, inside)
+            skeleton_kernels.capsule_mask(points, skeleton, self._radii, self.padding, inside)
         else:
             inside[:] = False
         parts = self._parts
         if not len(parts):
             return inside
         sc = self._scratch
-        na = K.mesh_parts(
+        na = selffilter_kernels.mesh_parts(
             points, inside, poses, parts.link, parts.centers, parts.reaches, parts.box_lo, parts.box_hi,
             parts.triangles, parts.triangle_start, parts.planes, parts.plane_start, parts.convex, self.padding,
             _BOX_MARGIN,
@@ -461,15 +461,8 @@ class FastFrame:
         )
         if na < 0:  # more ambiguous points than the buffer holds: the reference's way
             self.ambiguous_queries += n
-            for part in range(len(parts)):
-                T = poses[parts.link[part]]
-                rotation, translation = T[:3, :3], T[:3, 3]
-                offset = points - (rotation @ parts.centers[part] + translation)
-                near = np.flatnonzero(~inside & (np.einsum("ij,ij->i", offset, offset) <= parts.reaches[part] ** 2))
-                if near.size:
-                    query = ((points[near] - translation) @ rotation).astype(np.float32)
-                    signed = parts.scenes[part].compute_signed_distance(o3d.core.Tensor(query), nthreads=1).numpy()
-                    inside[near[signed <= self.padding]] = True
+            query_parts(points, inside, parts.scenes, poses[parts.link], parts.centers, parts.reaches, self.padding,
+                        nthreads=1)
             return inside
         if na:
             self.ambiguous_queries += na
@@ -506,54 +499,10 @@ class FastFrame:
             payloads,
         )
 
-    # -- the frame -------------------------------------------------------------------------
-
-    def process(self, depth: np.ndarray, q: np.ndarray):
-        """The stages up to the self-filter on one frame (q already validated); ``Pipeline``
-        measures the distance and forces, the same code for both backends.
-
-        Returns (skeleton, obstacles, counts, timings) as ``Pipeline.process`` puts them into
-        a ``FrameResult``.
-        """
-        timings: dict[str, float] = {}
-        counts: dict[str, int] = {}
-        t_start = tick = time.perf_counter()
-
-        valid, kept, cloud = self.image_to_cloud(depth)
-        counts["valid"] = valid
-        counts["flying_pixels"] = kept
-        counts["crop"] = len(cloud)
-        now = time.perf_counter()
-        timings["flying_pixels"], tick = now - tick, now
-        timings["deproject"] = 0.0
-        timings["crop"] = 0.0
-
-        voxels = self.voxelize(cloud)
-        counts["voxel"] = len(voxels)
-        now = time.perf_counter()
-        timings["voxel"], tick = now - tick, now
-
-        points = voxels[self.outlier_mask(voxels)]
-        counts["outliers"] = len(points)
-        now = time.perf_counter()
-        timings["outliers"], tick = now - tick, now
-
-        skeleton, poses = self.kinematics(q)
-        inside = self.robot_mask(points, skeleton, poses)
-        obstacles = points[~inside]
-        counts["self_filter"] = len(obstacles)
-        counts["robot_removed"] = counts["outliers"] - counts["self_filter"]
-        now = time.perf_counter()
-        timings["self_filter"], tick = now - tick, now
-
-        timings["total"] = now - t_start
-        return skeleton, obstacles, counts, timings
-
     def warm_up(self) -> None:
         """Load every kernel the frame path uses (compile it, in a fresh cache) and Open3D's
         ray-casting on a synthetic frame, so that the first real frame costs about what every
-        frame costs. Leaves no state behind. (``fill_depth``, ``flying_mask``, ``deproject``
-        and ``crop``, which only the benchmark's stage timings use, load on first use.)"""
+        frame costs. Leaves no state behind."""
         h, w = self.intrinsics.height, self.intrinsics.width
         rng = np.random.default_rng(0)
         # a tilted plane in front of the camera, 1-2 m away, with a few specks
@@ -564,7 +513,7 @@ class FastFrame:
         # the other kernels on points of their own (the plane may lie outside the crop box)
         pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
         self.voxelize(pts)
-        K.min_bound(pts, len(pts), np.empty(3))
+        voxel_kernels.min_bound(pts, len(pts), np.empty(3))
         self.outlier_mask(pts)
         skeleton, poses = self.kinematics(self.robot.home)
         near = skeleton[-1] + rng.normal(0.0, 0.1, (50, 3))

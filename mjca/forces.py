@@ -69,11 +69,6 @@ DIRECTION_TOLERANCE = 1e-12
 MODES = ("all", "nearest")
 """Direction modes of ``joint_forces``: all points of S_k (11) or the nearest only (9)-(10)."""
 
-# exp() overflows float64 above about 709.78; any exponent beyond this gives v = 0 to
-# within float64 anyway (V_max / e^700 underflows relative to V_max).
-_MAX_EXPONENT = 700.0
-
-
 def _check_parameters(v_max: float, rho: float, alpha: float) -> tuple[float, float, float]:
     """Validate the parameters of eq. (6) and return them as floats."""
     values = {}
@@ -95,10 +90,14 @@ def _check_parameters(v_max: float, rho: float, alpha: float) -> tuple[float, fl
 
 
 def _magnitude(d: np.ndarray, v_max: float, rho: float, alpha: float) -> np.ndarray:
-    """Eq. (6) on an already validated float array (no checks)."""
-    exponent = np.minimum((2.0 * d / rho - 1.0) * alpha, _MAX_EXPONENT)
-    v = v_max / (1.0 + np.exp(exponent))
-    return np.where(d < rho, v, 0.0)
+    """Eq. (6) on an already validated float array (no checks): the compiled formula the
+    forces use (``mjca._kernels.forces.repulsion``), element by element."""
+    from ._kernels.forces import magnitudes
+
+    flat = np.ascontiguousarray(d, dtype=np.float64).reshape(-1)
+    out = np.empty_like(flat)
+    magnitudes(flat, float(v_max), float(rho), float(alpha), out)
+    return out.reshape(np.shape(d))
 
 
 def repulsion_magnitude(
@@ -195,20 +194,15 @@ def merge_forces(f_before, f_after) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError(f"{name} must be finite")
     if f1.shape != f2.shape:
         raise ValueError(f"f_before and f_after must have the same shape, got {f1.shape} and {f2.shape}")
-    total = f1 + f2
-    n1 = np.linalg.norm(f1, axis=-1)
-    n2 = np.linalg.norm(f2, axis=-1)
-    nt = np.linalg.norm(total, axis=-1)
-    zero1 = n1 == 0.0
-    zero2 = n2 == 0.0
-    squeezed = ~zero1 & ~zero2 & (nt < SQUEEZE_TOLERANCE)
-    safe = np.where(nt >= SQUEEZE_TOLERANCE, nt, 1.0)
-    merged = total / safe[..., None] * np.maximum(n1, n2)[..., None]
-    larger = np.where((n1 >= n2)[..., None], f1, f2)
-    out = np.where(squeezed[..., None], larger, merged)
-    out = np.where(zero1[..., None], f2, out)
-    out = np.where((zero2 & ~zero1)[..., None], f1, out)
-    return out, squeezed
+    from ._kernels.forces import merge_pairs
+
+    shape = f1.shape
+    a = np.ascontiguousarray(f1.reshape(-1, 3))
+    b = np.ascontiguousarray(f2.reshape(-1, 3))
+    out = np.empty_like(a)
+    squeezed = np.empty(a.shape[0], dtype=np.bool_)
+    merge_pairs(a, b, SQUEEZE_TOLERANCE, out, squeezed)  # the formula the pipeline's merge runs
+    return out.reshape(shape), squeezed.reshape(shape[:-1])[()]
 
 
 @dataclass(frozen=True)
@@ -309,10 +303,10 @@ def _forces_result(points, proj, n: int, v_max: float, rho: float, alpha: float,
     """``joint_forces``'s result from validated points and their projection (None: no points;
     with ``payloads``, its columns n + p are theirs).
 
-    The loops are compiled (``mjca._kernels.segment_forces`` and ``merge_joints``, numba): the
+    The loops are compiled (``mjca._kernels.forces.segment_forces`` and ``merge_joints``, numba): the
     direction sums run over the points in index order.
     """
-    from ._kernels import merge_joints, segment_forces
+    from ._kernels.forces import merge_joints, segment_forces
 
     joints_of = np.zeros(0, dtype=np.int64) if payloads is None else np.asarray(payloads.joints, dtype=np.int64)
     rows = n + len(joints_of)

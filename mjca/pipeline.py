@@ -19,15 +19,17 @@ controller's way-back check).
 Everything that does not change per frame (the undistorted rays, the transform, the robot's
 envelope scenes) is built once in the constructor.
 
-Two implementations of the same stages, chosen by ``PipelineParams.backend``: ``"fast"``
-(the default, ``mjca.fastpath``: one compiled pass over the image for the flying-pixel test,
-deprojection and crop, then compiled voxel grid, exact kNN outlier removal, capsule-first
-self-filter, distance and forces; about 1.5 ms a frame on two cores) and ``"reference"`` (the
-stage functions of ``mjca.camera``, ``mjca.cloud`` with Open3D, ``mjca.selffilter``,
-``mjca.distance`` and ``mjca.forces``, one after the other). They give the same obstacle
-points, counts, distances and forces (``tests/test_fast_path.py``); the fast path may list
-the obstacle points in another order. A ``Pipeline`` reuses its buffers from frame to frame:
-do not call ``process`` of one ``Pipeline`` from two threads at once.
+Two implementations of the same stages, chosen by ``PipelineParams.backend`` and run by one
+stage loop over a backend object (``mjca.backends``: the same stage names, counts and timing
+keys): ``"fast"`` (the default, ``mjca.fastpath``: one compiled pass over the image for the
+flying-pixel test, deprojection and crop, then compiled voxel grid, exact kNN outlier removal,
+self-filter and isolated-point count; about 1.5 ms a frame on two cores) and ``"reference"``
+(the stage functions of ``mjca.camera``, ``mjca.cloud`` with Open3D and ``mjca.selffilter``,
+one after the other). The held points, distance and forces after them are one code for both
+(``mjca.distance`` and ``mjca.forces``). The two give the same obstacle points, counts,
+distances and forces (``tests/test_fast_path.py``); the fast path may list the obstacle
+points in another order. A ``Pipeline`` reuses its buffers from frame to frame: do not call
+``process`` of one ``Pipeline`` from two threads at once.
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import CameraIntrinsics, depth_to_metres, depth_to_points, flying_pixel_mask, valid_depth_mask
-from .cloud import crop_mask, isolated_point_mask, statistical_outlier_mask, voxel_downsample
+from .backends import TIMED_STAGES, FastStages, FrameState, ReferenceStages
+from .camera import CameraIntrinsics
 from .distance import DistanceResult, distance_result, project_onto_segments, shadow_offsets
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
@@ -156,6 +158,10 @@ class Pipeline:
 
             self._fast = FastFrame(robot, intrinsics, self.T_base_camera, self.params, self.self_filter.padding)
             self._fast.warm_up()
+            self._backend = FastStages(self._fast)
+        else:
+            self._backend = ReferenceStages(robot, intrinsics, self.params, self.self_filter, self._rotation,
+                                            self._translation)
 
     def reset(self) -> None:
         """Forget the points held from earlier frames (a new session)."""
@@ -337,12 +343,12 @@ class Pipeline:
         # every pixel "valid": an empty obstacle space given is "nothing there", not a blind camera
         counts["valid"] = counts["flying_pixels"] = self.intrinsics.width * self.intrinsics.height
         counts["robot_removed"] = 0
-        timings = {name: 0.0 for name in ("flying_pixels", "deproject", "crop", "voxel", "outliers", "self_filter",
-                                          "isolated", "total")}
+        timings = dict.fromkeys((*TIMED_STAGES, "total"), 0.0)
         return self._finish(self.robot.skeleton_points(q), q, obstacles, None, stamp, counts, timings)
 
     def process(self, depth: np.ndarray, q: np.ndarray, stamp: float = 0.0) -> FrameResult:
-        """Run SPEC 1-6 on one frame.
+        """Run SPEC 1-6 on one frame: the backend's stages (``mjca.backends``) in one loop, then
+        the held points, distance and forces.
 
         Args:
             depth: (H, W) ``uint16`` mm or float m depth image.
@@ -352,76 +358,22 @@ class Pipeline:
         Returns:
             A ``FrameResult``.
         """
-        p = self.params
         q = self.robot.check_q(q)
         if not np.isfinite(stamp):
             raise ValueError(f"stamp must be finite, got {stamp!r}")
-        if self._fast is not None:
-            skeleton, obstacles, counts, timings = self._fast.process(depth, q)
-            tick = time.perf_counter()
-            keep = self._fast.isolated_mask(obstacles, p.isolated_radius, p.isolated_min_neighbors)
-            counts["isolated"] = int(keep.sum())
-            obstacles = obstacles[keep]
-            timings["isolated"] = time.perf_counter() - tick
-            timings["total"] += timings["isolated"]
-            return self._finish(skeleton, q, obstacles, depth, stamp, counts, timings)
-        timings: dict[str, float] = {}
+        backend = self._backend
+        frame = FrameState(depth, q)
         counts: dict[str, int] = {}
+        timings: dict[str, float] = {}
         t_start = tick = time.perf_counter()
-
-        def lap(name: str) -> None:
-            nonlocal tick
+        for name in TIMED_STAGES:
+            if name in backend.fused:  # done by an earlier stage, whose time it is under
+                timings[name] = 0.0
+                continue
+            counts.update(getattr(backend, name)(frame))
+            if name == "self_filter":
+                counts["robot_removed"] = counts["outliers"] - counts["self_filter"]
             now = time.perf_counter()
-            timings[name] = now - tick
-            tick = now
-
-        z = depth_to_metres(depth)
-        if z.shape != (self.intrinsics.height, self.intrinsics.width):
-            raise ValueError(
-                f"depth has shape {z.shape}, the intrinsics are for "
-                f"({self.intrinsics.height}, {self.intrinsics.width})"
-            )
-        valid = valid_depth_mask(z, self.intrinsics.min_depth, self.intrinsics.max_depth)
-        counts["valid"] = int(valid.sum())
-        if p.flying_pixels:
-            keep = flying_pixel_mask(
-                z,
-                self.intrinsics,
-                abs_threshold=p.flying_abs_threshold,
-                rel_threshold=p.flying_rel_threshold,
-                max_fraction=p.flying_max_fraction,
-            )
-        else:
-            keep = valid
-        counts["flying_pixels"] = int(keep.sum())
-        lap("flying_pixels")
-
-        points = depth_to_points(z, self.intrinsics, keep) @ self._rotation.T + self._translation
-        lap("deproject")
-
-        points = points[crop_mask(points, self._crop_lower, self._crop_upper)]
-        counts["crop"] = len(points)
-        lap("crop")
-
-        points = voxel_downsample(points, p.voxel_size, self._anchor)
-        counts["voxel"] = len(points)
-        lap("voxel")
-
-        points = points[
-            statistical_outlier_mask(points, p.outlier_neighbors, p.outlier_std_ratio, p.outlier_two_sided)
-        ]
-        counts["outliers"] = len(points)
-        lap("outliers")
-
-        obstacles, _ = self.self_filter(points, q)
-        counts["self_filter"] = len(obstacles)
-        counts["robot_removed"] = counts["outliers"] - counts["self_filter"]
-        lap("self_filter")
-
-        obstacles = obstacles[isolated_point_mask(obstacles, p.isolated_radius, p.isolated_min_neighbors)]
-        counts["isolated"] = len(obstacles)
-        lap("isolated")
-
-        skeleton = self.robot.skeleton_points(q)
-        timings["total"] = time.perf_counter() - t_start
-        return self._finish(skeleton, q, obstacles, z, stamp, counts, timings)
+            timings[name], tick = now - tick, now
+        timings["total"] = tick - t_start
+        return self._finish(frame.skeleton, q, frame.points, depth, stamp, counts, timings)

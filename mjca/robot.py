@@ -494,10 +494,17 @@ class Robot:
             raise ValueError(f"{name} must be finite, got {arr.tolist()}")
         return arr
 
-    def _pin_q(self, q: np.ndarray) -> np.ndarray:
-        out = np.empty(self.nq)
+    def pinocchio_q(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """(n_q,) the configuration q (this robot's joint order, rad) in Pinocchio's order:
+        out[pinocchio_order] = q, into ``out`` where given. The one joint permutation every
+        kinematics call uses (this class's and the fast path's). q is not validated."""
+        if out is None:
+            out = np.empty(self.nq)
         out[self._perm] = q
         return out
+
+    def _pin_q(self, q: np.ndarray) -> np.ndarray:
+        return self.pinocchio_q(q)
 
     def _pin_cols(self, matrix: np.ndarray) -> np.ndarray:
         """Reorder Pinocchio's velocity columns into the configuration's joint order."""

@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from .distance import check_points, project_onto_segments
+from .distance import check_points
 from .robot import Robot
 
-__all__ = ["EnvelopePart", "SelfFilter", "envelope_parts", "remove_robot"]
+__all__ = ["EnvelopePart", "SelfFilter", "envelope_parts", "query_parts", "remove_robot"]
 
 
 @dataclass(frozen=True)
@@ -99,26 +99,15 @@ class SelfFilter:
         if points.shape[0] == 0:
             return inside
         if self.capsules:
-            skeleton = self.robot.skeleton_points(q)
-            proj = project_onto_segments(points, skeleton, self.robot.radii)
-            inside |= (proj.envelope_distance <= self.padding).any(axis=1)
+            from ._kernels.skeleton import capsule_mask  # numba: loaded on first use
+
+            capsule_mask(np.ascontiguousarray(points), self.robot.skeleton_points(q),
+                         np.ascontiguousarray(self.robot.radii, dtype=np.float64), self.padding, inside)
         if not self.parts:
             return inside
         poses = self.robot.link_poses(q, self._links)
-        for part in self.parts:
-            T = poses[part.link]
-            rotation, translation = T[:3, :3], T[:3, 3]
-            center_base = rotation @ part.center_link + translation
-            reach = part.radius + self.padding
-            offset = points - center_base
-            near = np.flatnonzero(~inside & (np.einsum("ij,ij->i", offset, offset) <= reach * reach))
-            if near.size == 0:
-                continue
-            p_link = (points[near] - translation) @ rotation
-            signed = part.scene.compute_signed_distance(
-                o3d.core.Tensor(p_link.astype(np.float32))
-            ).numpy()
-            inside[near[signed <= self.padding]] = True
+        query_parts(points, inside, [p.scene for p in self.parts], [poses[p.link] for p in self.parts],
+                    self._centers_link, self._radii + self.padding, self.padding)
         return inside
 
     def link_poses(self, q: np.ndarray) -> dict[str, np.ndarray]:
@@ -195,6 +184,32 @@ class SelfFilter:
         points = check_points(points_base, "points_base")
         keep = ~self.robot_mask(points, q)
         return points[keep], keep
+
+
+def query_parts(points: np.ndarray, inside: np.ndarray, scenes, poses, centers_link: np.ndarray, reaches: np.ndarray,
+                padding: float, nthreads: int = 0) -> None:
+    """The collision parts' test of the self-filter (SPEC 3), part after part, in place: a point
+    not yet ``inside`` that lies within a part's bounding sphere (``reaches``: radius +
+    padding, m) is moved into the part's link frame and set inside where Open3D's signed
+    distance to the part is <= ``padding``. ``SelfFilter.robot_mask`` runs it, and the fast
+    path where it cannot decide without it (``mjca.fastpath.FastFrame.robot_mask``).
+
+    Args:
+        points: (N, 3) base frame, m. inside: (N,) bool, updated.
+        scenes: per part, its Open3D ``RaycastingScene`` (link frame). poses: per part, its
+            link's (4, 4) T_base_link. centers_link: (P, 3) bounding-sphere centres, link
+            frame, m. nthreads: Open3D's threads (0: all).
+    """
+    for k, scene in enumerate(scenes):
+        T = poses[k]
+        rotation, translation = T[:3, :3], T[:3, 3]
+        offset = points - (rotation @ centers_link[k] + translation)
+        near = np.flatnonzero(~inside & (np.einsum("ij,ij->i", offset, offset) <= reaches[k] * reaches[k]))
+        if near.size == 0:
+            continue
+        p_link = (points[near] - translation) @ rotation
+        signed = scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32)), nthreads=nthreads).numpy()
+        inside[near[signed <= padding]] = True
 
 
 def remove_robot(

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = dict(cache=True, nogil=True, fastmath=False, boundscheck=False)
+from . import JIT as _JIT
 
 
 @njit(**_JIT)

@@ -1,0 +1,213 @@
+"""Statistical outlier removal (SPEC 2.2): exact k nearest neighbours on a grid and Open3D's
+decision (``mjca.cloud.statistical_outlier_mask``)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from . import JIT as _JIT
+
+
+@njit(**_JIT)
+def _sum_k_smallest(buf, m, k, work):
+    """Sum of the square roots of the k smallest of buf[:m] (m >= k), branch-free where it counts.
+
+    Few more than k (the usual case, the search radius being a good guess): track the m - k
+    largest with a min/max chain and sum the rest. Many more: keep the k smallest sorted with
+    a min/max chain. Ties are handled: the k smallest values are the same multiset either way.
+    """
+    drop = m - k
+    if drop <= 12:
+        for j in range(drop):
+            work[j] = -1.0
+        for a in range(m):
+            x = buf[a]
+            for j in range(drop):
+                hi = max(work[j], x)
+                x = min(work[j], x)
+                work[j] = hi
+        if drop == 0:
+            total = 0.0
+            for a in range(m):
+                total += math.sqrt(buf[a])
+            return total
+        threshold = work[drop - 1]  # the smallest of the drop largest
+        total = 0.0
+        below = 0
+        for a in range(m):
+            x = buf[a]
+            take = x < threshold
+            total += math.sqrt(x) if take else 0.0
+            below += take
+        return total + (k - below) * math.sqrt(threshold)
+    for j in range(k):
+        work[j] = np.inf
+    for a in range(m):
+        x = buf[a]
+        if x < work[k - 1]:
+            for j in range(k):
+                lo = min(work[j], x)
+                x = max(work[j], x)
+                work[j] = lo
+    total = 0.0
+    for j in range(k):
+        total += math.sqrt(work[j])
+    return total
+
+
+@njit(**_JIT)
+def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, work, out):
+    """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
+
+    The points are hashed into a uniform grid of edge ``cell`` from ``origin`` (``dims`` cells
+    per axis; every point must lie inside it) as linked lists: ``head`` (one int32 per cell,
+    all -1 on entry and again on return), ``nxt`` and ``cells`` (one per point). For each point
+    every candidate within a radius r (the previous point's k-th distance, grown by 20 %) is
+    gathered from the cells of the (2s+1)^3 block around its cell (s = floor(r / cell) + 1)
+    whose columns the ball of radius r touches; with at least k of them, the k
+    nearest of all points are the k nearest of those. Otherwise r grows and the point is
+    searched again; where the ball would cover more cells than four times the points, the
+    search is brute force. d_i is the sum of the k smallest distances over k (k = min(m, N)), as
+    Open3D computes it (its sum runs in ascending order, this one need not: the two differ by
+    rounding, about 1e-17 m).
+
+    Args:
+        points: (N, 3). k: neighbours (1 <= k <= N). origin: (3,). cell: m. dims: (3,) int64.
+        head: int32 (prod(dims),). nxt: int32 (N,). cells: int64 (N,). buf: float64 (N,).
+        work: float64 (k,). out: float64 (N,) receives d_i.
+
+    Returns False (and does nothing) where a point lies outside the grid.
+    """
+    n = points.shape[0]
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    for i in range(n):
+        fx = (points[i, 0] - o0) / cell
+        fy = (points[i, 1] - o1) / cell
+        fz = (points[i, 2] - o2) / cell
+        if not (0.0 <= fx < nx and 0.0 <= fy < ny and 0.0 <= fz < nz):
+            return False
+        cells[i] = (int(fx) * ny + int(fy)) * nz + int(fz)
+    for i in range(n):
+        c = cells[i]
+        cells[i] = c
+        nxt[i] = head[c]
+        head[c] = i
+    # a point's cell spans origin + [c, c + 1) * cell up to rounding, which `slack` covers
+    slack = 1e-9 * (1.0 + abs(o0) + abs(o1) + abs(o2) + (nx + ny + nz) * cell)
+    r = 1.5 * cell
+    for i in range(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        c = cells[i]
+        cz = c % nz
+        cy = (c // nz) % ny
+        cx = c // (ny * nz)
+        # distances from p to its cell's faces (less the slack): the gaps to the columns around it
+        fx0 = px - (o0 + cx * cell) - slack
+        fx1 = (o0 + (cx + 1) * cell) - px - slack
+        fy0 = py - (o1 + cy * cell) - slack
+        fy1 = (o1 + (cy + 1) * cell) - py - slack
+        while True:
+            r2 = r * r
+            s = int(r / cell) + 1
+            if (2 * s + 1) ** 3 > 4 * n:
+                for j in range(n):
+                    ex = px - points[j, 0]
+                    ey = py - points[j, 1]
+                    ez = pz - points[j, 2]
+                    buf[j] = ex * ex + ey * ey + ez * ez
+                m = n
+                break
+            m = 0
+            x0 = max(cx - s, 0)
+            x1 = min(cx + s, nx - 1)
+            y0 = max(cy - s, 0)
+            y1 = min(cy + s, ny - 1)
+            for x in range(x0, x1 + 1):
+                dx = x - cx
+                gx = 0.0
+                if dx > 0:
+                    gx = (dx - 1) * cell + fx1
+                elif dx < 0:
+                    gx = (-dx - 1) * cell + fx0
+                gx2 = gx * gx if gx > 0.0 else 0.0
+                if gx2 > r2:
+                    continue
+                for y in range(y0, y1 + 1):
+                    dy = y - cy
+                    gy = 0.0
+                    if dy > 0:
+                        gy = (dy - 1) * cell + fy1
+                    elif dy < 0:
+                        gy = (-dy - 1) * cell + fy0
+                    gxy2 = gx2 + (gy * gy if gy > 0.0 else 0.0)
+                    if gxy2 > r2:
+                        continue
+                    za = max(cz - s, 0)
+                    zb = min(cz + s, nz - 1)
+                    base = (x * ny + y) * nz
+                    for z in range(za, zb + 1):
+                        j = head[base + z]
+                        while j >= 0:
+                            ex = px - points[j, 0]
+                            ey = py - points[j, 1]
+                            ez = pz - points[j, 2]
+                            d2 = ex * ex + ey * ey + ez * ez
+                            buf[m] = d2
+                            m += d2 <= r2
+                            j = nxt[j]
+            if m >= k:
+                break
+            r *= 1.3
+        out[i] = _sum_k_smallest(buf, m, k, work) / k
+        # the next point is usually a neighbour: its k-th distance is about this one's
+        r = math.sqrt(_kth_bound(buf, m, k, work)) * 1.2 + slack
+    for i in range(n):
+        head[cells[i]] = -1
+    return True
+
+
+@njit(**_JIT)
+def _kth_bound(buf, m, k, work):
+    """An upper bound of the k-th smallest of buf[:m] (for the next search radius)."""
+    drop = m - k
+    if drop <= 12:
+        if drop == 0:
+            hi = 0.0
+            for a in range(m):
+                hi = max(hi, buf[a])
+            return hi
+        return work[drop - 1]
+    return work[k - 1]
+
+
+@njit(**_JIT)
+def outlier_keep(d, std_ratio, two_sided, keep):
+    """Statistical outlier removal's decision from d_i (SPEC 2.2), as Open3D forms it: mu and
+    sigma (Bessel) over all N points, points with d_i = 0 adding nothing to the sums but
+    counting in N and N - 1; keep 0 < d_i < mu + k sigma (and d_i > mu - k sigma, two-sided).
+    Returns the number kept."""
+    n = d.shape[0]
+    total = 0.0
+    for i in range(n):
+        if d[i] > 0.0:
+            total += d[i]
+    mu = total / n
+    sq = 0.0
+    for i in range(n):
+        if d[i] > 0.0:
+            sq += (d[i] - mu) * (d[i] - mu)
+    sigma = math.sqrt(sq / (n - 1))
+    upper = mu + std_ratio * sigma
+    lower = mu - std_ratio * sigma
+    m = 0
+    for i in range(n):
+        ok = d[i] > 0.0 and d[i] < upper
+        if two_sided:
+            ok = ok and d[i] > lower
+        keep[i] = ok
+        m += ok
+    return m
