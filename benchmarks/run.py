@@ -574,8 +574,8 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
                      f"{us(c['first_step'])} us | {us(c['steady_step'])} us |")
     lines += [
         "",
-        "The kernels are cached by numba (`cache=True`) beside `mjca/_kernels.py` and `mjca/_control_kernels.py` "
-        "(`mjca/__pycache__`), or in numba's user-wide cache where that is not writable; `NUMBA_CACHE_DIR` moves it.",
+        "The kernels are cached by numba (`cache=True`) beside their modules, `mjca/_kernels/` (one module a "
+        "stage) and `mjca/_control_kernels.py` (`mjca/_kernels/__pycache__`, `mjca/__pycache__`), or in numba's user-wide cache where that is not writable; `NUMBA_CACHE_DIR` moves it.",
         "",
         "## mjca filter",
         "",

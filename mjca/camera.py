@@ -163,16 +163,24 @@ class CameraIntrinsics:
     def has_distortion(self) -> bool:
         return any(c != 0.0 for c in self.distortion)
 
+    @property
+    def ray_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """((W,) (u - cx) / fx, (H,) (v - cy) / fy): the normalised distorted coordinates of the
+        pixel columns and rows; without distortion, pixel (u, v)'s ray is (x[u], y[v]), the
+        numbers of ``rays`` (W + H floats instead of 2 H W)."""
+        u = np.arange(self.width, dtype=np.float64)
+        v = np.arange(self.height, dtype=np.float64)
+        return (u - self.cx) / self.fx, (v - self.cy) / self.fy
+
     @cached_property
     def rays(self) -> np.ndarray:
         """(H, W, 2) undistorted normalised ray (x/z, y/z) of every pixel, computed once.
 
         Pixel (u, v) deprojects to z * (rays[v, u, 0], rays[v, u, 1], 1) in the camera frame.
         """
-        u = np.arange(self.width, dtype=np.float64)
-        v = np.arange(self.height, dtype=np.float64)
-        xd = np.broadcast_to(((u - self.cx) / self.fx)[None, :], (self.height, self.width))
-        yd = np.broadcast_to(((v - self.cy) / self.fy)[:, None], (self.height, self.width))
+        ray_x, ray_y = self.ray_axes
+        xd = np.broadcast_to(ray_x[None, :], (self.height, self.width))
+        yd = np.broadcast_to(ray_y[:, None], (self.height, self.width))
         if self.has_distortion:
             x, y = _undistort_normalised(xd, yd, self.distortion)
         else:

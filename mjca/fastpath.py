@@ -221,15 +221,41 @@ def statistical_outlier_mask_fast(
     return _outlier_keep(d, std_ratio, two_sided)
 
 
-def crop_intervals(rays, rotation, translation, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+def crop_intervals(rays, rotation, translation, lower, upper, block_rows: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) float32 depths [z_lower, z_upper] between which each pixel's ray lies in the crop box.
 
     The ray of pixel (u, v) in the base frame is t + z w, w = R (x_ray, y_ray, 1); per axis
     the box bounds z to an interval unless w is (nearly) parallel to the box's faces, where
     the axis is left to the exact test. The intervals are widened by far more than rounding
     (1e-9 of the depth), so they only pre-test: the kernel applies the exact crop test to the
-    pixels that pass.
+    pixels that pass. Computed ``block_rows`` image rows at a time, so that the temporaries
+    stay small beside the image.
+
+    Args:
+        rays: (H, W, 2) undistorted rays, or ((W,) ray_x, (H,) ray_y) of an image without
+            distortion (``CameraIntrinsics.ray_axes``).
     """
+    if isinstance(rays, tuple):
+        ray_x, ray_y = rays
+        h, w = len(ray_y), len(ray_x)
+
+        def block(a, b):
+            return np.stack(np.broadcast_arrays(ray_x[None, :], ray_y[a:b, None]), axis=-1)
+    else:
+        h, w = rays.shape[:2]
+
+        def block(a, b):
+            return rays[a:b]
+    z_lower = np.empty((h, w), dtype=np.float32)
+    z_upper = np.empty((h, w), dtype=np.float32)
+    for a in range(0, h, block_rows):
+        b = min(a + block_rows, h)
+        z_lower[a:b], z_upper[a:b] = _crop_block(block(a, b), rotation, translation, lower, upper)
+    return z_lower, z_upper
+
+
+def _crop_block(rays, rotation, translation, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """``crop_intervals`` of (h, W, 2) rays."""
     h, w = rays.shape[:2]
     direction = np.concatenate([rays, np.ones((h, w, 1))], axis=2) @ np.asarray(rotation).T
     z_lower = np.zeros((h, w))
@@ -253,7 +279,7 @@ def crop_intervals(rays, rotation, translation, lower, upper) -> tuple[np.ndarra
     lower32 = np.where(lower32 > z_lower, np.nextafter(lower32, np.float32(-np.inf)), lower32)
     upper32 = z_upper.astype(np.float32)
     upper32 = np.where(upper32 < z_upper, np.nextafter(upper32, np.float32(np.inf)), upper32)
-    return np.ascontiguousarray(lower32, dtype=np.float32), np.ascontiguousarray(upper32, dtype=np.float32)
+    return lower32, upper32
 
 
 class _Parts:
@@ -326,14 +352,19 @@ class FastFrame:
         self._lower = np.array(params.crop_lower, dtype=np.float64)
         self._upper = np.array(params.crop_upper, dtype=np.float64)
         self._anchor = self._lower.copy() if params.voxel_anchor == "crop" else None
-        self._rays = np.ascontiguousarray(intrinsics.rays)
+        # the rays: two vectors without distortion (no per-pixel table), else the table
+        self._separable = not intrinsics.has_distortion
+        self._ray_x, self._ray_y = intrinsics.ray_axes
+        self._rays = np.zeros((1, 1, 2)) if self._separable else np.ascontiguousarray(intrinsics.rays)
         self._ring = np.zeros((3, w + 2))
         self._keep_row = np.zeros(8 * ((w + 7) // 8), dtype=np.uint8)
         self._column = np.zeros(w + 2, dtype=np.int64)
         self._z_lower, self._z_upper = crop_intervals(
-            self._rays, self._rotation, self._translation, self._lower, self._upper
+            (self._ray_x, self._ray_y) if self._separable else self._rays, self._rotation, self._translation,
+            self._lower, self._upper,
         )
-        self._cloud = np.empty((h * w, 3))  # the image pass's output: every pixel may be in the crop
+        # the image pass's output, grown to the largest cloud seen (the crop's points, not the pixels)
+        self._cloud = np.empty((16384, 3))
         self._scratch = _Scratch(16384)
         self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size)
         _check_parameters(params.v_max, params.rho, params.alpha)
@@ -376,17 +407,34 @@ class FastFrame:
         return arr, scale
 
     def image_to_cloud(self, depth: np.ndarray) -> tuple[int, int, np.ndarray]:
-        """(valid, kept, cropped points view): the flying-pixel test, deprojection and crop in one pass."""
-        p = self.params
+        """(valid, kept, cropped points view): the flying-pixel test, deprojection and crop in one
+        pass (twice where the cloud buffer was too short: once grown, it stays so)."""
         arr, scale = self._depth_scale(depth)
-        intr = self.intrinsics
-        valid, kept, n = image_kernels.image_to_cloud(
-            arr, scale, intr.min_depth, intr.max_depth, self._rays, self._rotation, self._translation,
-            self._lower, self._upper, self._z_lower, self._z_upper,
-            p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
-            self._ring, self._keep_row, self._column, self._cloud,
-        )
+        valid, kept, n = self._image_pass(arr, scale, self._cloud)
+        if n > len(self._cloud):
+            self._cloud = np.empty((max(n, 2 * len(self._cloud)), 3))
+            valid, kept, n = self._image_pass(arr, scale, self._cloud)
         return valid, kept, self._cloud[:n]
+
+    def _image_pass(self, arr, scale, out, rows: int | None = None, cols: int | None = None):
+        """The compiled pass into ``out``; ``rows``, ``cols``: on the image's top-left corner
+        only, with buffers of its own (``warm_up``: the same compiled code, a small image)."""
+        p, intr = self.params, self.intrinsics
+        ray_x, ray_y, rays = self._ray_x, self._ray_y, self._rays
+        z_lower, z_upper, ring, keep_row, column = self._z_lower, self._z_upper, self._ring, self._keep_row, self._column
+        if rows is not None:
+            ray_x, ray_y = ray_x[:cols].copy(), ray_y[:rows].copy()
+            if not self._separable:
+                rays = np.ascontiguousarray(rays[:rows, :cols])
+            z_lower, z_upper = z_lower[:rows, :cols].copy(), z_upper[:rows, :cols].copy()
+            ring, column = np.zeros((3, cols + 2)), np.zeros(cols + 2, dtype=np.int64)
+            keep_row = np.zeros(8 * ((cols + 7) // 8), dtype=np.uint8)
+        return image_kernels.image_to_cloud(
+            arr, scale, intr.min_depth, intr.max_depth, ray_x, ray_y, rays, self._separable, self._rotation,
+            self._translation, self._lower, self._upper, z_lower, z_upper,
+            p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
+            ring, keep_row, column, out,
+        )
 
     def voxelize(self, cloud: np.ndarray) -> np.ndarray:
         """Voxel centroids of a cloud (a view into a reused buffer)."""
@@ -503,13 +551,15 @@ class FastFrame:
         """Load every kernel the frame path uses (compile it, in a fresh cache) and Open3D's
         ray-casting on a synthetic frame, so that the first real frame costs about what every
         frame costs. Leaves no state behind."""
-        h, w = self.intrinsics.height, self.intrinsics.width
+        h, w = min(self.intrinsics.height, 32), min(self.intrinsics.width, 32)
         rng = np.random.default_rng(0)
-        # a tilted plane in front of the camera, 1-2 m away, with a few specks
+        # a tilted plane in front of the camera, 1-2 m away, with a few specks, on the image's
+        # corner (the compiled code does not depend on the size; no image-sized temporaries)
         z = 1.0 + np.linspace(0.0, 1.0, w)[None, :] + np.zeros((h, 1))
         z[rng.random((h, w)) < 0.01] = 0.0
+        out = np.empty((h * w, 3))
         for depth in (z, z.astype(np.float32), np.round(z * 1000).astype(np.uint16)):
-            self.image_to_cloud(depth)
+            self._image_pass(depth, 1e-3 if depth.dtype == np.uint16 else 1.0, out, h, w)
         # the other kernels on points of their own (the plane may lie outside the crop box)
         pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
         self.voxelize(pts)

@@ -151,7 +151,6 @@ class Pipeline:
         self._crop_lower = np.array(self.params.crop_lower)
         self._crop_upper = np.array(self.params.crop_upper)
         self._anchor = self._crop_lower if self.params.voxel_anchor == "crop" else None
-        intrinsics.rays  # noqa: B018 -- build the per-pixel rays now, not on the first frame
         self._fast = None
         if self.params.backend == "fast":
             from .fastpath import FastFrame  # imports numba: only when it is used
@@ -160,6 +159,7 @@ class Pipeline:
             self._fast.warm_up()
             self._backend = FastStages(self._fast)
         else:
+            intrinsics.rays  # noqa: B018 -- build the per-pixel rays now, not on the first frame
             self._backend = ReferenceStages(robot, intrinsics, self.params, self.self_filter, self._rotation,
                                             self._translation)
 

@@ -88,8 +88,8 @@ def _flying_row(up, mid, down, abs_threshold, rel_threshold, max_fraction, flyin
 
 @njit(**_JIT)
 def image_to_cloud(
-    depth, scale, min_depth, max_depth, rays, rotation, translation, lower, upper, z_lower, z_upper,
-    flying, abs_threshold, rel_threshold, max_fraction, ring, keep_row, column, out,
+    depth, scale, min_depth, max_depth, ray_x, ray_y, rays, separable, rotation, translation, lower, upper,
+    z_lower, z_upper, flying, abs_threshold, rel_threshold, max_fraction, ring, keep_row, column, out,
 ):
     """One pass over the image: metres, flying-pixel test, deprojection, base frame, crop.
 
@@ -101,18 +101,22 @@ def image_to_cloud(
 
     Args:
         depth: (H, W) uint16 (scale 1e-3) or float (scale 1). min_depth, max_depth: m.
-        rays: (H, W, 2) undistorted normalised rays (``CameraIntrinsics.rays``).
+        ray_x, ray_y, rays, separable: the undistorted normalised rays. ``separable`` (an image
+            without distortion): pixel (u, v)'s ray is (ray_x[u], ray_y[v]), (W,) and (H,)
+            (``CameraIntrinsics.ray_axes``), and ``rays`` is not read; else it is rays[v, u],
+            (H, W, 2) (``CameraIntrinsics.rays``). The same numbers either way.
         rotation, translation: T_base_camera's (3, 3) and (3,).
         lower, upper: (3,) crop box, base frame, m. z_lower, z_upper: (H, W) crop intervals.
         flying: apply the flying-pixel test (else every valid pixel is kept).
         ring: (3, W+2) float64 scratch. keep_row: uint8 scratch, W rounded up to a multiple
             of 8, zero beyond W. column: (W+2,) int64 scratch.
-        out: (H*W, 3) float64, receives the cropped points in row-major pixel order (the
-            reference path's order).
+        out: (M, 3) float64, receives the cropped points in row-major pixel order (the
+            reference path's order), the first M of them where there are more.
 
     Returns:
         (valid, kept, cropped): valid pixels, pixels left after the flying-pixel test, points
-        left after the crop.
+        left after the crop (all of them counted: more than M means ``out`` was too short, and
+        the caller runs the pass again with room for them).
     """
     h, w = depth.shape
     for i in range(3):
@@ -131,6 +135,7 @@ def image_to_cloud(
     invalid_differ = min_depth > abs_threshold and rel_threshold < 1.0
     kept = 0
     n = 0
+    capacity = out.shape[0]
     for v in range(h):
         up = ring[v % 3]
         mid = ring[(v + 1) % 3]
@@ -149,15 +154,20 @@ def image_to_cloud(
                 if keep_row[u] == 0:
                     continue
                 z = mid[u + 1]
-                x = rays[v, u, 0] * z
-                y = rays[v, u, 1] * z
+                if separable:
+                    x = ray_x[u] * z
+                    y = ray_y[v] * z
+                else:
+                    x = rays[v, u, 0] * z
+                    y = rays[v, u, 1] * z
                 px = x * r00 + y * r01 + z * r02 + t0
                 py = x * r10 + y * r11 + z * r12 + t1
                 pz = x * r20 + y * r21 + z * r22 + t2
                 if px < lo0 or px > hi0 or py < lo1 or py > hi1 or pz < lo2 or pz > hi2:
                     continue
-                out[n, 0] = px
-                out[n, 1] = py
-                out[n, 2] = pz
+                if n < capacity:
+                    out[n, 0] = px
+                    out[n, 1] = py
+                    out[n, 2] = pz
                 n += 1
     return valid, kept, n
