@@ -5,7 +5,7 @@ A backend has one method per stage of ``TIMED_STAGES``, each taking the frame's
 ``FrameState`` (its points so far, replaced by the stage) and returning the counts it
 settles (``FrameResult.counts``: points, or pixels for ``valid`` and ``flying_pixels``, left
 after it). ``fused`` names the stages an earlier one already did (the fast path's image pass
-deprojects and crops): the loop does not call them and times them 0. The same stage names,
+deprojects, crops and voxelises): the loop does not call them and times them 0. The same stage names,
 count keys and timing keys for both; after them the ``Pipeline`` measures held points,
 distance and forces with one code for both.
 
@@ -116,26 +116,22 @@ class ReferenceStages:
 
 class FastStages:
     """The fast path's stages (``backend = "fast"``, ``mjca.fastpath``): one compiled pass over
-    the image for the flying-pixel test, deprojection and crop (timed as ``flying_pixels``),
-    then the compiled voxel grid, outlier removal, self-filter and isolated-point count.
+    the image for the flying-pixel test, deprojection, crop and voxel grid (timed as
+    ``flying_pixels``), then the compiled outlier removal, self-filter and isolated-point count.
 
     Args:
         fast: the ``mjca.fastpath.FastFrame`` (its buffers: one frame at a time).
     """
 
-    fused = ("deproject", "crop")
+    fused = ("deproject", "crop", "voxel")
 
     def __init__(self, fast):
         self.fast = fast
         self.params = fast.params
 
     def flying_pixels(self, frame: FrameState) -> dict[str, int]:
-        valid, kept, frame.points = self.fast.image_to_cloud(frame.depth)
-        return {"valid": valid, "flying_pixels": kept, "crop": len(frame.points)}
-
-    def voxel(self, frame: FrameState) -> dict[str, int]:
-        frame.points = self.fast.voxelize(frame.points)
-        return {"voxel": len(frame.points)}
+        valid, kept, cropped, frame.points = self.fast.image_to_voxels(frame.depth)
+        return {"valid": valid, "flying_pixels": kept, "crop": cropped, "voxel": len(frame.points)}
 
     def outliers(self, frame: FrameState) -> dict[str, int]:
         frame.points = frame.points[self.fast.outlier_mask(frame.points)]

@@ -74,6 +74,9 @@ _BOX_MARGIN = 1e-5
 _KNN_CELL_VOXELS = 4.0
 # The kNN grid never has more cells than this (it grows its cells instead).
 _KNN_MAX_CELLS = 1 << 22
+# The image pass hands its points to the voxel grid in chunks of at most this many (a fixed
+# 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame).
+_CHUNK_POINTS = 1 << 16
 
 
 def _pow2_at_least(n: int) -> int:
@@ -84,8 +87,8 @@ def _pow2_at_least(n: int) -> int:
 
 
 class _Scratch:
-    """Per-point buffers, allocated once and reused frame after frame; they grow (never
-    shrink) to the largest cloud seen, so their size follows the crop, not the image."""
+    """Per-point buffers of the stages after the voxel grid, allocated once and reused frame
+    after frame; they grow (never shrink) to the largest cloud of voxels seen."""
 
     def __init__(self, n_points: int):
         self.capacity = 0
@@ -97,12 +100,6 @@ class _Scratch:
             return
         n = max(int(n), 2 * self.capacity, 1024)
         self.capacity = n
-        self.sums = np.empty((n, 3))
-        self.counts = np.empty(n, dtype=np.int64)
-        self.voxels = np.empty((n, 3))
-        size = _pow2_at_least(2 * n)
-        self.table_keys = np.empty(size, dtype=np.int64)
-        self.table_slots = np.empty(size, dtype=np.int32)
         self.d = np.empty(n)
         self.cell_points = np.empty(n, dtype=np.int32)
         self.cells = np.empty(n, dtype=np.int64)
@@ -113,23 +110,79 @@ class _Scratch:
         self.amb_link = np.empty((n, 3), dtype=np.float32)
 
 
-def _voxelize(
-    points: np.ndarray, n: int, voxel_size: float, anchor: np.ndarray | None, scratch: _Scratch
-) -> np.ndarray:
-    """Voxel centroids of points[:n] (a view into scratch.voxels); anchor None: Open3D's own grid."""
+class _VoxelGrid:
+    """The voxel grid's hash table and per-voxel sums (``mjca._kernels.voxel``), fed points
+    chunk by chunk; its size follows the voxels seen (it grows, never shrinks), not the points.
+
+    Args:
+        voxel_size: m. slots: room for this many voxels at first.
+    """
+
+    def __init__(self, voxel_size: float, slots: int = 4096):
+        self.voxel_size = float(voxel_size)
+        self._allocate(_pow2_at_least(2 * slots))
+        self.m = 0
+
+    def _allocate(self, size: int) -> None:
+        self.table_keys = np.full(size, -1, dtype=np.int64)
+        self.table_slots = np.empty(size, dtype=np.int32)
+        slots = size // 2
+        self.slot_keys = np.empty(slots, dtype=np.int64)
+        self.slot_pos = np.empty(slots, dtype=np.int64)
+        self.sums = np.empty((slots, 3))
+        self.counts = np.empty(slots, dtype=np.int64)
+        self.out = np.empty((slots, 3))
+
+    def _grow(self) -> None:
+        m, keys, sums, counts = self.m, self.slot_keys, self.sums, self.counts
+        self._allocate(2 * len(self.table_keys))
+        self.slot_keys[:m], self.sums[:m], self.counts[:m] = keys[:m], sums[:m], counts[:m]
+        voxel_kernels.voxel_rehash(self.slot_keys, m, self.table_keys, self.table_slots, self.slot_pos)
+
+    def begin(self, anchor: np.ndarray) -> None:
+        """A new grid anchored at ``anchor`` (3,), m."""
+        if self.m:  # a grid left unfinished (an error on the way): empty its table
+            self.table_keys.fill(-1)
+        self.m = 0
+        self.anchor = anchor
+
+    def add(self, points: np.ndarray, n: int) -> bool:
+        """Add points[:n] (in their order); False where a voxel index is out of range (the
+        grid is then unusable until ``begin``)."""
+        start = 0
+        while start < n:
+            used, self.m = voxel_kernels.voxel_accumulate(
+                points[start:n], n - start, self.anchor, self.voxel_size, self.table_keys, self.table_slots,
+                self.slot_keys, self.slot_pos, self.sums, self.counts, self.m,
+            )
+            if used < 0:
+                return False
+            start += used
+            if start < n:
+                self._grow()
+        return True
+
+    def finish(self) -> np.ndarray:
+        """(m, 3) the centroids (a view into a reused buffer), the table emptied for ``begin``."""
+        m = self.m
+        voxel_kernels.voxel_finish(self.sums, self.counts, m, self.slot_pos, self.table_keys, self.out)
+        self.m = 0
+        return self.out[:m]
+
+
+def _voxelize(points: np.ndarray, n: int, anchor: np.ndarray | None, grid: _VoxelGrid) -> np.ndarray:
+    """Voxel centroids of points[:n] (a view into the grid's buffer); anchor None: Open3D's own grid."""
     if n == 0:
-        return scratch.voxels[:0]
+        return grid.out[:0]
     if anchor is None:
         lo = np.empty(3)
         voxel_kernels.min_bound(points, n, lo)
-        anchor = lo - voxel_size * 0.5
-    m = voxel_kernels.voxel_centroids(
-        points, n, anchor, voxel_size, scratch.table_keys, scratch.table_slots, scratch.sums, scratch.counts,
-        scratch.voxels,
-    )
-    if m < 0:  # a voxel index beyond 2^20: numpy, same sums in the same order
-        return _voxelize_numpy(points[:n], voxel_size, anchor)
-    return scratch.voxels[:m]
+        anchor = lo - grid.voxel_size * 0.5
+    grid.begin(anchor)
+    if not grid.add(points, n):  # a voxel index beyond 2^20: numpy, same sums in the same order
+        grid.begin(anchor)
+        return _voxelize_numpy(points[:n], grid.voxel_size, anchor)
+    return grid.finish()
 
 
 def _voxelize_numpy(points: np.ndarray, voxel_size: float, anchor: np.ndarray) -> np.ndarray:
@@ -192,7 +245,7 @@ def voxel_downsample_fast(points: np.ndarray, voxel_size: float, anchor: np.ndar
         if anchor.shape != (3,) or not np.isfinite(anchor).all():
             raise ValueError(f"anchor must be a finite (3,) point, got {anchor!r}")
     pts = np.ascontiguousarray(pts)
-    return _voxelize(pts, len(pts), float(voxel_size), anchor, _Scratch(len(pts))).copy()
+    return _voxelize(pts, len(pts), anchor, _VoxelGrid(voxel_size, max(len(pts), 16))).copy()
 
 
 def statistical_outlier_mask_fast(
@@ -221,15 +274,15 @@ def statistical_outlier_mask_fast(
     return _outlier_keep(d, std_ratio, two_sided)
 
 
-def crop_intervals(rays, rotation, translation, lower, upper, block_rows: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) float32 depths [z_lower, z_upper] between which each pixel's ray lies in the crop box.
 
     The ray of pixel (u, v) in the base frame is t + z w, w = R (x_ray, y_ray, 1); per axis
     the box bounds z to an interval unless w is (nearly) parallel to the box's faces, where
     the axis is left to the exact test. The intervals are widened by far more than rounding
     (1e-9 of the depth), so they only pre-test: the kernel applies the exact crop test to the
-    pixels that pass. Computed ``block_rows`` image rows at a time, so that the temporaries
-    stay small beside the image.
+    pixels that pass. Computed a block of whole rows of about ``block_pixels`` pixels at a
+    time, so that the temporaries (about 150 bytes a pixel) stay small beside the image.
 
     Args:
         rays: (H, W, 2) undistorted rays, or ((W,) ray_x, (H,) ray_y) of an image without
@@ -248,6 +301,7 @@ def crop_intervals(rays, rotation, translation, lower, upper, block_rows: int = 
             return rays[a:b]
     z_lower = np.empty((h, w), dtype=np.float32)
     z_upper = np.empty((h, w), dtype=np.float32)
+    block_rows = max(1, block_pixels // w)
     for a in range(0, h, block_rows):
         b = min(a + block_rows, h)
         z_lower[a:b], z_upper[a:b] = _crop_block(block(a, b), rotation, translation, lower, upper)
@@ -363,8 +417,10 @@ class FastFrame:
             (self._ray_x, self._ray_y) if self._separable else self._rays, self._rotation, self._translation,
             self._lower, self._upper,
         )
-        # the image pass's output, grown to the largest cloud seen (the crop's points, not the pixels)
-        self._cloud = np.empty((16384, 3))
+        # the image pass's output, a chunk of rows at a time (voxelised before the next one)
+        self._chunk = np.empty((max(_CHUNK_POINTS, w), 3))
+        self._cloud = self._chunk  # image_to_cloud's whole cloud, grown to the largest seen
+        self._grid = _VoxelGrid(params.voxel_size, 16384)
         self._scratch = _Scratch(16384)
         self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size)
         _check_parameters(params.v_max, params.rho, params.alpha)
@@ -408,17 +464,47 @@ class FastFrame:
 
     def image_to_cloud(self, depth: np.ndarray) -> tuple[int, int, np.ndarray]:
         """(valid, kept, cropped points view): the flying-pixel test, deprojection and crop in one
-        pass (twice where the cloud buffer was too short: once grown, it stays so)."""
+        pass, every cropped point kept (a buffer grown to the largest cloud seen)."""
         arr, scale = self._depth_scale(depth)
-        valid, kept, n = self._image_pass(arr, scale, self._cloud)
-        if n > len(self._cloud):
-            self._cloud = np.empty((max(n, 2 * len(self._cloud)), 3))
-            valid, kept, n = self._image_pass(arr, scale, self._cloud)
+        valid = kept = n = v = 0
+        h = self.intrinsics.height
+        while v < h:
+            if len(self._cloud) - n < self.intrinsics.width:
+                grown = np.empty((2 * len(self._cloud), 3))
+                grown[:n] = self._cloud[:n]
+                self._cloud = grown
+            dv, dk, dn, v = self._image_pass(arr, scale, self._cloud[n:], v)
+            valid, kept, n = valid + dv, kept + dk, n + dn
         return valid, kept, self._cloud[:n]
 
-    def _image_pass(self, arr, scale, out, rows: int | None = None, cols: int | None = None):
-        """The compiled pass into ``out``; ``rows``, ``cols``: on the image's top-left corner
-        only, with buffers of its own (``warm_up``: the same compiled code, a small image)."""
+    def image_to_voxels(self, depth: np.ndarray) -> tuple[int, int, int, np.ndarray]:
+        """(valid, kept, cropped, voxel centroids view): the image pass and the voxel grid, the
+        pass's points handed to the grid a chunk at a time (in their order, so the sums are
+        the same), so that no buffer holds the whole cloud. With ``voxel_anchor = "cloud"`` (the
+        grid needs the whole cloud's bounds first) or a voxel index out of range: the pass,
+        then the grid."""
+        if self._anchor is None:
+            valid, kept, cloud = self.image_to_cloud(depth)
+            return valid, kept, len(cloud), self.voxelize(cloud)
+        arr, scale = self._depth_scale(depth)
+        grid, chunk = self._grid, self._chunk
+        grid.begin(self._anchor)
+        valid = kept = n = v = 0
+        ok = True
+        h = self.intrinsics.height
+        while v < h:
+            dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
+            valid, kept, n = valid + dv, kept + dk, n + dn
+            ok = ok and grid.add(chunk, dn)
+        if not ok:
+            valid, kept, cloud = self.image_to_cloud(depth)
+            return valid, kept, len(cloud), self.voxelize(cloud)
+        return valid, kept, n, grid.finish()
+
+    def _image_pass(self, arr, scale, out, v_start: int = 0, rows: int | None = None, cols: int | None = None):
+        """The compiled pass into ``out`` from row ``v_start`` (the kernel's (valid, kept,
+        cropped, next row)); ``rows``, ``cols``: on the image's top-left corner only, with
+        buffers of its own (``warm_up``: the same compiled code, a small image)."""
         p, intr = self.params, self.intrinsics
         ray_x, ray_y, rays = self._ray_x, self._ray_y, self._rays
         z_lower, z_upper, ring, keep_row, column = self._z_lower, self._z_upper, self._ring, self._keep_row, self._column
@@ -433,14 +519,13 @@ class FastFrame:
             arr, scale, intr.min_depth, intr.max_depth, ray_x, ray_y, rays, self._separable, self._rotation,
             self._translation, self._lower, self._upper, z_lower, z_upper,
             p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
-            ring, keep_row, column, out,
+            ring, keep_row, column, out, v_start,
         )
 
     def voxelize(self, cloud: np.ndarray) -> np.ndarray:
         """Voxel centroids of a cloud (a view into a reused buffer)."""
         pts = np.ascontiguousarray(cloud, dtype=np.float64)
-        self._scratch.ensure(len(pts))
-        return _voxelize(pts, len(pts), self.params.voxel_size, self._anchor, self._scratch)
+        return _voxelize(pts, len(pts), self._anchor, self._grid)
 
     def outlier_mask(self, points: np.ndarray) -> np.ndarray:
         """(N,) True for the points statistical outlier removal keeps (Open3D's result)."""
@@ -559,11 +644,11 @@ class FastFrame:
         z[rng.random((h, w)) < 0.01] = 0.0
         out = np.empty((h * w, 3))
         for depth in (z, z.astype(np.float32), np.round(z * 1000).astype(np.uint16)):
-            self._image_pass(depth, 1e-3 if depth.dtype == np.uint16 else 1.0, out, h, w)
+            self._image_pass(depth, 1e-3 if depth.dtype == np.uint16 else 1.0, out, 0, h, w)
         # the other kernels on points of their own (the plane may lie outside the crop box)
         pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
         self.voxelize(pts)
-        voxel_kernels.min_bound(pts, len(pts), np.empty(3))
+        _voxelize(pts, len(pts), None, _VoxelGrid(self.params.voxel_size, 2))  # min_bound, a growing table
         self.outlier_mask(pts)
         skeleton, poses = self.kinematics(self.robot.home)
         near = skeleton[-1] + rng.normal(0.0, 0.1, (50, 3))

@@ -89,9 +89,10 @@ def _flying_row(up, mid, down, abs_threshold, rel_threshold, max_fraction, flyin
 @njit(**_JIT)
 def image_to_cloud(
     depth, scale, min_depth, max_depth, ray_x, ray_y, rays, separable, rotation, translation, lower, upper,
-    z_lower, z_upper, flying, abs_threshold, rel_threshold, max_fraction, ring, keep_row, column, out,
+    z_lower, z_upper, flying, abs_threshold, rel_threshold, max_fraction, ring, keep_row, column, out, v_start,
 ):
-    """One pass over the image: metres, flying-pixel test, deprojection, base frame, crop.
+    """One pass over the image: metres, flying-pixel test, deprojection, base frame, crop; from
+    row ``v_start`` on, as far as ``out`` has room for.
 
     Rows are converted into a ring of three padded rows as the pass reaches them. A kept
     pixel whose depth lies in its precomputed crop interval [z_lower, z_upper] (the depths at
@@ -110,19 +111,22 @@ def image_to_cloud(
         flying: apply the flying-pixel test (else every valid pixel is kept).
         ring: (3, W+2) float64 scratch. keep_row: uint8 scratch, W rounded up to a multiple
             of 8, zero beyond W. column: (W+2,) int64 scratch.
-        out: (M, 3) float64, receives the cropped points in row-major pixel order (the
-            reference path's order), the first M of them where there are more.
+        out: (M, 3) float64, M >= W, receives the cropped points in row-major pixel order (the
+            reference path's order). The pass stops before a row that might not fit.
+        v_start: the first row: 0 starts the pass (and clears ``ring``); a later call goes
+            on where the one before stopped, with the same ``ring``.
 
     Returns:
-        (valid, kept, cropped): valid pixels, pixels left after the flying-pixel test, points
-        left after the crop (all of them counted: more than M means ``out`` was too short, and
-        the caller runs the pass again with room for them).
+        (valid, kept, cropped, v_next): valid pixels, pixels left after the flying-pixel test
+        and points left after the crop, of this call's rows, and the row to go on from (H: done).
     """
     h, w = depth.shape
-    for i in range(3):
-        for u in range(w + 2):
-            ring[i, u] = 0.0
-    valid = _convert_row(depth, 0, scale, min_depth, max_depth, ring[1])
+    valid = 0
+    if v_start == 0:
+        for i in range(3):
+            for u in range(w + 2):
+                ring[i, u] = 0.0
+        valid = _convert_row(depth, 0, scale, min_depth, max_depth, ring[1])
     r00, r01, r02 = rotation[0, 0], rotation[0, 1], rotation[0, 2]
     r10, r11, r12 = rotation[1, 0], rotation[1, 1], rotation[1, 2]
     r20, r21, r22 = rotation[2, 0], rotation[2, 1], rotation[2, 2]
@@ -136,7 +140,9 @@ def image_to_cloud(
     kept = 0
     n = 0
     capacity = out.shape[0]
-    for v in range(h):
+    for v in range(v_start, h):
+        if capacity - n < w:  # a row adds at most W points
+            return valid, kept, n, v
         up = ring[v % 3]
         mid = ring[(v + 1) % 3]
         down = ring[(v + 2) % 3]
@@ -165,9 +171,8 @@ def image_to_cloud(
                 pz = x * r20 + y * r21 + z * r22 + t2
                 if px < lo0 or px > hi0 or py < lo1 or py > hi1 or pz < lo2 or pz > hi2:
                     continue
-                if n < capacity:
-                    out[n, 0] = px
-                    out[n, 1] = py
-                    out[n, 2] = pz
+                out[n, 0] = px
+                out[n, 1] = py
+                out[n, 2] = pz
                 n += 1
-    return valid, kept, n
+    return valid, kept, n, h

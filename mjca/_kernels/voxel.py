@@ -16,30 +16,34 @@ _MASK21 = np.int64((1 << 21) - 1)
 
 
 @njit(**_JIT)
-def voxel_centroids(points, n, anchor, voxel_size, table_keys, table_slots, sums, counts, out):
-    """One centroid per occupied voxel of the first n points, Open3D's voxel grid exactly.
+def _hash(key, shift, mask):
+    return ((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift) & mask
+
+
+@njit(**_JIT)
+def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slot_keys, slot_pos, sums, counts, m):
+    """Add the first n points to a voxel grid of m voxels so far: Open3D's voxel grid exactly,
+    fed in pieces (the image pass's chunks) or at once.
 
     Voxel index floor((p - anchor) / voxel_size) per axis, as Open3D's
-    ``VoxelDownSample(AndTrace)``; each voxel sums its points in input order and divides by
-    their count, as Open3D's ``AccumulatedPoint`` does. Voxels come out in the order of their
-    first point. An open-addressing hash table (``table_keys`` int64 and ``table_slots`` int32,
-    a power-of-two length >= 2n) maps voxel keys to slots.
+    ``VoxelDownSample(AndTrace)``; each voxel sums its points in input order (``voxel_finish``
+    divides by their count, as Open3D's ``AccumulatedPoint`` does). Voxels get their slots in
+    the order of their first point. An open-addressing hash table (``table_keys`` int64, -1
+    where empty, and ``table_slots`` int32, a power-of-two length S) maps voxel keys to slots;
+    per slot its key and table position (``slot_keys``, ``slot_pos``), sum and count, room for
+    S / 2 slots.
 
-    Returns the number of voxels m (centroids in out[:m]), or -1 where a voxel index does not
-    fit 21 bits (the caller falls back to numpy).
+    Returns (points used, m): fewer points than n where the table is half full (the caller
+    grows it with ``voxel_rehash`` and goes on from there), or (-1, m) where a voxel index
+    does not fit 21 bits (the caller falls back to numpy).
     """
-    size = max(2 * n, 2)
-    bits = 1
+    size = table_keys.shape[0]
+    bits = 0
     while (1 << bits) < size:
         bits += 1
-    size = 1 << bits
-    if size > table_keys.shape[0]:
-        return -1
     mask = np.uint64(size - 1)
     shift = np.uint64(64 - bits)
-    for i in range(size):
-        table_keys[i] = _EMPTY
-    m = 0
+    limit = size // 2
     a0, a1, a2 = anchor[0], anchor[1], anchor[2]
     for i in range(n):
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
@@ -47,18 +51,21 @@ def voxel_centroids(points, n, anchor, voxel_size, table_keys, table_slots, sums
         iy = np.int64(math.floor((y - a1) / voxel_size)) + _OFFSET
         iz = np.int64(math.floor((z - a2) / voxel_size)) + _OFFSET
         if ix < 0 or iy < 0 or iz < 0 or ix > _MASK21 or iy > _MASK21 or iz > _MASK21:
-            return -1
+            return -1, m
         key = (ix << 42) | (iy << 21) | iz
-        h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift
-        h &= mask
+        h = _hash(key, shift, mask)
         while True:
             k = table_keys[h]
             if k == key:
                 slot = table_slots[h]
                 break
             if k == _EMPTY:
+                if m >= limit:
+                    return i, m
                 table_keys[h] = key
                 table_slots[h] = m
+                slot_keys[m] = key
+                slot_pos[m] = h
                 slot = m
                 sums[m, 0] = 0.0
                 sums[m, 1] = 0.0
@@ -71,12 +78,37 @@ def voxel_centroids(points, n, anchor, voxel_size, table_keys, table_slots, sums
         sums[slot, 1] += y
         sums[slot, 2] += z
         counts[slot] += 1
+    return n, m
+
+
+@njit(**_JIT)
+def voxel_rehash(slot_keys, m, table_keys, table_slots, slot_pos):
+    """Insert the m voxels' keys into an empty (all -1) table of another size, slot s at key
+    slot_keys[s], updating ``slot_pos``."""
+    size = table_keys.shape[0]
+    bits = 0
+    while (1 << bits) < size:
+        bits += 1
+    mask = np.uint64(size - 1)
+    shift = np.uint64(64 - bits)
+    for s in range(m):
+        h = _hash(slot_keys[s], shift, mask)
+        while table_keys[h] != _EMPTY:
+            h = (h + np.uint64(1)) & mask
+        table_keys[h] = slot_keys[s]
+        table_slots[h] = s
+        slot_pos[s] = h
+
+
+@njit(**_JIT)
+def voxel_finish(sums, counts, m, slot_pos, table_keys, out):
+    """out[:m] = the m voxels' centroids (sum / count, Open3D's); the table emptied again."""
     for s in range(m):
         c = np.float64(counts[s])
         out[s, 0] = sums[s, 0] / c
         out[s, 1] = sums[s, 1] / c
         out[s, 2] = sums[s, 2] / c
-    return m
+        table_keys[slot_pos[s]] = _EMPTY
 
 
 @njit(**_JIT)
