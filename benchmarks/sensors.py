@@ -13,11 +13,13 @@ paper-literal Open3D pipeline (``run.PaperLiteral``). It prints the medians, the
 pixel (ns), each size's cost per pixel relative to Kinect V2's, the ratio to the paper-literal
 pipeline, and the fast path's stages.
 
-Memory: for 512x424, 1280x720 and 4096x3392 (synthetic frames: a plane with a box in front;
-the memory does not depend on the content), in a fresh subprocess each, the peak of
+Memory: for 512x424, 1280x720 and 4096x3392 (synthetic frames: a plane with a box in front,
+about 72 % of the pixels in the crop box), in a fresh subprocess each, the peak of
 ``tracemalloc`` (numpy's allocations included) over building a ``Pipeline`` and processing
-three frames, less the same for a 64x48 camera (the fixed base: robot, kernels); bytes per
-pixel beyond that base, and the slope of a straight-line fit over the three sizes.
+three frames, less the same for a 64x48 camera (the fixed base: robot, kernels, the fast
+path's fixed buffers); bytes per pixel beyond that base, and the slope of a straight-line fit
+over the three sizes. Beside it, what the built ``Pipeline`` holds and the peak while building
+it. ``--memory-only`` prints this part alone.
 """
 
 from __future__ import annotations
@@ -115,10 +117,12 @@ warm.process(np.full((48, 64), 1500, np.uint16), robot.home)  # kernels loaded b
 tracemalloc.start()
 base = tracemalloc.get_traced_memory()[0]
 pipeline = mjca.Pipeline(robot, intr, T, mjca.PipelineParams())
+held, build = (x - base for x in tracemalloc.get_traced_memory())
 for _ in range(3):
-    pipeline.process(depth, robot.home)
+    result = pipeline.process(depth, robot.home)
 peak = tracemalloc.get_traced_memory()[1] - base
-print(json.dumps({"width": w, "height": h, "peak_bytes": peak}))
+print(json.dumps({"width": w, "height": h, "peak_bytes": peak, "build_peak_bytes": build, "held_bytes": held,
+                  "crop": result.counts["crop"], "voxels": result.counts["voxel"]}))
 """
 
 
@@ -159,28 +163,44 @@ def report(rows: list[dict], mem: list[dict], load: tuple) -> str:
     for r in rows:
         lines.append(f"| {r['sensor']} | {'furnished' if r['cluttered'] else 'room'} | "
                      + " | ".join(f"{r['stages'].get(k, float('nan')) * 1e3:.2f}" for k in keys) + " |")
+    lines += [""] + memory_lines(mem)
+    return "\n".join(lines)
+
+
+def memory_lines(mem: list[dict]) -> list[str]:
     base = mem[0]["peak_bytes"]
-    big = [m for m in mem[1:]]
+    big = mem[1:]
     px = np.array([m["width"] * m["height"] for m in big], float)
     slope = np.polyfit(px, [m["peak_bytes"] for m in big], 1)[0]
-    lines += ["", "Memory: `tracemalloc` peak over building a `Pipeline` and three frames, in a fresh process "
-              f"each, less that of a 64x48 camera ({base / 1e6:.1f} MB, the fixed base):", "",
-              "| size | peak beyond the base, MB | bytes per pixel |", "|---|---|---|"]
+    lines = ["Memory: `tracemalloc` peak over building a `Pipeline` and three frames, in a fresh process "
+             f"each, less that of a 64x48 camera ({base / 1e6:.1f} MB, the fixed base); the `Pipeline` built "
+             "(what it holds) and the peak while building it, less the base's:", "",
+             "| size | cropped points | voxels | peak beyond the base, MB | bytes per pixel | held per pixel | "
+             "build peak per pixel |", "|---|---|---|---|---|---|---|"]
+    b0 = mem[0]
     for m in big:
         n = m["width"] * m["height"]
-        lines.append(f"| {m['width']}x{m['height']} | {(m['peak_bytes'] - base) / 1e6:.1f} | "
-                     f"{(m['peak_bytes'] - base) / n:.1f} |")
+        held = (m.get("held_bytes", np.nan) - b0.get("held_bytes", np.nan)) / n
+        build = (m.get("build_peak_bytes", np.nan) - b0.get("build_peak_bytes", np.nan)) / n
+        lines.append(f"| {m['width']}x{m['height']} | {m.get('crop', '?')} | {m.get('voxels', '?')} | "
+                     f"{(m['peak_bytes'] - base) / 1e6:.1f} | {(m['peak_bytes'] - base) / n:.1f} | {held:.1f} | "
+                     f"{build:.1f} |")
     lines += ["", f"Slope of the straight-line fit over the three sizes: **{slope:.1f} bytes a pixel** "
               "(target: at most 24).", ""]
-    return "\n".join(lines)
+    return lines
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="4 frames, 2 repetitions")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory part")
+    parser.add_argument("--memory-only", action="store_true", help="the memory part alone")
     args = parser.parse_args(argv)
     import os
+
+    if args.memory_only:
+        print("\n".join(memory_lines(memory())))
+        return 0
 
     load0 = os.getloadavg()[0]
     n_frames, reps = (4, 2) if args.quick else (8, 4)

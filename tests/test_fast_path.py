@@ -61,8 +61,8 @@ def matching(a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> np.ndarray:
 
 
 def assert_same_result(ref: mjca.FrameResult, fast: mjca.FrameResult) -> None:
-    assert fast.counts == ref.counts
-    assert set(fast.timings) == set(ref.timings)
+    assert fast.counts == ref.counts and list(fast.counts) == list(ref.counts)
+    assert list(fast.timings) == list(ref.timings)  # one stage loop: the same keys, the same order
     np.testing.assert_array_equal(fast.skeleton, ref.skeleton)
     perm = matching(ref.obstacles, fast.obstacles)  # fast.obstacles[perm] == ref.obstacles
     d, e = ref.distance, fast.distance
@@ -131,6 +131,28 @@ def test_stage_by_stage(loop, frames):
         skeleton, poses = f.kinematics(q)
         np.testing.assert_array_equal(skeleton, loop.robot.skeleton_points(q))
         np.testing.assert_array_equal(f.robot_mask(points, skeleton, poses), ref.self_filter.robot_mask(points, q))
+
+
+def test_image_pass_in_chunks_and_a_growing_voxel_grid(loop, frames):
+    """The image pass handing its points to the voxel grid a few rows at a time, into a table
+    that must grow many times: Open3D's voxel grid of the reference's cloud, bit for bit the
+    same as in one piece."""
+    ref, fast = pipelines(loop)
+    f = fast._fast
+    small = fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, f.padding)
+    small._chunk = np.empty((loop.intrinsics.width + 7, 3))  # one row a call
+    small._grid = fastpath._VoxelGrid(fast.params.voxel_size, 2)
+    for depth, _, _ in frames[:2]:
+        keep = mjca.flying_pixel_mask(depth, loop.intrinsics)
+        pts = mjca.depth_to_points(depth, loop.intrinsics, keep) @ ref._rotation.T + ref._translation
+        pts = pts[mjca.crop_mask(pts, ref._crop_lower, ref._crop_upper)]
+        valid, kept, cropped, voxels = small.image_to_voxels(depth)
+        assert (kept, cropped) == (keep.sum(), len(pts))
+        matching(voxel_downsample(pts, ref.params.voxel_size, ref._anchor), voxels, 1e-12)
+        whole = f.image_to_voxels(depth)
+        assert whole[:3] == (valid, kept, cropped)
+        np.testing.assert_array_equal(whole[3], voxels)
+    assert len(small._grid.table_keys) >= 2 * len(voxels) > 4  # grown from 4 entries
 
 
 @pytest.mark.parametrize(
