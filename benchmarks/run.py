@@ -524,7 +524,8 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
         "## Stages",
         "",
         "Wall time per stage, ms, as `Pipeline.process` reports it (`FrameResult.timings`) in the runs above. The fast "
-        "path does the first three stages in one pass over the image (`image pass`); for comparison each of the three is "
+        "path does the first four stages in one pass over the image (`image pass`, the voxel grid fed in chunks: its own "
+        "row reads 0); for comparison each of the first three is "
         "also timed alone, in a block of its own (the flying-pixel filter with the conversion to metres, over the whole "
         "image; the deprojection of every kept pixel, as if there were no crop; the crop of those points).",
         "",
@@ -532,7 +533,7 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     names = {"flying_pixels": "flying-pixel filter", "deproject": "deprojection (to the base frame)", "crop": "crop",
-             "image_pass": "image pass (flying pixels + deprojection + crop, fused)", "voxel": "voxel grid (2 cm)",
+             "image_pass": "image pass (flying pixels + deprojection + crop + voxel grid, fused)", "voxel": "voxel grid (2 cm)",
              "outliers": "statistical outlier removal (m = 20, k = 3)",
              "self_filter": "self-filter (kinematics, capsules, meshes)", "isolated": "isolated obstacle points",
              "distance": "distance (SPEC 4)",
@@ -550,7 +551,7 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
             lines.append(f"| {label} | {ms(a['median'])} | {ms(a['p95'])} | {ms(a['p99'])} | {ms(b['median'])} | "
                          f"{ms(b['p95'])} | {ms(b['p99'])} | {ratio(b['median'], a['median'])} |")
         else:
-            ref_sum = sum(rs[s]["median"] for s in ("flying_pixels", "deproject", "crop"))
+            ref_sum = sum(rs[s]["median"] for s in ("flying_pixels", "deproject", "crop", "voxel"))
             lines.append(f"| {label} | {ms(a['median'])} | {ms(a['p95'])} | {ms(a['p99'])} | ({ms(ref_sum)}, the sum) | | | "
                          f"{ref_sum / a['median']:.1f}x |")
     lines += [

@@ -69,11 +69,12 @@ class FrameResult:
         counts: points (pixels for the first two) left after each stage of ``STAGES``,
             plus ``robot_removed``, the points the self-filter took out. ``isolated`` is the
             obstacle space after dropping isolated points (``mjca.isolated_point_mask``).
-        timings: seconds spent in each stage (keys: ``flying_pixels``, ``deproject``,
-            ``crop``, ``voxel``, ``outliers``, ``self_filter``, ``distance``, ``forces``,
-            ``total``). The fast backend does the flying-pixel test, deprojection and crop in
-            one pass over the image: its time is under ``flying_pixels``, and ``deproject``
-            and ``crop`` are 0.
+        timings: seconds spent in each stage (keys, in this order for both backends:
+            ``flying_pixels``, ``deproject``, ``crop``, ``voxel``, ``outliers``,
+            ``self_filter``, ``isolated``, ``total``, ``hold``, ``distance``, ``forces``). The
+            fast backend does the flying-pixel test, deprojection, crop and voxel grid in one
+            pass over the image: its time is under ``flying_pixels``, and ``deproject``,
+            ``crop`` and ``voxel`` are 0.
         held: (G, 3) obstacle points held from earlier frames (``hold_vanished``), base
             frame, m; the distance and forces are those of ``obstacles`` and ``held`` together.
         segments: ((P, 3) starts, (P, 3) offsets), base frame, m: the obstacle segments the
