@@ -64,10 +64,10 @@ CACHE = HERE / ".cache"
 sys.path.insert(0, str(HERE))
 
 import mjca  # noqa: E402
-from mjca import _kernels as K  # noqa: E402
 from mjca.cloud import crop_mask  # noqa: E402
 from mjca.control import ControlParams, Controller, HoldTask  # noqa: E402
 from mjca.sim.loop import ClosedLoop, simulate  # noqa: E402
+import image_stage_kernels as K  # noqa: E402
 from scenario import benchmark_scenario, frame_configurations  # noqa: E402
 
 FRAME_SET_VERSION = 1
@@ -224,29 +224,32 @@ def time_frames(loop, depth, qs, reps: int, baseline_every: int) -> dict:
     # the fused pass's three stages, each alone (the flying-pixel filter with the conversion to
     # metres; deprojection of every kept pixel, as if there were no crop; the crop of those)
     keep = np.zeros((intr.height, intr.width), dtype=np.uint8)
+    z_padded = np.zeros((intr.height + 2, intr.width + 2))  # the border stays 0: no neighbour
+    cloud_out = np.empty((intr.height * intr.width, 3))  # every kept pixel, no crop
+    rays = np.ascontiguousarray(intr.rays)
     no_lower = np.zeros_like(f._z_lower)
     no_upper = np.full_like(f._z_upper, np.inf)
     masks, clouds = [], []
     for d, _ in frames:
         arr, scale = f._depth_scale(d)
-        K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, f._z)
-        K.flying_mask(f._z, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
-        masks.append((f._z.copy(), keep.copy()))
-        n = K.deproject(f._z, f._rays, keep, f._rotation, f._translation, f._cloud)
-        clouds.append(f._cloud[:n].copy())
-    cropped = np.empty_like(f._cloud)
+        K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, z_padded)
+        K.flying_mask(z_padded, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
+        masks.append((z_padded.copy(), keep.copy()))
+        n = K.deproject(z_padded, rays, keep, f._rotation, f._translation, cloud_out)
+        clouds.append(cloud_out[:n].copy())
+    cropped = np.empty_like(cloud_out)
     K.crop(clouds[0], len(clouds[0]), f._lower, f._upper, cropped)  # load it before timing it
     split = {"flying_pixels": [], "deproject": [], "crop": []}
     for rep in range(reps):
         for d, _ in frames:
             arr, scale = f._depth_scale(d)
             t0 = perf()
-            K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, f._z)
-            K.flying_mask(f._z, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
+            K.fill_depth(arr, scale, intr.min_depth, intr.max_depth, z_padded)
+            K.flying_mask(z_padded, 0.015, 0.015, 0.5, no_lower, no_upper, keep, f._column)
             split["flying_pixels"].append(perf() - t0)
         for z, mask in masks:
             t0 = perf()
-            K.deproject(z, f._rays, mask, f._rotation, f._translation, f._cloud)
+            K.deproject(z, rays, mask, f._rotation, f._translation, cloud_out)
             split["deproject"].append(perf() - t0)
         for cloud in clouds:
             t0 = perf()
@@ -521,7 +524,8 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
         "## Stages",
         "",
         "Wall time per stage, ms, as `Pipeline.process` reports it (`FrameResult.timings`) in the runs above. The fast "
-        "path does the first three stages in one pass over the image (`image pass`); for comparison each of the three is "
+        "path does the first four stages in one pass over the image (`image pass`, the voxel grid fed in chunks: its own "
+        "row reads 0); for comparison each of the first three is "
         "also timed alone, in a block of its own (the flying-pixel filter with the conversion to metres, over the whole "
         "image; the deprojection of every kept pixel, as if there were no crop; the crop of those points).",
         "",
@@ -529,7 +533,7 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     names = {"flying_pixels": "flying-pixel filter", "deproject": "deprojection (to the base frame)", "crop": "crop",
-             "image_pass": "image pass (flying pixels + deprojection + crop, fused)", "voxel": "voxel grid (2 cm)",
+             "image_pass": "image pass (flying pixels + deprojection + crop + voxel grid, fused)", "voxel": "voxel grid (2 cm)",
              "outliers": "statistical outlier removal (m = 20, k = 3)",
              "self_filter": "self-filter (kinematics, capsules, meshes)", "isolated": "isolated obstacle points",
              "distance": "distance (SPEC 4)",
@@ -547,7 +551,7 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
             lines.append(f"| {label} | {ms(a['median'])} | {ms(a['p95'])} | {ms(a['p99'])} | {ms(b['median'])} | "
                          f"{ms(b['p95'])} | {ms(b['p99'])} | {ratio(b['median'], a['median'])} |")
         else:
-            ref_sum = sum(rs[s]["median"] for s in ("flying_pixels", "deproject", "crop"))
+            ref_sum = sum(rs[s]["median"] for s in ("flying_pixels", "deproject", "crop", "voxel"))
             lines.append(f"| {label} | {ms(a['median'])} | {ms(a['p95'])} | {ms(a['p99'])} | ({ms(ref_sum)}, the sum) | | | "
                          f"{ref_sum / a['median']:.1f}x |")
     lines += [
@@ -571,8 +575,8 @@ def report(args, info, load, frames, stage, ctl, first, filt, started) -> str:
                      f"{us(c['first_step'])} us | {us(c['steady_step'])} us |")
     lines += [
         "",
-        "The kernels are cached by numba (`cache=True`) beside `mjca/_kernels.py` and `mjca/_control_kernels.py` "
-        "(`mjca/__pycache__`), or in numba's user-wide cache where that is not writable; `NUMBA_CACHE_DIR` moves it.",
+        "The kernels are cached by numba (`cache=True`) beside their modules, `mjca/_kernels/` (one module a "
+        "stage) and `mjca/_control_kernels.py` (`mjca/_kernels/__pycache__`, `mjca/__pycache__`), or in numba's user-wide cache where that is not writable; `NUMBA_CACHE_DIR` moves it.",
         "",
         "## mjca filter",
         "",

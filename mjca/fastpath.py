@@ -10,19 +10,23 @@ pixel rounds differently than the reference's matrix product), the same distance
 hash map's; here a voxel comes out where its first point does), so an index such as
 ``JointForces.nearest_index`` names the same point at another position.
 
-Stage by stage (the kernels are in ``mjca._kernels``, compiled by numba and cached on disk):
+Stage by stage (the kernels are in ``mjca._kernels``, one module per stage, compiled by numba and cached
+on disk):
 
 - **Image pass**: one pass over the depth image, row by row through a ring of three rows:
   metres and validity, the flying-pixel test of ``mjca.camera.flying_pixel_mask`` (branch-free,
   so the compiler vectorises it), and for the kept pixels whose depth lies in their
   precomputed crop interval (the depths at which the pixel's ray is inside the crop box, a
-  pre-test only) deprojection along the precomputed undistorted ray
-  (``CameraIntrinsics.rays``), the base frame and the reference's exact crop test. Only the
-  cropped points (a few thousand of 200 k pixels) are written, in row-major pixel order, the
-  reference's order.
+  pre-test only) deprojection along the undistorted ray (``CameraIntrinsics.ray_axes``
+  without distortion, else the ``rays`` table), the base frame and the reference's exact crop
+  test. The cropped points are written in row-major pixel order, the reference's order, into
+  a chunk of 65536 that the voxel grid takes before the pass goes on: no buffer holds the
+  whole cloud (with ``voxel_anchor = "cloud"``, whose grid needs the cloud's bounds first, one
+  grown to the largest cloud seen does).
 - **Voxel grid**: Open3D's ``voxel_down_sample(_and_trace)`` exactly: voxel index
   floor((p - anchor) / voxel_size), each voxel's points summed in input order and divided by
-  their count (bit for bit the same centroids); voxels found through an open-addressing hash.
+  their count (bit for bit the same centroids); voxels found through an open-addressing hash
+  that grows with the voxels (not the points).
 - **Statistical outliers**: exact k nearest neighbours from a uniform grid (cells of four
   voxels, linked lists in a grid allocated once for the crop box): each point gathers the
   candidates within a radius guessed from its predecessor's k-th distance (grown and searched
@@ -33,34 +37,45 @@ Stage by stage (the kernels are in ``mjca._kernels``, compiled by numba and cach
   Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
   padding; a hull plane beyond the padding; a triangle within it; inside a convex part) and
   asks the reference's Open3D ``RaycastingScene`` (single-threaded) about the few it cannot
-  decide, so the result is Open3D's (see ``mjca._kernels.mesh_parts``).
+  decide, so the result is Open3D's (see ``mjca._kernels.selffilter.mesh_parts``).
 - **Kinematics**: one Pinocchio forward-kinematics call per frame for the skeleton and every
   envelope link.
 - **Distance and forces**: the code of ``mjca.distance`` and ``mjca.forces`` itself (their
   loops are compiled kernels too), on one shared point-segment projection, so the numbers
   are those of ``skeleton_distance`` and ``joint_forces`` on the same obstacle points, the
-  carried payloads' surfaces included (segments n + p, ``mjca._kernels.project_payloads``).
+  carried payloads' surfaces included (segments n + p, ``mjca._kernels.payload.project_payloads``).
 
-Every per-frame buffer is allocated once (the per-point ones grow to the largest cloud seen)
+Every per-frame buffer is allocated once (the per-voxel ones grow to the largest cloud seen;
+what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with distortion)
 and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
 two threads. The arrays a ``FrameResult`` holds are its own.
 """
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import open3d as o3d
 
-from . import _kernels as K
+from ._kernels import image as image_kernels
+from ._kernels import selffilter as selffilter_kernels
+from ._kernels import skeleton as skeleton_kernels
+from ._kernels.neighbours import capped_neighbour_counts
 from .camera import CameraIntrinsics, depth_to_metres
-from ._neighbour_kernels import capped_neighbour_counts
-from .distance import DistanceResult, distance_result, check_points, project_onto_segments
+from .distance import DistanceResult, distance_result, project_onto_segments
+from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
+    _KnnGrid,
+    _mean_knn,
+    _outlier_keep,
+    _Scratch,
+    _VoxelGrid,
+    _voxelize,
+    statistical_outlier_mask_fast,
+    voxel_downsample_fast,
+)
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
 from .robot import Robot
-from .selffilter import envelope_parts
+from .selffilter import envelope_parts, query_parts
 
 __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"]
 
@@ -69,164 +84,47 @@ __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"
 _BOX_MARGIN = 1e-5
 # kNN grid edge, in voxel sizes (measured: 2-4 voxels, fewer cells beat fewer candidates).
 _KNN_CELL_VOXELS = 4.0
-# The kNN grid never has more cells than this (it grows its cells instead).
-_KNN_MAX_CELLS = 1 << 22
+# The image pass hands its points to the voxel grid in chunks of at most this many (a fixed
+# 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame).
+_CHUNK_POINTS = 1 << 16
 
 
-def _pow2_at_least(n: int) -> int:
-    size = 2
-    while size < n:
-        size *= 2
-    return size
-
-
-class _Scratch:
-    """Per-point buffers, allocated once and reused frame after frame; they grow (never
-    shrink) to the largest cloud seen, so their size follows the crop, not the image."""
-
-    def __init__(self, n_points: int):
-        self.capacity = 0
-        self.ensure(n_points)
-
-    def ensure(self, n: int) -> None:
-        """Room for clouds of n points."""
-        if n <= self.capacity and self.capacity:
-            return
-        n = max(int(n), 2 * self.capacity, 1024)
-        self.capacity = n
-        self.sums = np.empty((n, 3))
-        self.counts = np.empty(n, dtype=np.int64)
-        self.voxels = np.empty((n, 3))
-        size = _pow2_at_least(2 * n)
-        self.table_keys = np.empty(size, dtype=np.int64)
-        self.table_slots = np.empty(size, dtype=np.int32)
-        self.d = np.empty(n)
-        self.cell_points = np.empty(n, dtype=np.int32)
-        self.cells = np.empty(n, dtype=np.int64)
-        self.buf = np.empty(n)
-        self.inside = np.empty(n, dtype=np.bool_)
-        self.amb_part = np.empty(n, dtype=np.int64)
-        self.amb_index = np.empty(n, dtype=np.int64)
-        self.amb_link = np.empty((n, 3), dtype=np.float32)
-
-
-def _voxelize(
-    points: np.ndarray, n: int, voxel_size: float, anchor: np.ndarray | None, scratch: _Scratch
-) -> np.ndarray:
-    """Voxel centroids of points[:n] (a view into scratch.voxels); anchor None: Open3D's own grid."""
-    if n == 0:
-        return scratch.voxels[:0]
-    if anchor is None:
-        lo = np.empty(3)
-        K.min_bound(points, n, lo)
-        anchor = lo - voxel_size * 0.5
-    m = K.voxel_centroids(
-        points, n, anchor, voxel_size, scratch.table_keys, scratch.table_slots, scratch.sums, scratch.counts,
-        scratch.voxels,
-    )
-    if m < 0:  # a voxel index beyond 2^20: numpy, same sums in the same order
-        return _voxelize_numpy(points[:n], voxel_size, anchor)
-    return scratch.voxels[:m]
-
-
-def _voxelize_numpy(points: np.ndarray, voxel_size: float, anchor: np.ndarray) -> np.ndarray:
-    index = np.floor((points - anchor) / voxel_size).astype(np.int64)
-    _, first, inverse, counts = np.unique(index, axis=0, return_index=True, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    # np.bincount adds the weights in input order, as Open3D's accumulation does
-    sums = np.stack([np.bincount(inverse, weights=points[:, j], minlength=len(counts)) for j in range(3)], axis=1)
-    centroids = sums / counts[:, None].astype(np.float64)
-    return centroids[np.argsort(first, kind="stable")]
-
-
-class _KnnGrid:
-    """The kNN search grid: origin, cell edge, dims and its per-cell list heads (all -1 between
-    calls), allocated once for a box (the crop box) or per call for a cloud's bounding box."""
-
-    def __init__(self, lower: np.ndarray, upper: np.ndarray, cell: float):
-        extent = np.maximum(np.asarray(upper, dtype=np.float64) - lower, 0.0)
-        cell = float(cell)
-        while float(np.prod(np.floor(extent / cell) + 3)) > _KNN_MAX_CELLS:
-            cell *= 1.26
-        self.cell = cell
-        self.origin = np.asarray(lower, dtype=np.float64) - cell
-        self.dims = (np.floor(extent / cell) + 3).astype(np.int64)
-        self.head = np.full(int(np.prod(self.dims)), -1, dtype=np.int32)
-
-
-def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch) -> np.ndarray:
-    """(N,) d_i (a view into scratch.d), Open3D's definition (see ``mjca.cloud``)."""
-    n = points.shape[0]
-    k = min(int(neighbors), n)
-    out = scratch.d[:n]
-    work = np.empty(max(k, 16))
-    if not K.mean_knn_distances(
-        points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
-        scratch.buf, work, out,
-    ):
-        # a point outside the grid: a grid for this cloud's own bounding box
-        grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell)
-        K.mean_knn_distances(
-            points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
-            scratch.buf, work, out,
-        )
-    return out
-
-
-def _outlier_keep(d: np.ndarray, std_ratio: float, two_sided: bool) -> np.ndarray:
-    keep = np.empty(d.shape[0], dtype=np.bool_)
-    K.outlier_keep(d, float(std_ratio), bool(two_sided), keep)
-    return keep
-
-
-def voxel_downsample_fast(points: np.ndarray, voxel_size: float, anchor: np.ndarray | None = None) -> np.ndarray:
-    """``mjca.cloud.voxel_downsample`` without Open3D: the same centroids, in first-point order."""
-    pts = check_points(points, "points")
-    if not np.isfinite(voxel_size) or voxel_size <= 0:
-        raise ValueError(f"voxel_size must be > 0 (m), got {voxel_size!r}")
-    if anchor is not None:
-        anchor = np.asarray(anchor, dtype=np.float64)
-        if anchor.shape != (3,) or not np.isfinite(anchor).all():
-            raise ValueError(f"anchor must be a finite (3,) point, got {anchor!r}")
-    pts = np.ascontiguousarray(pts)
-    return _voxelize(pts, len(pts), float(voxel_size), anchor, _Scratch(len(pts))).copy()
-
-
-def statistical_outlier_mask_fast(
-    points: np.ndarray, neighbors: int = 20, std_ratio: float = 3.0, two_sided: bool = False,
-    cell: float | None = None,
-) -> np.ndarray:
-    """``mjca.cloud.statistical_outlier_mask`` without Open3D (exact kNN on a grid).
-
-    Args:
-        cell: the search grid's edge, m (default: from the cloud's density); it changes the
-            speed only, never the result.
-    """
-    pts = np.ascontiguousarray(check_points(points, "points"))
-    if neighbors < 1:
-        raise ValueError(f"neighbors must be >= 1, got {neighbors!r}")
-    if not np.isfinite(std_ratio) or std_ratio < 0:
-        raise ValueError(f"std_ratio must be >= 0, got {std_ratio!r}")
-    n = pts.shape[0]
-    if n < 2:
-        return np.zeros(n, dtype=bool)
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    if cell is None:
-        extent = np.maximum(hi - lo, 1e-6)
-        cell = float(np.cbrt(np.prod(extent) * neighbors / n))
-    d = _mean_knn(pts, neighbors, _KnnGrid(lo, hi, cell), _Scratch(n))
-    return _outlier_keep(d, std_ratio, two_sided)
-
-
-def crop_intervals(rays, rotation, translation, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) float32 depths [z_lower, z_upper] between which each pixel's ray lies in the crop box.
 
     The ray of pixel (u, v) in the base frame is t + z w, w = R (x_ray, y_ray, 1); per axis
     the box bounds z to an interval unless w is (nearly) parallel to the box's faces, where
     the axis is left to the exact test. The intervals are widened by far more than rounding
     (1e-9 of the depth), so they only pre-test: the kernel applies the exact crop test to the
-    pixels that pass.
+    pixels that pass. Computed a block of whole rows of about ``block_pixels`` pixels at a
+    time, so that the temporaries (about 150 bytes a pixel) stay small beside the image.
+
+    Args:
+        rays: (H, W, 2) undistorted rays, or ((W,) ray_x, (H,) ray_y) of an image without
+            distortion (``CameraIntrinsics.ray_axes``).
     """
+    if isinstance(rays, tuple):
+        ray_x, ray_y = rays
+        h, w = len(ray_y), len(ray_x)
+
+        def block(a, b):
+            return np.stack(np.broadcast_arrays(ray_x[None, :], ray_y[a:b, None]), axis=-1)
+    else:
+        h, w = rays.shape[:2]
+
+        def block(a, b):
+            return rays[a:b]
+    z_lower = np.empty((h, w), dtype=np.float32)
+    z_upper = np.empty((h, w), dtype=np.float32)
+    block_rows = max(1, block_pixels // w)
+    for a in range(0, h, block_rows):
+        b = min(a + block_rows, h)
+        z_lower[a:b], z_upper[a:b] = _crop_block(block(a, b), rotation, translation, lower, upper)
+    return z_lower, z_upper
+
+
+def _crop_block(rays, rotation, translation, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """``crop_intervals`` of (h, W, 2) rays."""
     h, w = rays.shape[:2]
     direction = np.concatenate([rays, np.ones((h, w, 1))], axis=2) @ np.asarray(rotation).T
     z_lower = np.zeros((h, w))
@@ -250,11 +148,11 @@ def crop_intervals(rays, rotation, translation, lower, upper) -> tuple[np.ndarra
     lower32 = np.where(lower32 > z_lower, np.nextafter(lower32, np.float32(-np.inf)), lower32)
     upper32 = z_upper.astype(np.float32)
     upper32 = np.where(upper32 < z_upper, np.nextafter(upper32, np.float32(np.inf)), upper32)
-    return np.ascontiguousarray(lower32, dtype=np.float32), np.ascontiguousarray(upper32, dtype=np.float32)
+    return lower32, upper32
 
 
 class _Parts:
-    """The self-filter's collision parts, packed for ``mjca._kernels.mesh_parts``.
+    """The self-filter's collision parts, packed for ``mjca._kernels.selffilter.mesh_parts``.
 
     Per part (the reference's order): its Open3D scene, its link, bounding sphere (centre in
     the link frame, radius + padding), link-frame box grown by the padding, its vertices as
@@ -323,15 +221,21 @@ class FastFrame:
         self._lower = np.array(params.crop_lower, dtype=np.float64)
         self._upper = np.array(params.crop_upper, dtype=np.float64)
         self._anchor = self._lower.copy() if params.voxel_anchor == "crop" else None
-        self._rays = np.ascontiguousarray(intrinsics.rays)
-        self._z = np.zeros((h + 2, w + 2))  # (stage timings) the border stays 0: no neighbour
+        # the rays: two vectors without distortion (no per-pixel table), else the table
+        self._separable = not intrinsics.has_distortion
+        self._ray_x, self._ray_y = intrinsics.ray_axes
+        self._rays = np.zeros((1, 1, 2)) if self._separable else np.ascontiguousarray(intrinsics.rays)
         self._ring = np.zeros((3, w + 2))
         self._keep_row = np.zeros(8 * ((w + 7) // 8), dtype=np.uint8)
         self._column = np.zeros(w + 2, dtype=np.int64)
         self._z_lower, self._z_upper = crop_intervals(
-            self._rays, self._rotation, self._translation, self._lower, self._upper
+            (self._ray_x, self._ray_y) if self._separable else self._rays, self._rotation, self._translation,
+            self._lower, self._upper,
         )
-        self._cloud = np.empty((h * w, 3))  # the image pass's output: every pixel may be in the crop
+        # the image pass's output, a chunk of rows at a time (voxelised before the next one)
+        self._chunk = np.empty((max(_CHUNK_POINTS, w), 3))
+        self._cloud = self._chunk  # image_to_cloud's whole cloud, grown to the largest seen
+        self._grid = _VoxelGrid(params.voxel_size, 16384)
         self._scratch = _Scratch(16384)
         self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size)
         _check_parameters(params.v_max, params.rho, params.alpha)
@@ -339,8 +243,6 @@ class FastFrame:
         self._pin = pin
         self._model = robot.model
         self._data = robot.model.createData()
-        order = [robot.model.names[i] for i in range(1, robot.model.njoints)]
-        self._perm = np.array([order.index(name) for name in robot.joint_names])
         self._qp = np.empty(robot.nq)
         self._skeleton_ids = [robot.model.getFrameId(f) for f in robot.skeleton_frames]
         self._radii = np.ascontiguousarray(robot.radii, dtype=np.float64)
@@ -376,23 +278,69 @@ class FastFrame:
         return arr, scale
 
     def image_to_cloud(self, depth: np.ndarray) -> tuple[int, int, np.ndarray]:
-        """(valid, kept, cropped points view): the flying-pixel test, deprojection and crop in one pass."""
-        p = self.params
+        """(valid, kept, cropped points view): the flying-pixel test, deprojection and crop in one
+        pass, every cropped point kept (a buffer grown to the largest cloud seen)."""
         arr, scale = self._depth_scale(depth)
-        intr = self.intrinsics
-        valid, kept, n = K.image_to_cloud(
-            arr, scale, intr.min_depth, intr.max_depth, self._rays, self._rotation, self._translation,
-            self._lower, self._upper, self._z_lower, self._z_upper,
-            p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
-            self._ring, self._keep_row, self._column, self._cloud,
-        )
+        valid = kept = n = v = 0
+        h = self.intrinsics.height
+        while v < h:
+            if len(self._cloud) - n < self.intrinsics.width:
+                grown = np.empty((2 * len(self._cloud), 3))
+                grown[:n] = self._cloud[:n]
+                self._cloud = grown
+            dv, dk, dn, v = self._image_pass(arr, scale, self._cloud[n:], v)
+            valid, kept, n = valid + dv, kept + dk, n + dn
         return valid, kept, self._cloud[:n]
+
+    def image_to_voxels(self, depth: np.ndarray) -> tuple[int, int, int, np.ndarray]:
+        """(valid, kept, cropped, voxel centroids view): the image pass and the voxel grid, the
+        pass's points handed to the grid a chunk at a time (in their order, so the sums are
+        the same), so that no buffer holds the whole cloud. With ``voxel_anchor = "cloud"`` (the
+        grid needs the whole cloud's bounds first) or a voxel index out of range: the pass,
+        then the grid."""
+        if self._anchor is None:
+            valid, kept, cloud = self.image_to_cloud(depth)
+            return valid, kept, len(cloud), self.voxelize(cloud)
+        arr, scale = self._depth_scale(depth)
+        grid, chunk = self._grid, self._chunk
+        grid.begin(self._anchor)
+        valid = kept = n = v = 0
+        ok = True
+        h = self.intrinsics.height
+        while v < h:
+            dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
+            valid, kept, n = valid + dv, kept + dk, n + dn
+            ok = ok and grid.add(chunk, dn)
+        if not ok:
+            valid, kept, cloud = self.image_to_cloud(depth)
+            return valid, kept, len(cloud), self.voxelize(cloud)
+        return valid, kept, n, grid.finish()
+
+    def _image_pass(self, arr, scale, out, v_start: int = 0, rows: int | None = None, cols: int | None = None):
+        """The compiled pass into ``out`` from row ``v_start`` (the kernel's (valid, kept,
+        cropped, next row)); ``rows``, ``cols``: on the image's top-left corner only, with
+        buffers of its own (``warm_up``: the same compiled code, a small image)."""
+        p, intr = self.params, self.intrinsics
+        ray_x, ray_y, rays = self._ray_x, self._ray_y, self._rays
+        z_lower, z_upper, ring, keep_row, column = self._z_lower, self._z_upper, self._ring, self._keep_row, self._column
+        if rows is not None:
+            ray_x, ray_y = ray_x[:cols].copy(), ray_y[:rows].copy()
+            if not self._separable:
+                rays = np.ascontiguousarray(rays[:rows, :cols])
+            z_lower, z_upper = z_lower[:rows, :cols].copy(), z_upper[:rows, :cols].copy()
+            ring, column = np.zeros((3, cols + 2)), np.zeros(cols + 2, dtype=np.int64)
+            keep_row = np.zeros(8 * ((cols + 7) // 8), dtype=np.uint8)
+        return image_kernels.image_to_cloud(
+            arr, scale, intr.min_depth, intr.max_depth, ray_x, ray_y, rays, self._separable, self._rotation,
+            self._translation, self._lower, self._upper, z_lower, z_upper,
+            p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
+            ring, keep_row, column, out, v_start,
+        )
 
     def voxelize(self, cloud: np.ndarray) -> np.ndarray:
         """Voxel centroids of a cloud (a view into a reused buffer)."""
         pts = np.ascontiguousarray(cloud, dtype=np.float64)
-        self._scratch.ensure(len(pts))
-        return _voxelize(pts, len(pts), self.params.voxel_size, self._anchor, self._scratch)
+        return _voxelize(pts, len(pts), self._anchor, self._grid)
 
     def outlier_mask(self, points: np.ndarray) -> np.ndarray:
         """(N,) True for the points statistical outlier removal keeps (Open3D's result)."""
@@ -407,7 +355,7 @@ class FastFrame:
     def isolated_mask(self, points: np.ndarray, radius: float, min_neighbors: int) -> np.ndarray:
         """``mjca.isolated_point_mask``'s result: True for the points with at least
         ``min_neighbors`` others within ``radius``, counted on a grid and only up to
-        ``min_neighbors`` (``mjca._neighbour_kernels``): a furnished room's thousands of
+        ``min_neighbors`` (``mjca._kernels.neighbours``): a furnished room's thousands of
         obstacle points cost what a bare cell's few dozen do, per point."""
         n = points.shape[0]
         if min_neighbors == 0 or n == 0:
@@ -422,7 +370,7 @@ class FastFrame:
         Pinocchio as ``Robot.skeleton_points`` and ``Robot.link_poses`` use it (the same
         numbers); the poses are a reused buffer.
         """
-        self._qp[self._perm] = q
+        self.robot.pinocchio_q(q, self._qp)
         self._pin.framesForwardKinematics(self._model, self._data, self._qp)
         oMf = self._data.oMf
         skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
@@ -446,14 +394,14 @@ class FastFrame:
             return inside
         points = np.ascontiguousarray(points)
         if self.capsules:
-            K.capsule_mask(points, skeleton, self._radii, self.padding, inside)
+            skeleton_kernels.capsule_mask(points, skeleton, self._radii, self.padding, inside)
         else:
             inside[:] = False
         parts = self._parts
         if not len(parts):
             return inside
         sc = self._scratch
-        na = K.mesh_parts(
+        na = selffilter_kernels.mesh_parts(
             points, inside, poses, parts.link, parts.centers, parts.reaches, parts.box_lo, parts.box_hi,
             parts.triangles, parts.triangle_start, parts.planes, parts.plane_start, parts.convex, self.padding,
             _BOX_MARGIN,
@@ -461,15 +409,8 @@ class FastFrame:
         )
         if na < 0:  # more ambiguous points than the buffer holds: the reference's way
             self.ambiguous_queries += n
-            for part in range(len(parts)):
-                T = poses[parts.link[part]]
-                rotation, translation = T[:3, :3], T[:3, 3]
-                offset = points - (rotation @ parts.centers[part] + translation)
-                near = np.flatnonzero(~inside & (np.einsum("ij,ij->i", offset, offset) <= parts.reaches[part] ** 2))
-                if near.size:
-                    query = ((points[near] - translation) @ rotation).astype(np.float32)
-                    signed = parts.scenes[part].compute_signed_distance(o3d.core.Tensor(query), nthreads=1).numpy()
-                    inside[near[signed <= self.padding]] = True
+            query_parts(points, inside, parts.scenes, poses[parts.link], parts.centers, parts.reaches, self.padding,
+                        nthreads=1)
             return inside
         if na:
             self.ambiguous_queries += na
@@ -506,65 +447,23 @@ class FastFrame:
             payloads,
         )
 
-    # -- the frame -------------------------------------------------------------------------
-
-    def process(self, depth: np.ndarray, q: np.ndarray):
-        """The stages up to the self-filter on one frame (q already validated); ``Pipeline``
-        measures the distance and forces, the same code for both backends.
-
-        Returns (skeleton, obstacles, counts, timings) as ``Pipeline.process`` puts them into
-        a ``FrameResult``.
-        """
-        timings: dict[str, float] = {}
-        counts: dict[str, int] = {}
-        t_start = tick = time.perf_counter()
-
-        valid, kept, cloud = self.image_to_cloud(depth)
-        counts["valid"] = valid
-        counts["flying_pixels"] = kept
-        counts["crop"] = len(cloud)
-        now = time.perf_counter()
-        timings["flying_pixels"], tick = now - tick, now
-        timings["deproject"] = 0.0
-        timings["crop"] = 0.0
-
-        voxels = self.voxelize(cloud)
-        counts["voxel"] = len(voxels)
-        now = time.perf_counter()
-        timings["voxel"], tick = now - tick, now
-
-        points = voxels[self.outlier_mask(voxels)]
-        counts["outliers"] = len(points)
-        now = time.perf_counter()
-        timings["outliers"], tick = now - tick, now
-
-        skeleton, poses = self.kinematics(q)
-        inside = self.robot_mask(points, skeleton, poses)
-        obstacles = points[~inside]
-        counts["self_filter"] = len(obstacles)
-        counts["robot_removed"] = counts["outliers"] - counts["self_filter"]
-        now = time.perf_counter()
-        timings["self_filter"], tick = now - tick, now
-
-        timings["total"] = now - t_start
-        return skeleton, obstacles, counts, timings
-
     def warm_up(self) -> None:
         """Load every kernel the frame path uses (compile it, in a fresh cache) and Open3D's
         ray-casting on a synthetic frame, so that the first real frame costs about what every
-        frame costs. Leaves no state behind. (``fill_depth``, ``flying_mask``, ``deproject``
-        and ``crop``, which only the benchmark's stage timings use, load on first use.)"""
-        h, w = self.intrinsics.height, self.intrinsics.width
+        frame costs. Leaves no state behind."""
+        h, w = min(self.intrinsics.height, 32), min(self.intrinsics.width, 32)
         rng = np.random.default_rng(0)
-        # a tilted plane in front of the camera, 1-2 m away, with a few specks
+        # a tilted plane in front of the camera, 1-2 m away, with a few specks, on the image's
+        # corner (the compiled code does not depend on the size; no image-sized temporaries)
         z = 1.0 + np.linspace(0.0, 1.0, w)[None, :] + np.zeros((h, 1))
         z[rng.random((h, w)) < 0.01] = 0.0
+        out = np.empty((h * w, 3))
         for depth in (z, z.astype(np.float32), np.round(z * 1000).astype(np.uint16)):
-            self.image_to_cloud(depth)
+            self._image_pass(depth, 1e-3 if depth.dtype == np.uint16 else 1.0, out, 0, h, w)
         # the other kernels on points of their own (the plane may lie outside the crop box)
         pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
         self.voxelize(pts)
-        K.min_bound(pts, len(pts), np.empty(3))
+        _voxelize(pts, len(pts), None, _VoxelGrid(self.params.voxel_size, 2))  # min_bound, a growing table
         self.outlier_mask(pts)
         skeleton, poses = self.kinematics(self.robot.home)
         near = skeleton[-1] + rng.normal(0.0, 0.1, (50, 3))
