@@ -4,7 +4,10 @@
 runs the ``Pipeline`` on every depth frame at its joint state, runs the ``Controller``
 open-loop over the frames, and writes the results with a ``SessionWriter``
 (``mjca.io.writer``): the Foxglove topics, the JSON channels, and every ``/sim/...`` topic of
-the recording copied through byte for byte. ``filter_recording`` is the one-call form.
+the recording copied through byte for byte. ``filter_recording`` is the one-call form. The
+output path and parameters are ``mjca.session_config``'s (``default_output_path``,
+``load_config``, ``session_params``), the summary and warnings ``mjca.session_report``'s
+(``SessionSummary``); all are importable from here.
 
 Choices:
 - **Open loop**: the recorded joint states are the truth; the commands are what the controller
@@ -58,7 +61,6 @@ import math
 import os
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -71,9 +73,11 @@ from .io import RecordingError, SessionWriter, check_output_path, load_camera_po
 from .io.records import RawMessage, note_skip
 from .io.schemas import PASSTHROUGH_PREFIX
 from .io.sync import reorder_by_stamp
-from .params import PipelineParams, dataclass_from_table, load_toml_table
+from .params import PipelineParams
 from .pipeline import Pipeline
 from .robot import Robot
+from .session_config import OUTPUT_SUFFIX, default_output_path, load_config, session_params
+from .session_report import SessionSummary, collect, final_metadata, nothing_processed
 
 __all__ = [
     "COMMAND_MODES",
@@ -87,9 +91,6 @@ __all__ = [
     "session_params",
 ]
 
-#: What ``mjca filter`` appends to the recording's stem for its default output.
-OUTPUT_SUFFIX = ".mjca.mcap"
-#: Topics under this prefix are ground truth, copied through unchanged.
 PASSTHROUGH_WAITING = 4096
 """Copied messages held back at most, waiting for the frame they were logged before."""
 #: ``commands``: every control step's command, or the one at each frame.
@@ -110,169 +111,6 @@ REORDER_WINDOW = 0.5
 JOINT_LIMIT_TOLERANCE = 0.1
 
 Progress = Callable[[int, int], None]
-
-
-# ----------------------------------------------------------------------------- paths and parameters
-
-
-def default_output_path(recording: str | os.PathLike) -> Path:
-    """The output beside the recording: ``session.mcap`` -> ``session.mjca.mcap``; a rosbag2
-    folder ``session/`` (or its ``metadata.yaml``) -> ``session.mjca.mcap`` beside the folder."""
-    path = Path(os.fspath(recording)).expanduser().absolute()
-    if path.name == "metadata.yaml" and path.is_file():
-        path = path.parent
-    if path.is_dir():
-        return path.parent / f"{path.name}{OUTPUT_SUFFIX}"
-    stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.stem
-    return path.with_name(f"{stem}{OUTPUT_SUFFIX}")
-
-
-def load_config(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(pipeline table, control table) of a TOML configuration file.
-
-    The file holds ``[pipeline]`` (``PipelineParams`` names) and/or ``[control]``
-    (``ControlParams`` names) tables, or flat ``name = value`` lines, each name going to the
-    dataclass that has it (``rho``, which both have, to both). Unknown names are an
-    ``InputError`` naming the file and the name.
-    """
-    table = load_toml_table(path)
-    where = str(path)
-    if "pipeline" in table or "control" in table:
-        others = sorted(k for k in table if k not in ("pipeline", "control"))
-        if others:
-            raise InputError(f"{where}: unknown keys beside [pipeline] and [control]: {', '.join(others)}")
-        pipeline, control = table.get("pipeline", {}), table.get("control", {})
-        for name, value in (("pipeline", pipeline), ("control", control)):
-            if not isinstance(value, dict):
-                raise InputError(f"{where}: {name} must be a table ([{name}])")
-        return dict(pipeline), dict(control)
-    pipeline_names = {f.name for f in dataclasses.fields(PipelineParams)}
-    control_names = {f.name for f in dataclasses.fields(ControlParams)}
-    unknown = sorted(set(table) - pipeline_names - control_names)
-    if unknown:
-        raise InputError(
-            f"{where}: unknown parameter(s) {', '.join(unknown)} (not a PipelineParams or ControlParams name)"
-        )
-    pipeline = {k: v for k, v in table.items() if k in pipeline_names}
-    control = {k: v for k, v in table.items() if k in control_names}
-    return pipeline, control
-
-
-def session_params(
-    config: str | os.PathLike | None = None,
-    pipeline: Mapping[str, Any] | None = None,
-    control: Mapping[str, Any] | None = None,
-) -> tuple[PipelineParams, ControlParams]:
-    """The parameters of a session: defaults, then the ``config`` file, then the overrides
-    (``None`` values are ignored), each level winning over the one before.
-
-    The controller's ``rho`` is the pipeline's (SPEC 7) unless the config's control part or
-    the control overrides give one; a ``rho`` pipeline override sets both.
-    """
-    pipe_table, control_table = load_config(config) if config is not None else ({}, {})
-    where = str(config) if config is not None else "parameters"
-    overrides = {k: v for k, v in (pipeline or {}).items() if v is not None}
-    pipe_table.update(overrides)
-    control_table.update({k: v for k, v in (control or {}).items() if v is not None})
-    params = dataclass_from_table(PipelineParams, pipe_table, where)
-    if "rho" in overrides:
-        control_table["rho"] = params.rho
-    control_table.setdefault("rho", params.rho)
-    control_params = dataclass_from_table(ControlParams, control_table, where)
-    return params, control_params
-
-
-# ----------------------------------------------------------------------------- the summary
-
-
-@dataclass
-class SessionSummary:
-    """What a ``FilterSession`` read and wrote (so far, while it runs or after an interrupt).
-
-    Attributes:
-        input, output: the recording and the output file.
-        robot: the robot's name. topics: role -> the topic used (depth, camera_info, joints).
-        depth_messages: messages on the depth topic (readable ones, for a truncated file).
-        frames_read: depth messages read. frames: frames processed and written.
-        frames_skipped: reason -> count (the reader's ``zero_stamp``, ``no_joint_state``,
-            ``bad_image``, ``bad_encoding``, ``empty_depth``, and ``stamp_out_of_order``,
-            ``size_mismatch``, ``joint_limits``).
-        frames_skipped_first: reason -> the first frame skipped for it, ``{"stamp": s or
-            None, "detail": one line}``.
-        commands: joint velocity commands written. passthrough: ``/sim/...`` messages copied.
-        stamps_backwards: topic -> header stamps earlier than the topic's previous one.
-        joint_states_ignored: joint-state messages without the robot's joints, malformed or
-            stamped 0. depth_mm_converted: 32FC1 frames found in mm and converted.
-        truncated: the recording did not read to its end (salvaged). messages_recovered:
-            messages readable in it. damaged_chunks: damaged chunks skipped (a warning each,
-            naming its offset and the messages lost; the frames of every other chunk are read).
-        min_distance_m: the smallest per-frame minimum distance (None: no obstacle point).
-        latency_s: the frames' latency to the controller, s (given, or estimated: one camera
-            period; None before it is known).
-        frames_outside_workspace: frames processed without a single point inside the
-            workspace crop box, the robot's own included: a camera pose that is wrong (not in
-            metres, another camera's) or a camera that looks away.
-        complete: the output holds the whole session (False after an interrupt or error;
-            None before ``run`` ends).
-        elapsed_s: wall time of ``run``. processing_s: time in the pipeline, s.
-        warnings: one line each (truncation, skips, stamps out of order, ...).
-    """
-
-    input: str
-    output: str
-    robot: str
-    topics: dict[str, str | None] = field(default_factory=dict)
-    depth_messages: int = 0
-    frames_read: int = 0
-    frames: int = 0
-    frames_skipped: dict[str, int] = field(default_factory=dict)
-    frames_skipped_first: dict[str, dict[str, Any]] = field(default_factory=dict)
-    commands: int = 0
-    passthrough: int = 0
-    stamps_backwards: dict[str, int] = field(default_factory=dict)
-    joint_states_ignored: int = 0
-    depth_mm_converted: int = 0
-    truncated: bool = False
-    messages_recovered: int = 0
-    damaged_chunks: int = 0
-    min_distance_m: float | None = None
-    frames_outside_workspace: int = 0
-    latency_s: float | None = None
-    complete: bool | None = None
-    elapsed_s: float = 0.0
-    processing_s: float = 0.0
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def skipped(self) -> int:
-        return sum(self.frames_skipped.values())
-
-    @property
-    def first_skip(self) -> str:
-        """The first skipped frame of the most frequent reason, on one line ("" when none)."""
-        if not self.frames_skipped:
-            return ""
-        reason = max(sorted(self.frames_skipped), key=lambda r: self.frames_skipped[r])
-        first = self.frames_skipped_first.get(reason, {})
-        at = "" if first.get("stamp") is None else f" at {first['stamp']:.3f} s"
-        return f"{reason}{at}" + (f": {first['detail']}" if first.get("detail") else "")
-
-    @property
-    def skipped_text(self) -> str:
-        """``"N skipped"``, with the first example where there are any."""
-        return f"{self.skipped} skipped" + (f", first {self.first_skip}" if self.skipped else "")
-
-    @property
-    def frames_per_second(self) -> float | None:
-        """Frames written per second of ``run``'s wall time."""
-        return self.frames / self.elapsed_s if self.elapsed_s > 0 else None
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-def _counts(counts: Mapping[str, int]) -> str:
-    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
 
 
 # ----------------------------------------------------------------------------- the session
@@ -634,62 +472,11 @@ class FilterSession:
 
     def _nothing_processed(self, stats, skipped_here: Mapping[str, int], first_here: Mapping[str, dict]) -> str:
         self._collect(stats, skipped_here, first_here)
-        s = self.summary
-        why = f" (skipped: {_counts(s.frames_skipped)}; first {s.first_skip})" if s.frames_skipped else ""
-        return f"{self.recording_path}: no frame could be processed of {s.frames_read} read{why}"
+        return nothing_processed(self.summary, self.recording_path)
 
     def _collect(self, stats, skipped_here: Mapping[str, int], first_here: Mapping[str, dict] | None = None) -> None:
-        s = self.summary
-        skipped = dict(stats.skipped)
-        for reason, count in skipped_here.items():
-            skipped[reason] = skipped.get(reason, 0) + count
-        s.frames_skipped = skipped
-        s.frames_skipped_first = {**stats.skipped_first, **(first_here or {})}
-        s.frames_read = stats.frames_read
-        s.stamps_backwards = dict(stats.stamps_backwards)
-        s.joint_states_ignored = stats.joint_states_ignored
-        s.depth_mm_converted = stats.depth_mm_converted
-        s.truncated = bool(stats.truncated or s.truncated)
-        s.messages_recovered = stats.messages_recovered or s.messages_recovered
-        warnings: list[str] = []
-        if s.truncated:
-            warnings.append(
-                f"{self.recording_path}: truncated recording salvaged: {s.messages_recovered} messages "
-                "were readable; frames after the cut are lost"
-            )
-            warnings.extend(w for w in stats.warnings if w not in warnings)
-        if stats.damaged_chunks:
-            s.damaged_chunks = stats.damaged_chunks
-            warnings.extend(w for w in stats.warnings if w not in warnings and "damaged chunk" in w)
-        if skipped:
-            warnings.append(f"{s.skipped} of {s.frames_read} frames skipped ({_counts(skipped)}); first {s.first_skip}")
-        if s.stamps_backwards:
-            warnings.append(f"header stamps going backwards: {_counts(s.stamps_backwards)}")
-        if stats.log_time_disorder:
-            warnings.append(f"{stats.log_time_disorder} messages too far out of log-time order in an unindexed file")
-        if s.depth_mm_converted:
-            warnings.append(f"{s.depth_mm_converted} 32FC1 depth frames were in mm and were converted to m")
-        if s.joint_states_ignored:
-            warnings.append(
-                f"{s.joint_states_ignored} joint-state messages ignored (without all of the robot's joints, "
-                "malformed or stamped 0)"
-            )
-        if s.frames_outside_workspace:
-            box = f"{list(self.params.crop_lower)} to {list(self.params.crop_upper)} m"
-            where = "from the recording's TF" if self.camera_pose_source == "tf" else "given"
-            which = "no frame" if s.frames_outside_workspace == s.frames else (
-                f"{s.frames_outside_workspace} of {s.frames} frames")
-            warnings.append(
-                f"{which} had a point inside the workspace crop box ({box}, base frame), not even the "
-                f"robot's own: check the camera pose (T_base_camera, {where}; in metres) "
-                "and the crop box"
-            )
-        if self.control_params.rho != self.params.rho:
-            warnings.append(
-                f"the controller's rho ({self.control_params.rho} m) differs from the pipeline's "
-                f"({self.params.rho} m)"
-            )
-        s.warnings = warnings
+        collect(self.summary, stats, skipped_here, first_here, recording_path=self.recording_path, params=self.params,
+                control_params=self.control_params, camera_pose_source=self.camera_pose_source)
 
     def _static_metadata(self) -> dict[str, str]:
         t = self.summary.topics
@@ -713,19 +500,7 @@ class FilterSession:
         }
 
     def _final_metadata(self) -> dict[str, str]:
-        s = self.summary
-        return {
-            "frames_skipped": json.dumps(s.frames_skipped, sort_keys=True),
-            "frames_skipped_first": json.dumps(s.frames_skipped_first, sort_keys=True),
-            "frames_read": str(s.frames_read),
-            "stamps_backwards": json.dumps(s.stamps_backwards, sort_keys=True),
-            "truncated_input": "true" if s.truncated else "false",
-            "damaged_chunks": str(s.damaged_chunks),
-            "messages_recovered": str(s.messages_recovered),
-            "passthrough_messages": str(s.passthrough),
-            "latency_s": "" if s.latency_s is None else repr(s.latency_s),
-            "warnings": json.dumps(s.warnings),
-        }
+        return final_metadata(self.summary)
 
 
 def filter_recording(

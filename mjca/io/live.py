@@ -371,6 +371,7 @@ def tee_writer(session_writer, writer, live: LiveServer) -> LiveTee:
     """The ``LiveTee`` of a ``SessionWriter`` over its MCAP ``writer``: the session's own
     channels (``/mjca/...``) advertised now, before the first frame, then a wait up to the
     server's ``wait_s`` for a client to subscribe."""
+    from ._channels import json_schema_data, proto_schema_data
     from .schemas import DISTANCE_SCHEMA, JOINT_COMMAND_SCHEMA, JOINT_FORCES_SCHEMA
 
     scenes = session_writer.scenes
@@ -381,9 +382,9 @@ def tee_writer(session_writer, writer, live: LiveServer) -> LiveTee:
     json_channels = [(TOPICS["distance"], "mjca.Distance", DISTANCE_SCHEMA),
                      (TOPICS["joint_forces"], "mjca.JointForces", JOINT_FORCES_SCHEMA),
                      (TOPICS["joint_command"], "mjca.JointCommand", JOINT_COMMAND_SCHEMA)]
-    advertise = [(topic, cls.DESCRIPTOR.full_name, "protobuf", session_writer._proto_schema(cls), "protobuf")
+    advertise = [(topic, cls.DESCRIPTOR.full_name, "protobuf", proto_schema_data(cls), "protobuf")
                  for topic, cls in proto]
-    advertise += [(topic, name, "jsonschema", session_writer._json_schema(schema), "json")
+    advertise += [(topic, name, "jsonschema", json_schema_data(schema), "json")
                   for topic, name, schema in json_channels]
     tee = LiveTee(writer, live, advertise)
     live.wait_for_client()

@@ -4,8 +4,10 @@ A ``SessionWriter`` turns the pipeline's ``FrameResult`` objects (and the contro
 velocity commands) into an MCAP file that Foxglove opens with no set-up: the obstacle cloud, the
 robot's meshes posed by ``/tf``, the skeleton's envelopes, the nearest-distance segment and the
 joint forces as arrows, plus JSON channels to plot. The topics and schemas are in
-``mjca.io.schemas``, the Foxglove messages are made by ``mjca.io.foxglove``, the robot's glTF
-models by ``mjca.io.robot_models``; this module holds the file, its channels and metadata.
+``mjca.io.schemas``, the Foxglove messages are made by ``mjca.io.foxglove``, the JSON messages
+by ``mjca.io._messages``, the robot's glTF models by ``mjca.io.robot_models``; the file's
+schemas and channels are registered by ``mjca.io._channels``; this module holds the file, its
+writing and metadata.
 
 Choices:
 - **JSON** messages are ``json.dumps`` text (compact separators, ``allow_nan=False``).
@@ -35,7 +37,6 @@ Choices:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import secrets
@@ -45,6 +46,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..errors import OutputPathError
+from ._channels import ChannelRegistry
+from ._messages import command_json, distance_message, dumps, flat_params, joint_forces_message, stamp_ns, time_json
 from .foxglove import DANGER_DISTANCE, DEFAULT_FORCE_SCALE, WARNING_DISTANCE, FoxgloveScenes
 from .robot_models import robot_models
 from .schemas import DISTANCE_SCHEMA, JOINT_COMMAND_SCHEMA, JOINT_FORCES_SCHEMA, METADATA_NAME, TOPICS
@@ -71,54 +74,9 @@ def check_output_path(path: str | os.PathLike) -> Path:
     return path
 
 
-def _stamp_ns(stamp: float, what: str = "stamp") -> int:
-    if isinstance(stamp, bool) or not isinstance(stamp, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{what} must be a number of seconds, got {stamp!r}")
-    value = float(stamp)
-    if not math.isfinite(value) or value < 0.0:
-        raise ValueError(f"{what} must be finite and >= 0 s, got {stamp!r}")
-    return int(round(value * 1e9))
-
-
-def _time_json(ns: int) -> dict[str, int]:
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
-def _segment_frames(robot, k: int) -> list[str]:
-    """``/mjca/distance``'s ``segment_frames``: segment k's two skeleton frames, [link, name]
-    of payload k - n (SPEC 10.3), [] for none."""
-    frames = robot.skeleton_frames
-    if 0 <= k < len(frames) - 1:
-        return [frames[k], frames[k + 1]]
-    payloads = robot.payloads
-    p = k - (len(frames) - 1)
-    if 0 <= p < len(payloads):
-        return [payloads[p].link, payloads[p].name]
-    return []
-
-
-def _list_or_none(point) -> list[float] | None:
-    return None if point is None else [float(v) for v in np.asarray(point, dtype=np.float64)]
-
-
-def _flat_params(prefix: str, params) -> dict[str, str]:
-    """A dataclass as ``{prefix: TOML text, prefix.name: JSON value}``."""
-    from ..params import to_toml
-
-    out: dict[str, str] = {}
-    try:
-        out[prefix] = params.to_toml() if hasattr(params, "to_toml") else to_toml(params)
-    except (TypeError, ValueError):
-        out[prefix] = repr(params)
-    for f in dataclasses.fields(params):
-        value = getattr(params, f.name)
-        if isinstance(value, tuple):
-            value = list(value)
-        try:
-            out[f"{prefix}.{f.name}"] = json.dumps(value)
-        except (TypeError, ValueError):
-            out[f"{prefix}.{f.name}"] = repr(value)
-    return out
+# the stamps' and messages' names as the writer had them
+_stamp_ns = stamp_ns
+_time_json = time_json
 
 
 def _scenes_setting(name: str, doc: str) -> property:
@@ -231,17 +189,14 @@ class SessionWriter:
             "robot_meshes": self._mesh_summary(robot_meshes),
         }
         if params is not None:
-            self._metadata.update(_flat_params("pipeline", params))
+            self._metadata.update(flat_params("pipeline", params))
         if control_params is not None:
-            self._metadata.update(_flat_params("control", control_params))
+            self._metadata.update(flat_params("control", control_params))
         self._metadata.update(extra)
 
         self.frames_written = 0
         self.commands_written = 0
         self.complete: bool | None = None  # set by close()
-        self._schemas: dict[tuple, int] = {}
-        self._channels: dict[str, tuple[int, tuple]] = {}
-        self._json_channels: dict[str, tuple[str, Mapping[str, Any], int]] = {}  # topic -> (name, schema, id)
         self._robot_sent = False
         self._closed = False
         self._raw_channels: dict[str, tuple] = {}  # topic -> (schema data, names, channel) of write_raw_message
@@ -258,6 +213,8 @@ class SessionWriter:
             self._writer.start(profile="", library=f"mjca {__version__}")
             if live is not None:
                 self._serve_live(live)
+            #: the file's schemas and channels (registered through the tee where live)
+            self._registry = ChannelRegistry(self._writer)
         except BaseException:
             self._discard()
             raise
@@ -448,7 +405,7 @@ class SessionWriter:
                 message.schema_name,
                 message.schema_encoding,
                 message.message_encoding,
-                self._channels[topic][0],
+                self._registry.channels[topic][0],
             )
 
     def close(self, complete: bool = True) -> Path:
@@ -486,44 +443,11 @@ class SessionWriter:
         """The ``/mjca/distance`` JSON message (DISTANCE_SCHEMA) of a ``FrameResult`` (and
         of its ``mjca.control.ApproachEstimate``, None: the approach fields are null; and of
         the ``mjca.control.Command`` of its first step, None: S_p and the speed scale null)."""
-        d = result.distance
-        k = int(d.segment)
-        frames = self.robot.skeleton_frames
-        distance = float(d.distance)
-        return {
-            "timestamp": _time_json(_stamp_ns(result.stamp, "result.stamp")),
-            "frame_id": self.base_frame,
-            "min_distance_m": distance if math.isfinite(distance) else None,
-            "obstacle_point": _list_or_none(d.obstacle_point),
-            "surface_point": _list_or_none(d.surface_point),
-            "robot_point": _list_or_none(d.robot_point),
-            "segment": k,
-            "segment_frames": _segment_frames(self.robot, k),
-            "obstacle_count": int(len(result.obstacles)),
-            "end_effector": _list_or_none(result.skeleton[-1]),
-            "state": state,
-            "approach_speed_mps": (
-                approach.speeds_or_none() if approach is not None else [None] * (len(frames) - 1)
-            ),
-            "predicted_distance_m": (
-                float(approach.predicted_distance)
-                if approach is not None and math.isfinite(approach.predicted_distance) else None
-            ),
-            "separation_m": distance if math.isfinite(distance) else None,
-            "protective_separation_m": getattr(command, "protective_separation", None),
-            "speed_scale": None if command is None else float(command.speed_scale),
-        }
+        return distance_message(self.robot, self.base_frame, result, state, approach, command)
 
     def joint_forces_message(self, result) -> dict[str, Any]:
         """The ``/mjca/joint_forces`` JSON message (JOINT_FORCES_SCHEMA) of a ``FrameResult``."""
-        forces = np.asarray(result.forces.forces, dtype=np.float64)
-        return {
-            "timestamp": _time_json(_stamp_ns(result.stamp, "result.stamp")),
-            "frame_id": self.base_frame,
-            "joints": list(self.robot.skeleton_frames),
-            "forces": [{"x": f[0], "y": f[1], "z": f[2]} for f in forces.tolist()],
-            "magnitudes": np.linalg.norm(forces, axis=1).tolist(),
-        }
+        return joint_forces_message(self.robot, self.base_frame, result)
 
     # -- internals -------------------------------------------------------------------------
 
@@ -532,18 +456,6 @@ class SessionWriter:
         from .live import tee_writer
 
         self._writer = tee_writer(self, self._writer, live)
-
-    @staticmethod
-    def _proto_schema(cls) -> bytes:
-        """The schema data of a protobuf class's channel: its FileDescriptorSet."""
-        from mcap_protobuf.schema import build_file_descriptor_set
-
-        return build_file_descriptor_set(cls).SerializeToString()
-
-    @staticmethod
-    def _json_schema(schema: Mapping[str, Any]) -> bytes:
-        """The schema data of a JSON channel: the JSON schema's text."""
-        return json.dumps(schema, sort_keys=True).encode()
 
     def _mesh_summary(self, source: str) -> str:
         if source == "none" or not self.models:
@@ -579,9 +491,7 @@ class SessionWriter:
         if self._closed:
             raise RuntimeError(f"SessionWriter for {str(self.path)!r} is closed")
 
-    @staticmethod
-    def _dumps(message: Mapping[str, Any]) -> bytes:
-        return json.dumps(message, allow_nan=False, separators=(",", ":")).encode()
+    _dumps = staticmethod(dumps)
 
     # The JSON text of the per-frame and per-step messages (benchmarks/json_text.py times a
     # hand-built form of the same text against these).
@@ -593,45 +503,15 @@ class SessionWriter:
         return self._dumps(self.joint_forces_message(result))
 
     def _command_json(self, ns: int, names: list[str], qd: np.ndarray, state: str | None) -> bytes:
-        return self._dumps({"timestamp": _time_json(ns), "name": names, "velocity": qd.tolist(), "state": state})
+        return command_json(ns, names, qd, state)
 
     def _channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
                  message_encoding: str, channel_metadata: Mapping[str, str] | None = None) -> int:
-        key = (schema_name, schema_encoding, schema_data, message_encoding)
-        known = self._channels.get(topic)
-        if known is not None:
-            if known[1] != key:
-                raise ValueError(
-                    f"topic {topic!r} is already written as {known[1][0]!r} ({known[1][3]}), "
-                    f"cannot also write {schema_name!r} ({message_encoding})"
-                )
-            return known[0]
-        schema_key = (schema_name, schema_encoding, schema_data)
-        schema_id = self._schemas.get(schema_key)
-        if schema_id is None:
-            schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
-            self._schemas[schema_key] = schema_id
-        channel = self._writer.register_channel(
-            topic=topic,
-            message_encoding=message_encoding,
-            schema_id=schema_id,
-            metadata={str(k): str(v) for k, v in (channel_metadata or {}).items()},
-        )
-        self._channels[topic] = (channel, key)
-        return channel
+        return self._registry.channel(topic, schema_name, schema_encoding, schema_data, message_encoding,
+                                      channel_metadata)
 
     def _proto_channel(self, topic: str, cls) -> int:
-        known = self._channels.get(topic)
-        if known is not None and known[1][0] == cls.DESCRIPTOR.full_name:
-            return known[0]
-        return self._channel(topic, cls.DESCRIPTOR.full_name, "protobuf", self._proto_schema(cls), "protobuf")
+        return self._registry.proto_channel(topic, cls)
 
     def _json_channel(self, topic: str, name: str, schema: Mapping[str, Any]) -> int:
-        # Hot path (a command every control step): serialise a schema once per topic and schema
-        # object, not once per message; another name or schema object is checked as before.
-        known = self._json_channels.get(topic)
-        if known is not None and known[0] == name and known[1] is schema:
-            return known[2]
-        channel = self._channel(topic, name, "jsonschema", self._json_schema(schema), "json")
-        self._json_channels[topic] = (name, schema, channel)
-        return channel
+        return self._registry.json_channel(topic, name, schema)
