@@ -369,6 +369,41 @@ def test_a_client_connecting_late_still_gets_the_robot(tmp_path, panda, frames):
     assert sorted(ns for t, ns, _ in received if t == TOPICS["distance"]) == [round(r.stamp * 1e9) for r in results[1:]]
 
 
+def test_an_unpaced_writer_sends_in_bursts_every_message_as_the_files(tmp_path, panda, frames, monkeypatch):
+    """Unpaced, the tee holds messages and logs them in bursts (a frame's at its end, or
+    BATCH_MESSAGES at a time): the client still gets every message of the file, once, in order,
+    the same bytes."""
+    import mjca.io.live as live_module
+
+    monkeypatch.setattr(live_module, "BATCH_S", 1000.0)  # only the frame and the count end a burst here
+    monkeypatch.setattr(live_module, "BATCH_MESSAGES", 16)
+    frame, results = frames
+    path = tmp_path / "bursts.mcap"
+    names = panda.joint_names
+    with LiveServer("127.0.0.1", 0, wait_s=30) as live:
+        client = Watcher(live.url, None)
+        with SessionWriter(path, panda, T_base_camera=frame.T_base_camera, robot_meshes="none", live=live) as out:
+            out.write_frame(results[0], "task")
+            assert live.messages == 6  # the frame's six messages went out as it was written
+            for k in range(40):
+                out.write_command(results[0].stamp + 0.002 * (k + 1), names, np.full(panda.nq, 0.001 * k), "task")
+                # held, but never more than BATCH_MESSAGES
+                assert live.messages == 6 + (k + 1) // live_module.BATCH_MESSAGES * live_module.BATCH_MESSAGES
+            out.write_frame(results[1], "task")
+            assert live.messages == 6 + 40 + 6
+            out.write_command(results[1].stamp + 0.002, names, np.zeros(panda.nq), "task")
+            assert live.messages == 52  # held: the writer's end sends it
+        assert live.messages == 53
+    _, channels, received = client.result()
+    in_file = file_messages(path)
+    assert sorted((t, ns) for t, ns, _ in received) == sorted(in_file) and len(in_file) == 53
+    for topic in {t for t, _ in in_file}:
+        assert [ns for t, ns, _ in received if t == topic] == sorted(ns for t, ns in in_file if t == topic)
+    for topic, log_time, payload in received:
+        assert payload == in_file[(topic, log_time)][2]
+    check_same_as_file([r for r in received if r[0] in WANTED], channels, path, WANTED)
+
+
 def test_replay_live_in_python(tmp_path, panda, frames):
     frame, results = frames
     path = tmp_path / "r.mcap"

@@ -26,6 +26,17 @@ Choices:
 - **Latched topics** (``LATCHED``): ``/mjca/robot`` (the robot's models, sent once with the first
   frame) and ``/tf_static`` are sent again when a client subscribes to them later, so that a
   viewer connecting mid-session still sees the robot.
+- **Bursts** (unpaced): a message costs the SDK little to frame and queue, but one logged alone
+  wakes the server's sending thread, which writes it to the socket by itself: about 100 us of
+  CPU a message with a client (``benchmarks/live.py``), in a session that makes a message every
+  few hundred us (a command per control step). So a ``LiveTee`` of an unpaced server holds its
+  messages (``LiveServer.log_later``) and logs them in bursts (``flush``): a frame's messages
+  with those held since the previous frame, as the ``SessionWriter`` writes the frame, or
+  ``BATCH_MESSAGES`` messages, or what is held when a message comes after the oldest waited
+  ``BATCH_S``, and what is left at the writer's end: the sending thread wakes once a burst. The
+  client gets the very same messages, in the same order, at the same log times, a little later
+  (at most until the frame after them is written). A paced server logs each message at once (it
+  waits for most of them anyway). ``log`` itself never holds a message back.
 - **The end**: ``close`` gives a subscribed client up to ``DRAIN_S`` for the messages still
   queued for it, then stops the server (the SDK drops what is still queued). A server is closed
   by its ``with`` block or ``close``, also on an interrupt.
@@ -44,6 +55,8 @@ from ..errors import InputError
 from .schemas import SIM_TOPICS, TOPICS
 
 __all__ = [
+    "BATCH_MESSAGES",
+    "BATCH_S",
     "DEFAULT_ADDRESS",
     "DRAIN_S",
     "LATCHED",
@@ -62,6 +75,10 @@ DRAIN_S = 0.25
 SETTLE_S = 0.25
 #: ... and the most s the wait goes on after its first subscription.
 SETTLE_MAX_S = 2.0
+#: An unpaced tee's bursts: at most this many messages held back ...
+BATCH_MESSAGES = 128
+#: ... and for at most this many s (wall time since the oldest was held).
+BATCH_S = 0.05
 #: Topics sent once that a client subscribing later gets again (their last message).
 LATCHED = frozenset({TOPICS["robot"], SIM_TOPICS["tf_static"]})
 
@@ -166,6 +183,10 @@ class LiveServer:
         self._channels: dict[str, tuple[tuple, Any]] = {}  # topic -> (key, foxglove.Channel)
         self._latched: dict[int, tuple[Any, bytes, int]] = {}  # channel id -> (channel, data, log time)
         self._resend: set[int] = set()  # latched channel ids subscribed since their last send
+        self._latched_objects: dict[int, int] = {}  # id() of a latched channel object -> its channel id
+        self._pending: list[tuple[Any, bytes, int]] = []  # (channel, data, log time) held by log_later
+        self._pending_since = 0.0  # time.monotonic() when the oldest of them was held
+        self._flush_lock = threading.Lock()
         self.messages = 0  # messages logged
         try:
             self._server = foxglove.start_server(
@@ -210,6 +231,7 @@ class LiveServer:
             return
         self._closed = True
         try:
+            self.flush()
             if drain_s > 0 and self.subscribers:
                 time.sleep(drain_s)
         finally:
@@ -281,20 +303,57 @@ class LiveServer:
         self._channels[topic] = (key, channel)
         if topic in LATCHED:
             self._latched[channel.id()] = (channel, b"", -1)
+            self._latched_objects[id(channel)] = channel.id()
         return channel
 
     def log(self, channel, data: bytes, log_time_ns: int) -> None:
-        """Log ``data`` on a ``channel`` of this server at ``log_time_ns``, paced."""
+        """Log ``data`` (bytes) on a ``channel`` of this server at ``log_time_ns``, paced (after
+        the messages ``log_later`` still holds)."""
+        if self._pending:
+            self.flush()
         if self._resend:
             self._send_latched()
         self.pacer.wait(log_time_ns)
-        channel.log(data, log_time=log_time_ns)
+        # the SDK's channel under its Python wrapper, which checks the message's type again
+        channel.base.log(data, log_time_ns)
         self.messages += 1
-        latched = self._latched
-        if latched:
-            cid = channel.id()
-            if cid in latched:
-                latched[cid] = (channel, data, log_time_ns)
+        cid = self._latched_objects.get(id(channel))
+        if cid is not None:
+            self._latched[cid] = (channel, data, log_time_ns)
+
+    def log_later(self, channel, data: bytes, log_time_ns: int) -> None:
+        """``log``, in a burst with the messages before and after it (see the module's
+        "Bursts"): held until ``BATCH_MESSAGES`` are, or until a message comes when the oldest
+        has waited ``BATCH_S``, or ``flush``. A paced server logs it at once. Any thread may
+        call it."""
+        if self.pacer.speed > 0.0:
+            self.log(channel, data, log_time_ns)
+            return
+        with self._flush_lock:  # the file writer's thread holds its deferred messages here too
+            pending = self._pending
+            if not pending:
+                self._pending_since = time.monotonic()
+            pending.append((channel, data, log_time_ns))
+            due = len(pending) >= BATCH_MESSAGES or time.monotonic() - self._pending_since >= BATCH_S
+        if due:
+            self.flush()
+
+    def flush(self) -> None:
+        """Log the messages ``log_later`` holds, now, in the order they came."""
+        with self._flush_lock:
+            batch, self._pending = self._pending, []
+            if not batch:
+                return
+            if self._resend:
+                self._send_latched()
+            latched = self._latched_objects
+            for channel, data, log_time_ns in batch:
+                channel.base.log(data, log_time_ns)
+                if latched:
+                    cid = latched.get(id(channel))
+                    if cid is not None:
+                        self._latched[cid] = (channel, data, log_time_ns)
+            self.messages += len(batch)
 
     def _send_latched(self) -> None:
         with self._lock:
@@ -302,12 +361,13 @@ class LiveServer:
         for cid in ids:
             channel, data, log_time = self._latched[cid]
             if log_time >= 0:
-                channel.log(data, log_time=log_time)
+                channel.base.log(data, log_time)
 
 
 class LiveTee:
     """An ``mcap.writer.Writer`` that also logs every message on a ``LiveServer``: what a
-    ``SessionWriter`` given ``live=`` writes through (its file is written as without it).
+    ``SessionWriter`` given ``live=`` writes through (its file is written as without it). The
+    messages go out in bursts (``LiveServer.log_later``); ``finish`` sends the last.
 
     ``advertise``: (topic, schema name, schema encoding, schema data, message encoding) of
     channels to advertise now, before the file registers them.
@@ -346,25 +406,33 @@ class LiveTee:
             def data():
                 payload = made()
                 if payload is not None:
-                    self.live.log(channel, payload, log_time)
+                    self.live.log_later(channel, payload, log_time)
                 return payload
 
             self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
             return
         self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
-        self.live.log(channel, data, log_time)
+        self.live.log_later(channel, data, log_time)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         self._writer.add_metadata(name, data)
 
     def finish(self) -> None:
-        self._writer.finish()
+        """Finish the file (its thread makes its last messages), then send what is held."""
+        try:
+            self._writer.finish()
+        finally:
+            self.live.flush()
 
     def stop(self) -> None:
-        """Stop the file writer's thread, where it has one (``BackgroundWriter``)."""
+        """Stop the file writer's thread, where it has one (``BackgroundWriter``), and send
+        what is held."""
         stop = getattr(self._writer, "stop", None)
-        if stop is not None:
-            stop()
+        try:
+            if stop is not None:
+                stop()
+        finally:
+            self.live.flush()
 
 
 def tee_writer(session_writer, writer, live: LiveServer) -> LiveTee:
@@ -419,10 +487,11 @@ def replay_live(path: str | os.PathLike, live: LiveServer, *, progress: Callable
             target = targets[id(channel)] = live.channel(
                 channel.topic, channel.schema_name, channel.schema_encoding, channel.schema_data,
                 channel.message_encoding, channel.metadata)
-        live.log(target, message.data, message.log_time)
+        live.log_later(target, message.data, message.log_time)
         done += 1
         if progress is not None and done % 100 == 0:
             progress(done, total)
+    live.flush()
     log.finish()
     if warn is not None:
         for line in [*file.problems, *log.problems]:

@@ -31,7 +31,8 @@ Choices:
   logged on the server, on a channel of the same topic, schema and encoding, at the same log
   time (``mjca.io.live.LiveTee``); the session's own channels are advertised as the writer
   opens, before the first frame, and the writer waits there up to the server's ``wait_s`` for a
-  client to subscribe. The file is written as without it.
+  client to subscribe. Unpaced, the messages go out in bursts, a frame's together as it is
+  written (``mjca.io.live``'s "Bursts"). The file is written as without it.
 """
 
 from __future__ import annotations
@@ -205,6 +206,7 @@ class SessionWriter:
 
         from ._writer_thread import BackgroundWriter
 
+        self._live = live
         self._temp, self._file = self._open_temp()
         self._writer = None
         try:
@@ -292,6 +294,8 @@ class SessionWriter:
         add = self._writer.add_message
         for channel, data in batch:
             add(channel, ns, data, ns)
+        if self._live is not None:  # the frame's messages (and those held since the last) go out now
+            self._live.flush()
         self._robot_sent = True
         self.frames_written += 1
 
