@@ -39,12 +39,13 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from scenario import benchmark_scenario  # noqa: E402
+if "--client" not in sys.argv:  # the client's process imports none of mjca (its start-up is lighter)
+    from scenario import benchmark_scenario  # noqa: E402
 
-from mjca.io.live import LiveServer  # noqa: E402
-from mjca.robot import Robot  # noqa: E402
-from mjca.session import FilterSession  # noqa: E402
-from mjca.sim.loop import simulate  # noqa: E402
+    from mjca.io.live import LiveServer  # noqa: E402
+    from mjca.robot import Robot  # noqa: E402
+    from mjca.session import FilterSession  # noqa: E402
+    from mjca.sim.loop import simulate  # noqa: E402
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
@@ -166,7 +167,7 @@ def _server_threads_cpu() -> float | None:
     return total / tick
 
 
-def run_once(path: Path, robot: Robot, mode: str) -> tuple[float, float, float, int]:
+def run_once(path: Path, robot, mode: str) -> tuple[float, float, float, int]:
     """Wall s, CPU s and the SDK threads' CPU s of one ``FilterSession.run`` (``mode``: file,
     live, one_by_one, client), and the messages the client received."""
     with tempfile.TemporaryDirectory() as folder:
