@@ -1,6 +1,6 @@
-"""The image pass of the fast path (``mjca.fastpath.FastFrame.image_to_cloud``): metres and
-validity, the flying-pixel test of ``mjca.camera.flying_pixel_mask``, deprojection, the base
-frame and the crop, in one pass over the depth image."""
+"""The image pass of the fast path (``mjca.fastpath.FastFrame.image_to_voxels`` and
+``image_to_cloud``): metres and validity, the flying-pixel test of ``mjca.camera.flying_pixel_mask``,
+deprojection, the base frame and the crop, in one pass over the depth image (in chunks of rows)."""
 
 from __future__ import annotations
 
