@@ -75,7 +75,7 @@ from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as befor
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
 from .robot import Robot
-from .selffilter import envelope_parts, query_parts
+from .selffilter import envelope_parts, query_parts, signed_distance
 
 __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"]
 
@@ -422,9 +422,8 @@ class FastFrame:
                 if not todo.any():
                     continue
                 query = np.ascontiguousarray(sc.amb_link[a:b][todo])
-                signed = parts.scenes[int(amb_part[a])].compute_signed_distance(
-                    o3d.core.Tensor(query), nthreads=1
-                ).numpy()
+                signed = signed_distance(parts.scenes[int(amb_part[a])], query, nthreads=1,
+                                         recheck_below=max(self.padding, 0.0))
                 inside[index[todo][signed <= self.padding]] = True
         return inside
 

@@ -24,7 +24,35 @@ import open3d as o3d
 from .distance import check_points
 from .robot import Robot
 
-__all__ = ["EnvelopePart", "SelfFilter", "envelope_parts", "query_parts", "remove_robot"]
+__all__ = ["EnvelopePart", "SelfFilter", "envelope_parts", "query_parts", "remove_robot", "signed_distance"]
+
+
+#: Rays that vote again on the sign of a distance found deep inside a mesh (odd). Open3D
+#: counts one ray's crossings by default, and a ray through a triangle edge or vertex flips the
+#: sign: seeded scenario family0_01 (benchmarks/scenario_family.py) read a probe 0.201 m
+#: outside panda_link5's mesh as 0.201 m inside. Five rays vote it back outside.
+SIGN_VOTES = 5
+
+
+def signed_distance(scene: o3d.t.geometry.RaycastingScene, p_link: np.ndarray, nthreads: int = 0,
+                    recheck_below: float = 0.0) -> np.ndarray:
+    """(P,) signed distances (m, negative inside) of (P, 3) points (the scene's frame, m) to a
+    closed mesh.
+
+    One ray decides the sign, as Open3D's default; the points it puts deeper inside than
+    ``-recheck_below`` (m, >= 0) are asked again with ``SIGN_VOTES`` rays, so an edge hit can
+    neither make a contact (ground truth, ``recheck_below`` 0) nor take an obstacle point
+    for the robot's own (the self-filter, ``recheck_below`` = its padding: nearer than that
+    the point goes whatever its sign). The others keep the one-ray value; the magnitude does
+    not depend on the rays.
+    """
+    query = o3d.core.Tensor(np.ascontiguousarray(p_link, dtype=np.float32))
+    signed = scene.compute_signed_distance(query, nthreads=nthreads).numpy()
+    again = np.flatnonzero(signed < -recheck_below)
+    if again.size:
+        points = o3d.core.Tensor(np.ascontiguousarray(np.asarray(p_link)[again], dtype=np.float32))
+        signed[again] = scene.compute_signed_distance(points, nthreads=nthreads, nsamples=SIGN_VOTES).numpy()
+    return signed
 
 
 @dataclass(frozen=True)
@@ -147,8 +175,8 @@ class SelfFilter:
             near = near[~inside[near]]
             if near.size == 0:
                 continue
-            p_link = ((points[near] - translation) @ rotation).astype(np.float32)
-            signed = part.scene.compute_signed_distance(o3d.core.Tensor(p_link), nthreads=1).numpy()
+            p_link = (points[near] - translation) @ rotation
+            signed = signed_distance(part.scene, p_link, nthreads=1, recheck_below=max(distance, 0.0))
             inside[near[signed <= distance]] = True
         return inside
 
@@ -208,7 +236,7 @@ def query_parts(points: np.ndarray, inside: np.ndarray, scenes, poses, centers_l
         if near.size == 0:
             continue
         p_link = (points[near] - translation) @ rotation
-        signed = scene.compute_signed_distance(o3d.core.Tensor(p_link.astype(np.float32)), nthreads=nthreads).numpy()
+        signed = signed_distance(scene, p_link, nthreads=nthreads, recheck_below=max(padding, 0.0))
         inside[near[signed <= padding]] = True
 
 

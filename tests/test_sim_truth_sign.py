@@ -6,7 +6,7 @@ import numpy as np
 import open3d as o3d
 
 from mjca.selffilter import envelope_parts
-from mjca.sim.truth import signed_distance
+from mjca.selffilter import signed_distance
 
 # A probe of seeded scenario family0_01 (benchmarks/scenario_family.py, seed 0) at t = 2.276 s,
 # in panda_link5's frame: one ray through a triangle edge read it 0.201 m *inside* the mesh.

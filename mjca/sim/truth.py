@@ -17,7 +17,7 @@ import numpy as np
 import open3d as o3d
 
 from ..robot import Robot
-from ..selffilter import envelope_parts
+from ..selffilter import envelope_parts, signed_distance
 from .scenario import ObstacleSpec
 
 __all__ = [
@@ -215,29 +215,6 @@ def _box_touches_meshes(obstacle: ObstacleSpec, t: float, robot: Robot, poses: d
             if (point_box_distance(v, obstacle.center(t), obstacle.size) <= 0).any():
                 return True
     return False
-
-
-#: Rays that vote on the sign of a distance found negative (odd). Open3D counts one ray's
-#: crossings by default, and a ray through a triangle edge or vertex flips the sign: the
-#: family's scenario family0_01 read -0.201 m for a probe 0.201 m outside panda_link5's mesh,
-#: a collision for one 2 ms step between two of 0.186 m. Five rays vote it back outside.
-SIGN_VOTES = 5
-
-
-def signed_distance(scene, p_link: np.ndarray, nthreads: int = 0) -> np.ndarray:
-    """(P,) signed distances (m, negative inside) of (P, 3) points to a closed mesh's scene.
-
-    One ray decides the sign, as Open3D's default; the points found inside are asked again
-    with ``SIGN_VOTES`` rays, so an edge hit cannot make a contact. Points outside keep the
-    one-ray value (the distance itself does not depend on the rays), so they cost nothing more.
-    """
-    query = o3d.core.Tensor(np.ascontiguousarray(p_link, dtype=np.float32))
-    signed = scene.compute_signed_distance(query, nthreads=nthreads).numpy()
-    inside = np.flatnonzero(signed < 0)
-    if inside.size:
-        again = o3d.core.Tensor(np.ascontiguousarray(p_link[inside], dtype=np.float32))
-        signed[inside] = scene.compute_signed_distance(again, nthreads=nthreads, nsamples=SIGN_VOTES).numpy()
-    return signed
 
 
 def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray, samples: int = 41,
