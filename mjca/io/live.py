@@ -27,9 +27,9 @@ Choices:
   frame) and ``/tf_static`` are sent again when a client subscribes to them later, so that a
   viewer connecting mid-session still sees the robot.
 - **Bursts** (unpaced): a message costs the SDK little to frame and queue, but one logged alone
-  wakes the server's sending thread, which writes it to the socket by itself: about 100 us of
-  CPU a message with a client (``benchmarks/live.py``), in a session that makes a message every
-  few hundred us (a command per control step). So a ``LiveTee`` of an unpaced server holds its
+  wakes the server's sending thread, which writes it to the socket by itself: 88 us of that
+  thread's CPU a message with a client (``benchmarks/live.py``; 41 us in bursts), in a session
+  that makes a message every few hundred us (a command per control step). So a ``LiveTee`` of an unpaced server holds its
   messages (``LiveServer.log_later``) and logs them in bursts (``flush``): a frame's messages
   with those held since the previous frame, as the ``SessionWriter`` writes the frame, or
   ``BATCH_MESSAGES`` messages, or what is held when a message comes after the oldest waited
