@@ -10,7 +10,11 @@ The rooms, each with one job:
 - ``ssm``: speed and separation monitoring (SPEC 10.6): S_p from its terms, the task's speed
   scale, the protective stop's ramp and ``SeparationMonitor``, a controller's S_p at each step;
 - ``controller``: ``Controller`` (the step: dynamics, forces, the compiled kernel of
-  ``mjca._control_kernels``) and its ``Command``.
+  ``mjca._control_kernels``); ``command``: its ``Command`` and ``repulsive_torque``;
+- ``approach``, ``avoidance``, ``escape``, ``payload_dampers``, ``qp_escape``: the approach
+  speeds (SPEC 10.4) and the QP escape (SPEC 10.5: its QP, damper points, look-ahead, the
+  payloads' dampers and the controller's escape step); ``protective``: the controller's
+  protective stop (SPEC 10.6).
 
 Everything public is importable from here (``from mjca.control import Controller``) and from
 ``mjca``.

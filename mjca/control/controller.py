@@ -24,127 +24,37 @@ Speed and separation monitoring (SPEC 10.6, ``mjca.control.ssm``; ``ssm``): ever
 the protective separation distance S_p from the last command, runs the task's time at the
 speed scale of the separation's margin over S_p, and below S_p, where avoidance cannot open
 the separation, makes the ``protective_stop`` (a ramp at the per-joint deceleration limits).
+
+The step's parts live in rooms of their own: ``Command`` and ``repulsive_torque`` in
+``mjca.control.command``, the QP escape's step (``QPEscape``) in ``mjca.control.qp_escape``, the
+protective stop's command (``ProtectiveStop``) in ``mjca.control.protective``; ``Controller``
+holds their methods as base classes.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import numpy as np
 
 from ..distance import skeleton_distance
-from .approach import ApproachEstimate, ApproachEstimator, segment_distances
-from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape, obstacle_damper_points
-from .avoidance import SLACK_TOLERANCE, EscapeQP, velocity_box
-
-#: m/s: the pace at which an escape must recede from each damper that asks it to, in the
-#: still-world test of "no escape" (ten times the slack that counts as a damper met).
-ESCAPE_RATE = 10 * SLACK_TOLERANCE
+from .approach import ApproachEstimate, ApproachEstimator
+from .avoidance import EscapeQP
+from .command import Command, _check_forces, _ssm_fields, repulsive_torque
+from .escape import obstacle_damper_points
 from .filters import SavitzkyGolay, joint_limits
-from .payload_dampers import payload_damper_points, payload_damper_rows
 from .params import ControlParams, _number
-from .ssm import Monitoring, SeparationMonitor, reaction_time, stop_step
+from .payload_dampers import payload_damper_points, payload_damper_rows
+from .protective import ProtectiveStop
+from .qp_escape import ESCAPE_RATE, QPEscape
+from .ssm import Monitoring, SeparationMonitor
 from .states import StateMachine, watchdog_reason
 from .tasks import _task_vector
 
-__all__ = ["Command", "Controller", "repulsive_torque"]
+__all__ = ["Command", "Controller", "ESCAPE_RATE", "repulsive_torque"]
 
-
-def repulsive_torque(robot, q, forces) -> np.ndarray:
-    """(n_q,) joint torque tau = sum_j J_j(q)^T F_j of forces at the skeleton joints, N m.
-
-    Args:
-        robot: a ``mjca.Robot``.
-        q: (n_q,) configuration, rad.
-        forces: (n+1, 3) force at each skeleton joint J_0 ... J_n, base frame, N (a
-            ``JointForces`` is accepted too: its ``.forces``).
-
-    J_j is the joint point's 3 x n_q position Jacobian (``LOCAL_WORLD_ALIGNED``), so tau is
-    the generalised force whose virtual work tau . dq equals sum_j F_j . dJ_j.
-    """
-    q = robot.check_q(q, "q")
-    f = _check_forces(robot, forces)
-    return np.einsum("jkn,jk->n", robot.skeleton_jacobians(q), f)
-
-
-def _ssm_fields(ssm: Monitoring | None) -> dict:
-    """A ``Command``'s speed and separation fields of a step's ``Monitoring`` (none: ssm off)."""
-    if ssm is None:
-        return {}
-    return {"protective_separation": ssm.terms.protective_separation, "speed_scale": ssm.rate,
-            "robot_speed": ssm.robot_speed}
-
-
-def _check_forces(robot, forces) -> np.ndarray:
-    f = np.asarray(getattr(forces, "forces", forces), dtype=np.float64)
-    n = len(robot.skeleton_frames)
-    if f.shape != (n, 3):
-        raise ValueError(f"forces must have shape ({n}, 3) (one per skeleton joint), got {f.shape}")
-    if not np.isfinite(f).all():
-        raise ValueError("forces must be finite")
-    return f
-
-
-
-@dataclass(frozen=True)
-class Command:
-    """One control step's output. Every array is finite; ``qd`` is what to send.
-
-    Attributes:
-        qd: (n_q,) joint velocity command, rad/s (exactly zero when ``state`` is "stopped").
-        state: "task", "avoid", "return", "protective_stop" or "stopped".
-        t: the step's time, s.
-        task_time: the task's time, s (frozen outside the task state).
-        min_distance: the held minimum obstacle distance d_e, m; None when no obstacle point
-            (or no frame) was seen.
-        target: (3,) the attractive target (task or return state), base frame, m; else None.
-        end_effector: (3,) the measured end-effector point, base frame, m.
-        error: |target - end_effector|, m (0 without a target).
-        qdd: (n_q,) the smoothed, limited joint acceleration integrated this step, rad/s^2.
-        f_att: (3,) the attractive force (with damping), base frame, N.
-        tau_att: (n_q,) J_ee^T f_att, N m.
-        tau_rep: (n_q,) sum_j J_j^T F_j of the held repulsive forces, N m.
-        avoid_entries: how many times avoid has been entered so far.
-        reason: why the command is "stopped" ("" otherwise).
-        dampers: the velocity dampers active this step (``avoidance = "qp"``; 0 otherwise).
-        slack: the dampers' total shortfall at qd, m/s (0 when every damper is met).
-        protective_separation: S_p of this step (SPEC 10.6, ``mjca.control.ssm``), m; None
-            with ``ssm`` off (or before a step computed it).
-        speed_scale: the task's time rate of this step, in [0, 1] (1 with ``ssm`` off).
-        robot_speed: v_r, the speed of the closest robot point toward the nearest obstacle
-            point at the last command, m/s (negative: away); 0 without an obstacle.
-    """
-
-    qd: np.ndarray
-    state: str
-    t: float
-    task_time: float
-    min_distance: float | None
-    target: np.ndarray | None
-    end_effector: np.ndarray
-    error: float
-    qdd: np.ndarray
-    f_att: np.ndarray
-    tau_att: np.ndarray
-    tau_rep: np.ndarray
-    avoid_entries: int
-    reason: str = ""
-    dampers: int = 0
-    slack: float = 0.0
-    protective_separation: float | None = None
-    speed_scale: float = 1.0
-    robot_speed: float = 0.0
-
-    @property
-    def separation(self) -> float | None:
-        """The separation of SPEC 10.6, m: the held minimum distance (``min_distance``)."""
-        return self.min_distance
-
-
-
-class Controller:
+class Controller(QPEscape, ProtectiveStop):
     """The motion controller of SPEC 7 (see the module docstring for the design).
 
     Args:
@@ -588,223 +498,3 @@ class Controller:
             slack=slack,
             **_ssm_fields(ssm),
         )
-
-    # -- speed and separation monitoring (SPEC 10.6) ----------------------------------------
-
-    def ssm_reaction_time(self) -> float:
-        """T_r of S_p, s: the camera period plus the frame's latency and processing (the
-        measured ``reaction_time``: the last frame interval plus the held frame's age at its
-        first step; each still unmeasured term counts as ``watchdog_timeout``, the most the
-        watchdog lets either be) plus ``command_latency``; ``params.reaction_time`` where
-        given, plus ``command_latency``."""
-        p = self.params
-        if p.reaction_time is not None:
-            seen = p.reaction_time
-        else:
-            interval = p.watchdog_timeout if self._frame_interval is None else self._frame_interval
-            age = p.watchdog_timeout if self._frame_age is None else self._frame_age
-            seen = max(interval, 0.0) + max(age, 0.0)
-        return reaction_time(seen, 0.0, 0.0, p.command_latency)
-
-    def _protective_stop(self, t: float, q: np.ndarray, h: float, skeleton, jacobians,
-                         qd_previous: np.ndarray | None = None) -> Command:
-        """The protective stop's command: every joint decelerates along its own velocity within
-        its own limit (``ssm.stop_step``: all end together), then holds still; the position
-        limits' box applies on top (it only slows a joint nearing a limit). With the QP escape
-        the ramp is bent, where it must be, so that no damper point is closed on: the command
-        nearest the ramp with d_dot >= 0 at every active damper, within the same box (each
-        joint still within its deceleration limit; qd = 0 meets the dampers, so the stop ends)."""
-        p, robot, lim = self.params, self.robot, self.limits
-        # the last command (the kernel of a dropped command has written over self._qd)
-        qd_previous = self._qd.copy() if qd_previous is None else qd_previous
-        ramp = stop_step(qd_previous, lim.acceleration, h)
-        lo, hi = velocity_box(q, qd_previous, robot.lower, robot.upper, lim.velocity, lim.acceleration,
-                              p.position_margin, p.watchdog_timeout, h)
-        qd = np.clip(ramp, lo, hi)  # the ramp is within the acceleration part of the box
-        if self._qp is not None and len(self._damper_segments) and ramp.any():
-            a, geometric = self._kernels.damper_rows(
-                self._damper_points, self._damper_segments, skeleton, jacobians, self._radii
-            )
-            active = (geometric < p.influence_distance) & (np.abs(a).sum(axis=1) > 1e-9)
-            if active.any() and (a[active] @ qd < 0.0).any():
-                bent = self._qp.solve(ramp, a[active], np.zeros(int(active.sum())), lo, hi)
-                if bent.ok and np.isfinite(bent.qd).all():
-                    qd = bent.qd
-        qdd = (qd - qd_previous) / h
-        self._qd[:] = qd
-        self._qdd[:] = qdd
-        self._filter.reset(0.0)  # the smoothing restarts from rest when the stop is left
-        nq = robot.nq
-        return Command(
-            qd=qd.copy(), state="protective_stop", t=t, task_time=self.states.task_time,
-            min_distance=self._min_distance(), target=None, end_effector=skeleton[-1].copy(), error=0.0, qdd=qdd,
-            f_att=np.zeros(3), tau_att=np.zeros(nq), tau_rep=np.zeros(nq),
-            avoid_entries=self.states.avoid_entries, **_ssm_fields(self.monitoring),
-        )
-
-    def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, jac_world=None):
-        """The QP escape (``mjca.control.avoidance``): (qd, active dampers, slack), or the
-        reason to stop. The carried payloads' dampers (``payload_dampers``) join the
-        skeleton's rows, with the approach speed of the segment that ends at the payload's
-        skeleton joint."""
-        p, robot, lim = self.params, self.robot, self.limits
-        lo, hi = self._kernels.velocity_box(  # = velocity_box(...), compiled, its inputs float64 already
-            q, qd_previous, self._bounds[0], self._bounds[1], self._bounds[2], self._bounds[3],
-            float(p.position_margin), float(p.watchdog_timeout), h,
-        )
-        payload_rows = len(self._payload_owners) > 0 and jac_world is not None
-        a_floor, b_floor, b_floor_still = self._floor_rows(skeleton, jacobians)
-        if len(self._damper_segments) == 0 and not payload_rows:
-            if len(b_floor) == 0:
-                return np.clip(qd_nom, lo, hi), 0, 0.0
-            return self._floor_only(qd_nom, a_floor, b_floor, lo, hi)
-        a, geometric = self._kernels.damper_rows(
-            self._damper_points, self._damper_segments, skeleton, jacobians, self._radii
-        )
-        points, segments = self._damper_points, self._damper_segments
-        if payload_rows:
-            a_p, d_p = payload_damper_rows(robot, q, jac_world, self._payload_points, self._payload_owners)
-            a, geometric = np.vstack([a, a_p]), np.concatenate([geometric, d_p])
-            points = np.vstack([points, self._payload_points])
-            segments = np.concatenate([segments, np.maximum(robot.payload_joints[self._payload_owners] - 1, 0)])
-        speed = np.zeros(len(segments))
-        if p.approach_prediction and self.approach is not None:
-            v = self.approach.speeds[segments]
-            speed = np.where(np.isfinite(v), np.maximum(v, 0.0), 0.0)
-        distance = geometric - speed * max(t - self._frame_stamp, 0.0)  # the obstacle moved on since
-        # a point on the skeleton's axis has no direction to escape in (a zero row): the
-        # self-filter keeps none there; one that slipped through constrains nothing
-        active = (distance < p.influence_distance) & (np.abs(a).sum(axis=1) > 1e-9)
-        if not active.any():
-            if len(b_floor) == 0:
-                return np.clip(qd_nom, lo, hi), 0, 0.0
-            return self._floor_only(qd_nom, a_floor, b_floor, lo, hi)
-        a, distance, speed, geometric = a[active], distance[active], speed[active], geometric[active]
-        # the look-ahead's worst damper: a payload's row stands on the segment ending at its joint
-        self._damper_points_active = points[active]
-        self._damper_segments_active = segments[active]
-        band = p.influence_distance - p.stop_distance
-        rate = p.damper_gain * (distance - p.stop_distance) / band
-        b = speed - rate
-        n_obstacle = len(b)
-        if len(b_floor):  # the floor's dampers join the obstacles' (rows after theirs)
-            a, b = np.vstack([a, a_floor]), np.concatenate([b, b_floor])
-        solution = self._qp.solve(qd_nom, a, b, lo, hi)
-        if not solution.ok:
-            return "the escape QP found no solution"
-        slack = solution.slack_total
-        no_escape = None  # the slack the dampers need in a still world (None: not asked)
-        if slack > SLACK_TOLERANCE:
-            # within the acceleration's reach the dampers cannot all be met: is there an escape
-            # at all, within the velocity and position limits, were the world to freeze as the
-            # last frame saw it (no approach speeds, no ageing)?
-            lo_v, hi_v = velocity_box(
-                q, qd_previous, robot.lower, robot.upper, lim.velocity, np.full(robot.nq, np.inf),
-                p.position_margin, p.watchdog_timeout, h,
-            )
-            # an escape recedes from every damper that asks it to, at any pace (ESCAPE_RATE:
-            # just above what counts as met), and approaches none faster than its damper allows:
-            # a link too slow to recede at the damper's rate still has an escape (measured on
-            # intruder: the upper arm, asked for 1.3 m/s, stopped 1.5 s and kept 7 mm)
-            b_still = np.minimum(-p.damper_gain * (geometric - p.stop_distance) / band, ESCAPE_RATE)
-            b_still = np.concatenate([b_still, b_floor_still])
-            still = self._qp.solve(qd_nom, a, b_still, lo_v, hi_v)
-            if not still.ok or still.slack_total > SLACK_TOLERANCE:
-                no_escape = still.slack_total
-        if self._pincer(skeleton):
-            # the dampers can only trade one side of a pincer for the other (their gradients
-            # oppose): look ahead along finite moves (mjca.control.escape); steer the QP
-            # towards the best, the dampers kept. Not where a single obstacle's damper cannot
-            # be met (a link too slow to recede): measured on elbow_behind and intruder, the
-            # look-ahead there dived the hand 0.6 m (below the floor the pipeline crops away)
-            # and the return overran the scenario
-            escape = self._lookahead_direction(q, skeleton, jacobians, a[:n_obstacle], b[:n_obstacle], solution.qd)
-            if escape is not None:
-                # at the speed the dampers ask for (their largest b, m/s, at the worst damper's
-                # point), never above the joints' limits: the look-ahead gives the way, the
-                # damper law the pace
-                point_speed = float(np.linalg.norm(self._lookahead_jacobian @ escape))
-                need = float(b.max())  # <= 0: no damper asks the arm to recede
-                escape = escape * (min(1.0, need / point_speed) if point_speed > 0.0 else 1.0)
-                steered = self._qp.solve(escape, a, b, lo, hi) if need > 0.0 else None
-                if steered is not None and steered.ok:
-                    return steered.qd, int(active.sum()), steered.slack_total
-        if no_escape is not None and p.no_escape_stop:
-            return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
-        return solution.qd, int(active.sum()), slack
-
-    def _floor_rows(self, skeleton, jacobians):
-        """The floor's velocity dampers (``ControlParams.floor_height``): for each skeleton
-        point that moves (all but the first) whose capsule bottom z_k - r_k is within
-        ``floor_influence_distance`` of the floor, the row a = J_k's z row (rad -> m/s) and the
-        bounds b = -xi (d - d_s) / (d_i - d_s) (as the obstacles' dampers) and, for the
-        still-world test, min(b, ESCAPE_RATE). A capsule's lowest point is at one of its two
-        ends, so the points' bottoms are the capsules'. Returns (a (m, n_q), b (m,), b_still (m,))."""
-        p = self.params
-        nq = self.robot.nq
-        if p.floor_height is None:
-            return np.empty((0, nq)), np.empty(0), np.empty(0)
-        radii = self._radii
-        r = np.maximum(np.concatenate([radii[:1], radii]), np.concatenate([radii, radii[-1:]]))  # (n+1,)
-        d = skeleton[:, 2] - r - p.floor_height
-        rows = np.flatnonzero(d < p.floor_influence_distance)
-        rows = rows[rows >= 1]  # the first point (the shoulder joint) does not move
-        if len(rows) == 0:
-            return np.empty((0, nq)), np.empty(0), np.empty(0)
-        a = np.ascontiguousarray(jacobians[rows, 2, :])
-        band = p.floor_influence_distance - p.floor_stop_distance
-        b = -p.damper_gain * (d[rows] - p.floor_stop_distance) / band
-        return a, b, np.minimum(b, ESCAPE_RATE)
-
-    def _floor_only(self, qd_nom, a, b, lo, hi):
-        """The QP with the floor's dampers alone (no obstacle damper active)."""
-        solution = self._qp.solve(qd_nom, a, b, lo, hi)
-        if not solution.ok:
-            return "the escape QP found no solution"
-        return solution.qd, len(b), solution.slack_total
-
-    def _pincer(self, skeleton) -> bool:
-        """Whether two damper points of one segment (within the dampers' reach, active or
-        about to be) lie on opposite sides of it (their normals' dot product < 0): the
-        first-order escape from one is into the other."""
-        points, segments = self._damper_points, self._damper_segments
-        for k in np.unique(segments):
-            rows = np.flatnonzero(segments == k)
-            if len(rows) < 2:
-                continue
-            start, axis = skeleton[k], skeleton[k + 1] - skeleton[k]
-            sigma = np.clip((points[rows] - start) @ axis / max(float(axis @ axis), 1e-12), 0.0, 1.0)
-            normal = start + sigma[:, None] * axis - points[rows]
-            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-            if ((normal @ normal.T) < 0.0).any():
-                return True
-        return False
-
-    def _lookahead_direction(self, q, skeleton, jacobians, a, b, qd):
-        """The look-ahead escape (``mjca.control.escape``) for this frame, computed at its
-        first step that needs slack and kept for its other steps: (n_q,) rad/s, or None."""
-        stamp, direction = self._lookahead
-        if stamp == self._frame_stamp:
-            return direction
-        robot, radii = self.robot, self._radii
-        worst = int(np.argmax(b - a @ qd))  # the damper furthest from being met: its point's Jacobian
-        k = int(self._damper_segments_active[worst])
-        start, end = skeleton[k], skeleton[k + 1]
-        axis = end - start
-        sigma = float(np.clip((self._damper_points_active[worst] - start) @ axis / max(axis @ axis, 1e-12), 0.0, 1.0))
-        jacobian = (1.0 - sigma) * jacobians[k] + sigma * jacobians[k + 1]
-        self._lookahead_jacobian = jacobian
-        distance_at = self._distance_at
-        n = len(radii)
-
-        def distances_of(q_try):  # (n,) per segment: the pipeline's own distance (issue 13)
-            return segment_distances(self._obstacles, robot.skeleton_points(q_try), radii,
-                                     distance_at if callable(distance_at) else None)
-
-        closing = np.zeros(n)
-        if self.params.approach_prediction and self.approach is not None:
-            closing = np.where(np.isfinite(self.approach.speeds), np.maximum(self.approach.speeds, 0.0), 0.0)
-        direction = lookahead_escape(q, escape_candidates(jacobian, self.limits.velocity), LOOKAHEAD_HORIZON,
-                                     robot.lower, robot.upper, distances_of, closing)
-        self._lookahead = (self._frame_stamp, direction)
-        return direction
