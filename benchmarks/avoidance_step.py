@@ -1,6 +1,6 @@
 """One controller step in each avoidance mode, in one run (issue 16).
 
-    .venv/bin/python benchmarks/avoidance_step.py [--steps 3000]
+    .venv/bin/python benchmarks/avoidance_step.py [--steps 3000] [--baseline DIR]
 
 ``Controller.step`` at 500 Hz with a hold task at the Panda's home posture, two obstacle blobs
 (40 points each) beside the forearm and in front of the hand, a new frame every 1/30 s, in
@@ -18,14 +18,23 @@ three cases:
 In each case the modes are stepped in alternating blocks of 100 so that both see the same
 machine load; medians and 95th percentiles of the per-step wall time (``time.perf_counter``),
 the ratio of the medians, and how many QP steps called proxsuite (the rest: no damper, or the
-box projection meets every damper, ``EscapeQP.solve``).
+box projection meets every damper, or a recent active set is certified, ``EscapeQP.solve``).
+
+``--baseline DIR`` times an older mjca beside this one in the same run (``git archive COMMIT
+mjca | tar -x -C DIR``): a child process imports it, and its blocks alternate with this
+code's (this code's forces and qp blocks, then the baseline's), one process stepping at a time.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -59,70 +68,154 @@ def offset_at(case: str, t: float) -> float:
     return 0.02 + 0.12 * math.cos(2.0 * math.pi * t / 1.2)  # 0.18-0.42 m from the axes
 
 
-def run_case(robot, case: str, steps: int, block: int = 100) -> dict:
-    from mjca.control import ControlParams, Controller, HoldTask
+class CaseRun:
+    """One case's two controllers (forces, qp), stepped a block of each mode at a time."""
 
-    controllers = {m: Controller(robot, HoldTask(robot.end_effector(HOME)), ControlParams(avoidance=m))
-                   for m in ("forces", "qp")}
-    solves = [0]
-    qp = controllers["qp"]._qp
-    build = qp._qp
+    def __init__(self, robot, case: str, block: int = 100):
+        from mjca.control import ControlParams, Controller, HoldTask
 
-    def counted(m):  # proxsuite's QP object is fetched once per proxsuite solve
-        solves[0] += 1
-        return build(m)
+        self.robot, self.case, self.block = robot, case, block
+        self.controllers = {m: Controller(robot, HoldTask(robot.end_effector(HOME)), ControlParams(avoidance=m))
+                            for m in ("forces", "qp")}
+        self.solves = [0]
+        qp = self.controllers["qp"]._qp
+        build = qp._qp
 
-    qp._qp = counted
-    times = {m: [] for m in controllers}
-    states = {m: {} for m in controllers}
-    dampers, proxsuite_steps = [], 0
-    dt = 0.002
-    q = {m: HOME.copy() for m in controllers}
-    t = {m: 0.0 for m in controllers}
-    for ctl in controllers.values():
-        ctl.update(frame(robot, HOME, 0.0, offset_at(case, 0.0)), 0.0)
+        def counted(m):  # proxsuite's QP object is fetched once per proxsuite solve
+            self.solves[0] += 1
+            return build(m)
+
+        qp._qp = counted
+        self.times = {m: [] for m in self.controllers}
+        self.states = {m: {} for m in self.controllers}
+        self.dampers, self.proxsuite_steps = [], 0
+        self.q = {m: HOME.copy() for m in self.controllers}
+        self.t = {m: 0.0 for m in self.controllers}
+        for ctl in self.controllers.values():
+            ctl.update(frame(robot, HOME, 0.0, offset_at(case, 0.0)), 0.0)
+
+    def run_block(self, mode: str, timed: bool) -> None:
+        ctl, dt = self.controllers[mode], 0.002
+        for _ in range(self.block):
+            now = self.t[mode]
+            if now - ctl._frame_stamp >= 1.0 / 30.0 - 1e-9:
+                ctl.update(frame(self.robot, self.q[mode], now, offset_at(self.case, now)), now)
+            before = self.solves[0]
+            start = time.perf_counter()
+            cmd = ctl.step(now, self.q[mode])
+            elapsed = time.perf_counter() - start
+            if self.case == "wave":
+                self.q[mode] = self.q[mode] + cmd.qd * dt
+            if timed:
+                self.times[mode].append(elapsed)
+                self.states[mode][cmd.state] = self.states[mode].get(cmd.state, 0) + 1
+                if mode == "qp":
+                    self.dampers.append(int(cmd.dampers))
+                    self.proxsuite_steps += self.solves[0] > before
+            self.t[mode] += dt
+
+    def result(self) -> dict:
+        return {"times": self.times, "states": self.states, "dampers": self.dampers,
+                "proxsuite_steps": int(self.proxsuite_steps), "solves": self.solves[0]}
+
+
+def run_case(robot, case: str, steps: int, block: int = 100, baseline=None) -> tuple[dict, dict | None]:
+    """The case's result and, with a ``baseline`` worker (``Worker``), the baseline code's,
+    the two stepped in alternating blocks (this code's forces, qp, then the baseline's)."""
+    run = CaseRun(robot, case, block)
+    if baseline is not None:
+        baseline.send(f"case {case} {block}")
     for b in range(steps // block + 1):  # the first block of each is the warm-up
-        for mode, ctl in controllers.items():
-            for _ in range(block):
-                now = t[mode]
-                if now - ctl._frame_stamp >= 1.0 / 30.0 - 1e-9:
-                    ctl.update(frame(robot, q[mode], now, offset_at(case, now)), now)
-                before = solves[0]
-                start = time.perf_counter()
-                cmd = ctl.step(now, q[mode])
-                elapsed = time.perf_counter() - start
-                if case == "wave":
-                    q[mode] = q[mode] + cmd.qd * dt
-                if b:
-                    times[mode].append(elapsed)
-                    states[mode][cmd.state] = states[mode].get(cmd.state, 0) + 1
-                    if mode == "qp":
-                        dampers.append(cmd.dampers)
-                        proxsuite_steps += solves[0] > before
-                t[mode] += dt
-    return {"times": times, "states": states, "dampers": dampers, "proxsuite_steps": proxsuite_steps,
-            "solves": solves[0]}
+        for mode in run.controllers:
+            run.run_block(mode, timed=b > 0)
+        if baseline is not None:
+            baseline.send(f"block {int(b > 0)}")
+    return run.result(), (json.loads(baseline.send("result")) if baseline is not None else None)
+
+
+class Worker:
+    """The same benchmark in a child process that imports mjca from ``path`` (a folder holding
+    an older ``mjca`` package: ``git archive COMMIT mjca | tar -x -C path``): waits while this
+    process steps, steps when told, so that both see the same machine load in turn."""
+
+    def __init__(self, path: str):
+        env = dict(os.environ, PYTHONPATH=str(Path(path).resolve()))
+        self.proc = subprocess.Popen([sys.executable, __file__, "--worker"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, env=env, cwd=str(Path(path).resolve()))
+        where = self.send("where")
+        if not Path(where).resolve().is_relative_to(Path(path).resolve()):
+            raise SystemExit(f"the baseline imported mjca from {where}, not from {path}")
+
+    def send(self, line: str) -> str:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        return self.proc.stdout.readline().strip()
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+def worker() -> int:
+    """``Worker``'s child: one command a line on stdin, one answer a line on stdout."""
+    import mjca
+
+    robot = mjca.Robot.load("panda")
+    run = None
+    for line in sys.stdin:
+        words = line.split()
+        if words[0] == "where":
+            answer = mjca.__file__
+        elif words[0] == "case":
+            run, answer = CaseRun(robot, words[1], int(words[2])), "ok"
+        elif words[0] == "block":
+            for mode in run.controllers:
+                run.run_block(mode, timed=words[1] == "1")
+            answer = "ok"
+        else:
+            answer = json.dumps(run.result())
+        print(answer, flush=True)
+    return 0
+
+
+def row(label: str, r: dict) -> str:
+    f, p = np.array(r["times"]["forces"]) * 1e6, np.array(r["times"]["qp"]) * 1e6
+    d = r["dampers"]
+    seen = ", ".join(f"{k} {v}" for k, v in sorted(r["states"]["qp"].items()))
+    return (f"| {label} | {np.median(f):.1f} | {np.percentile(f, 95):.1f} | {np.median(p):.1f} | "
+            f"{np.percentile(p, 95):.1f} | {np.median(p) / np.median(f):.2f} | "
+            f"{r['proxsuite_steps']} of {len(p)} ({r['solves']} solves) | {np.median(d):.0f}, {max(d)} | {seen} |")
 
 
 def main(argv=None) -> int:
-    import mjca
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000, help="timed steps per mode and case")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated, of " + ", ".join(CASES))
+    ap.add_argument("--baseline", metavar="DIR", default=None,
+                    help="also time the mjca package in DIR (e.g. git archive COMMIT mjca | tar -x -C DIR), "
+                         "its blocks alternating with this code's")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker:
+        return worker()
+    import mjca
+
     robot = mjca.Robot.load("panda")
+    baseline = Worker(args.baseline) if args.baseline else None
     print("| case | forces median us | forces p95 | qp median us | qp p95 | qp / forces | qp steps with proxsuite | active dampers (median, max) | qp states |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
-    for case in args.cases.split(","):
-        r = run_case(robot, case, args.steps)
-        f, p = np.array(r["times"]["forces"]) * 1e6, np.array(r["times"]["qp"]) * 1e6
-        d = r["dampers"]
-        seen = ", ".join(f"{k} {v}" for k, v in sorted(r["states"]["qp"].items()))
-        print(f"| {case} | {np.median(f):.1f} | {np.percentile(f, 95):.1f} | {np.median(p):.1f} | "
-              f"{np.percentile(p, 95):.1f} | {np.median(p) / np.median(f):.2f} | "
-              f"{r['proxsuite_steps']} of {len(p)} ({r['solves']} solves) | {np.median(d):.0f}, {max(d)} | {seen} |",
-              flush=True)
+    try:
+        for case in args.cases.split(","):
+            r, before = run_case(robot, case, args.steps, baseline=baseline)
+            if before is not None:
+                print(row(f"{case} (baseline)", before), flush=True)
+            print(row(case, r), flush=True)
+            if before is not None:
+                ratio = np.median(before["times"]["qp"]) / np.median(r["times"]["qp"])
+                print(f"| {case}: qp median, baseline / this code | | | {ratio:.2f}x | | | | | |", flush=True)
+    finally:
+        if baseline is not None:
+            baseline.close()
     return 0
 
 

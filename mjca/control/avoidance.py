@@ -38,12 +38,21 @@ the slack's penalty makes it.
 
 Speed: most steps with active dampers need no solver. Without the dampers the QP is separable,
 its minimiser the box projection clip(qd_nom / (1 + eps), lo, hi) with s = 0; where that meets
-every damper it is the whole QP's minimiser too (``EscapeQP.solve``), and proxsuite is called
-only where a damper binds (811 of the 2797 QP calls of 2.5-3 s of walk, pincer, squeeze and
-above). proxsuite's dense solver then starts from its equality-constrained guess, as before:
+every damper it is the whole QP's minimiser too (``EscapeQP.solve``). Where a damper binds, a
+step's QP is mostly the last step's a little moved, with the same active set (which bounds hold
+with equality, which dampers bind, which spend slack): ``EscapeQP.solve`` solves the QP on each
+of the last few active sets it has seen (an equality-constrained QP: one small linear system,
+``mjca._control_kernels.certified_qp``) and keeps the first whose KKT conditions hold (every
+multiplier of the right sign, every constraint met, to rounding): the cost being strictly
+convex, that is the minimiser itself, not an approximation. proxsuite is called only where none
+holds (a new damper, one released, a joint reaching a bound): 72 of 1500 steps in the
+benchmark's ``inside`` case, where every step's dampers bind. Its answer's active set is the
+next guess. proxsuite's dense solver starts from its equality-constrained guess, as before:
 15-25 iterations of 10-30 us each on the project's machines. (Warm-starting it from the last
 step's result took 7 iterations but once reported "solved" 0.025 rad/s away from the optimum on
-recorded instances, so it is not used.)
+recorded instances, so it is not used.) The certified answers are the exact minimiser where
+proxsuite's are to its eps_abs of 1e-9: within 8.6e-10 rad/s of the previous code's on the
+recorded instances, and nearer than it to proxsuite run to 1e-13 on random ones.
 """
 
 from __future__ import annotations
@@ -59,6 +68,16 @@ __all__ = ["EscapeQP", "QPSolution", "damper_points", "separated_nearest", "velo
 
 #: m/s: a total slack above this means a damper could not be met.
 SLACK_TOLERANCE = 1e-4
+#: How many recent active sets ``EscapeQP.solve`` tries (per damper count) before proxsuite.
+GUESSES = 4
+#: The KKT certificate's tolerances: rad/s and m/s on the bounds and dampers not imposed
+#: (rounding in a qd - b is about 1e-15), and on the multipliers (up to w1 = 1e4: rounding
+#: about 1e-12). A condition missed by this much moves the minimiser about as far, below
+#: proxsuite's own eps_abs of 1e-9.
+CERTIFY_PRIMAL, CERTIFY_DUAL = 1e-12, 1e-10
+#: rad/s, m/s: how near a bound or a damper's equality proxsuite's answer (to eps_abs) counts
+#: as at it, for the next guess (a wrong guess only fails its certificate).
+ACTIVE_DELTA = 1e-7
 
 
 def damper_points(
@@ -175,6 +194,9 @@ class EscapeQP:
         self.eps_abs = float(eps_abs)
         self._qps: dict[int, object] = {}
         self._matrices: dict[int, tuple] = {}
+        # per damper count m: the last GUESSES distinct active sets proxsuite's (or a certified)
+        # answer had, most recent first ((GUESSES, n_q + m) codes, how many are filled)
+        self._guesses: dict[int, tuple[np.ndarray, list]] = {}
 
     def _qp(self, m: int):
         qp = self._qps.get(m)
@@ -207,9 +229,28 @@ class EscapeQP:
         if b.shape != (m,) or qd_nom.shape != (nq,) or lo.shape != (nq,) or hi.shape != (nq,):
             raise ValueError(f"solve needs qd_nom, lo, hi of shape ({nq},) and b of shape ({m},) for a of shape "
                              f"{a.shape}, got {qd_nom.shape}, {lo.shape}, {hi.shape} and {b.shape}")
-        nominal, met = self._kernels.box_projection(qd_nom, a, b, lo, hi, self.regularisation)
-        if met:  # no damper binds (or none at all): the box projection is the QP's answer
-            return QPSolution(nominal, np.zeros(m), True)
+        return self._solve(qd_nom, a, b, lo, hi)
+
+    def _solve(self, qd_nom: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
+        """``solve`` of float64, C-contiguous arrays of the right shapes (the controller's).
+
+        Before proxsuite (``mjca._control_kernels.qp_shortcut``): the box projection (its
+        proof above), then the last ``GUESSES`` active sets of the answers for m dampers, each
+        solved exactly on its active set and kept where the KKT conditions hold (the cost is
+        strictly convex: then it is the one minimiser, to ``CERTIFY_PRIMAL`` and
+        ``CERTIFY_DUAL``). A step's dampers move little from the last step's, so its active set
+        mostly stays; proxsuite is called only where none holds."""
+        nq, m = self.nq, b.shape[0]
+        codes, filled = self._guesses.get(m) or self._new_guesses(m)
+        qd, slack, row = self._kernels.qp_shortcut(qd_nom, a, b, lo, hi, self.regularisation, self.slack_linear,
+                                                   self.slack_quadratic, codes, filled[0], CERTIFY_PRIMAL,
+                                                   CERTIFY_DUAL)
+        if row == -2:  # no damper binds (or none at all): the box projection is the QP's answer
+            return QPSolution(qd, slack, True)
+        if row >= 0:  # a recent active set's KKT conditions hold: the QP's minimiser
+            if row:
+                codes[[0, row]] = codes[[row, 0]]
+            return QPSolution(qd, slack, True)
         hessian, c, upper, box_lo, box_hi, gradient = self._arrays(m)
         gradient[:nq] = -qd_nom
         c[:, :nq] = a
@@ -224,7 +265,24 @@ class EscapeQP:
         qd = np.clip(x[:nq], lo, hi)  # the box to the last bit (the solver meets it to eps_abs)
         # the slack the command really needs: each damper's shortfall at the qd that is sent
         slack = np.maximum(b - a @ qd, 0.0)
+        if ok:  # its active set: the next steps' first guess
+            self._remember(codes, filled, self._kernels.active_set(qd, a, b, lo, hi, ACTIVE_DELTA))
         return QPSolution(qd, slack, ok)
+
+    def _new_guesses(self, m: int):
+        guesses = (np.zeros((GUESSES, self.nq + m), dtype=np.int64), [0])
+        self._guesses[m] = guesses
+        return guesses
+
+    @staticmethod
+    def _remember(codes: np.ndarray, filled: list, code: np.ndarray) -> None:
+        """Put active set ``code`` first among the guesses (once: a repeat moves up)."""
+        n = filled[0]
+        same = np.flatnonzero((codes[:n] == code).all(axis=1))
+        last = same[0] if len(same) else min(n, len(codes) - 1)
+        codes[1:last + 1] = codes[:last].copy()
+        codes[0] = code
+        filled[0] = max(n, last + 1)
 
     def _arrays(self, m: int):
         """The QP's matrices for m dampers, built once (the parts that change are overwritten):

@@ -139,6 +139,7 @@ class Controller(QPEscape, ProtectiveStop):
         self._lookahead: tuple[float | None, np.ndarray | None] = (None, None)  # (frame stamp, direction)
         self._lookahead_jacobian = np.zeros((3, nq))  # its worst damper point's Jacobian
         self._no_forces = np.zeros((self._n_joints, 3))
+        self._init_escape()
         # speed and separation monitoring (SPEC 10.6)
         self._monitor = SeparationMonitor(params, self.limits.acceleration, robot.radii,
                                           _number("voxel_size", voxel_size, nonnegative=True),
