@@ -15,10 +15,9 @@ from numba import njit
 from ._kernels import _payload_closest, _payload_sd
 
 __all__ = [
-    "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows", "payload_damper_rows",
-    "velocity_box", "box_projection", "certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows",
-    "qp_shortcut", "GAINS",
-    "BOUNDS",
+    "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
+    "payload_damper_rows", "velocity_box", "box_projection", "certified_qp", "active_set", "escape_dampers",
+    "floor_rows", "pincer", "escape_rows", "qp_shortcut", "GAINS", "BOUNDS",
 ]
 
 # The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).

@@ -170,6 +170,13 @@ class Controller(QPEscape, ProtectiveStop):
             kernels.velocity_box(q, np.zeros(nq), self._bounds[0], self._bounds[1], self._bounds[2], self._bounds[3],
                                  0.1, 0.1, self.params.dt)
             self._qp.solve(np.zeros(nq), np.ones((1, nq)), np.ones(1), -np.ones(nq), np.ones(nq))
+            margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
+                self._escape_numbers)
+            kernels.escape_rows(  # the escape's geometry (``QPEscape._escape``), on no damper point
+                q, np.zeros(nq), self._bounds, self._unbounded, margin, hold, self.params.dt, np.empty((0, 3)),
+                np.empty(0, dtype=np.int64), skeleton, jacobians, self._radii, *self._no_payload_rows, np.empty(0),
+                0.0, influence, stop, band, gain, rate, floor, self._floor_radius, height, f_influence, f_stop, f_band,
+            )
             if robot.payloads:
                 payload_damper_rows(robot, q, jac_world, skeleton[-1:].copy(), np.zeros(1, dtype=np.int64))
 
