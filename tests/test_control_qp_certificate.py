@@ -3,7 +3,7 @@ SPEC 10.5): ``EscapeQP.solve``'s active-set certificate (a recent answer's activ
 exactly and kept where the KKT conditions hold) against the QP solved the way it was (the box
 projection or proxsuite, a fresh ``EscapeQP`` each time) and against scipy's SLSQP, on the
 recorded instances of ``tests/data/qp_instances.npz`` and on random ones; the compiled escape
-bookkeeping (``mjca._control_kernels.escape_rows``) against a numpy restatement of the
+bookkeeping (``mjca._escape_kernels.escape_rows``) against a numpy restatement of the
 controller's code before it."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from test_control_qp import _cost, _slsqp
 from test_control_qp_speedups import _recorded
 
-from mjca import _control_kernels as kernels
+from mjca import _control_kernels, _escape_kernels as kernels
 from mjca.control.avoidance import EscapeQP, velocity_box
 from mjca.control.qp_escape import ESCAPE_RATE
 
@@ -133,7 +133,7 @@ def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, ske
     rows = rows[rows >= 1]
     a_floor = jacobians[rows, 2, :]
     b_floor = -gain * (d[rows] - floor_stop) / (floor_influence - floor_stop)
-    a, geometric = kernels.damper_rows(points, segments, skeleton, jacobians, radii)
+    a, geometric = _control_kernels.damper_rows(points, segments, skeleton, jacobians, radii)
     speed = np.zeros(len(segments))
     if len(speeds):
         v = speeds[segments]

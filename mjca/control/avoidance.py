@@ -42,7 +42,7 @@ every damper it is the whole QP's minimiser too (``EscapeQP.solve``). Where a da
 step's QP is mostly the last step's a little moved, with the same active set (which bounds hold
 with equality, which dampers bind, which spend slack): ``EscapeQP.solve`` solves the QP on each
 of the last few active sets it has seen (an equality-constrained QP: one small linear system,
-``mjca._control_kernels.certified_qp``) and keeps the first whose KKT conditions hold (every
+``mjca._escape_kernels.certified_qp``) and keeps the first whose KKT conditions hold (every
 multiplier of the right sign, every constraint met, to rounding): the cost being strictly
 convex, that is the minimiser itself, not an approximation. proxsuite is called only where none
 holds (a new damper, one released, a joint reaching a bound): 72 of 1500 steps in the
@@ -183,10 +183,10 @@ class EscapeQP:
                  slack_quadratic: float = 1e2, eps_abs: float = 1e-9):
         import proxsuite  # the QP's solver; imported here so that the forces mode needs none
 
-        from .. import _control_kernels  # numba, loaded with the first Controller
+        from .. import _escape_kernels  # numba, loaded with the first Controller
 
         self._proxsuite = proxsuite
-        self._kernels = _control_kernels
+        self._kernels = _escape_kernels
         self.nq = int(nq)
         self.regularisation = float(regularisation)
         self.slack_linear = float(slack_linear)
@@ -234,7 +234,7 @@ class EscapeQP:
     def _solve(self, qd_nom: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
         """``solve`` of float64, C-contiguous arrays of the right shapes (the controller's).
 
-        Before proxsuite (``mjca._control_kernels.qp_shortcut``): the box projection (its
+        Before proxsuite (``mjca._escape_kernels.qp_shortcut``): the box projection (its
         proof above), then the last ``GUESSES`` active sets of the answers for m dampers, each
         solved exactly on its active set and kept where the KKT conditions hold (the cost is
         strictly convex: then it is the one minimiser, to ``CERTIFY_PRIMAL`` and

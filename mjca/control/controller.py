@@ -91,9 +91,10 @@ class Controller(QPEscape, ProtectiveStop):
         self.task = task
         self.params = params
         nq = robot.nq
-        from .. import _control_kernels  # numba: loaded (or compiled, once) with the first Controller
+        from .. import _control_kernels, _escape_kernels  # numba: loaded (or compiled, once) with the first Controller
 
         self._kernels = _control_kernels
+        self._escape_kernels = _escape_kernels
         self.limits = joint_limits(robot, params)
         self._filter = SavitzkyGolay(params.savgol_window, params.savgol_order, nq)
         limits = self.limits
@@ -172,7 +173,7 @@ class Controller(QPEscape, ProtectiveStop):
             self._qp.solve(np.zeros(nq), np.ones((1, nq)), np.ones(1), -np.ones(nq), np.ones(nq))
             margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
                 self._escape_numbers)
-            kernels.escape_rows(  # the escape's geometry (``QPEscape._escape``), on no damper point
+            self._escape_kernels.escape_rows(  # the escape's geometry (``QPEscape._escape``), no damper point
                 q, np.zeros(nq), self._bounds, self._unbounded, margin, hold, self.params.dt, np.empty((0, 3)),
                 np.empty(0, dtype=np.int64), skeleton, jacobians, self._radii, *self._no_payload_rows, np.empty(0),
                 0.0, influence, stop, band, gain, rate, floor, self._floor_radius, height, f_influence, f_stop, f_band,

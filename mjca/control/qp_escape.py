@@ -57,7 +57,7 @@ class QPEscape:
         skeleton's rows, with the approach speed of the segment that ends at the payload's
         skeleton joint. The step's geometry (the velocity boxes, the damper rows, their ageing,
         the active set, the floor's rows, the pincer test) is one compiled call
-        (``mjca._control_kernels.escape_rows``; each part held to numpy by the tests)."""
+        (``mjca._escape_kernels.escape_rows``; each part held to numpy by the tests)."""
         p, robot = self.params, self.robot
         margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
             self._escape_numbers)
@@ -75,7 +75,7 @@ class QPEscape:
         # a damper of a point on the skeleton's axis has no direction to escape in (a zero row):
         # the self-filter keeps none there; one that slipped through constrains nothing. Each
         # obstacle moved on since the frame at its segment's approach speed
-        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed = self._kernels.escape_rows(
+        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed = self._escape_kernels.escape_rows(
             q, qd_previous, self._bounds, self._unbounded, margin, hold, h, self._damper_points,
             self._damper_segments, skeleton, jacobians, self._radii, extra[0], extra[1], extra[2], speeds,
             max(t - self._frame_stamp, 0.0), influence, stop, band, gain, rate, floor, self._floor_radius, height,

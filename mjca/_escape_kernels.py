@@ -1,0 +1,374 @@
+"""Compiled pieces of the QP escape's step (SPEC 10.5; numba, cached on disk like
+``mjca._control_kernels``, whose ``velocity_box``, ``damper_rows`` and ``box_projection`` they
+build on): ``EscapeQP.solve``'s active-set certificate (``certified_qp``, ``active_set``,
+``qp_shortcut``) and the controller's escape geometry in one call (``escape_rows``, of
+``escape_dampers``, ``floor_rows`` and ``pincer``). Each equals a numpy expression of
+``mjca.control`` (the tests hold them together).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._control_kernels import box_projection, damper_rows, velocity_box
+
+__all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut"]
+
+
+@njit(cache=True, nogil=True)
+def _solve_pivoted(mat, rhs):
+    """x with mat x = rhs, (k, k) by Gaussian elimination with partial pivoting (mat, rhs are
+    overwritten); (x, False) where a pivot is below 1e-12 of the largest entry (singular)."""
+    k = mat.shape[0]
+    scale = 0.0
+    for i in range(k):
+        for j in range(k):
+            scale = max(scale, abs(mat[i, j]))
+    x = np.empty(k)
+    if k == 0:
+        return x, True
+    for c in range(k):
+        p = c
+        for r in range(c + 1, k):
+            if abs(mat[r, c]) > abs(mat[p, c]):
+                p = r
+        if not abs(mat[p, c]) > 1e-12 * scale:
+            return x, False
+        if p != c:
+            for j in range(k):
+                mat[c, j], mat[p, j] = mat[p, j], mat[c, j]
+            rhs[c], rhs[p] = rhs[p], rhs[c]
+        for r in range(c + 1, k):
+            f = mat[r, c] / mat[c, c]
+            if f != 0.0:
+                for j in range(c, k):
+                    mat[r, j] -= f * mat[c, j]
+                rhs[r] -= f * rhs[c]
+    for i in range(k - 1, -1, -1):
+        s = rhs[i]
+        for j in range(i + 1, k):
+            s -= mat[i, j] * x[j]
+        x[i] = s / mat[i, i]
+    return x, True
+
+
+@njit(cache=True, nogil=True)
+def _certify(qd_nom, a, b, lo, hi, eps, w1, w2, code, tol, tol_dual):
+    """The dampers' QP (``mjca.control.avoidance``) solved on one guessed active set, and
+    whether its KKT conditions hold: (qd (n,), ok).
+
+    ``code`` (n + m,) int64: per joint -1 at lo, +1 at hi, 0 free; per damper 0 inactive (its
+    multiplier and slack 0), 1 met with equality and no slack (multiplier in [0, w1]), 2 with
+    slack (s_j = b_j - a_j qd > 0, multiplier w1 + w2 s_j). The stationarity of the free joints
+    and the equalities of the code-1 dampers are solved exactly; ``ok`` where every condition
+    the guess did not impose holds: to ``tol`` (m/s, rad/s) free joints within [lo, hi],
+    code-2 slacks >= 0 and code-0 dampers met; to ``tol_dual`` the bounds' multipliers >= 0
+    and code-1 multipliers in [0, w1].
+    The cost being strictly convex, a qd that meets them is the QP's one minimiser."""
+    n = qd_nom.shape[0]
+    m = b.shape[0]
+    qd = np.empty(n)
+    free = np.empty(n, dtype=np.int64)
+    nf = 0
+    for i in range(n):
+        if code[i] < 0:
+            qd[i] = lo[i]
+        elif code[i] > 0:
+            qd[i] = hi[i]
+        else:
+            qd[i] = 0.0
+            free[nf] = i
+            nf += 1
+    tight = np.empty(m, dtype=np.int64)
+    nt = 0
+    for j in range(m):
+        if code[n + j] == 1:
+            tight[nt] = j
+            nt += 1
+    k = nf + nt
+    mat = np.zeros((k, k))
+    rhs = np.zeros(k)
+    # stationarity of free joint i: (1 + eps) qd_i + w2 sum_{slack j} a_ji a_j qd - sum_{tight j} a_ji lam_j
+    #                               = qd_nom_i + sum_{slack j} a_ji (w1 + w2 b_j)
+    for r in range(nf):
+        i = free[r]
+        mat[r, r] = 1.0 + eps
+        rhs[r] = qd_nom[i]
+        for j in range(m):
+            if code[n + j] == 2:
+                fixed = 0.0
+                for c in range(n):
+                    if code[c] != 0:
+                        fixed += a[j, c] * qd[c]
+                rhs[r] += a[j, i] * (w1 + w2 * b[j] - w2 * fixed)
+                for c2 in range(nf):
+                    mat[r, c2] += w2 * a[j, i] * a[j, free[c2]]
+        for t in range(nt):
+            mat[r, nf + t] = -a[tight[t], i]
+    for t in range(nt):  # a_j qd = b_j
+        j = tight[t]
+        rhs[nf + t] = b[j]
+        for c in range(n):
+            if code[c] != 0:
+                rhs[nf + t] -= a[j, c] * qd[c]
+        for c2 in range(nf):
+            mat[nf + t, c2] = a[j, free[c2]]
+    x, solved = _solve_pivoted(mat, rhs)
+    if not solved:
+        return qd, False
+    for r in range(nf):
+        qd[free[r]] = x[r]
+    lam = np.zeros(m)
+    for t in range(nt):
+        lam[tight[t]] = x[nf + t]
+    for j in range(m):
+        s = 0.0
+        for c in range(n):
+            s += a[j, c] * qd[c]
+        c = code[n + j]
+        if c == 0:
+            if not s - b[j] >= -tol:
+                return qd, False
+        elif c == 1:
+            if not (lam[j] >= -tol_dual and lam[j] <= w1 + tol_dual):
+                return qd, False
+        else:
+            slack = b[j] - s
+            if not slack >= -tol:
+                return qd, False
+            lam[j] = w1 + w2 * slack
+    for i in range(n):
+        if not math.isfinite(qd[i]):
+            return qd, False
+        if code[i] == 0:
+            if not (qd[i] >= lo[i] - tol and qd[i] <= hi[i] + tol):
+                return qd, False
+        else:
+            g = (1.0 + eps) * qd[i] - qd_nom[i]
+            for j in range(m):
+                g -= a[j, i] * lam[j]
+            # at lo the bound pushes up (g >= 0), at hi down (g <= 0); a bound lo = hi holds either way
+            if lo[i] < hi[i] and not (g * code[i] <= tol_dual):
+                return qd, False
+    return qd, True
+
+
+@njit(cache=True, nogil=True)
+def certified_qp(qd_nom, a, b, lo, hi, eps, w1, w2, codes, count, tol, tol_dual):
+    """The first of ``count`` guessed active sets (rows of (K, n + m) ``codes``, ``_certify``'s
+    encoding) whose KKT conditions hold: (qd (n,) clipped to [lo, hi], its row), or row -1."""
+    for r in range(count):
+        qd, ok = _certify(qd_nom, a, b, lo, hi, eps, w1, w2, codes[r], tol, tol_dual)
+        if ok:
+            for i in range(qd.shape[0]):
+                qd[i] = min(max(qd[i], lo[i]), hi[i])
+            return qd, r
+    return np.zeros(qd_nom.shape[0]), -1
+
+
+@njit(cache=True, nogil=True)
+def active_set(qd, a, b, lo, hi, delta):
+    """The active set of a QP solution qd (n,) (``_certify``'s (n + m,) encoding): joints within
+    ``delta`` of a bound at it, dampers with more slack than ``delta`` code 2, met within
+    ``delta`` code 1, else 0."""
+    n = qd.shape[0]
+    m = b.shape[0]
+    code = np.zeros(n + m, dtype=np.int64)
+    for i in range(n):
+        if qd[i] <= lo[i] + delta:
+            code[i] = -1
+        elif qd[i] >= hi[i] - delta:
+            code[i] = 1
+    for j in range(m):
+        s = 0.0
+        for c in range(n):
+            s += a[j, c] * qd[c]
+        if b[j] - s > delta:
+            code[n + j] = 2
+        elif abs(s - b[j]) <= delta:
+            code[n + j] = 1
+    return code
+
+
+@njit(cache=True, nogil=True)
+def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, gain, escape_rate,
+                   a_floor, b_floor, b_floor_still):
+    """The QP escape's active velocity dampers at this step (``mjca.control.avoidance``'s
+    module docstring; ``Controller._escape``), the floor's after the obstacles'.
+
+    Args:
+        a: (m, nq) the dampers' rows, m/rad; geometric: (m,) their distances, m; segments:
+            (m,) the segment of each (``damper_rows``, payloads' rows stacked after).
+        speeds: (n,) each segment's approach speed, m/s (NaN: none), or (0,): not counted.
+        age: t - t_frame, s (>= 0). influence, stop, band = influence - stop: d_i, d_s, m;
+            gain: xi, m/s; escape_rate: the still world's pace (``qp_escape.ESCAPE_RATE``), m/s.
+        a_floor, b_floor, b_floor_still: the floor's rows (``floor_rows``).
+
+    A damper is active where d_j = geometric_j - max(0, v_k) age < d_i and its row is not zero
+    (sum |a_j| > 1e-9). Returns (a (r, nq), b (r,) = max(0, v_k) - xi (d_j - d_s) / band,
+    b_still (r,) = min(-xi (geometric_j - d_s) / band, escape_rate), active (c,) the active
+    dampers' indices), r = c + the floor's rows.
+    """
+    m, nq = a.shape
+    nf = b_floor.shape[0]
+    use_speed = speeds.shape[0] > 0
+    keep = np.empty(m, dtype=np.int64)
+    speed = np.empty(m)
+    distance = np.empty(m)
+    c = 0
+    for j in range(m):
+        v = 0.0
+        if use_speed:
+            v = speeds[segments[j]]
+            v = max(v, 0.0) if math.isfinite(v) else 0.0
+        d = geometric[j] - v * age
+        row = 0.0
+        for i in range(nq):
+            row += abs(a[j, i])
+        if d < influence and row > 1e-9:
+            keep[c] = j
+            speed[c] = v
+            distance[c] = d
+            c += 1
+    out_a = np.empty((c + nf, nq))
+    b = np.empty(c + nf)
+    b_still = np.empty(c + nf)
+    for r in range(c):
+        j = keep[r]
+        out_a[r] = a[j]
+        b[r] = speed[r] - gain * (distance[r] - stop) / band
+        b_still[r] = min(-gain * (geometric[j] - stop) / band, escape_rate)
+    for r in range(nf):
+        out_a[c + r] = a_floor[r]
+        b[c + r] = b_floor[r]
+        b_still[c + r] = b_floor_still[r]
+    return out_a, b, b_still, keep[:c].copy()
+
+
+@njit(cache=True, nogil=True)
+def floor_rows(skeleton, jacobians, bottom_radius, floor_height, influence, stop, band, gain, escape_rate):
+    """The floor's velocity dampers (``ControlParams.floor_height``; ``Controller._escape``):
+    for each skeleton point k >= 1 with d_k = z_k - r_k - floor_height < ``influence`` (r_k:
+    (n+1,) ``bottom_radius``, the larger radius of the segments meeting at k), the row J_k's z
+    row, b = -xi (d_k - stop) / band and min(b, escape_rate). Returns (a (m, nq), b, b_still)."""
+    nq = jacobians.shape[2]
+    rows = np.empty(skeleton.shape[0], dtype=np.int64)
+    d = np.empty(skeleton.shape[0])
+    m = 0
+    for k in range(1, skeleton.shape[0]):
+        dk = skeleton[k, 2] - bottom_radius[k] - floor_height
+        if dk < influence:
+            rows[m] = k
+            d[m] = dk
+            m += 1
+    a = np.empty((m, nq))
+    b = np.empty(m)
+    b_still = np.empty(m)
+    for r in range(m):
+        a[r] = jacobians[rows[r], 2]
+        b[r] = -gain * (d[r] - stop) / band
+        b_still[r] = min(b[r], escape_rate)
+    return a, b, b_still
+
+
+@njit(cache=True, nogil=True)
+def pincer(points, segments, skeleton):
+    """Whether two (m, 3) damper ``points`` of one segment (``segments`` (m,)) lie on opposite
+    sides of it on (n+1, 3) ``skeleton``: the normals from each to its nearest axis point have
+    a negative dot product: the first-order escape from one is into the other."""
+    m = points.shape[0]
+    normals = np.empty((m, 3))
+    for j in range(m):
+        k = segments[j]
+        sx, sy, sz = skeleton[k, 0], skeleton[k, 1], skeleton[k, 2]
+        ex, ey, ez = skeleton[k + 1, 0] - sx, skeleton[k + 1, 1] - sy, skeleton[k + 1, 2] - sz
+        length2 = max(ex * ex + ey * ey + ez * ez, 1e-12)
+        sigma = ((points[j, 0] - sx) * ex + (points[j, 1] - sy) * ey + (points[j, 2] - sz) * ez) / length2
+        sigma = min(max(sigma, 0.0), 1.0)
+        nx = sx + sigma * ex - points[j, 0]
+        ny = sy + sigma * ey - points[j, 1]
+        nz = sz + sigma * ez - points[j, 2]
+        norm = max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+        normals[j, 0], normals[j, 1], normals[j, 2] = nx / norm, ny / norm, nz / norm
+    for j in range(m):
+        for l in range(j + 1, m):
+            if segments[l] == segments[j]:
+                dot = normals[j, 0] * normals[l, 0] + normals[j, 1] * normals[l, 1] + normals[j, 2] * normals[l, 2]
+                if dot < 0.0:
+                    return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points, segments, skeleton, jacobians,
+                radii, extra_a, extra_distance, extra_segments, speeds, age, influence, stop, band, gain,
+                escape_rate, floor_on, bottom_radius, floor_height, floor_influence, floor_stop, floor_band):
+    """A QP step's geometry in one call (``Controller._escape``): the velocity box, the still
+    world's box, the active dampers and the pincer test, each as its own kernel above.
+
+    Args:
+        q, qd_previous: (nq,) rad, rad/s. bounds: (5, nq) ``control_core``'s bounds (``BOUNDS``);
+            unbounded: (nq,) inf (the still world's acceleration); margin rad, hold_time, h s.
+        points, segments: (m, 3) the held damper points and (m,) their segments; skeleton,
+            jacobians, radii: this step's (``damper_rows``). extra_a, extra_distance,
+            extra_segments: rows stacked after (the payloads': (p, nq), (p,), (p,)).
+        speeds, age, influence, stop, band, gain, escape_rate: ``escape_dampers``'.
+        floor_on: whether the floor has dampers; bottom_radius, floor_height, floor_influence,
+            floor_stop, floor_band: ``floor_rows``' (the gain is ``gain``).
+
+    Returns (lo, hi, lo_still, hi_still (nq,) rad/s; a (r, nq), b (r,), b_still (r,), active
+    (c,) of ``escape_dampers``; the floor's row count; the pincer test of ``points``).
+    """
+    lo, hi = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold_time, h)
+    lo_still, hi_still = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], unbounded, margin,
+                                      hold_time, h)
+    nq = q.shape[0]
+    if floor_on:
+        a_floor, b_floor, b_floor_still = floor_rows(skeleton, jacobians, bottom_radius, floor_height,
+                                                     floor_influence, floor_stop, floor_band, gain, escape_rate)
+    else:
+        a_floor, b_floor, b_floor_still = np.empty((0, nq)), np.empty(0), np.empty(0)
+    a, geometric = damper_rows(points, segments, skeleton, jacobians, radii)
+    m, p = a.shape[0], extra_a.shape[0]
+    if p:
+        a_all = np.empty((m + p, nq))
+        geometric_all = np.empty(m + p)
+        segments_all = np.empty(m + p, dtype=np.int64)
+        a_all[:m] = a
+        a_all[m:] = extra_a
+        geometric_all[:m] = geometric
+        geometric_all[m:] = extra_distance
+        segments_all[:m] = segments
+        segments_all[m:] = extra_segments
+        a, geometric, segments_used = a_all, geometric_all, segments_all
+    else:
+        segments_used = segments
+    a, b, b_still, active = escape_dampers(a, geometric, segments_used, speeds, age, influence, stop, band, gain,
+                                           escape_rate, a_floor, b_floor, b_floor_still)
+    squeezed = m >= 2 and pincer(points, segments, skeleton)
+    return lo, hi, lo_still, hi_still, a, b, b_still, active, b_floor.shape[0], squeezed
+
+
+@njit(cache=True, nogil=True)
+def qp_shortcut(qd_nom, a, b, lo, hi, eps, w1, w2, codes, count, tol, tol_dual):
+    """``EscapeQP.solve`` before proxsuite: (qd (n,), slack (m,) = max(b - a qd, 0), how):
+    how -2 where the box projection meets every damper (``box_projection``; slack 0), the row
+    of ``codes`` whose active set is certified (``certified_qp``), or -1: neither (proxsuite)."""
+    nominal, met = box_projection(qd_nom, a, b, lo, hi, eps)
+    m = b.shape[0]
+    if met:
+        return nominal, np.zeros(m), -2
+    if count == 0:
+        return nominal, np.zeros(m), -1
+    qd, row = certified_qp(qd_nom, a, b, lo, hi, eps, w1, w2, codes, count, tol, tol_dual)
+    slack = np.zeros(m)
+    if row >= 0:
+        for j in range(m):
+            s = 0.0
+            for i in range(qd.shape[0]):
+                s += a[j, i] * qd[i]
+            slack[j] = max(b[j] - s, 0.0)
+    return qd, slack, row
