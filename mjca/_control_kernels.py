@@ -2,7 +2,8 @@
 
 Each equals a numpy expression of ``mjca.control`` (tests hold them together); compiled, a
 step's small-matrix work costs about a microsecond apiece instead of numpy's per-call
-overhead of several.
+overhead of several. The QP escape's own (its certificate and its step's geometry) are in
+``mjca._escape_kernels``.
 """
 
 from __future__ import annotations
@@ -15,9 +16,8 @@ from numba import njit
 from ._kernels import _payload_closest, _payload_sd
 
 __all__ = [
-    "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows", "payload_damper_rows",
-    "velocity_box", "box_projection", "GAINS",
-    "BOUNDS",
+    "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
+    "payload_damper_rows", "velocity_box", "box_projection", "GAINS", "BOUNDS",
 ]
 
 # The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).
@@ -354,3 +354,4 @@ def box_projection(qd_nom, a, b, lo, hi, regularisation):
         if not s >= b[j]:  # a NaN fails too: proxsuite then decides
             return nominal, False
     return nominal, True
+

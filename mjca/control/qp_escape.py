@@ -1,0 +1,175 @@
+"""The QP escape's step of ``Controller`` (``ControlParams.avoidance = "qp"``, SPEC 10.5).
+
+At every control step the held frame's damper points (``escape.obstacle_damper_points``, the
+payloads' ``payload_dampers``) become velocity dampers on the current skeleton, aged by each
+segment's approach speed (SPEC 10.4), the floor's dampers join them, and ``avoidance.EscapeQP``
+turns the task's nominal command into the command sent. Where the dampers need slack, a
+still-world solve tells whether any escape exists; in a pincer, the look-ahead
+(``escape.lookahead_escape``) steers the QP out past the obstacles' edges.
+
+``QPEscape`` is a part of ``mjca.control.controller.Controller`` (a base class holding these
+methods; they read the controller's state).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .approach import segment_distances
+from .avoidance import SLACK_TOLERANCE
+from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
+from .payload_dampers import payload_damper_rows
+
+__all__ = ["ESCAPE_RATE", "QPEscape"]
+
+#: m/s: the pace at which an escape must recede from each damper that asks it to, in the
+#: still-world test of "no escape" (ten times the slack that counts as a damper met).
+ESCAPE_RATE = 10 * SLACK_TOLERANCE
+
+
+class QPEscape:
+    """``Controller``'s QP escape (see the module docstring)."""
+
+    def _init_escape(self) -> None:
+        """The escape's fixed arrays and numbers (built once: a step only reads them)."""
+        p, radii, nq = self.params, self._radii, self.robot.nq
+        # each skeleton point's capsule bottom: the larger radius of the segments meeting there
+        self._floor_radius = np.ascontiguousarray(
+            np.maximum(np.concatenate([radii[:1], radii]), np.concatenate([radii, radii[-1:]])))
+        self._no_floor = (np.empty((0, nq)), np.empty(0), np.empty(0))
+        self._no_payload_rows = (np.empty((0, nq)), np.empty(0), np.empty(0, dtype=np.int64))
+        self._no_speeds = np.empty(0)
+        self._unbounded = np.full(nq, np.inf)  # the still world's box: no acceleration bound
+        self._lookahead_pending = None  # (stamp, the inputs of its first pincer step) until needed
+        floor = p.floor_height is not None
+        # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
+        # ESCAPE_RATE, the floor's on, height, d_i, d_s, d_i - d_s
+        self._escape_numbers = (
+            float(p.position_margin), float(p.watchdog_timeout), float(p.influence_distance),
+            float(p.stop_distance), float(p.influence_distance - p.stop_distance), float(p.damper_gain),
+            ESCAPE_RATE, floor, float(p.floor_height) if floor else 0.0, float(p.floor_influence_distance),
+            float(p.floor_stop_distance), float(p.floor_influence_distance - p.floor_stop_distance),
+        )
+
+    def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, jac_world=None):
+        """The QP escape (``mjca.control.avoidance``): (qd, active dampers, slack), or the
+        reason to stop. The carried payloads' dampers (``payload_dampers``) join the
+        skeleton's rows, with the approach speed of the segment that ends at the payload's
+        skeleton joint. The step's geometry (the velocity boxes, the damper rows, their ageing,
+        the active set, the floor's rows, the pincer test) is one compiled call
+        (``mjca._escape_kernels.escape_rows``; each part held to numpy by the tests)."""
+        p, robot = self.params, self.robot
+        margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
+            self._escape_numbers)
+        points, segments = self._damper_points, self._damper_segments
+        payload_rows = len(self._payload_owners) > 0 and jac_world is not None
+        extra = self._no_payload_rows
+        if payload_rows:
+            a_p, d_p = payload_damper_rows(robot, q, jac_world, self._payload_points, self._payload_owners)
+            extra = (a_p, d_p, np.maximum(robot.payload_joints[self._payload_owners] - 1, 0).astype(np.int64))
+            points = np.vstack([points, self._payload_points])
+            segments = np.concatenate([segments, extra[2]])
+        speeds = self._no_speeds
+        if p.approach_prediction and self.approach is not None:
+            speeds = np.ascontiguousarray(self.approach.speeds, dtype=np.float64)
+        # a damper of a point on the skeleton's axis has no direction to escape in (a zero row):
+        # the self-filter keeps none there; one that slipped through constrains nothing. Each
+        # obstacle moved on since the frame at its segment's approach speed
+        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed = self._escape_kernels.escape_rows(
+            q, qd_previous, self._bounds, self._unbounded, margin, hold, h, self._damper_points,
+            self._damper_segments, skeleton, jacobians, self._radii, extra[0], extra[1], extra[2], speeds,
+            max(t - self._frame_stamp, 0.0), influence, stop, band, gain, rate, floor, self._floor_radius, height,
+            f_influence, f_stop, f_band,
+        )
+        n_obstacle = len(active)
+        if n_obstacle == 0:
+            if n_floor == 0:
+                return np.clip(qd_nom, lo, hi), 0, 0.0
+            return self._floor_only(qd_nom, a, b, lo, hi)  # the floor's rows alone
+        solve = self._qp._solve  # the kernel's arrays: float64, contiguous, of the right shapes
+        solution = solve(qd_nom, a, b, lo, hi)
+        if not solution.ok:
+            return "the escape QP found no solution"
+        slack = solution.slack_total
+        no_escape = None  # the slack the dampers need in a still world (None: not asked)
+        if slack > SLACK_TOLERANCE:
+            # within the acceleration's reach the dampers cannot all be met: is there an escape
+            # at all, within the velocity and position limits (lo_v, hi_v), were the world to
+            # freeze as the last frame saw it (no approach speeds, no ageing)? An escape
+            # recedes from every damper that asks it to, at any pace (b_still: ESCAPE_RATE, just
+            # above what counts as met), and approaches none faster than its damper allows: a
+            # link too slow to recede at the damper's rate still has an escape (measured on
+            # intruder: the upper arm, asked for 1.3 m/s, stopped 1.5 s and kept 7 mm)
+            still = solve(qd_nom, a, b_still, lo_v, hi_v)
+            if not still.ok or still.slack_total > SLACK_TOLERANCE:
+                no_escape = still.slack_total
+        if squeezed:  # two damper points of one segment on opposite sides of it (normals' dot < 0)
+            # the dampers can only trade one side of a pincer for the other (their gradients
+            # oppose): look ahead along finite moves (mjca.control.escape); steer the QP
+            # towards the best, the dampers kept. Not where a single obstacle's damper cannot
+            # be met (a link too slow to recede): measured on elbow_behind and intruder, the
+            # look-ahead there dived the hand 0.6 m (below the floor the pipeline crops away)
+            # and the return overran the scenario
+            need = float(b.max())  # <= 0: no damper asks the arm to recede
+            escape = self._lookahead_direction(q, skeleton, jacobians, a[:n_obstacle], b[:n_obstacle], solution.qd,
+                                               points, segments, active, need > 0.0)
+            if escape is not None:
+                # at the speed the dampers ask for (their largest b, m/s, at the worst damper's
+                # point), never above the joints' limits: the look-ahead gives the way, the
+                # damper law the pace
+                point_speed = float(np.linalg.norm(self._lookahead_jacobian @ escape))
+                escape = escape * (min(1.0, need / point_speed) if point_speed > 0.0 else 1.0)
+                steered = solve(escape, a, b, lo, hi) if need > 0.0 else None
+                if steered is not None and steered.ok:
+                    return steered.qd, n_obstacle, steered.slack_total
+        if no_escape is not None and p.no_escape_stop:
+            return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
+        return solution.qd, n_obstacle, slack
+
+    def _floor_only(self, qd_nom, a, b, lo, hi):
+        """The QP with the floor's dampers alone (no obstacle damper active)."""
+        solution = self._qp._solve(qd_nom, a, b, lo, hi)
+        if not solution.ok:
+            return "the escape QP found no solution"
+        return solution.qd, len(b), solution.slack_total
+
+    def _lookahead_direction(self, q, skeleton, jacobians, a, b, qd, points, segments, active, needed=True):
+        """The look-ahead escape (``mjca.control.escape``) for this frame, from its first step
+        in a pincer and kept for its other steps: (n_q,) rad/s, or None. Computed only once a
+        step needs it (``needed``: a damper asks the arm to recede), from that first step's
+        inputs (held until then), so that a frame whose dampers are all met costs none."""
+        stamp, direction = self._lookahead
+        if stamp == self._frame_stamp:
+            return direction
+        pending = self._lookahead_pending
+        if pending is None or pending[0] != self._frame_stamp:
+            # this frame's first pincer step: its inputs (copies: the caller's arrays are reused)
+            pending = (self._frame_stamp, q.copy(), skeleton.copy(), jacobians.copy(), a.copy(), b.copy(),
+                       np.array(qd, dtype=np.float64), points[active], segments[active], self._obstacles,
+                       self._distance_at, self.approach)
+            self._lookahead_pending = pending
+        if not needed:
+            return None
+        self._lookahead_pending = None
+        _, q, skeleton, jacobians, a, b, qd, points_active, segments_active, obstacles, distance_at, approach = pending
+        robot, radii = self.robot, self._radii
+        worst = int(np.argmax(b - a @ qd))  # the damper furthest from being met: its point's Jacobian
+        k = int(segments_active[worst])
+        start, end = skeleton[k], skeleton[k + 1]
+        axis = end - start
+        sigma = float(np.clip((points_active[worst] - start) @ axis / max(axis @ axis, 1e-12), 0.0, 1.0))
+        jacobian = (1.0 - sigma) * jacobians[k] + sigma * jacobians[k + 1]
+        self._lookahead_jacobian = jacobian
+        n = len(radii)
+
+        def distances_of(q_try):  # (n,) per segment: the pipeline's own distance (issue 13)
+            return segment_distances(obstacles, robot.skeleton_points(q_try), radii,
+                                     distance_at if callable(distance_at) else None)
+
+        closing = np.zeros(n)
+        if self.params.approach_prediction and approach is not None:
+            closing = np.where(np.isfinite(approach.speeds), np.maximum(approach.speeds, 0.0), 0.0)
+        direction = lookahead_escape(q, escape_candidates(jacobian, self.limits.velocity), LOOKAHEAD_HORIZON,
+                                     robot.lower, robot.upper, distances_of, closing)
+        self._lookahead = (self._frame_stamp, direction)
+        return direction
