@@ -195,7 +195,7 @@ def active_set(qd, a, b, lo, hi, delta):
 
 @njit(cache=True, nogil=True)
 def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, gain, escape_rate,
-                   a_floor, b_floor, b_floor_still):
+                   a_floor, b_floor, b_floor_still, qd_nom, acceleration, brake_time):
     """The QP escape's active velocity dampers at this step (``mjca.control.avoidance``'s
     module docstring; ``Controller._escape``), the floor's after the obstacles'.
 
@@ -206,11 +206,20 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
         age: t - t_frame, s (>= 0). influence, stop, band = influence - stop: d_i, d_s, m;
             gain: xi, m/s; escape_rate: the still world's pace (``qp_escape.ESCAPE_RATE``), m/s.
         a_floor, b_floor, b_floor_still: the floor's rows (``floor_rows``).
+        qd_nom: (nq,) the task's command, rad/s; acceleration: (nq,) a_max, rad/s^2;
+            brake_time: T_r of the braking damper, s (< 0: no braking damper).
 
     A damper is active where d_j = geometric_j - max(0, v_k) age < d_i and its row is not zero
     (sum |a_j| > 1e-9). Returns (a (r, nq), b (r,) = max(0, v_k) - xi (d_j - d_s) / band,
     b_still (r,) = min(-xi (geometric_j - d_s) / band, escape_rate), active (c,) the active
     dampers' indices), r = c + the floor's rows.
+
+    The braking damper (``brake_time`` >= 0, ``ControlParams.braking_damper``): w_j =
+    sqrt(2 (|a_j| . a_max) max(d_j - d_s, 0)) is the approach speed the point can still shed
+    before d_s at the joints' acceleration limits; the rate it allows is min(xi (d_j - d_s) /
+    band, w_j), and a row beyond d_i is active too where d_j - v_k T_r < d_i (its obstacle
+    can be within d_i by the next reaction) and the task's command breaks it
+    (v_k - a_j qd_nom > w_j).
     """
     m, nq = a.shape
     nf = b_floor.shape[0]
@@ -218,6 +227,7 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
     keep = np.empty(m, dtype=np.int64)
     speed = np.empty(m)
     distance = np.empty(m)
+    braking = np.empty(m)
     c = 0
     for j in range(m):
         v = 0.0
@@ -226,12 +236,21 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
             v = max(v, 0.0) if math.isfinite(v) else 0.0
         d = geometric[j] - v * age
         row = 0.0
+        reach = 0.0  # |a_j| . a_max: the most the joints' accelerations recede the point, m/s^2
+        command = 0.0
         for i in range(nq):
             row += abs(a[j, i])
-        if d < influence and row > 1e-9:
+            reach += abs(a[j, i]) * acceleration[i]
+            command += a[j, i] * qd_nom[i]
+        w = math.inf
+        if brake_time >= 0.0:
+            w = math.sqrt(2.0 * reach * max(d - stop, 0.0))
+        on = d < influence or (brake_time >= 0.0 and d - v * brake_time < influence and v - command > w)
+        if on and row > 1e-9:
             keep[c] = j
             speed[c] = v
             distance[c] = d
+            braking[c] = w
             c += 1
     out_a = np.empty((c + nf, nq))
     b = np.empty(c + nf)
@@ -239,7 +258,7 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
     for r in range(c):
         j = keep[r]
         out_a[r] = a[j]
-        b[r] = speed[r] - gain * (distance[r] - stop) / band
+        b[r] = speed[r] - min(gain * (distance[r] - stop) / band, braking[r])
         b_still[r] = min(-gain * (geometric[j] - stop) / band, escape_rate)
     for r in range(nf):
         out_a[c + r] = a_floor[r]
@@ -305,7 +324,8 @@ def pincer(points, segments, skeleton):
 @njit(cache=True, nogil=True)
 def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points, segments, skeleton, jacobians,
                 radii, extra_a, extra_distance, extra_segments, speeds, age, influence, stop, band, gain,
-                escape_rate, floor_on, bottom_radius, floor_height, floor_influence, floor_stop, floor_band):
+                escape_rate, floor_on, bottom_radius, floor_height, floor_influence, floor_stop, floor_band,
+                qd_nom, acceleration, brake_time):
     """A QP step's geometry in one call (``Controller._escape``): the velocity box, the still
     world's box, the active dampers and the pincer test, each as its own kernel above.
 
@@ -318,6 +338,7 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
         speeds, age, influence, stop, band, gain, escape_rate: ``escape_dampers``'.
         floor_on: whether the floor has dampers; bottom_radius, floor_height, floor_influence,
             floor_stop, floor_band: ``floor_rows``' (the gain is ``gain``).
+        qd_nom, acceleration, brake_time: ``escape_dampers``' braking damper.
 
     Returns (lo, hi, lo_still, hi_still (nq,) rad/s; a (r, nq), b (r,), b_still (r,), active
     (c,) of ``escape_dampers``; the floor's row count; the pincer test of ``points``).
@@ -347,7 +368,8 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
     else:
         segments_used = segments
     a, b, b_still, active = escape_dampers(a, geometric, segments_used, speeds, age, influence, stop, band, gain,
-                                           escape_rate, a_floor, b_floor, b_floor_still)
+                                           escape_rate, a_floor, b_floor, b_floor_still, qd_nom, acceleration,
+                                           brake_time)
     squeezed = m >= 2 and pincer(points, segments, skeleton)
     return lo, hi, lo_still, hi_still, a, b, b_still, active, b_floor.shape[0], squeezed
 

@@ -121,7 +121,8 @@ def test_a_wrong_active_set_is_not_certified():
 
 
 def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, skeleton, jacobians, radii, speeds,
-                  age, influence, stop, gain, floor_height, floor_influence, floor_stop):
+                  age, influence, stop, gain, floor_height, floor_influence, floor_stop, qd_nom, acceleration,
+                  brake_time):
     """The controller's escape bookkeeping as it was written in numpy (before
     ``escape_rows``): the boxes, the floor's rows, the active dampers and the pincer test."""
     lo, hi = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold, h)
@@ -139,9 +140,17 @@ def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, ske
         v = speeds[segments]
         speed = np.where(np.isfinite(v), np.maximum(v, 0.0), 0.0)
     distance = geometric - speed * age
-    active = (distance < influence) & (np.abs(a).sum(axis=1) > 1e-9)
     band = influence - stop
-    b = speed[active] - gain * (distance[active] - stop) / band
+    linear = gain * (distance - stop) / band
+    if brake_time >= 0:  # the braking damper: sqrt(2 |a| a_max (d - d_s)), and its reach
+        braking = np.sqrt(2.0 * (np.abs(a) @ acceleration) * np.maximum(distance - stop, 0.0))
+        beyond = (distance - speed * brake_time < influence) & (speed - a @ qd_nom > braking)
+        active = ((distance < influence) | beyond) & (np.abs(a).sum(axis=1) > 1e-9)
+        rate = np.minimum(linear, braking)
+    else:
+        active = (distance < influence) & (np.abs(a).sum(axis=1) > 1e-9)
+        rate = linear
+    b = speed[active] - rate[active]
     b_still = np.minimum(-gain * (geometric[active] - stop) / band, ESCAPE_RATE)
     pincer = False
     for k in np.unique(segments):
@@ -180,15 +189,20 @@ def test_compiled_escape_rows_match_the_numpy_code(seed, panda):
     floor_height = float(rng.uniform(-0.1, 0.5))
     args = dict(margin=0.1, hold=0.1, h=0.002, age=float(rng.uniform(0, 0.03)), influence=0.3, stop=0.1, gain=1.2,
                 floor_influence=0.15, floor_stop=0.05)
+    qd_nom = rng.normal(0, 0.5, 7)
+    acceleration = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+    brake_time = -1.0 if seed % 3 == 0 else float(rng.uniform(0.03, 0.1))
     expected = _escape_numpy(q, qd_previous, bounds, args["margin"], args["hold"], args["h"], points, segments,
                              skeleton, jacobians, radii, speeds, args["age"], args["influence"], args["stop"],
-                             args["gain"], floor_height, args["floor_influence"], args["floor_stop"])
+                             args["gain"], floor_height, args["floor_influence"], args["floor_stop"], qd_nom,
+                             acceleration, brake_time)
     r = np.maximum(np.concatenate([radii[:1], radii]), np.concatenate([radii, radii[-1:]]))
     got = kernels.escape_rows(
         q, qd_previous, bounds, np.full(7, np.inf), args["margin"], args["hold"], args["h"], points, segments,
         skeleton, jacobians, radii, np.empty((0, 7)), np.empty(0), np.empty(0, dtype=np.int64), speeds, args["age"],
         args["influence"], args["stop"], args["influence"] - args["stop"], args["gain"], ESCAPE_RATE, True, r,
         floor_height, args["floor_influence"], args["floor_stop"], args["floor_influence"] - args["floor_stop"],
+        qd_nom, acceleration, brake_time,
     )
     for e, g in zip(expected, got):
-        np.testing.assert_array_equal(g, e)  # the same operations in the same order: bit for bit
+        np.testing.assert_allclose(g, e, rtol=0, atol=1e-12)  # the kernel's sums in its own order

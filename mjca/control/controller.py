@@ -177,6 +177,7 @@ class Controller(QPEscape, ProtectiveStop):
                 q, np.zeros(nq), self._bounds, self._unbounded, margin, hold, self.params.dt, np.empty((0, 3)),
                 np.empty(0, dtype=np.int64), skeleton, jacobians, self._radii, *self._no_payload_rows, np.empty(0),
                 0.0, influence, stop, band, gain, rate, floor, self._floor_radius, height, f_influence, f_stop, f_band,
+                np.zeros(nq), self._acceleration, 0.0,
             )
             if robot.payloads:
                 payload_damper_rows(robot, q, jac_world, skeleton[-1:].copy(), np.zeros(1, dtype=np.int64))
@@ -300,9 +301,14 @@ class Controller(QPEscape, ProtectiveStop):
         self.approach = estimator.update(points, skeleton, stamp, getattr(frame_result, "distance_at", None))
         if self._qp is not None:
             p = self.params
-            # reach: the arm and the obstacle may both move until the next frame
+            # reach: the arm and the obstacle may both move until the next frame; with the braking
+            # damper, an obstacle may also come within d_i in one reaction time at its speed
+            reach = p.influence_distance + 0.1
+            if p.braking_damper and self.approach is not None:
+                speeds = self.approach.speeds[np.isfinite(self.approach.speeds)]
+                reach += max(float(speeds.max(initial=0.0)), 0.0) * self.reaction_time
             self._damper_points, self._damper_segments = obstacle_damper_points(
-                points, skeleton, self.robot.radii, p.influence_distance + 0.1, p.damper_points, p.damper_separation
+                points, skeleton, self.robot.radii, reach, p.damper_points, p.damper_separation
             )
             if self.robot.payloads:
                 payloads = getattr(frame_result, "payloads", None)

@@ -104,6 +104,10 @@ class ControlParams(TomlParams):
         influence_distance: d_i, a damper acts on an obstacle-segment pair nearer than this, m.
         stop_distance: d_s, the distance a damper holds (its approach rate is 0 there), m.
         damper_gain: xi, the approach rate a damper allows at d_i, m/s.
+        braking_damper: each damper also allows no more approach than the point can shed before
+            d_s at the joints' acceleration limits, sqrt(2 |n^T J| a_max (d - d_s)), and acts
+            beyond d_i where its obstacle can be within d_i in one reaction time
+            (``mjca._escape_kernels.escape_dampers``; why: ``docs/control.md``).
         damper_points: dampers per segment (one per obstacle: the nearest points at least
             ``damper_separation`` apart, m).
         no_escape_stop: stop where the dampers cannot be met even in a still world (False: keep
@@ -168,6 +172,7 @@ class ControlParams(TomlParams):
     influence_distance: float = 0.35
     stop_distance: float = 0.20
     damper_gain: float = 1.0
+    braking_damper: bool = True
     damper_points: int = 4
     damper_separation: float = 0.10
     no_escape_stop: bool = True

@@ -40,6 +40,7 @@ class QPEscape:
         self._no_payload_rows = (np.empty((0, nq)), np.empty(0), np.empty(0, dtype=np.int64))
         self._no_speeds = np.empty(0)
         self._unbounded = np.full(nq, np.inf)  # the still world's box: no acceleration bound
+        self._acceleration = np.ascontiguousarray(self.limits.acceleration, dtype=np.float64)  # the braking damper's
         self._lookahead_pending = None  # (stamp, the inputs of its first pincer step) until needed
         floor = p.floor_height is not None
         # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
@@ -79,7 +80,8 @@ class QPEscape:
             q, qd_previous, self._bounds, self._unbounded, margin, hold, h, self._damper_points,
             self._damper_segments, skeleton, jacobians, self._radii, extra[0], extra[1], extra[2], speeds,
             max(t - self._frame_stamp, 0.0), influence, stop, band, gain, rate, floor, self._floor_radius, height,
-            f_influence, f_stop, f_band,
+            f_influence, f_stop, f_band, np.ascontiguousarray(qd_nom, dtype=np.float64), self._acceleration,
+            self.reaction_time if p.braking_damper else -1.0,
         )
         n_obstacle = len(active)
         if n_obstacle == 0:
