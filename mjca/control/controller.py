@@ -45,7 +45,7 @@ ESCAPE_RATE = 10 * SLACK_TOLERANCE
 from .filters import SavitzkyGolay, joint_limits
 from .payload_dampers import payload_damper_points, payload_damper_rows
 from .params import ControlParams, _number
-from .ssm import Monitoring, SeparationMonitor, reaction_time, stop_step
+from .ssm import Monitoring, SeparationMonitor, closing_rows, reaction_time, stop_step
 from .states import StateMachine, watchdog_reason
 from .tasks import _task_vector
 
@@ -689,10 +689,22 @@ class Controller:
         n_obstacle = len(b)
         if len(b_floor):  # the floor's dampers join the obstacles' (rows after theirs)
             a, b = np.vstack([a, a_floor]), np.concatenate([b, b_floor])
-        solution = self._qp.solve(qd_nom, a, b, lo, hi)
+        # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
+        # the dampers, in the escape's solves only (slack and the still-world test: dampers')
+        ssm = self.monitoring if p.ssm else None
+        tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
+        a_close, b_close = closing_rows(a[:n_obstacle], distance, None if ssm is None else
+                                        ssm.terms.protective_separation, tie + p.hysteresis, p.damper_gain,
+                                        p.opening_speed, tie)
+        a_all, b_all = (a, b) if len(b_close) == 0 else (np.vstack([a, a_close]), np.concatenate([b, b_close]))
+        m = len(b)
+        solution = self._qp.solve(qd_nom, a_all, b_all, lo, hi)
+        if not solution.ok and len(b_close):  # the weighted rows' scale: the dampers' QP alone
+            a_all, b_all = a, b
+            solution = self._qp.solve(qd_nom, a, b, lo, hi)
         if not solution.ok:
             return "the escape QP found no solution"
-        slack = solution.slack_total
+        slack = float(solution.slack[:m].sum())
         no_escape = None  # the slack the dampers need in a still world (None: not asked)
         if slack > SLACK_TOLERANCE:
             # within the acceleration's reach the dampers cannot all be met: is there an escape
@@ -726,9 +738,11 @@ class Controller:
                 point_speed = float(np.linalg.norm(self._lookahead_jacobian @ escape))
                 need = float(b.max())  # <= 0: no damper asks the arm to recede
                 escape = escape * (min(1.0, need / point_speed) if point_speed > 0.0 else 1.0)
-                steered = self._qp.solve(escape, a, b, lo, hi) if need > 0.0 else None
+                steered = self._qp.solve(escape, a_all, b_all, lo, hi) if need > 0.0 else None
+                if steered is not None and not steered.ok and len(b_all) > m:  # as the first solve
+                    steered = self._qp.solve(escape, a, b, lo, hi)
                 if steered is not None and steered.ok:
-                    return steered.qd, int(active.sum()), steered.slack_total
+                    return steered.qd, int(active.sum()), float(steered.slack[:m].sum())
         if no_escape is not None and p.no_escape_stop:
             return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
         return solution.qd, int(active.sum()), slack

@@ -25,8 +25,21 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Monitoring", "SSMParams", "SeparationMonitor", "SeparationTerms", "protective_separation", "reaction_time",
-           "speed_scale", "stop_step", "stopping"]
+__all__ = ["CLOSING_WEIGHT", "OPENING_WEIGHT", "Monitoring", "SSMParams", "SeparationMonitor", "SeparationTerms",
+           "closing_rows", "protective_separation", "reaction_time", "speed_scale", "stop_step", "stopping"]
+
+#: How many times a closing row's shortfall (``closing_rows``) costs in the QP escape what a
+#: velocity damper's does (the rows are scaled by it). The QP's L1 slack penalty would be exact
+#: (a row met wherever the acceleration box allows it) once the weight exceeds the row's Lagrange
+#: multiplier in damper units, the dampers' shortfall one m/s of closing buys back: up to a
+#: dozen dampers of a pincer, each through a gradient ratio of order 1. Measured on ``squeeze``:
+#: at 100 the first rows stayed within 0.014 m/s; at 1000 (and 100 for ``OPENING_WEIGHT``)
+#: proxsuite once failed to solve, and the run closed more.
+CLOSING_WEIGHT = 100.0
+
+#: The weight of ``closing_rows``' second rows (the opening margin): above a damper's, below
+#: the first rows'.
+OPENING_WEIGHT = 10.0
 
 
 @dataclass(frozen=True)
@@ -173,6 +186,73 @@ def stop_step(qd: np.ndarray, deceleration: np.ndarray, h: float) -> np.ndarray:
     if t_s <= h:
         return np.zeros_like(qd)
     return qd * (1.0 - h / t_s)
+
+
+def closing_rows(a: np.ndarray, distance: np.ndarray, protective: float | None, band: float, gain: float,
+                 opening: float = 0.0, tie: float = 0.0, weight: float = CLOSING_WEIGHT,
+                 opening_weight: float = OPENING_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
+    """The QP escape's rows of SSM's "no approach below S_p" (ISO/TS 15066 lets the robot move
+    below S_p only away from the person): velocity dampers that allow no approach and demand
+    no recession, on the separation (the smallest distance) and on S_p.
+
+    With d_0 = min(min_j d_j, S_p), r_j = d_j - d_0 >= 0 and the share s_j = max(r_j - tie, 0)
+    / (band - tie) in [0, 1), each damper j with r_j < band gets the row (weight ``weight``)
+
+        a_j qd >= -gain s_j
+
+    and each within ``tie`` of the closest (r_j <= tie) a second one (weight ``opening_weight``)
+
+        a_j qd >= opening
+
+    The closest point below S_p, and every point within ``tie`` of it (a perception error
+    apart: any of them may be the true closest), may not approach its obstacle point at all
+    (measured on ``squeeze``: without the tie, a small object seen 7 mm farther than a board it
+    truly was nearer than was closed on at 0.03 m/s); a point farther than that approaches no
+    faster than it could while staying clear of becoming the closest (so the closest point does
+    not switch onto one already closing); above S_p the closest slows to 0 as it nears S_p +
+    tie (the perception margin).
+    Each bound is continuous in the distances (a point enters the band allowed ``gain``). The
+    second row, ranked below the first, asks the tied points to recede at ``opening``
+    (``ControlParams.opening_speed``, what the forces mode counts as opening): a margin for the
+    perceived point and normal not being the true surface's (measured on ``squeeze``: with the
+    first rows alone the true clearance closed at 0.012-0.017 m/s while the perceived one did
+    not). Ranked below, so that where the tied points stand on both sides (a pincer) and no
+    motion recedes from all, the QP gives up the margin, not the "no approach".
+
+    Why rows and not a smaller ``stop_distance``: between two obstacles the dampers ask the
+    segment to recede from both at once, which it cannot; their least-violation slack then
+    trades one for the other and the escape closes on one obstacle at 0.05-0.13 m/s (measured
+    on ``squeeze``, where S_p reached 0.25-0.56 m against the dampers' 0.20 m). The rows rank
+    "do not close" above "recede at the damper's rate": they are scaled by their weight, so
+    their slack costs that many times a damper's, and the QP meets them wherever the
+    acceleration box allows (a hard row would leave the QP infeasible where it does not).
+    qd = 0 meets every first row, so they never take an escape away, and the still-world test
+    of "no escape" is the dampers' alone. Only the rows near the closest point: a far point's
+    rows would compete for the few hundredths of a rad/s the acceleration box gives per step
+    (measured: with rows at every damper below S_p the closest point closed at 0.04-0.08 m/s
+    while the box served a far point's).
+
+    Args:
+        a: (m, n_q) the dampers' rows (the distance's rate per joint velocity, m/rad).
+        distance: (m,) their distances, m. protective: S_p, m (None: ssm off, no rows).
+        band: m, > tie. gain: the approach allowed at the band's edge, m/s. opening: the
+            recession asked of the tied points, m/s (>= 0). tie: m, >= 0. weight,
+            opening_weight: > 0.
+
+    Returns:
+        ((r, n_q) weighted rows, (r,) weighted bounds): the first rows, then the second.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    nq = a.shape[1] if a.ndim == 2 else 0
+    if protective is None or len(a) == 0:
+        return np.empty((0, nq)), np.empty(0)
+    distance = np.asarray(distance, dtype=np.float64)
+    r = distance - min(float(distance.min()), float(protective))
+    within, tied = r < band, r <= tie
+    share = np.maximum(r[within] - tie, 0.0) / (band - tie)
+    rows = np.vstack([weight * a[within], opening_weight * a[tied]])
+    bounds = np.concatenate([-weight * gain * share, np.full(int(tied.sum()), opening_weight * opening)])
+    return rows, bounds
 
 
 @dataclass(frozen=True)
