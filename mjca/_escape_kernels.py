@@ -212,7 +212,7 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
     A damper is active where d_j = geometric_j - max(0, v_k) age < d_i and its row is not zero
     (sum |a_j| > 1e-9). Returns (a (r, nq), b (r,) = max(0, v_k) - xi (d_j - d_s) / band,
     b_still (r,) = min(-xi (geometric_j - d_s) / band, escape_rate), active (c,) the active
-    dampers' indices), r = c + the floor's rows.
+    dampers' indices, their distances d_j (c,), m), r = c + the floor's rows.
 
     The braking damper (``brake_time`` >= 0, ``ControlParams.braking_damper``): w_j =
     sqrt(2 (|a_j| . a_max) max(d_j - d_s, 0)) is the approach speed the point can still shed
@@ -264,7 +264,7 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
         out_a[c + r] = a_floor[r]
         b[c + r] = b_floor[r]
         b_still[c + r] = b_floor_still[r]
-    return out_a, b, b_still, keep[:c].copy()
+    return out_a, b, b_still, keep[:c].copy(), distance[:c].copy()
 
 
 @njit(cache=True, nogil=True)
@@ -341,7 +341,8 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
         qd_nom, acceleration, brake_time: ``escape_dampers``' braking damper.
 
     Returns (lo, hi, lo_still, hi_still (nq,) rad/s; a (r, nq), b (r,), b_still (r,), active
-    (c,) of ``escape_dampers``; the floor's row count; the pincer test of ``points``).
+    (c,) of ``escape_dampers``; the floor's row count; the pincer test of ``points``; the
+    active dampers' distances (c,), m).
     """
     lo, hi = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold_time, h)
     lo_still, hi_still = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], unbounded, margin,
@@ -367,11 +368,11 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
         a, geometric, segments_used = a_all, geometric_all, segments_all
     else:
         segments_used = segments
-    a, b, b_still, active = escape_dampers(a, geometric, segments_used, speeds, age, influence, stop, band, gain,
+    a, b, b_still, active, distance = escape_dampers(a, geometric, segments_used, speeds, age, influence, stop, band, gain,
                                            escape_rate, a_floor, b_floor, b_floor_still, qd_nom, acceleration,
                                            brake_time)
     squeezed = m >= 2 and pincer(points, segments, skeleton)
-    return lo, hi, lo_still, hi_still, a, b, b_still, active, b_floor.shape[0], squeezed
+    return lo, hi, lo_still, hi_still, a, b, b_still, active, b_floor.shape[0], squeezed, distance
 
 
 @njit(cache=True, nogil=True)

@@ -163,7 +163,8 @@ def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, ske
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
         pincer = pincer or bool(((normal @ normal.T) < 0.0).any())
     return (lo, hi, lo_v, hi_v, np.vstack([a[active], a_floor]), np.concatenate([b, b_floor]),
-            np.concatenate([b_still, np.minimum(b_floor, ESCAPE_RATE)]), np.flatnonzero(active), len(rows), pincer)
+            np.concatenate([b_still, np.minimum(b_floor, ESCAPE_RATE)]), np.flatnonzero(active), len(rows), pincer,
+            distance[active])
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -19,6 +19,7 @@ from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
 from .payload_dampers import payload_damper_rows
+from .ssm import closing_rows
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
 
@@ -76,7 +77,7 @@ class QPEscape:
         # a damper of a point on the skeleton's axis has no direction to escape in (a zero row):
         # the self-filter keeps none there; one that slipped through constrains nothing. Each
         # obstacle moved on since the frame at its segment's approach speed
-        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed = self._escape_kernels.escape_rows(
+        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = self._escape_kernels.escape_rows(
             q, qd_previous, self._bounds, self._unbounded, margin, hold, h, self._damper_points,
             self._damper_segments, skeleton, jacobians, self._radii, extra[0], extra[1], extra[2], speeds,
             max(t - self._frame_stamp, 0.0), influence, stop, band, gain, rate, floor, self._floor_radius, height,
@@ -89,10 +90,25 @@ class QPEscape:
                 return np.clip(qd_nom, lo, hi), 0, 0.0
             return self._floor_only(qd_nom, a, b, lo, hi)  # the floor's rows alone
         solve = self._qp._solve  # the kernel's arrays: float64, contiguous, of the right shapes
-        solution = solve(qd_nom, a, b, lo, hi)
+        # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
+        # the dampers, in the escape's solves only (slack and the still-world test: dampers')
+        ssm = self.monitoring if p.ssm else None
+        tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
+        a_close, b_close = closing_rows(a[:n_obstacle], distance, None if ssm is None else
+                                        ssm.terms.protective_separation, tie + p.hysteresis, p.damper_gain,
+                                        p.opening_speed, tie)
+        m = len(b)
+        a_all, b_all = a, b
+        if len(b_close):
+            a_all = np.ascontiguousarray(np.vstack([a, a_close]))
+            b_all = np.ascontiguousarray(np.concatenate([b, b_close]))
+        solution = solve(qd_nom, a_all, b_all, lo, hi)
+        if not solution.ok and len(b_close):  # the weighted rows' scale: the dampers' QP alone
+            a_all, b_all = a, b
+            solution = solve(qd_nom, a, b, lo, hi)
         if not solution.ok:
             return "the escape QP found no solution"
-        slack = solution.slack_total
+        slack = float(solution.slack[:m].sum())
         no_escape = None  # the slack the dampers need in a still world (None: not asked)
         if slack > SLACK_TOLERANCE:
             # within the acceleration's reach the dampers cannot all be met: is there an escape
@@ -121,9 +137,11 @@ class QPEscape:
                 # damper law the pace
                 point_speed = float(np.linalg.norm(self._lookahead_jacobian @ escape))
                 escape = escape * (min(1.0, need / point_speed) if point_speed > 0.0 else 1.0)
-                steered = solve(escape, a, b, lo, hi) if need > 0.0 else None
+                steered = solve(escape, a_all, b_all, lo, hi) if need > 0.0 else None
+                if steered is not None and not steered.ok and len(b_all) > m:  # as the first solve
+                    steered = solve(escape, a, b, lo, hi)
                 if steered is not None and steered.ok:
-                    return steered.qd, n_obstacle, steered.slack_total
+                    return steered.qd, n_obstacle, float(steered.slack[:m].sum())
         if no_escape is not None and p.no_escape_stop:
             return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
         return solution.qd, n_obstacle, slack
