@@ -7,38 +7,13 @@ equations recomputed here in numpy from the skeleton's Jacobians."""
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 
 from mjca.control import ControlParams, Controller, HoldTask
 from mjca.control.filters import joint_limits
-from mjca.distance import skeleton_distance
 
-HOME = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
-
-
-def _frame(panda, q, points, stamp):
-    skeleton = panda.skeleton_points(q)
-    return SimpleNamespace(stamp=stamp, q=q, skeleton=skeleton, obstacles=points,
-                           distance=skeleton_distance(points, skeleton, panda.radii),
-                           forces=np.zeros((len(skeleton), 3)))
-
-
-def _rows(panda, ctl, q, t):
-    """Per held damper point: (row n^T J (nq,), its aged distance d, m; v, m/s)."""
-    skel, jac = panda.skeleton_points(q), panda.skeleton_jacobians(q)
-    out = []
-    for o, k in zip(ctl._damper_points, ctl._damper_segments):
-        A, B = skel[k], skel[k + 1]
-        sigma = np.clip((o - A) @ (B - A) / ((B - A) @ (B - A)), 0, 1)
-        P = A + sigma * (B - A)
-        n = (P - o) / np.linalg.norm(P - o)
-        v = ctl.approach.speeds[k]
-        v = max(v, 0.0) if np.isfinite(v) else 0.0
-        d = np.linalg.norm(P - o) - panda.radii[k] - v * (t - ctl._frame_stamp)
-        out.append((n @ ((1 - sigma) * jac[k] + sigma * jac[k + 1]), d, v))
-    return out
+from control_fixtures import HOME, numpy_damper_rows as _rows, scripted_frame as _frame
 
 
 def _run(panda, braking: bool, speed: float = 2.5):

@@ -3,8 +3,6 @@ escape closes on no obstacle, even where the dampers trade one side of a pincer 
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
@@ -12,14 +10,7 @@ from mjca.control import ControlParams, Controller, HoldTask
 from mjca.control.ssm import closing_rows
 from mjca.distance import skeleton_distance
 
-HOME = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
-
-
-def _frame(panda, q, points, stamp):
-    skeleton = panda.skeleton_points(q)
-    return SimpleNamespace(stamp=stamp, q=q, skeleton=skeleton, obstacles=points,
-                           distance=skeleton_distance(points, skeleton, panda.radii),
-                           forces=np.zeros((len(skeleton), 3)))
+from control_fixtures import HOME, scripted_frame as _frame
 
 
 def test_closing_rows_by_hand():

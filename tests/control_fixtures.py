@@ -1,0 +1,37 @@
+"""Scripted inputs for the controller's tests: a home posture, a frame of obstacle points as the
+pipeline would hand it, and the dampers' rows recomputed in numpy from the skeleton."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from mjca.distance import skeleton_distance
+
+HOME = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
+
+
+def scripted_frame(panda, q, points, stamp):
+    """A ``FrameResult``-like object of ``points`` (N, 3), base frame, m, seen at q and stamp."""
+    skeleton = panda.skeleton_points(q)
+    return SimpleNamespace(stamp=stamp, q=q, skeleton=skeleton, obstacles=points,
+                           distance=skeleton_distance(points, skeleton, panda.radii),
+                           forces=np.zeros((len(skeleton), 3)))
+
+
+def numpy_damper_rows(panda, ctl, q, t):
+    """Per damper point the controller holds: (its row n^T J (nq,), m/rad; its distance aged
+    by its segment's approach speed, m; that speed v >= 0, m/s), from the equations."""
+    skel, jac = panda.skeleton_points(q), panda.skeleton_jacobians(q)
+    out = []
+    for o, k in zip(ctl._damper_points, ctl._damper_segments):
+        A, B = skel[k], skel[k + 1]
+        sigma = np.clip((o - A) @ (B - A) / ((B - A) @ (B - A)), 0, 1)
+        P = A + sigma * (B - A)
+        n = (P - o) / np.linalg.norm(P - o)
+        v = ctl.approach.speeds[k]
+        v = max(v, 0.0) if np.isfinite(v) else 0.0
+        d = np.linalg.norm(P - o) - panda.radii[k] - v * (t - ctl._frame_stamp)
+        out.append((n @ ((1 - sigma) * jac[k] + sigma * jac[k + 1]), d, v))
+    return out
