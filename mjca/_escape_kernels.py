@@ -216,10 +216,12 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
 
     The braking damper (``brake_time`` >= 0, ``ControlParams.braking_damper``): w_j =
     sqrt(2 (|a_j| . a_max) max(d_j - d_s, 0)) is the approach speed the point can still shed
-    before d_s at the joints' acceleration limits; the rate it allows is min(xi (d_j - d_s) /
-    band, w_j), and a row beyond d_i is active too where d_j - v_k T_r < d_i (its obstacle
-    can be within d_i by the next reaction) and the task's command breaks it
-    (v_k - a_j qd_nom > w_j).
+    before d_s at the joints' acceleration limits. A row beyond d_i is active where d_j - v_k
+    T_r < d_i (its obstacle can be within d_i by the next reaction) and the task's command
+    breaks that law (v_k - a_j qd_nom > w_j), and allows the rate min(xi (d_j - d_s) / band,
+    w_j); within d_i the linear law alone (tightening it there, measured on ``squeeze``, made
+    both sides' rows infeasible together and their slack closed on one: 0.38 s of SSM
+    violation against 0.10).
     """
     m, nq = a.shape
     nf = b_floor.shape[0]
@@ -258,7 +260,10 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
     for r in range(c):
         j = keep[r]
         out_a[r] = a[j]
-        b[r] = speed[r] - min(gain * (distance[r] - stop) / band, braking[r])
+        rate = gain * (distance[r] - stop) / band
+        if distance[r] >= influence:  # beyond d_i: the braking damper's law alone acts
+            rate = min(rate, braking[r])
+        b[r] = speed[r] - rate
         b_still[r] = min(-gain * (geometric[j] - stop) / band, escape_rate)
     for r in range(nf):
         out_a[c + r] = a_floor[r]

@@ -146,7 +146,7 @@ def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, ske
         braking = np.sqrt(2.0 * (np.abs(a) @ acceleration) * np.maximum(distance - stop, 0.0))
         beyond = (distance - speed * brake_time < influence) & (speed - a @ qd_nom > braking)
         active = ((distance < influence) | beyond) & (np.abs(a).sum(axis=1) > 1e-9)
-        rate = np.minimum(linear, braking)
+        rate = np.where(distance >= influence, np.minimum(linear, braking), linear)
     else:
         active = (distance < influence) & (np.abs(a).sum(axis=1) > 1e-9)
         rate = linear

@@ -104,9 +104,9 @@ class ControlParams(TomlParams):
         influence_distance: d_i, a damper acts on an obstacle-segment pair nearer than this, m.
         stop_distance: d_s, the distance a damper holds (its approach rate is 0 there), m.
         damper_gain: xi, the approach rate a damper allows at d_i, m/s.
-        braking_damper: each damper also allows no more approach than the point can shed before
-            d_s at the joints' acceleration limits, sqrt(2 |n^T J| a_max (d - d_s)), and acts
-            beyond d_i where its obstacle can be within d_i in one reaction time
+        braking_damper: beyond d_i, where an obstacle can be within d_i in one reaction time,
+            a damper already acts if the point could not shed the approach before d_s at the
+            joints' acceleration limits: it allows no more than sqrt(2 |n^T J| a_max (d - d_s))
             (``mjca._escape_kernels.escape_dampers``; why: ``docs/control.md``).
         damper_points: dampers per segment (one per obstacle: the nearest points at least
             ``damper_separation`` apart, m).
