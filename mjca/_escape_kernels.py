@@ -238,15 +238,15 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
             v = max(v, 0.0) if math.isfinite(v) else 0.0
         d = geometric[j] - v * age
         row = 0.0
-        reach = 0.0  # |a_j| . a_max: the most the joints' accelerations recede the point, m/s^2
+        a_normal = 0.0  # |a_j| . a_max: the most the joints' accelerations recede the point, m/s^2
         command = 0.0
         for i in range(nq):
             row += abs(a[j, i])
-            reach += abs(a[j, i]) * acceleration[i]
+            a_normal += abs(a[j, i]) * acceleration[i]
             command += a[j, i] * qd_nom[i]
         w = math.inf
         if brake_time >= 0.0:
-            w = math.sqrt(2.0 * reach * max(d - stop, 0.0))
+            w = math.sqrt(2.0 * a_normal * max(d - stop, 0.0))
         on = d < influence or (brake_time >= 0.0 and d - v * brake_time < influence and v - command > w)
         if on and row > 1e-9:
             keep[c] = j

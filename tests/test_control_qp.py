@@ -19,6 +19,8 @@ from mjca.control.filters import joint_limits
 from mjca.distance import skeleton_distance
 from mjca.errors import InputError
 
+from control_fixtures import numpy_damper_rows
+
 
 HOME = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
 
@@ -214,19 +216,10 @@ def test_nothing_after_the_qp_breaks_a_damper(panda):
         assert (np.abs(cmd.qd) <= lim.velocity + 1e-12).all()
         assert (np.abs(cmd.qd - qd_prev) <= lim.acceleration * dt + 1e-9).all()
         # the dampers, from their equations
-        skel, jac = panda.skeleton_points(q), panda.skeleton_jacobians(q)
         p = params
-        for o, k in zip(ctl._damper_points, ctl._damper_segments):
-            A, B = skel[k], skel[k + 1]
-            sigma = np.clip((o - A) @ (B - A) / ((B - A) @ (B - A)), 0, 1)
-            P = A + sigma * (B - A)
-            n = (P - o) / np.linalg.norm(P - o)
-            v = ctl.approach.speeds[k]
-            v = max(v, 0.0) if np.isfinite(v) else 0.0
-            d = np.linalg.norm(P - o) - panda.radii[k] - v * (t - ctl._frame_stamp)
+        for row, d, v in numpy_damper_rows(panda, ctl, q, t):
             if d >= p.influence_distance:
                 continue
-            row = n @ ((1 - sigma) * jac[k] + sigma * jac[k + 1])
             b = v - p.damper_gain * (d - p.stop_distance) / (p.influence_distance - p.stop_distance)
             assert row @ cmd.qd >= b - 1e-6 - cmd.slack
             checked += 1
