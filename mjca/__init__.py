@@ -15,80 +15,51 @@ Around them: ``mjca.io`` (MCAP recordings in and out), ``mjca.sim`` (rendered Ki
 sessions in closed loop), ``mjca.evaluate`` and ``mjca.plot``.
 """
 
-from .camera import CameraIntrinsics, depth_to_points, flying_pixel_mask
-from .cloud import (
-    crop_mask,
-    isolated_point_mask,
-    mean_neighbor_distances,
-    statistical_outlier_mask,
-    voxel_downsample,
-)
-from .control import (
-    STATES,
-    Command,
-    ControlParams,
-    Controller,
-    HoldTask,
-    PolygonTask,
-    SavitzkyGolay,
-    TrajectoryTask,
-    limit_joint_velocity,
-    repulsive_torque,
-    savgol_coefficients,
-)
-from .distance import DistanceResult, PosedPayloads, skeleton_distance
-from .errors import InputError, MjcaError, OutputPathError, RecordingError
-from .forces import JointForces, joint_forces, merge_forces, repulsion_magnitude, split_force
-from .params import PipelineParams
-from .payload import Payload
-from .pipeline import FrameResult, Pipeline
-from .robot import Robot, RobotConfig, bundled_robots
-from .selffilter import SelfFilter, remove_robot
-from .transforms import look_at, transform_points
+import importlib
+
+# Each public name and the module that defines it. They load on first use (PEP 562), so that
+# ``import mjca`` (and ``mjca --help``, or ``mjca evaluate``, which needs no point clouds) does
+# not pay for Open3D, Pinocchio and the compiled kernels it does not touch.
+_EXPORTS = {
+    "camera": ("CameraIntrinsics", "depth_to_points", "flying_pixel_mask"),
+    "cloud": ("crop_mask", "isolated_point_mask", "mean_neighbor_distances", "statistical_outlier_mask",
+              "voxel_downsample"),
+    "control": ("STATES", "Command", "ControlParams", "Controller", "HoldTask", "PolygonTask", "SavitzkyGolay",
+                "TrajectoryTask", "limit_joint_velocity", "repulsive_torque", "savgol_coefficients"),
+    "distance": ("DistanceResult", "PosedPayloads", "skeleton_distance"),
+    "errors": ("InputError", "MjcaError", "OutputPathError", "RecordingError"),
+    "forces": ("JointForces", "joint_forces", "merge_forces", "repulsion_magnitude", "split_force"),
+    "params": ("PipelineParams",),
+    "payload": ("Payload",),
+    "pipeline": ("FrameResult", "Pipeline"),
+    "robot": ("Robot", "RobotConfig", "bundled_robots"),
+    "selffilter": ("SelfFilter", "remove_robot"),
+    "transforms": ("look_at", "transform_points"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "InputError",
-    "MjcaError",
-    "OutputPathError",
-    "RecordingError",
-    "STATES",
-    "Command",
-    "ControlParams",
-    "Controller",
-    "HoldTask",
-    "PolygonTask",
-    "SavitzkyGolay",
-    "TrajectoryTask",
-    "limit_joint_velocity",
-    "repulsive_torque",
-    "savgol_coefficients",
-    "CameraIntrinsics",
-    "DistanceResult",
-    "FrameResult",
-    "JointForces",
-    "Pipeline",
-    "Payload",
-    "PosedPayloads",
-    "PipelineParams",
-    "Robot",
-    "RobotConfig",
-    "SelfFilter",
-    "bundled_robots",
-    "crop_mask",
-    "depth_to_points",
-    "flying_pixel_mask",
-    "isolated_point_mask",
-    "joint_forces",
-    "look_at",
-    "merge_forces",
-    "repulsion_magnitude",
-    "split_force",
-    "mean_neighbor_distances",
-    "remove_robot",
-    "skeleton_distance",
-    "statistical_outlier_mask",
-    "transform_points",
-    "voxel_downsample",
-]
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    """A public name (from its module) or a subpackage (``mjca.sim``), imported on first use."""
+    module = _MODULE_OF.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
+    elif not name.startswith("__"):
+        try:
+            value = importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_MODULE_OF))

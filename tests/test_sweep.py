@@ -37,10 +37,12 @@ def _env() -> dict:
 
 @pytest.fixture(scope="module")
 def swept(tmp_path_factory):
-    """A 2x2 sweep of the tiny scenario on a 2-process LocalCluster, run files kept."""
+    """A sweep of two voxel sizes of the tiny scenario on a 2-process LocalCluster, run files kept
+    (two runs: every run costs a simulation, a filter and an evaluation in a worker; the order of
+    a many-setting product is checked without running, below)."""
     folder = tmp_path_factory.mktemp("sweep")
     (folder / "tiny.toml").write_text(TINY)
-    run = subprocess.run([MJCA, "sweep", "tiny.toml", "--set", "rho=0.2,0.3", "--set", "voxel_size=0.02,0.03",
+    run = subprocess.run([MJCA, "sweep", "tiny.toml", "--set", "voxel_size=0.02,0.03",
                           "--workers", "2", "-o", "r.csv", "--keep", "runs"],
                          cwd=folder, env=_env(), capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
@@ -58,18 +60,17 @@ def _same(a, b, key):
         assert str(a) == str(b), (key, a, b)
 
 
-def test_a_2x2_sweep_gives_the_figures_of_each_combination_run_alone(swept, tmp_path):
+def test_a_sweep_gives_the_figures_of_each_setting_run_alone(swept, tmp_path):
     folder, run, rows = swept
-    assert "r.csv: 4 runs on 2 worker(s), 0 failed" in run.stdout
+    assert "r.csv: 2 runs on 2 worker(s), 0 failed" in run.stdout
     assert (folder / "r.png").stat().st_size > 0
-    assert list(rows["run"]) == [0, 1, 2, 3] and rows["error"].isna().all()
-    assert [(r, v) for r, v in zip(rows["rho"], rows["voxel_size"])] == [(0.2, 0.02), (0.2, 0.03), (0.3, 0.02),
-                                                                        (0.3, 0.03)]
+    assert list(rows["run"]) == [0, 1] and rows["error"].isna().all()
+    assert list(rows["voxel_size"]) == [0.02, 0.03]
     runner = CliRunner()
     for _, row in rows.iterrows():
         out = tmp_path / f"alone-{row['run']}.mcap"
         done = runner.invoke(main, ["simulate", str(folder / "tiny.toml"), "-o", str(out), "-q",
-                                    "--rho", str(row["rho"]), "--voxel-size", str(row["voxel_size"])])
+                                    "--voxel-size", str(row["voxel_size"])])
         assert done.exit_code == 0, done.output
         scored = runner.invoke(main, ["evaluate", str(out), "--json"])
         assert scored.exit_code == 0, scored.output
@@ -125,8 +126,8 @@ def dask_address(tmp_path_factory):
 def test_keep_holds_the_runs_and_evaluate_on_a_cluster_prints_what_the_serial_path_does(swept, dask_address):
     folder, _, rows = swept
     kept = sorted((folder / "runs").glob("*.mcap"))
-    assert [p.name for p in kept] == sorted([f"{i:04d}-tiny{s}" for i in range(4) for s in (".mcap", ".mjca.mcap")])
-    assert [Path(f).name for f in rows["file"]] == [f"{i:04d}-tiny.mcap" for i in range(4)]
+    assert [p.name for p in kept] == sorted([f"{i:04d}-tiny{s}" for i in range(2) for s in (".mcap", ".mjca.mcap")])
+    assert [Path(f).name for f in rows["file"]] == [f"{i:04d}-tiny.mcap" for i in range(2)]
     # paths relative to the folder: the workers, started elsewhere, must still find the files
     files = [p.name for p in kept]
     runner = CliRunner()
@@ -149,22 +150,21 @@ def test_the_same_tasks_run_on_a_scheduler_and_worker_started_here_a_failing_one
     folder, _, rows = swept
     (tmp_path / "broken.toml").write_text(BROKEN)
     run = subprocess.run([MJCA, "sweep", str(folder / "tiny.toml"), str(tmp_path / "broken.toml"),
-                          "--set", "rho=0.2,0.3", "--set", "voxel_size=0.03", "--scheduler", dask_address,
+                          "--set", "voxel_size=0.03", "--scheduler", dask_address,
                           "-o", str(tmp_path / "s.parquet"), "-q"], cwd=tmp_path, env=_env(),
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
-    assert "4 runs on 1 worker(s), 2 failed" in run.stdout
-    assert "run 2 (broken) failed" in run.stderr and "q0" in run.stderr
+    assert "2 runs on 1 worker(s), 1 failed" in run.stdout
+    assert "run 1 (broken) failed" in run.stderr and "q0" in run.stderr
     table = pq.read_table(tmp_path / "s.parquet").to_pylist()
-    assert [r["scenario"] for r in table] == ["tiny", "tiny", "broken", "broken"]
-    assert all(r["error"] is None for r in table[:2]) and all(r["frames"] == 10 for r in table[:2])
-    assert all("robot.q0" in r["error"] and r["frames"] is None for r in table[2:])
+    assert [r["scenario"] for r in table] == ["tiny", "broken"]
+    assert table[0]["error"] is None and table[0]["frames"] == 10
+    assert "robot.q0" in table[1]["error"] and table[1]["frames"] is None
     assert not list(tmp_path.glob("*.mcap"))  # no --keep: nothing left behind
-    there = pd.DataFrame(table[:2])
+    there = pd.DataFrame(table[:1])
     here = rows[rows["voxel_size"] == 0.03].reset_index(drop=True)
     for key in ("min_clearance_m", "min_distance_m", "perception_error_p95_m", "time_in_state_s.avoid"):
         assert np.allclose(there[key].astype(float), here[key], rtol=0, atol=1e-9, equal_nan=True), key
-    assert there["perception_error_p95_m"].notna().sum() == 1  # rho 0.2: no frame near enough
 
 
 def test_an_interrupt_cancels_the_rest_and_keeps_the_finished_rows(tmp_path, dask_address):
@@ -214,6 +214,17 @@ def test_values_parse_as_toml_with_vectors_words_and_none():
     assert parse_setting("control.rho=0.3").tables == ("control",)
     with pytest.raises(InputError, match="repeated"):
         parse_setting("rho=0.3,0.3")
+
+
+def test_settings_make_every_combination_scenario_major_the_last_varying_fastest(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    (tmp_path / "other.toml").write_text(TINY.replace('name = "tiny"', 'name = "other"'))
+    tasks = sweep_tasks([tmp_path / "tiny.toml", tmp_path / "other.toml"],
+                        [parse_setting("rho=0.2,0.3"), parse_setting("voxel_size=0.02,0.03,0.04")], out_dir=tmp_path)
+    got = [(t.scenario.name, t.scenario.pipeline.rho, t.scenario.pipeline.voxel_size) for t in tasks]
+    expected = [(name, rho, voxel) for name in ("tiny", "other") for rho in (0.2, 0.3) for voxel in (0.02, 0.03, 0.04)]
+    assert got == expected and [t.run for t in tasks] == list(range(12))
+    assert tasks[4].settings == {"rho": 0.3, "voxel_size": 0.03}
 
 
 def test_a_bare_rho_sets_both_tables_a_prefixed_one_only_its_own(tmp_path):
