@@ -17,7 +17,8 @@ from ._kernels import _payload_closest, _payload_sd
 
 __all__ = [
     "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
-    "payload_damper_rows", "velocity_box", "box_projection", "GAINS", "BOUNDS",
+    "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
+    "GAINS", "BOUNDS", "SSM_NUMBERS", "SSM_OUT",
 ]
 
 # The order of ``control_core``'s ``gains`` vector (``Controller`` fills it once).
@@ -27,6 +28,12 @@ GAINS = (
 )
 # The rows of ``control_core``'s ``bounds``: per joint (``mjca.control.filters.joint_limits``).
 BOUNDS = ("lower", "upper", "velocity", "acceleration", "jerk")
+# The order of ``monitor_numbers``' ``numbers`` (the step's separation and T_r, then
+# ``SeparationMonitor``'s constants) and of its output ``out``.
+SSM_NUMBERS = ("separation", "reaction", "human_speed", "intrusion", "perception", "position", "margin",
+               "hysteresis")
+SSM_OUT = ("robot_speed", "human_speed", "stopping_time", "stopping_distance", "protective_separation", "human",
+           "robot", "intrusion", "rate", "below", "clear", "reaction")
 
 
 @njit(cache=True, nogil=True)
@@ -129,6 +136,108 @@ def skeleton_dynamics(jac_world, points, support, perm, mass_upper):
             a, b = perm[i], perm[k]
             mass[i, k] = mass_upper[a, b] if a <= b else mass_upper[b, a]
     return jac, mass
+
+
+@njit(cache=True, nogil=True)
+def chain_points(q, joint_q, parents, placements, frame_parents, frame_points, out):
+    """The skeleton points (n+1, 3) m into ``out``: Pinocchio's forward kinematics of a chain
+    of revolute-z joints (``Robot.kinematic_chain``' tables; q (nq,) rad in the configuration's
+    order), with Pinocchio's own operations in its own order, so the points are Pinocchio's to
+    the bit (Eigen's 3 x 3 products sum rows 0-1 left to right and row 2 right first):
+
+        liMi_j = placement_j [Rz(q_j) | 0],  oMi_j = oMi_parent(j) liMi_j,  p_f = oMi R t_f + oMi p
+    """
+    nj = parents.shape[0]
+    om = np.empty((nj, 3, 4))
+    for i in range(3):
+        for k in range(4):
+            om[0, i, k] = 1.0 if i == k else 0.0
+    li = np.empty((3, 4))
+    for j in range(1, nj):
+        angle = q[joint_q[j]]
+        sn, cs = math.sin(angle), math.cos(angle)
+        pl = placements[j]
+        for i in range(3):
+            li[i, 0] = pl[i, 0] * cs + pl[i, 1] * sn
+            li[i, 1] = pl[i, 1] * cs - pl[i, 0] * sn
+            li[i, 2] = pl[i, 2]
+            li[i, 3] = pl[i, 3]
+        a = om[parents[j]]
+        for i in range(2):
+            for k in range(3):
+                om[j, i, k] = (a[i, 0] * li[0, k] + a[i, 1] * li[1, k]) + a[i, 2] * li[2, k]
+        for k in range(3):
+            om[j, 2, k] = a[2, 0] * li[0, k] + (a[2, 1] * li[1, k] + a[2, 2] * li[2, k])
+        for i in range(3):
+            om[j, i, 3] = ((a[i, 0] * li[0, 3] + a[i, 1] * li[1, 3]) + a[i, 2] * li[2, 3]) + a[i, 3]
+    for f in range(frame_parents.shape[0]):
+        a = om[frame_parents[f]]
+        for i in range(3):
+            out[f, i] = ((a[i, 0] * frame_points[f, 0] + a[i, 1] * frame_points[f, 1])
+                         + a[i, 2] * frame_points[f, 2]) + a[i, 3]
+
+
+@njit(cache=True, nogil=True)
+def monitor_numbers(point, segment, skeleton, jacobians, radii, qd, deceleration, speeds, numbers, out, row):
+    """One step of ``mjca.control.ssm.SeparationMonitor`` (S_p of ``protective_separation``
+    from ``stopping``'s T_s and B, the rate of ``speed_scale``), compiled: into ``out`` in the
+    order of ``SSM_OUT`` (below and clear 1.0 or 0.0) and, into (nq,) ``row``, the held
+    point's damper row (zero without one).
+
+    Args:
+        point: (1, 3) or (0, 3) the held nearest obstacle point, m; segment: (1,) or (0,) its
+            segment. skeleton, jacobians, radii: this step's (``damper_rows``). qd: (nq,) the
+            last command, rad/s; deceleration (nq,) rad/s^2. speeds: (n,) the frame's approach
+            speeds, m/s (NaN: none), or (0,): not measured. numbers: ``SSM_NUMBERS``' values.
+
+    Returns False where S_p is not finite (``speed_scale`` then names it)."""
+    separation, reaction, v_h = numbers[0], numbers[1], numbers[2]
+    nq = qd.shape[0]
+    v_r = 0.0
+    row[:] = 0.0
+    if segment.shape[0] > 0:
+        rows, _ = damper_rows(point, segment, skeleton, jacobians, radii)
+        row[:] = rows[0]
+        v_r = -np.dot(rows[0], qd)
+        if speeds.shape[0] > 0:
+            v = speeds[segment[0]]
+            if math.isfinite(v):
+                v_h = max(v_h, v)
+    t_s = abs(qd[0]) / deceleration[0] if nq else 0.0
+    for i in range(1, nq):
+        t_s = max(t_s, abs(qd[i]) / deceleration[i])
+    b = max(v_r, 0.0) * t_s / 2.0
+    human = v_h * (reaction + t_s)
+    robot = max(v_r, 0.0) * reaction
+    s_p = human + robot + b + numbers[3] + numbers[4] + numbers[5]
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = v_r, v_h, t_s, b, s_p, human, robot, numbers[3]
+    out[8] = min(max((separation - s_p) / numbers[6], 0.0), 1.0)
+    out[9] = 1.0 if separation < s_p else 0.0
+    out[10] = 1.0 if separation >= s_p + numbers[7] else 0.0
+    out[11] = reaction
+    return math.isfinite(s_p)
+
+
+@njit(cache=True, nogil=True)
+def step_geometry(q, jac_world, mass_upper, skeleton_in, chain, support, perm, skeleton, jacobians, mass,
+                  ssm_on, point, segment, qd, deceleration, radii, speeds, numbers, ssm_out, row):
+    """A control step's geometry in one call: the skeleton points (``chain_points`` with
+    ``chain``, ``Robot.kinematic_chain``' tables; else copied from (n+1, 3) ``skeleton_in``),
+    the Jacobians and M(q) (``skeleton_dynamics``) into ``skeleton``, ``jacobians`` and
+    ``mass``, and, where ``ssm_on``, S_p's numbers (``monitor_numbers``, its arguments).
+    Returns False where ``monitor_numbers`` does."""
+    joint_q, parents, placements, frame_parents, frame_points = chain
+    if joint_q.shape[0] > 0:
+        chain_points(q, joint_q, parents, placements, frame_parents, frame_points, skeleton)
+    else:
+        skeleton[:] = skeleton_in
+    jac, m = skeleton_dynamics(jac_world, skeleton, support, perm, mass_upper)
+    jacobians[:] = jac
+    mass[:] = m
+    if ssm_on:
+        return monitor_numbers(point, segment, skeleton, jacobians, radii, qd, deceleration, speeds, numbers,
+                               ssm_out, row)
+    return True
 
 
 @njit(cache=True, nogil=True)

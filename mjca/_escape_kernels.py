@@ -13,9 +13,15 @@ import math
 import numpy as np
 from numba import njit
 
-from ._control_kernels import box_projection, damper_rows, velocity_box
+from ._control_kernels import box_projection, control_core, damper_rows, velocity_box
 
-__all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut"]
+__all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut",
+           "control_step", "ESCAPE_NUMBERS"]
+
+# The order of ``control_step``'s ``numbers`` (``Controller`` fills the constants once, the
+# frame's age and the braking damper's T_r per step).
+ESCAPE_NUMBERS = ("margin", "hold_time", "influence", "stop", "band", "gain", "escape_rate", "floor_on",
+                  "floor_height", "floor_influence", "floor_stop", "floor_band", "age", "brake_time")
 
 
 @njit(cache=True, nogil=True)
@@ -400,3 +406,69 @@ def qp_shortcut(qd_nom, a, b, lo, hi, eps, w1, w2, codes, count, tol, tol_dual):
                 s += a[j, i] * qd[i]
             slack[j] = max(b[j] - s, 0.0)
     return qd, slack, row
+
+
+@njit(cache=True, nogil=True)
+def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previous, q_posture, target, v_des,
+                 attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
+                 points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
+                 acceleration, box, a_out, b_out, b_still_out, active_out, distance_out):
+    """A control step's command in one call (``Controller._control``): ``control_core`` and,
+    where ``qp``, the escape's geometry (``escape_rows``) for its command.
+
+    Args:
+        mass ... h: ``control_core``'s, the end effector the last of (n+1, 3) ``skeleton``;
+            qd_previous: (nq,) overwritten with the last command (qd_state before the step).
+        out: (4 nq + 6,) this step's qd, qdd, f_att (3,), tau_att, tau_rep and end effector (3,).
+        qp: the QP mode. unbounded, points, segments, radii, extra_*, speeds, bottom_radius,
+            acceleration: ``escape_rows``'; numbers: its scalars in the order of ``ESCAPE_NUMBERS``.
+        box: (4, nq) escape_rows' lo, hi, lo_still, hi_still; a_out (r_max, nq), b_out,
+            b_still_out, distance_out (r_max,), active_out (r_max,) int64: its rows (r_max at
+            least the damper points, the extra rows and the skeleton's points together).
+
+    Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test):
+    ``control_core``'s ok and error; the escape's rows are the first c + floor rows of the
+    buffers, its active dampers' indices and distances the first c. Where ``qp``, there are
+    no rows at all and ``ok``, out's qd is clip(qd, lo, hi) and its qdd (qd - qd_previous) / h.
+    """
+    nq = q.shape[0]
+    nf = skeleton.shape[0]
+    for i in range(nq):
+        qd_previous[i] = qd_state[i]
+    ok, qd, qdd, f_att, tau_att, tau_rep, error = control_core(
+        mass, jacobians, forces, skeleton[nf - 1], q, qd_state, qdd_state, q_posture, target, v_des, attract,
+        feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h,
+    )
+    for i in range(nq):
+        out[i] = qd[i]
+        out[nq + i] = qdd[i]
+        out[2 * nq + 3 + i] = tau_att[i]
+        out[3 * nq + 3 + i] = tau_rep[i]
+    for k in range(3):
+        out[2 * nq + k] = f_att[k]
+        out[4 * nq + 3 + k] = skeleton[nf - 1, k]
+    if not ok or not qp:
+        return ok, error, 0, 0, False
+    lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = escape_rows(
+        q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
+        extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
+        numbers[5], numbers[6], numbers[7] > 0.0, bottom_radius, numbers[8], numbers[9], numbers[10], numbers[11],
+        qd, acceleration, numbers[13],
+    )
+    box[0] = lo
+    box[1] = hi
+    box[2] = lo_v
+    box[3] = hi_v
+    r = b.shape[0]
+    c = active.shape[0]
+    a_out[:r] = a
+    b_out[:r] = b
+    b_still_out[:r] = b_still
+    active_out[:c] = active
+    distance_out[:c] = distance
+    if r == 0:
+        for i in range(nq):
+            v = min(max(qd[i], lo[i]), hi[i])
+            out[i] = v
+            out[nq + i] = (v - qd_previous[i]) / h
+    return ok, error, c, n_floor, squeezed

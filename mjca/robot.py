@@ -609,6 +609,53 @@ class Robot:
         mass_upper = pin.crba(model, data, qp).copy()
         return skeleton, jac_world, mass_upper
 
+    @cached_property
+    def kinematic_chain(self) -> tuple[np.ndarray, ...] | None:
+        """The tables of ``mjca._control_kernels.chain_points`` (the skeleton points by
+        Pinocchio's forward kinematics, compiled, to the bit), or None where a joint is not a
+        revolute joint about its z axis (``JointModelRZ``, every bundled robot's): then the
+        points are Pinocchio's (``control_pass`` says which).
+
+        Returns (joint_q (nj,) int64: the index in q of Pinocchio joint j's coordinate (-1 for
+        the universe), parents (nj,) int64, placements (nj, 3, 4) each joint's fixed placement
+        in its parent [R | p], frame_parents (n+1,) int64 the skeleton frames' joints,
+        frame_points (n+1, 3) their origins in those joints' frames, m)."""
+        model = self.model
+        nj = model.njoints
+        if any(model.joints[j].shortname() != "JointModelRZ" for j in range(1, nj)):
+            return None
+        position = {int(p): i for i, p in enumerate(self._perm)}  # Pinocchio's q index -> q's
+        joint_q = np.array([-1] + [position[model.joints[j].idx_q] for j in range(1, nj)], dtype=np.int64)
+        parents = np.array([model.parents[j] for j in range(nj)], dtype=np.int64)
+        placements = np.zeros((nj, 3, 4))
+        for j in range(nj):
+            placements[j, :, :3] = model.jointPlacements[j].rotation
+            placements[j, :, 3] = model.jointPlacements[j].translation
+        frames = [model.frames[i] for i in self._skeleton_ids]
+        frame_parents = np.array([f.parentJoint for f in frames], dtype=np.int64)
+        frame_points = np.array([f.placement.translation for f in frames], dtype=np.float64).reshape(-1, 3)
+        tables = (joint_q, parents, placements, frame_parents, frame_points)
+        for table in tables:
+            table.setflags(write=False)
+        return tables
+
+    def control_pass(self, q: np.ndarray) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """``pinocchio_pass`` for the control step, without its copies: (skeleton (n+1, 3) m, or
+        None where ``kinematic_chain`` computes it compiled; jac_world (6, nv), a view of
+        Pinocchio's data, valid until the next kinematics call on this robot; mass_upper
+        (nv, nv)). q: (n_q,) float64, already validated."""
+        pin = self._pin
+        model, data = self.model, self._data
+        qp = q if self._identity_order else self.pinocchio_q(q)
+        pin.computeJointJacobians(model, data, qp)
+        skeleton = None
+        if self.kinematic_chain is None:
+            pin.updateFramePlacements(model, data)
+            oMf = data.oMf
+            skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
+        mass_upper = pin.crba(model, data, qp)  # a new array; data.J is not touched by CRBA
+        return skeleton, data.J, mass_upper
+
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """(n_q, n_q) joint-space inertia M(q) (Pinocchio's CRBA), symmetric, in q's order."""
         pin = self._pin

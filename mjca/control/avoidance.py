@@ -156,9 +156,10 @@ def velocity_box(q, qd_previous, lower, upper, vmax, acceleration, margin: float
     )
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class QPSolution:
-    """The QP's answer. qd: (n_q,) rad/s; slack: (m,) m/s; ok: the solver converged."""
+    """The QP's answer. qd: (n_q,) rad/s; slack: (m,) m/s; ok: the solver converged. Read-only
+    by convention (slots, not frozen: a control step builds two or three)."""
 
     qd: np.ndarray
     slack: np.ndarray

@@ -8,12 +8,7 @@ compiled kernel, ``mjca._control_kernels.control_core``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
-
 import numpy as np
-
-if TYPE_CHECKING:
-    from .ssm import Monitoring
 
 __all__ = ["Command", "repulsive_torque"]
 
@@ -35,14 +30,6 @@ def repulsive_torque(robot, q, forces) -> np.ndarray:
     return np.einsum("jkn,jk->n", robot.skeleton_jacobians(q), f)
 
 
-def _ssm_fields(ssm: Monitoring | None) -> dict:
-    """A ``Command``'s speed and separation fields of a step's ``Monitoring`` (none: ssm off)."""
-    if ssm is None:
-        return {}
-    return {"protective_separation": ssm.terms.protective_separation, "speed_scale": ssm.rate,
-            "robot_speed": ssm.robot_speed}
-
-
 def _check_forces(robot, forces) -> np.ndarray:
     f = np.asarray(getattr(forces, "forces", forces), dtype=np.float64)
     n = len(robot.skeleton_frames)
@@ -54,9 +41,11 @@ def _check_forces(robot, forces) -> np.ndarray:
 
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Command:
-    """One control step's output. Every array is finite; ``qd`` is what to send.
+    """One control step's output. Every array is finite; ``qd`` is what to send. Read-only by
+    convention (a slots dataclass, not frozen: a step builds one in about a microsecond,
+    a frozen one took six); its arrays are this step's own (the controller keeps none of them).
 
     Attributes:
         qd: (n_q,) joint velocity command, rad/s (exactly zero when ``state`` is "stopped").

@@ -41,7 +41,7 @@ import numpy as np
 from ..distance import skeleton_distance
 from .approach import ApproachEstimate, ApproachEstimator
 from .avoidance import EscapeQP
-from .command import Command, _check_forces, _ssm_fields, repulsive_torque
+from .command import Command, _check_forces, repulsive_torque
 from .escape import obstacle_damper_points
 from .filters import SavitzkyGolay, joint_limits
 from .params import ControlParams, _number
@@ -126,6 +126,7 @@ class Controller(QPEscape, ProtectiveStop):
         self._t_prev: float | None = None
         self._qd = np.zeros(nq)
         self._qdd = np.zeros(nq)
+        self._q_shape = (nq,)
         # Approach speeds (SPEC 10.4) and the QP's dampers (SPEC 10.5), from each frame
         self._approach_filter = ApproachEstimator(robot.radii, params.approach_time_constant, 0.0)
         self.approach: ApproachEstimate | None = None  # the last frame's
@@ -136,6 +137,7 @@ class Controller(QPEscape, ProtectiveStop):
         self._damper_segments = np.empty(0, dtype=np.int64)
         self._payload_points = np.empty((0, 3))  # the dampers of carried payloads (SPEC 10.3)
         self._payload_owners = np.empty(0, dtype=np.int64)
+        self._payload_segments = np.empty(0, dtype=np.int64)
         self._qp = EscapeQP(nq) if params.avoidance == "qp" else None
         self._lookahead: tuple[float | None, np.ndarray | None] = (None, None)  # (frame stamp, direction)
         self._lookahead_jacobian = np.zeros((3, nq))  # its worst damper point's Jacobian
@@ -145,8 +147,52 @@ class Controller(QPEscape, ProtectiveStop):
         self._monitor = SeparationMonitor(params, self.limits.acceleration, robot.radii,
                                           _number("voxel_size", voxel_size, nonnegative=True),
                                           _control_kernels.damper_rows)
-        self.monitoring: Monitoring | None = None  # the last step's S_p, its terms and the speed scale
+        self._ssm_values: list | None = None  # the last step's SSM numbers (``SSM_OUT``), its separation
+        self._ssm_separation = math.inf
+        self._monitoring: Monitoring | None = None  # built from them when read
+        self._init_buffers()
         self._warm_up()
+
+    def _init_buffers(self) -> None:
+        """The arrays a step writes into (preallocated: a step allocates only its command's)."""
+        robot, nq, n = self.robot, self.robot.nq, self._n_joints
+        self._skeleton = np.zeros((n, 3))
+        self._jacobians = np.zeros((n, 3, nq))
+        self._mass = np.zeros((nq, nq))
+        self._qd_previous = np.zeros(nq)
+        self._out_size = 4 * nq + 6  # qd, qdd, f_att, tau_att, tau_rep, end effector
+        chain = robot.kinematic_chain
+        if chain is None:  # the skeleton from Pinocchio (``Robot.control_pass``)
+            chain = (np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64), np.empty((0, 3, 4)),
+                     np.empty(0, dtype=np.int64), np.empty((0, 3)))
+            for table in chain:
+                table.setflags(write=False)
+        self._chain = chain
+        self._no_skeleton = np.zeros((n, 3))  # unread where the chain computes the skeleton
+        self._ssm_speeds = np.empty(0)  # the frame's approach speeds for S_p ((0,): not measured)
+        self._escape_speeds = np.empty(0)  # the QP dampers' ((0,): not counted)
+        self._reaction: tuple[float, float] | None = None  # (reaction_time, ssm_reaction_time) of the frame
+        self._box = np.zeros((4, nq))
+        self._rows_capacity(n + 1)
+
+    def _rows_capacity(self, rows: int) -> None:
+        """The escape's row buffers, for at least ``rows`` rows."""
+        if getattr(self, "_a_rows", None) is not None and len(self._b_rows) >= rows:
+            return
+        nq = self.robot.nq
+        self._a_rows = np.zeros((rows, nq))
+        self._b_rows = np.zeros(rows)
+        self._b_still_rows = np.zeros(rows)
+        self._active_rows = np.zeros(rows, dtype=np.int64)
+        self._distance_rows = np.zeros(rows)
+
+    @property
+    def monitoring(self) -> Monitoring | None:
+        """The last step's speed and separation monitoring (S_p, its terms, the speed scale);
+        None before a step formed it (or with ``ssm`` off)."""
+        if self._monitoring is None and self._ssm_values is not None:
+            self._monitoring = self._monitor.monitoring_of(self._ssm_values, self._ssm_separation)
+        return self._monitoring
 
     def _warm_up(self) -> None:
         """Load (or, the first time on a machine, compile) the step's kernels now, on scratch
@@ -154,31 +200,34 @@ class Controller(QPEscape, ProtectiveStop):
         robot, kernels, nq = self.robot, self._kernels, self.robot.nq
         q = 0.5 * (robot.lower + robot.upper)
         skeleton, jac_world, mass_upper = robot.pinocchio_pass(q)
-        jacobians, mass = kernels.skeleton_dynamics(
-            jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper
+        kernels.skeleton_dynamics(jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper)
+        skeleton_in, jac_view, mass_view = robot.control_pass(q)
+        monitor = self._monitor
+        kernels.step_geometry(
+            q, jac_view, mass_view, self._no_skeleton if skeleton_in is None else skeleton_in, self._chain,
+            robot.skeleton_support, robot.pinocchio_order, self._skeleton, self._jacobians, self._mass, True,
+            skeleton[:1].copy(), np.zeros(1, dtype=np.int64), np.zeros(nq), monitor._deceleration, self._radii,
+            np.zeros(len(self._radii)), monitor.numbers, monitor.out, monitor.row,
         )
         w = self._filter.window
-        kernels.control_core(
-            mass, jacobians, np.zeros((self._n_joints, 3)), skeleton[-1].copy(), q, np.zeros(nq), np.zeros(nq),
-            q.copy(), skeleton[-1].copy(), np.zeros(3), True, True, self._gains, np.zeros(w),
-            np.zeros((w, nq)), 0, self._bounds, self.params.dt,
-        )
         kernels.damper_rows(
-            skeleton[:1].copy(), np.zeros(1, dtype=np.int64), skeleton, jacobians,
+            skeleton[:1].copy(), np.zeros(1, dtype=np.int64), skeleton, self._jacobians,
             np.ascontiguousarray(robot.radii, dtype=np.float64),
         )
-        if self._qp is not None:
+        qp = self._qp is not None
+        self._escape_kernels.control_step(
+            self._mass, self._jacobians, np.zeros((self._n_joints, 3)), self._skeleton, q, np.zeros(nq), np.zeros(nq),
+            self._qd_previous, q.copy(), self._skeleton[-1].copy(), np.zeros(3), True, True, self._gains, np.zeros(w),
+            np.zeros((w, nq)), 0, self._bounds, self.params.dt, np.empty(self._out_size), qp, self._unbounded,
+            self._escape_vector, np.empty((0, 3)), np.empty(0, dtype=np.int64), self._radii, *self._no_payload_rows,
+            self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
+            self._b_still_rows, self._active_rows, self._distance_rows,
+        )
+        self._qd_previous[:] = 0.0
+        if qp:
             kernels.velocity_box(q, np.zeros(nq), self._bounds[0], self._bounds[1], self._bounds[2], self._bounds[3],
                                  0.1, 0.1, self.params.dt)
             self._qp.solve(np.zeros(nq), np.ones((1, nq)), np.ones(1), -np.ones(nq), np.ones(nq))
-            margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
-                self._escape_numbers)
-            self._escape_kernels.escape_rows(  # the escape's geometry (``QPEscape._escape``), no damper point
-                q, np.zeros(nq), self._bounds, self._unbounded, margin, hold, self.params.dt, np.empty((0, 3)),
-                np.empty(0, dtype=np.int64), skeleton, jacobians, self._radii, *self._no_payload_rows, np.empty(0),
-                0.0, influence, stop, band, gain, rate, floor, self._floor_radius, height, f_influence, f_stop, f_band,
-                np.zeros(nq), self._acceleration, 0.0,
-            )
             if robot.payloads:
                 payload_damper_rows(robot, q, jac_world, skeleton[-1:].copy(), np.zeros(1, dtype=np.int64))
 
@@ -289,16 +338,19 @@ class Controller(QPEscape, ProtectiveStop):
         self._aged = False
         if skeleton is None or points is None:
             self.approach = None
+            self._frame_speeds()
             self._approach_filter.reset()
             self._damper_points = np.empty((0, 3))
             self._damper_segments = np.empty(0, dtype=np.int64)
             self._payload_points = np.empty((0, 3))
             self._payload_owners = np.empty(0, dtype=np.int64)
+            self._payload_segments = np.empty(0, dtype=np.int64)
             return
         skeleton = np.asarray(skeleton, dtype=np.float64)
         estimator = self._approach_filter
         estimator.reaction_time = self.reaction_time
         self.approach = estimator.update(points, skeleton, stamp, getattr(frame_result, "distance_at", None))
+        self._frame_speeds()
         if self._qp is not None:
             p = self.params
             # reach: the arm and the obstacle may both move until the next frame; with the braking
@@ -318,6 +370,16 @@ class Controller(QPEscape, ProtectiveStop):
                 self._payload_points, self._payload_owners = payload_damper_points(
                     points, payloads, p.influence_distance + 0.1, p.damper_points, p.damper_separation
                 )
+                # each payload's damper counts the approach speed of the segment ending at its joint
+                self._payload_segments = np.maximum(
+                    self.robot.payload_joints[self._payload_owners] - 1, 0).astype(np.int64)
+
+    def _frame_speeds(self) -> None:
+        """The held frame's approach speeds as the step's kernels take them (once a frame)."""
+        approach = self.approach
+        speeds = None if approach is None else np.ascontiguousarray(approach.speeds, dtype=np.float64)
+        self._ssm_speeds = self._no_speeds if speeds is None else speeds
+        self._escape_speeds = speeds if speeds is not None and self.params.approach_prediction else self._no_speeds
 
     def step(self, t: float, q, q_stamp: float | None = None) -> Command:
         """One control step: the joint velocity command for the measured configuration q.
@@ -341,9 +403,16 @@ class Controller(QPEscape, ProtectiveStop):
             ValueError: q not (n_q,) or not finite, t or q_stamp not finite, t not
                 increasing.
         """
-        q = self.robot.check_q(q, "q")
-        t = _number("t", t)
-        q_stamp = t if q_stamp is None else _number("q_stamp", q_stamp)
+        # the checks of ``Robot.check_q`` and ``_number``, at a float64 vector's and a float's cost
+        if type(q) is not np.ndarray or q.dtype != np.float64 or q.shape != self._q_shape \
+                or not math.isfinite(q.sum()):
+            q = self.robot.check_q(q, "q")  # raises, or (a sum that overflows) passes q
+        if type(t) is not float or not math.isfinite(t):
+            t = _number("t", t)
+        if q_stamp is None:
+            q_stamp = t
+        elif type(q_stamp) is not float or not math.isfinite(q_stamp):
+            q_stamp = _number("q_stamp", q_stamp)
         if self._t_prev is not None and t <= self._t_prev:
             raise ValueError(f"t must increase from step to step, got {t!r} after {self._t_prev!r}")
         h = self.params.dt if self._t_prev is None else t - self._t_prev
@@ -396,7 +465,7 @@ class Controller(QPEscape, ProtectiveStop):
             tau_rep=np.zeros(nq),
             avoid_entries=self.states.avoid_entries,
             reason=reason,
-            protective_separation=None if self.monitoring is None else self.monitoring.terms.protective_separation,
+            protective_separation=None if self._ssm_values is None else self._ssm_values[4],
             speed_scale=0.0 if self.params.ssm else 1.0,
         )
 
@@ -418,17 +487,38 @@ class Controller(QPEscape, ProtectiveStop):
         return bool(skeleton_distance(self._obstacles, skeleton, self.robot.radii, **extra).distance
                     >= p.rho + p.hysteresis)
 
+    def _ssm_command_fields(self) -> dict:
+        """A ``Command``'s speed and separation fields of this step (none: ssm off)."""
+        values = self._ssm_values
+        if values is None:
+            return {}
+        return {"protective_separation": values[4], "speed_scale": values[8], "robot_speed": values[0]}
+
     def _control(self, t: float, q: np.ndarray, h: float) -> Command | None:
         p = self.params
         robot = self.robot
-        kernels = self._kernels
         if self._q_posture is None:
             self._q_posture = q.copy()
         self._q_last = q
-        skeleton, jac_world, mass_upper = robot.pinocchio_pass(q)
-        # (n+1, 3, nq) LOCAL_WORLD_ALIGNED Jacobians and M(q): = robot.dynamics(q), compiled
-        jacobians, mass = kernels.skeleton_dynamics(
-            jac_world, skeleton, robot.skeleton_support, robot.pinocchio_order, mass_upper
+        # one Pinocchio pass; the skeleton, its Jacobians, M(q) (= robot.dynamics(q)) and S_p
+        # from the last command (SPEC 10.6, mjca.control.ssm) in one compiled call
+        skeleton_in, jac_world, mass_upper = robot.control_pass(q)
+        skeleton, jacobians = self._skeleton, self._jacobians
+        if not self._aged and self._frame_stamp is not None:
+            self._frame_age, self._aged = t - self._frame_stamp, True
+            self._reaction = None
+        if self._reaction is None:  # once a frame: both T_r change only with its interval and age
+            self._reaction = (self.reaction_time, self.ssm_reaction_time() if p.ssm else 0.0)
+            self._escape_vector[13] = self._reaction[0] if p.braking_damper else -1.0
+        monitor = self._monitor
+        numbers = monitor.numbers
+        numbers[0] = self._distance
+        numbers[1] = self._reaction[1]
+        self._kernels.step_geometry(
+            q, jac_world, mass_upper, self._no_skeleton if skeleton_in is None else skeleton_in, self._chain,
+            robot.skeleton_support, robot.pinocchio_order, skeleton, jacobians, self._mass, p.ssm, monitor._point,
+            monitor._segment, self._qd, monitor._deceleration, self._radii, self._ssm_speeds, numbers, monitor.out,
+            monitor.row,
         )
         ee = skeleton[-1]
 
@@ -443,73 +533,81 @@ class Controller(QPEscape, ProtectiveStop):
                 and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
             )
 
-        if not self._aged and self._frame_stamp is not None:
-            self._frame_age, self._aged = t - self._frame_stamp, True
         distance = self._distance
         if p.approach_prediction and self.approach is not None:
             # the prediction over the reaction time; never above the pipeline's own distance
             distance = min(distance, self.approach.predicted_distance)
-        ssm = None
-        if p.ssm:  # S_p from the last command (SPEC 10.6, mjca.control.ssm)
-            speeds = None if self.approach is None else self.approach.speeds
-            ssm = self._monitor.step(self._distance, skeleton, jacobians, self._qd, self.ssm_reaction_time(), speeds)
-            self.monitoring = ssm
-        rate = 1.0 if ssm is None else ssm.rate
-        mode = states.step(t, h, distance, q, self._pause_clear, at_target, rate, ssm is None or ssm.clear)
+        rate, below, clear, robot_speed = 1.0, False, True, 0.0
+        if p.ssm:
+            values = monitor.out.tolist()
+            self._ssm_values, self._ssm_separation, self._monitoring = values, self._distance, None
+            if not math.isfinite(values[4]):
+                self.monitoring  # noqa: B018 -- raises, naming the value (speed_scale)
+            rate, below, clear, robot_speed = values[8], values[9] > 0.0, values[10] > 0.0, values[0]
+        mode = states.step(t, h, distance, q, self._pause_clear, at_target, rate, clear)
         if mode == "protective_stop":
             return self._protective_stop(t, q, h, skeleton, jacobians)
 
-        # -- forces, torques, smoothing and limits (SPEC 7; the module docstring's equations)
+        # -- forces, torques, smoothing and limits (SPEC 7; the module docstring's equations), and
+        # in the QP mode the escape's geometry, in one compiled call
         attract = mode != "avoid"
         feedforward = mode == "task" and p.feedforward
         target = _task_vector("desired", self.task.desired(states.task_time)) if attract else None
         # the task's time runs at ``rate``: its desired velocity is d desired / dt = rate v(task_time)
         v_des = rate * _task_vector("velocity", self.task.velocity(states.task_time)) if feedforward else self._zero3
         sg_row, sg_buffer, sg_slot = self._filter.advance()
-        qd_previous = self._qd.copy()
-        forces = self._forces if self._qp is None else self._no_forces
-        ok, qd, qdd, f_att, tau_att, tau_rep, error = kernels.control_core(
-            mass, jacobians, forces, ee, q, self._qd, self._qdd, self._q_posture,
-            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains,
-            sg_row, sg_buffer, sg_slot, self._bounds, h,
+        qd_previous = self._qd_previous
+        qp = self._qp is not None
+        forces = self._no_forces if qp else self._forces
+        extra, n_payload = self._no_payload_rows, 0
+        if qp:
+            if len(self._payload_owners) and jac_world is not None:  # carried payloads' dampers (SPEC 10.3)
+                a_p, d_p = payload_damper_rows(robot, q, jac_world, self._payload_points, self._payload_owners)
+                extra = (a_p, d_p, self._payload_segments)
+                n_payload = len(d_p)
+            self._rows_capacity(len(self._damper_segments) + n_payload + len(skeleton))
+            self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
+        out = np.empty(self._out_size)
+        ok, error, n_obstacle, n_floor, squeezed = self._escape_kernels.control_step(
+            self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
+            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row, sg_buffer,
+            sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector, self._damper_points,
+            self._damper_segments, self._radii, extra[0], extra[1], extra[2], self._escape_speeds,
+            self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
+            self._active_rows, self._distance_rows,
         )
         if not ok or not math.isfinite(states.task_time):
             return None
+        nq = robot.nq
+        qd, qdd = out[:nq], out[nq:2 * nq]
         dampers, slack = 0, 0.0
-        if self._qp is not None:
-            escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, jac_world)
-            if isinstance(escape, str):
-                if ssm is not None and ssm.below and escape.startswith("no escape"):
-                    # below S_p and no velocity opens the dampers even in a still world
-                    states.protective_stop(q)
-                    return self._protective_stop(t, q, h, skeleton, jacobians, qd_previous)
-                return self._stop(t, q, escape)
-            qd, dampers, slack = escape
-            qdd = (qd - qd_previous) / h
-        forces_stop = self._qp is None and ssm is not None and ssm.below
-        if forces_stop and not self._monitor.opening(skeleton, jacobians, qd, ssm):
+        if qp:
+            if n_obstacle or n_floor:
+                escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor, squeezed)
+                if isinstance(escape, str):
+                    if below and escape.startswith("no escape"):
+                        # below S_p and no velocity opens the dampers even in a still world
+                        states.protective_stop(q)
+                        return self._protective_stop(t, q, h, skeleton, jacobians, qd_previous.copy())
+                    return self._stop(t, q, escape)
+                qd, dampers, slack = escape
+                qdd = (qd - qd_previous) / h
+            # (no row at all: the kernel's clip(qd, lo, hi) and its qdd)
+            self._qd[:] = qd
+            self._qdd[:] = qdd
+        elif below and not (monitor.held and self._opens(qd, robot_speed)):
             # the forces law, below S_p, and its command does not open the separation: the
             # protective stop (from the last command; this one is dropped)
             states.protective_stop(q)
-            return self._protective_stop(t, q, h, skeleton, jacobians, qd_previous)
-        if self._qp is not None:
-            self._qd[:] = qd
-            self._qdd[:] = qdd
-        return Command(
-            qd=qd,
-            state=mode,
-            t=t,
-            task_time=self.states.task_time,
-            min_distance=self._min_distance(),
-            target=target,
-            end_effector=ee,
-            error=error,
-            qdd=qdd,
-            f_att=f_att,
-            tau_att=tau_att,
-            tau_rep=tau_rep,
-            avoid_entries=self.states.avoid_entries,
-            dampers=dampers,
-            slack=slack,
-            **_ssm_fields(ssm),
-        )
+            return self._protective_stop(t, q, h, skeleton, jacobians, qd_previous.copy())
+        return Command(qd, mode, t, states.task_time, self._min_distance(), target, out[4 * nq + 3:], error, qdd,
+                       out[2 * nq:2 * nq + 3], out[2 * nq + 3:3 * nq + 3], out[3 * nq + 3:4 * nq + 3],
+                       states.avoid_entries, "", dampers, slack,
+                       *((self._ssm_values[4], rate, robot_speed) if p.ssm else ()))
+
+    def _opens(self, qd: np.ndarray, robot_speed: float) -> bool:
+        """``SeparationMonitor.opening`` at this step: the held point's row (this step's, from
+        the step's kernel) times qd opens at least ``opening_speed``, or faster than the last
+        command did."""
+        away = float(self._monitor.row @ qd)
+        return away >= self.params.opening_speed or away > -robot_speed + 1e-9

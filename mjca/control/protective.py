@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .avoidance import velocity_box
-from .command import Command, _ssm_fields
+from .command import Command
 from .ssm import reaction_time, stop_step
 
 __all__ = ["ProtectiveStop"]
@@ -70,5 +70,5 @@ class ProtectiveStop:
             qd=qd.copy(), state="protective_stop", t=t, task_time=self.states.task_time,
             min_distance=self._min_distance(), target=None, end_effector=skeleton[-1].copy(), error=0.0, qdd=qdd,
             f_att=np.zeros(3), tau_att=np.zeros(nq), tau_rep=np.zeros(nq),
-            avoid_entries=self.states.avoid_entries, **_ssm_fields(self.monitoring),
+            avoid_entries=self.states.avoid_entries, **self._ssm_command_fields(),
         )

@@ -18,7 +18,6 @@ import numpy as np
 from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
-from .payload_dampers import payload_damper_rows
 from .ssm import closing_rows
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
@@ -52,38 +51,31 @@ class QPEscape:
             ESCAPE_RATE, floor, float(p.floor_height) if floor else 0.0, float(p.floor_influence_distance),
             float(p.floor_stop_distance), float(p.floor_influence_distance - p.floor_stop_distance),
         )
+        # ``_escape_kernels.control_step``'s numbers (``ESCAPE_NUMBERS``): these, the frame's age
+        # (per step) and the braking damper's T_r (per frame; -1: none)
+        self._escape_vector = np.array([*map(float, self._escape_numbers), 0.0, -1.0])
 
-    def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, jac_world=None):
+    def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed):
         """The QP escape (``mjca.control.avoidance``): (qd, active dampers, slack), or the
         reason to stop. The carried payloads' dampers (``payload_dampers``) join the
         skeleton's rows, with the approach speed of the segment that ends at the payload's
         skeleton joint. The step's geometry (the velocity boxes, the damper rows, their ageing,
-        the active set, the floor's rows, the pincer test) is one compiled call
-        (``mjca._escape_kernels.escape_rows``; each part held to numpy by the tests)."""
-        p, robot = self.params, self.robot
-        margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
-            self._escape_numbers)
+        the active set, the floor's rows, the pincer test) came with the step's command from
+        one compiled call (``mjca._escape_kernels.control_step``, of ``escape_rows``; each part
+        held to numpy by the tests): its buffers hold n_obstacle active dampers' rows, then
+        n_floor floor rows. A damper of a point on the skeleton's axis has no direction to
+        escape in (a zero row): the self-filter keeps none there; one that slipped through
+        constrains nothing. Each obstacle moved on since the frame at its segment's approach
+        speed."""
+        p = self.params
+        box, r = self._box, n_obstacle + n_floor
+        lo, hi, lo_v, hi_v = box[0], box[1], box[2], box[3]
+        a, b, b_still = self._a_rows[:r], self._b_rows[:r], self._b_still_rows[:r]
+        active, distance = self._active_rows[:n_obstacle], self._distance_rows[:n_obstacle]
         points, segments = self._damper_points, self._damper_segments
-        payload_rows = len(self._payload_owners) > 0 and jac_world is not None
-        extra = self._no_payload_rows
-        if payload_rows:
-            a_p, d_p = payload_damper_rows(robot, q, jac_world, self._payload_points, self._payload_owners)
-            extra = (a_p, d_p, np.maximum(robot.payload_joints[self._payload_owners] - 1, 0).astype(np.int64))
+        if len(self._payload_owners) and squeezed:  # the look-ahead's points: the payloads' too
             points = np.vstack([points, self._payload_points])
-            segments = np.concatenate([segments, extra[2]])
-        speeds = self._no_speeds
-        if p.approach_prediction and self.approach is not None:
-            speeds = np.ascontiguousarray(self.approach.speeds, dtype=np.float64)
-        # a damper of a point on the skeleton's axis has no direction to escape in (a zero row):
-        # the self-filter keeps none there; one that slipped through constrains nothing. Each
-        # obstacle moved on since the frame at its segment's approach speed
-        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = self._escape_kernels.escape_rows(
-            q, qd_previous, self._bounds, self._unbounded, margin, hold, h, self._damper_points,
-            self._damper_segments, skeleton, jacobians, self._radii, extra[0], extra[1], extra[2], speeds,
-            max(t - self._frame_stamp, 0.0), influence, stop, band, gain, rate, floor, self._floor_radius, height,
-            f_influence, f_stop, f_band, np.ascontiguousarray(qd_nom, dtype=np.float64), self._acceleration,
-            self.reaction_time if p.braking_damper else -1.0,
-        )
+            segments = np.concatenate([segments, self._payload_segments])
         n_obstacle = len(active)
         if n_obstacle == 0:
             if n_floor == 0:
@@ -92,16 +84,15 @@ class QPEscape:
         solve = self._qp._solve  # the kernel's arrays: float64, contiguous, of the right shapes
         # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
         # the dampers, in the escape's solves only (slack and the still-world test: dampers')
-        ssm = self.monitoring if p.ssm else None
+        protective = self._ssm_values[4] if p.ssm else None  # S_p (the step's monitoring)
         tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
-        a_close, b_close = closing_rows(a[:n_obstacle], distance, None if ssm is None else
-                                        ssm.terms.protective_separation, tie + p.hysteresis, p.damper_gain,
+        a_close, b_close = closing_rows(a[:n_obstacle], distance, protective, tie + p.hysteresis, p.damper_gain,
                                         p.opening_speed, tie)
         m = len(b)
         a_all, b_all = a, b
         if len(b_close):
-            a_all = np.ascontiguousarray(np.vstack([a, a_close]))
-            b_all = np.ascontiguousarray(np.concatenate([b, b_close]))
+            a_all = np.concatenate((a, a_close))  # new, C-contiguous arrays
+            b_all = np.concatenate((b, b_close))
         solution = solve(qd_nom, a_all, b_all, lo, hi)
         if not solution.ok and len(b_close):  # the weighted rows' scale: the dampers' QP alone
             a_all, b_all = a, b

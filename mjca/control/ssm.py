@@ -285,17 +285,34 @@ class SeparationMonitor:
         radii: (n,) the envelope radii, m. voxel_size: C where ``intrusion_distance`` is None, m.
         rows: ``mjca._control_kernels.damper_rows`` (the distance's rate per joint velocity at
             a point: (m, 3) points, (m,) segments, skeleton, Jacobians, radii -> ((m, n_q), (m,))).
+
+    A step's arithmetic (v_r, ``stopping``, ``protective_separation``, ``speed_scale``) is
+    compiled (``mjca._control_kernels.monitor_numbers``, held to those functions by the tests);
+    ``Controller`` runs it inside its step's first kernel and builds the ``Monitoring`` only
+    when it is read (``monitoring_of``).
     """
 
     def __init__(self, params, deceleration: np.ndarray, radii: np.ndarray, voxel_size: float, rows):
         if not (math.isfinite(voxel_size) and voxel_size >= 0):
             raise InputError(f"voxel_size must be a finite number >= 0 (m), got {voxel_size!r}")
+        from .. import _control_kernels  # numba, loaded with the first Controller
+
         self.params = params
         self._terms = params.ssm_params()
-        self._deceleration = np.asarray(deceleration, dtype=np.float64)
+        self._deceleration = np.ascontiguousarray(deceleration, dtype=np.float64)
         self._radii = np.ascontiguousarray(radii, dtype=np.float64)
         self._voxel_size = float(voxel_size)
         self._rows = rows
+        self._kernel = _control_kernels.monitor_numbers
+        terms = self._terms
+        intrusion = terms.intrusion_distance if terms.intrusion_distance is not None else self._voxel_size
+        #: ``monitor_numbers``' numbers (``SSM_NUMBERS``): the separation and T_r are the step's
+        self.numbers = np.array([0.0, 0.0, terms.human_speed, intrusion, terms.perception_uncertainty,
+                                 terms.position_uncertainty, float(params.slowdown_margin),
+                                 float(params.hysteresis)])
+        self.out = np.zeros(len(_control_kernels.SSM_OUT))  # the last step's numbers (``SSM_OUT``)
+        self.row = np.zeros(len(self._deceleration))  # the held point's damper row at the last step
+        self._no_speeds = np.empty(0)
         self.forget()
 
     def forget(self) -> None:
@@ -317,6 +334,11 @@ class SeparationMonitor:
             return
         self._point, self._segment = point.copy(), np.array([segment], dtype=np.int64)
 
+    @property
+    def held(self) -> bool:
+        """Whether a nearest obstacle point is held."""
+        return len(self._segment) > 0
+
     def _away(self, skeleton, jacobians, qd: np.ndarray) -> float:
         """The speed of the closest robot point away from the held obstacle point at qd, m/s:
         n^T J_P qd, n from the obstacle point to the point of the held segment nearest it."""
@@ -331,19 +353,28 @@ class SeparationMonitor:
         v_r is the speed of the closest robot point (on the held frame's nearest segment, at
         the current posture, nearest the held obstacle point) toward that point; v_h the
         nearest segment's measured approach speed where larger than ``human_speed``."""
-        held = len(self._segment) > 0
-        v_r = -self._away(skeleton, jacobians, qd) if held else 0.0
-        v_h = None
-        if held and approach_speeds is not None:
-            v = float(approach_speeds[self._segment[0]])
-            v_h = v if math.isfinite(v) else None
-        t_s, b = stopping(qd, self._deceleration, v_r)
-        terms = protective_separation(self._terms, reaction=reaction, stopping_time=t_s, stopping_distance=b,
-                                      v_r=v_r, intrusion=self._voxel_size, approach_speed=v_h)
-        s_p = terms.protective_separation
-        p = self.params
-        return Monitoring(separation, terms, v_r, speed_scale(separation, s_p, p.slowdown_margin),
-                          separation < s_p, separation >= s_p + p.hysteresis)
+        if not (math.isfinite(reaction) and reaction >= 0):
+            raise ValueError(f"reaction must be finite and >= 0, got {reaction!r}")
+        qd = np.ascontiguousarray(qd, dtype=np.float64)
+        if qd.shape != self._deceleration.shape or not np.isfinite(qd).all():
+            raise ValueError(f"qd must be {self._deceleration.shape} finite values, got {qd}")
+        speeds = self._no_speeds if approach_speeds is None else np.ascontiguousarray(approach_speeds,
+                                                                                         dtype=np.float64)
+        self.numbers[0], self.numbers[1] = separation, reaction
+        self._kernel(self._point, self._segment, np.ascontiguousarray(skeleton, dtype=np.float64),
+                     np.ascontiguousarray(jacobians, dtype=np.float64), self._radii, qd, self._deceleration, speeds,
+                     self.numbers, self.out, self.row)
+        return self.monitoring_of(self.out.tolist(), float(separation))
+
+    def monitoring_of(self, values, separation: float) -> Monitoring:
+        """The ``Monitoring`` of a step's numbers (``monitor_numbers``' ``out`` as a list) at
+        the separation it was given, m."""
+        v_r, v_h, t_s, b, s_p, human, robot, c, rate, below, clear, reaction = values
+        if math.isnan(separation) or not math.isfinite(s_p):
+            speed_scale(separation, s_p, self.params.slowdown_margin)  # raises, naming the value
+        terms = SeparationTerms(s_p, human, robot, b, c, self._terms.perception_uncertainty,
+                                self._terms.position_uncertainty, reaction, t_s, v_h)
+        return Monitoring(separation, terms, v_r, rate, below > 0.0, clear > 0.0)
 
     def opening(self, skeleton, jacobians, qd: np.ndarray, monitoring: Monitoring) -> bool:
         """Whether the command qd opens the separation: the closest robot point moves away from
