@@ -16,12 +16,15 @@ from numba import njit
 from ._control_kernels import box_projection, control_core, damper_rows, velocity_box
 
 __all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut",
-           "control_step", "ESCAPE_NUMBERS"]
+           "closing_rows_into", "control_step", "ESCAPE_NUMBERS", "CLOSING_NUMBERS"]
 
 # The order of ``control_step``'s ``numbers`` (``Controller`` fills the constants once, the
 # frame's age and the braking damper's T_r per step).
 ESCAPE_NUMBERS = ("margin", "hold_time", "influence", "stop", "band", "gain", "escape_rate", "floor_on",
                   "floor_height", "floor_influence", "floor_stop", "floor_band", "age", "brake_time")
+# The order of ``control_step``'s ``closing`` (``closing_rows_into``'s numbers; on: 1.0 where
+# the compiled rows are used, S_p is the step's ``monitor_numbers``' out[4]).
+CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight")
 
 
 @njit(cache=True, nogil=True)
@@ -409,10 +412,41 @@ def qp_shortcut(qd_nom, a, b, lo, hi, eps, w1, w2, codes, count, tol, tol_dual):
 
 
 @njit(cache=True, nogil=True)
+def closing_rows_into(a, distance, protective, band, gain, opening, tie, weight, opening_weight, rows, bounds):
+    """``mjca.control.ssm.closing_rows`` (its law, its operations), compiled, into (k, nq)
+    ``rows`` and (k,) ``bounds``: returns k. a: (m, nq); distance: (m,); protective: S_p, m.
+    The controller uses it only where it gives ``closing_rows``' own answers
+    (``Controller`` probes the two against each other once; else ``closing_rows`` runs)."""
+    m, nq = a.shape
+    if m == 0:
+        return 0
+    low = distance[0]
+    for j in range(1, m):
+        low = min(low, distance[j])
+    low = min(low, protective)
+    scale = -weight * gain
+    k = 0
+    for j in range(m):
+        r = distance[j] - low
+        if r < band:
+            for i in range(nq):
+                rows[k, i] = weight * a[j, i]
+            bounds[k] = scale * (max(r - tie, 0.0) / (band - tie))
+            k += 1
+    for j in range(m):
+        if distance[j] - low <= tie:
+            for i in range(nq):
+                rows[k, i] = opening_weight * a[j, i]
+            bounds[k] = opening_weight * opening
+            k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
 def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previous, q_posture, target, v_des,
                  attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
                  points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
-                 acceleration, box, a_out, b_out, b_still_out, active_out, distance_out):
+                 acceleration, box, a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out):
     """A control step's command in one call (``Controller._control``): ``control_core`` and,
     where ``qp``, the escape's geometry (``escape_rows``) for its command.
 
@@ -424,12 +458,15 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             acceleration: ``escape_rows``'; numbers: its scalars in the order of ``ESCAPE_NUMBERS``.
         box: (4, nq) escape_rows' lo, hi, lo_still, hi_still; a_out (r_max, nq), b_out,
             b_still_out, distance_out (r_max,), active_out (r_max,) int64: its rows (r_max at
-            least the damper points, the extra rows and the skeleton's points together).
+            least three times the damper points and extra rows, plus the skeleton's points).
+        closing: ``CLOSING_NUMBERS``' values; ssm_out: the step's ``monitor_numbers`` out.
 
-    Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test):
-    ``control_core``'s ok and error; the escape's rows are the first c + floor rows of the
-    buffers, its active dampers' indices and distances the first c. Where ``qp``, there are
-    no rows at all and ``ok``, out's qd is clip(qd, lo, hi) and its qdd (qd - qd_previous) / h.
+    Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
+    closing rows k): ``control_core``'s ok and error; the escape's rows are the first c +
+    floor rows of the buffers, then (where closing[0] > 0) k rows of ``closing_rows_into`` of
+    the c obstacle dampers (b_still_out not set for them); its active dampers' indices and
+    distances the first c. Where ``qp``, there are no rows at all and ``ok``, out's qd is
+    clip(qd, lo, hi) and its qdd (qd - qd_previous) / h.
     """
     nq = q.shape[0]
     nf = skeleton.shape[0]
@@ -448,7 +485,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         out[2 * nq + k] = f_att[k]
         out[4 * nq + 3 + k] = skeleton[nf - 1, k]
     if not ok or not qp:
-        return ok, error, 0, 0, False
+        return ok, error, 0, 0, False, 0
     lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = escape_rows(
         q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
         extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
@@ -471,4 +508,8 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             v = min(max(qd[i], lo[i]), hi[i])
             out[i] = v
             out[nq + i] = (v - qd_previous[i]) / h
-    return ok, error, c, n_floor, squeezed
+    k = 0
+    if closing[0] > 0.0 and c > 0:
+        k = closing_rows_into(a[:c], distance, ssm_out[4], closing[1], closing[2], closing[3], closing[4],
+                              closing[5], closing[6], a_out[r:], b_out[r:])
+    return ok, error, c, n_floor, squeezed, k

@@ -221,7 +221,7 @@ class Controller(QPEscape, ProtectiveStop):
             np.zeros((w, nq)), 0, self._bounds, self.params.dt, np.empty(self._out_size), qp, self._unbounded,
             self._escape_vector, np.empty((0, 3)), np.empty(0, dtype=np.int64), self._radii, *self._no_payload_rows,
             self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
-            self._b_still_rows, self._active_rows, self._distance_rows,
+            self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
         )
         self._qd_previous[:] = 0.0
         if qp:
@@ -565,16 +565,17 @@ class Controller(QPEscape, ProtectiveStop):
                 a_p, d_p = payload_damper_rows(robot, q, jac_world, self._payload_points, self._payload_owners)
                 extra = (a_p, d_p, self._payload_segments)
                 n_payload = len(d_p)
-            self._rows_capacity(len(self._damper_segments) + n_payload + len(skeleton))
+            # the dampers, the floor's rows, and up to two closing rows a damper (ssm.closing_rows)
+            self._rows_capacity(3 * (len(self._damper_segments) + n_payload) + len(skeleton))
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
         out = np.empty(self._out_size)
-        ok, error, n_obstacle, n_floor, squeezed = self._escape_kernels.control_step(
+        ok, error, n_obstacle, n_floor, squeezed, n_closing = self._escape_kernels.control_step(
             self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
             self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row, sg_buffer,
             sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector, self._damper_points,
             self._damper_segments, self._radii, extra[0], extra[1], extra[2], self._escape_speeds,
             self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
-            self._active_rows, self._distance_rows,
+            self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
         )
         if not ok or not math.isfinite(states.task_time):
             return None
@@ -583,7 +584,8 @@ class Controller(QPEscape, ProtectiveStop):
         dampers, slack = 0, 0.0
         if qp:
             if n_obstacle or n_floor:
-                escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor, squeezed)
+                escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor, squeezed,
+                                      n_closing)
                 if isinstance(escape, str):
                     if below and escape.startswith("no escape"):
                         # below S_p and no velocity opens the dampers even in a still world
