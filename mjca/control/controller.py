@@ -127,6 +127,7 @@ class Controller(QPEscape, ProtectiveStop):
         self._qd = np.zeros(nq)
         self._qdd = np.zeros(nq)
         self._q_shape = (nq,)
+        self._nq = nq
         # Approach speeds (SPEC 10.4) and the QP's dampers (SPEC 10.5), from each frame
         self._approach_filter = ApproachEstimator(robot.radii, params.approach_time_constant, 0.0)
         self.approach: ApproachEstimate | None = None  # the last frame's
@@ -417,9 +418,12 @@ class Controller(QPEscape, ProtectiveStop):
             raise ValueError(f"t must increase from step to step, got {t!r} after {self._t_prev!r}")
         h = self.params.dt if self._t_prev is None else t - self._t_prev
         self._t_prev = t
-        reason = watchdog_reason(t, self._frame_stamp, q_stamp, h, self.params.watchdog_timeout, self._blind_frames)
-        if reason:
-            return self._stop(t, q, reason)
+        timeout, frame_stamp = self.params.watchdog_timeout, self._frame_stamp
+        if frame_stamp is None or abs(t - frame_stamp) > timeout or abs(t - q_stamp) > timeout or h > timeout:
+            # (``watchdog_reason``'s conditions: the reason only where one holds)
+            reason = watchdog_reason(t, frame_stamp, q_stamp, h, timeout, self._blind_frames)
+            if reason:
+                return self._stop(t, q, reason)
         try:
             with np.errstate(all="ignore"):
                 command = self._control(t, q, h)
@@ -566,7 +570,9 @@ class Controller(QPEscape, ProtectiveStop):
                 extra = (a_p, d_p, self._payload_segments)
                 n_payload = len(d_p)
             # the dampers, the floor's rows, and up to two closing rows a damper (ssm.closing_rows)
-            self._rows_capacity(3 * (len(self._damper_segments) + n_payload) + len(skeleton))
+            need = 3 * (len(self._damper_segments) + n_payload) + len(skeleton)
+            if len(self._b_rows) < need:
+                self._rows_capacity(need)
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
         out = np.empty(self._out_size)
         ok, error, n_obstacle, n_floor, squeezed, n_closing = self._escape_kernels.control_step(
@@ -579,7 +585,7 @@ class Controller(QPEscape, ProtectiveStop):
         )
         if not ok or not math.isfinite(states.task_time):
             return None
-        nq = robot.nq
+        nq = self._nq
         qd, qdd = out[:nq], out[nq:2 * nq]
         dampers, slack = 0, 0.0
         if qp:

@@ -87,6 +87,7 @@ class QPEscape:
         closing = (tie + p.hysteresis, p.damper_gain, p.opening_speed, tie, CLOSING_WEIGHT, OPENING_WEIGHT)
         on = p.ssm and p.avoidance == "qp" and closing_rows_agree(*closing)
         self._closing_vector = np.array([float(on), *map(float, closing)])
+        self._closing_on = bool(on)
 
     def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed,
                 n_closing=0):
@@ -104,14 +105,8 @@ class QPEscape:
         speed."""
         p = self.params
         box, r = self._box, n_obstacle + n_floor
-        lo, hi, lo_v, hi_v = box[0], box[1], box[2], box[3]
-        a, b, b_still = self._a_rows[:r], self._b_rows[:r], self._b_still_rows[:r]
-        active, distance = self._active_rows[:n_obstacle], self._distance_rows[:n_obstacle]
-        points, segments = self._damper_points, self._damper_segments
-        if len(self._payload_owners) and squeezed:  # the look-ahead's points: the payloads' too
-            points = np.vstack([points, self._payload_points])
-            segments = np.concatenate([segments, self._payload_segments])
-        n_obstacle = len(active)
+        lo, hi = box[0], box[1]
+        a, b = self._a_rows[:r], self._b_rows[:r]
         if n_obstacle == 0:
             if n_floor == 0:
                 return np.clip(qd_nom, lo, hi), 0, 0.0
@@ -120,10 +115,11 @@ class QPEscape:
         # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
         # the dampers, in the escape's solves only (slack and the still-world test: dampers')
         m = len(b)
-        if self._closing_vector[0] > 0.0:  # the step's kernel wrote them after the dampers
+        if self._closing_on:  # the step's kernel wrote them after the dampers
             a_all, b_all = self._a_rows[:m + n_closing], self._b_rows[:m + n_closing]
             b_close = b_all[m:]
         else:
+            distance = self._distance_rows[:n_obstacle]
             protective = self._ssm_values[4] if p.ssm else None  # S_p (the step's monitoring)
             tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
             a_close, b_close = closing_rows(a[:n_obstacle], distance, protective, tie + p.hysteresis,
@@ -148,7 +144,7 @@ class QPEscape:
             # above what counts as met), and approaches none faster than its damper allows: a
             # link too slow to recede at the damper's rate still has an escape (measured on
             # intruder: the upper arm, asked for 1.3 m/s, stopped 1.5 s and kept 7 mm)
-            still = solve(qd_nom, a, b_still, lo_v, hi_v)
+            still = solve(qd_nom, a, self._b_still_rows[:r], self._box[2], self._box[3])
             if not still.ok or still.slack_total > SLACK_TOLERANCE:
                 no_escape = still.slack_total
         if squeezed:  # two damper points of one segment on opposite sides of it (normals' dot < 0)
@@ -160,21 +156,30 @@ class QPEscape:
             # and the return overran the scenario
             need = float(b.max())  # <= 0: no damper asks the arm to recede
             escape = self._lookahead_direction(q, skeleton, jacobians, a[:n_obstacle], b[:n_obstacle], solution.qd,
-                                               points, segments, active, need > 0.0)
-            if escape is not None:
+                                               *self._lookahead_points(n_obstacle), need > 0.0)
+            if escape is not None and need > 0.0:  # (need <= 0: nothing to steer towards)
                 # at the speed the dampers ask for (their largest b, m/s, at the worst damper's
                 # point), never above the joints' limits: the look-ahead gives the way, the
                 # damper law the pace
                 point_speed = float(np.linalg.norm(self._lookahead_jacobian @ escape))
                 escape = escape * (min(1.0, need / point_speed) if point_speed > 0.0 else 1.0)
-                steered = solve(escape, a_all, b_all, lo, hi) if need > 0.0 else None
-                if steered is not None and not steered.ok and len(b_all) > m:  # as the first solve
+                steered = solve(escape, a_all, b_all, lo, hi)
+                if not steered.ok and len(b_all) > m:  # as the first solve
                     steered = solve(escape, a, b, lo, hi)
-                if steered is not None and steered.ok:
+                if steered.ok:
                     return steered.qd, n_obstacle, float(steered.slack[:m].sum())
         if no_escape is not None and p.no_escape_stop:
             return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
         return solution.qd, n_obstacle, slack
+
+    def _lookahead_points(self, n_obstacle: int):
+        """(points, segments, active) of the look-ahead: the damper points (the payloads' after
+        them, as the step's rows) and the indices of this step's n_obstacle active dampers."""
+        points, segments = self._damper_points, self._damper_segments
+        if len(self._payload_owners):
+            points = np.vstack([points, self._payload_points])
+            segments = np.concatenate([segments, self._payload_segments])
+        return points, segments, self._active_rows[:n_obstacle]
 
     def _floor_only(self, qd_nom, a, b, lo, hi):
         """The QP with the floor's dampers alone (no obstacle damper active)."""
