@@ -90,9 +90,11 @@ def test_compiled_closing_rows_are_closing_rows(rng):
         out_rows, out_bounds = np.empty((2 * m, 7)), np.empty(2 * m)
         count = ek.closing_rows_into(a, distance, protective, band, gain, opening, tie, CLOSING_WEIGHT,
                                      OPENING_WEIGHT, out_rows, out_bounds)
-        assert count == len(bounds)
-        np.testing.assert_array_equal(out_rows[:count], rows)
-        np.testing.assert_array_equal(out_bounds[:count], bounds)
+        stale = ("the compiled closing rows (_escape_kernels.closing_rows_into) no longer mirror "
+                 "ssm.closing_rows: update them (the controller runs closing_rows meanwhile)")
+        assert count == len(bounds), stale
+        np.testing.assert_array_equal(out_rows[:count], rows, err_msg=stale)
+        np.testing.assert_array_equal(out_bounds[:count], bounds, err_msg=stale)
         seen_rows += count
     assert seen_rows > 200  # first and second rows both occur
 
