@@ -18,14 +18,40 @@ import numpy as np
 from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
-from .payload_dampers import payload_damper_rows
-from .ssm import closing_rows
+from .ssm import CLOSING_WEIGHT, OPENING_WEIGHT, closing_rows
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
 
 #: m/s: the pace at which an escape must recede from each damper that asks it to, in the
 #: still-world test of "no escape" (ten times the slack that counts as a damper met).
 ESCAPE_RATE = 10 * SLACK_TOLERANCE
+
+
+def closing_rows_agree(band: float, gain: float, opening: float, tie: float, weight: float,
+                       opening_weight: float, probes: int = 40) -> bool:
+    """Whether ``mjca._escape_kernels.closing_rows_into`` gives ``ssm.closing_rows``' own rows
+    and bounds (to the bit) on ``probes`` seeded random instances with these numbers: damper
+    distances spread about S_p and about one another within the band and the tie, some
+    instances without a damper, S_p above or below every distance. The controller compiles
+    the rows only where it does: a law changed in ``closing_rows`` alone runs as written."""
+    from .. import _escape_kernels
+
+    rng = np.random.default_rng(17)
+    for n in range(probes):
+        m, nq = int(rng.integers(0, 9)), 7
+        a = rng.normal(size=(m, nq))
+        base = rng.uniform(0.0, 0.4)
+        steps = rng.choice([0.0, tie, 0.5 * tie, band, 0.5 * band], m) * rng.integers(0, 3, m)
+        distance = base + steps + rng.uniform(0.0, 2.0 * band, m) * (n % 2)
+        protective = base + rng.uniform(-0.2, 0.2) if n % 5 else float(distance.min(initial=base))
+        rows, bounds = closing_rows(a, distance, protective, band, gain, opening, tie, weight, opening_weight)
+        out_rows, out_bounds = np.empty((2 * m, nq)), np.empty(2 * m)
+        k = _escape_kernels.closing_rows_into(a, distance, float(protective), band, gain, opening, tie, weight,
+                                              opening_weight, out_rows, out_bounds)
+        if rows.shape != (k, nq) or not np.array_equal(rows, out_rows[:k]) \
+                or not np.array_equal(bounds, out_bounds[:k]):
+            return False
+    return True
 
 
 class QPEscape:
@@ -52,39 +78,35 @@ class QPEscape:
             ESCAPE_RATE, floor, float(p.floor_height) if floor else 0.0, float(p.floor_influence_distance),
             float(p.floor_stop_distance), float(p.floor_influence_distance - p.floor_stop_distance),
         )
+        # ``_escape_kernels.control_step``'s numbers (``ESCAPE_NUMBERS``): these, the frame's age
+        # (per step) and the braking damper's T_r (per frame; -1: none)
+        self._escape_vector = np.array([*map(float, self._escape_numbers), 0.0, -1.0])
+        # ssm.closing_rows' numbers (``_escape_kernels.CLOSING_NUMBERS``), its rows compiled in the
+        # step's kernel where the compiled rows give closing_rows' own (``closing_rows_agree``)
+        tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
+        closing = (tie + p.hysteresis, p.damper_gain, p.opening_speed, tie, CLOSING_WEIGHT, OPENING_WEIGHT)
+        on = p.ssm and p.avoidance == "qp" and closing_rows_agree(*closing)
+        self._closing_vector = np.array([float(on), *map(float, closing)])
+        self._closing_on = bool(on)
 
-    def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, jac_world=None):
+    def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed,
+                n_closing=0):
         """The QP escape (``mjca.control.avoidance``): (qd, active dampers, slack), or the
         reason to stop. The carried payloads' dampers (``payload_dampers``) join the
         skeleton's rows, with the approach speed of the segment that ends at the payload's
         skeleton joint. The step's geometry (the velocity boxes, the damper rows, their ageing,
-        the active set, the floor's rows, the pincer test) is one compiled call
-        (``mjca._escape_kernels.escape_rows``; each part held to numpy by the tests)."""
-        p, robot = self.params, self.robot
-        margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
-            self._escape_numbers)
-        points, segments = self._damper_points, self._damper_segments
-        payload_rows = len(self._payload_owners) > 0 and jac_world is not None
-        extra = self._no_payload_rows
-        if payload_rows:
-            a_p, d_p = payload_damper_rows(robot, q, jac_world, self._payload_points, self._payload_owners)
-            extra = (a_p, d_p, np.maximum(robot.payload_joints[self._payload_owners] - 1, 0).astype(np.int64))
-            points = np.vstack([points, self._payload_points])
-            segments = np.concatenate([segments, extra[2]])
-        speeds = self._no_speeds
-        if p.approach_prediction and self.approach is not None:
-            speeds = np.ascontiguousarray(self.approach.speeds, dtype=np.float64)
-        # a damper of a point on the skeleton's axis has no direction to escape in (a zero row):
-        # the self-filter keeps none there; one that slipped through constrains nothing. Each
-        # obstacle moved on since the frame at its segment's approach speed
-        lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = self._escape_kernels.escape_rows(
-            q, qd_previous, self._bounds, self._unbounded, margin, hold, h, self._damper_points,
-            self._damper_segments, skeleton, jacobians, self._radii, extra[0], extra[1], extra[2], speeds,
-            max(t - self._frame_stamp, 0.0), influence, stop, band, gain, rate, floor, self._floor_radius, height,
-            f_influence, f_stop, f_band, np.ascontiguousarray(qd_nom, dtype=np.float64), self._acceleration,
-            self.reaction_time if p.braking_damper else -1.0,
-        )
-        n_obstacle = len(active)
+        the active set, the floor's rows, the pincer test) came with the step's command from
+        one compiled call (``mjca._escape_kernels.control_step``, of ``escape_rows``; each part
+        held to numpy by the tests): its buffers hold n_obstacle active dampers' rows, then
+        n_floor floor rows, then n_closing rows of ``ssm.closing_rows`` where it compiled them
+        (``closing_rows_agree``). A damper of a point on the skeleton's axis has no direction to
+        escape in (a zero row): the self-filter keeps none there; one that slipped through
+        constrains nothing. Each obstacle moved on since the frame at its segment's approach
+        speed."""
+        p = self.params
+        box, r = self._box, n_obstacle + n_floor
+        lo, hi = box[0], box[1]
+        a, b = self._a_rows[:r], self._b_rows[:r]
         if n_obstacle == 0:
             if n_floor == 0:
                 return np.clip(qd_nom, lo, hi), 0, 0.0
@@ -92,16 +114,20 @@ class QPEscape:
         solve = self._qp._solve  # the kernel's arrays: float64, contiguous, of the right shapes
         # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
         # the dampers, in the escape's solves only (slack and the still-world test: dampers')
-        ssm = self.monitoring if p.ssm else None
-        tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
-        a_close, b_close = closing_rows(a[:n_obstacle], distance, None if ssm is None else
-                                        ssm.terms.protective_separation, tie + p.hysteresis, p.damper_gain,
-                                        p.opening_speed, tie)
         m = len(b)
-        a_all, b_all = a, b
-        if len(b_close):
-            a_all = np.ascontiguousarray(np.vstack([a, a_close]))
-            b_all = np.ascontiguousarray(np.concatenate([b, b_close]))
+        if self._closing_on:  # the step's kernel wrote them after the dampers
+            a_all, b_all = self._a_rows[:m + n_closing], self._b_rows[:m + n_closing]
+            b_close = b_all[m:]
+        else:
+            distance = self._distance_rows[:n_obstacle]
+            protective = self._ssm_values[4] if p.ssm else None  # S_p (the step's monitoring)
+            tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
+            a_close, b_close = closing_rows(a[:n_obstacle], distance, protective, tie + p.hysteresis,
+                                            p.damper_gain, p.opening_speed, tie)
+            a_all, b_all = a, b
+            if len(b_close):
+                a_all = np.concatenate((a, a_close))  # new, C-contiguous arrays
+                b_all = np.concatenate((b, b_close))
         solution = solve(qd_nom, a_all, b_all, lo, hi)
         if not solution.ok and len(b_close):  # the weighted rows' scale: the dampers' QP alone
             a_all, b_all = a, b
@@ -118,7 +144,7 @@ class QPEscape:
             # above what counts as met), and approaches none faster than its damper allows: a
             # link too slow to recede at the damper's rate still has an escape (measured on
             # intruder: the upper arm, asked for 1.3 m/s, stopped 1.5 s and kept 7 mm)
-            still = solve(qd_nom, a, b_still, lo_v, hi_v)
+            still = solve(qd_nom, a, self._b_still_rows[:r], self._box[2], self._box[3])
             if not still.ok or still.slack_total > SLACK_TOLERANCE:
                 no_escape = still.slack_total
         if squeezed:  # two damper points of one segment on opposite sides of it (normals' dot < 0)
@@ -130,21 +156,30 @@ class QPEscape:
             # and the return overran the scenario
             need = float(b.max())  # <= 0: no damper asks the arm to recede
             escape = self._lookahead_direction(q, skeleton, jacobians, a[:n_obstacle], b[:n_obstacle], solution.qd,
-                                               points, segments, active, need > 0.0)
-            if escape is not None:
+                                               *self._lookahead_points(n_obstacle), need > 0.0)
+            if escape is not None and need > 0.0:  # (need <= 0: nothing to steer towards)
                 # at the speed the dampers ask for (their largest b, m/s, at the worst damper's
                 # point), never above the joints' limits: the look-ahead gives the way, the
                 # damper law the pace
                 point_speed = float(np.linalg.norm(self._lookahead_jacobian @ escape))
                 escape = escape * (min(1.0, need / point_speed) if point_speed > 0.0 else 1.0)
-                steered = solve(escape, a_all, b_all, lo, hi) if need > 0.0 else None
-                if steered is not None and not steered.ok and len(b_all) > m:  # as the first solve
+                steered = solve(escape, a_all, b_all, lo, hi)
+                if not steered.ok and len(b_all) > m:  # as the first solve
                     steered = solve(escape, a, b, lo, hi)
-                if steered is not None and steered.ok:
+                if steered.ok:
                     return steered.qd, n_obstacle, float(steered.slack[:m].sum())
         if no_escape is not None and p.no_escape_stop:
             return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
         return solution.qd, n_obstacle, slack
+
+    def _lookahead_points(self, n_obstacle: int):
+        """(points, segments, active) of the look-ahead: the damper points (the payloads' after
+        them, as the step's rows) and the indices of this step's n_obstacle active dampers."""
+        points, segments = self._damper_points, self._damper_segments
+        if len(self._payload_owners):
+            points = np.vstack([points, self._payload_points])
+            segments = np.concatenate([segments, self._payload_segments])
+        return points, segments, self._active_rows[:n_obstacle]
 
     def _floor_only(self, qd_nom, a, b, lo, hi):
         """The QP with the floor's dampers alone (no obstacle damper active)."""
