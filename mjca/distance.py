@@ -41,8 +41,10 @@ __all__ = [
     "PAYLOAD_KINDS",
     "PosedPayloads",
     "SegmentProjection",
+    "NearPairs",
     "DistanceResult",
     "project_onto_segments",
+    "project_near",
     "skeleton_distance",
     "distance_result",
     "check_points",
@@ -235,6 +237,115 @@ def project_onto_segments(
     if payloads is not None and len(payloads):
         out = _join(out, project_payloads(pts, offsets, payloads))
     return out
+
+
+@dataclass(frozen=True)
+class NearPairs:
+    """The (point, column) pairs of a projection nearer than a bound (``project_near``): what
+    the forces need of it (SPEC 5-6 look at d_e < rho only), without (N, n) arrays.
+
+    Attributes (M pairs, listed point by point, columns in order):
+        point: (M,) int64 the point's index. column: (M,) int64 its segment (n + p: payload p).
+        sigma, axis_distance, envelope_distance: (M,). closest, obstacle: (M, 3), base frame,
+            m. As ``SegmentProjection``'s entries at [point, column]; with ``seen`` the
+            obstacle is the point itself and axis_distance |O - P| (the forces' seen direction).
+    """
+
+    point: np.ndarray
+    column: np.ndarray
+    sigma: np.ndarray
+    closest: np.ndarray
+    axis_distance: np.ndarray
+    envelope_distance: np.ndarray
+    obstacle: np.ndarray
+
+    @classmethod
+    def from_projection(cls, proj: SegmentProjection, bound: float) -> "NearPairs":
+        """The pairs of a dense projection with d_e < ``bound``, in the same order."""
+        point, column = np.nonzero(proj.envelope_distance < bound)
+        return cls(point, column, proj.sigma[point, column], proj.closest[point, column],
+                   proj.axis_distance[point, column], proj.envelope_distance[point, column],
+                   proj.obstacle[point, column])
+
+
+class _PairBuffer:
+    """The growing arrays ``project_near`` lists its pairs in."""
+
+    def __init__(self, capacity: int):
+        self.point = np.empty(capacity, dtype=np.int64)
+        self.column = np.empty(capacity, dtype=np.int64)
+        self.sigma = np.empty(capacity)
+        self.closest = np.empty((capacity, 3))
+        self.axis_distance = np.empty(capacity)
+        self.envelope_distance = np.empty(capacity)
+        self.obstacle = np.empty((capacity, 3))
+
+    def arrays(self) -> tuple:
+        return (self.point, self.column, self.sigma, self.closest, self.axis_distance, self.envelope_distance,
+                self.obstacle)
+
+    def grown(self, m: int, capacity: int) -> "_PairBuffer":
+        out = _PairBuffer(capacity)
+        for a, b in zip(out.arrays(), self.arrays()):
+            a[:m] = b[:m]
+        return out
+
+    def pairs(self, m: int) -> NearPairs:
+        return NearPairs(*(a[:m].copy() for a in self.arrays()))
+
+
+def project_near(
+    points: np.ndarray, skeleton_points: np.ndarray, radii: np.ndarray, bound: float,
+    offsets: np.ndarray | None = None, payloads: PosedPayloads | None = None, seen: bool = False,
+) -> tuple["DistanceResult", NearPairs]:
+    """``distance_result(points, radii, project_onto_segments(...))`` and the projection's pairs
+    with d_e < ``bound`` (``NearPairs``), computed point by point without (N, n) arrays:
+    the same numbers (the same compiled formulas, ``mjca._kernels.skeleton.project_near``).
+
+    Args:
+        points: (N, 3) validated points, N >= 1, base frame, m. skeleton_points: (n+1, 3).
+        radii: (n,). bound: m (the forces' rho). offsets: (N, 3) point i stands for the
+            segment O_i -> O_i + offsets[i] (its shadow or reach), m; None: the points.
+        payloads: P more columns (``project_payloads``, (N, P) arrays: P is small).
+        seen: the pairs' obstacle is the point itself (``NearPairs``).
+    """
+    from ._kernels.skeleton import _surface, near_payloads, nearest_pair
+    from ._kernels.skeleton import project_near as kernel
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    joints = np.ascontiguousarray(skeleton_points, dtype=np.float64)
+    r = np.ascontiguousarray(radii, dtype=np.float64)
+    n_points, n_seg = pts.shape[0], r.shape[0]
+    extended = offsets is not None
+    ext = np.ascontiguousarray(offsets, dtype=np.float64) if extended else np.zeros((1, 3))
+    if extended and ext.shape != pts.shape:
+        raise ValueError(f"offsets must have the points' shape {pts.shape}, got {ext.shape}")
+    n_pay = len(payloads) if payloads is not None else 0
+    distances = np.empty(n_points)
+    nearest = np.empty(n_points, dtype=np.int64)
+    buf = _PairBuffer(max(2 * n_points, 4 * (n_seg + n_pay)))
+    i, m = 0, 0
+    while True:
+        i, m = kernel(pts, ext, extended, joints, r, float(bound), bool(seen), i, m, distances, nearest,
+                      *buf.arrays())
+        if i == n_points:
+            break
+        buf = buf.grown(m, 2 * len(buf.point))
+    pay = None
+    if n_pay:
+        pay = project_payloads(pts, ext if extended else None, payloads)
+        if len(buf.point) - m < n_points * n_pay:
+            buf = buf.grown(m, m + n_points * n_pay)
+        m = near_payloads(pts, n_seg, float(bound), bool(seen), pay.sigma, pay.closest, pay.axis_distance,
+                          pay.envelope_distance, pay.obstacle, distances, nearest, m, *buf.arrays())
+    obstacle, robot_point, surface = np.empty(3), np.empty(3), np.empty(3)
+    i, k = nearest_pair(pts, ext, extended, joints, r, distances, nearest, obstacle, robot_point, surface)
+    if k >= n_seg:  # a payload's surface: R = 0 (``distance_result``)
+        obstacle[:] = pay.obstacle[i, k - n_seg]
+        robot_point[:] = pay.closest[i, k - n_seg]
+        _surface(obstacle, robot_point, 0.0, surface)
+    result = DistanceResult(float(distances[i]), obstacle, robot_point, surface, int(k), distances)
+    return result, buf.pairs(m)
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ from ._kernels import selffilter as selffilter_kernels
 from ._kernels import skeleton as skeleton_kernels
 from ._kernels.neighbours import capped_neighbour_counts
 from .camera import CameraIntrinsics, depth_to_metres
-from .distance import DistanceResult, distance_result, project_onto_segments
+from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
     _KnnGrid,
     _mean_knn,
@@ -429,17 +429,20 @@ class FastFrame:
 
     def distance(self, obstacles: np.ndarray, skeleton: np.ndarray, payloads=None):
         """SPEC 4 (10.1 with ``occlusion = "shadow"``): ``skeleton_distance``'s result (its own
-        code, on the same projection), and the projection for ``forces``. ``payloads``: the
-        carried payloads at the skeleton's configuration (``Robot.posed_payloads``), SPEC 10.3."""
+        code, point by point: ``mjca.distance.project_near``), and the projection's pairs
+        nearer than rho for ``forces``. ``payloads``: the carried payloads at the skeleton's
+        configuration (``Robot.posed_payloads``), SPEC 10.3."""
         if obstacles.shape[0] == 0:
             return DistanceResult(np.inf, None, None, None, -1, np.empty(0)), None
-        projection = project_onto_segments(obstacles, skeleton, self._radii, self._viewpoint, self._occlusion_depth,
-                                           payloads=payloads)
-        return distance_result(obstacles, self._radii, projection), projection
+        obstacles = np.ascontiguousarray(obstacles, dtype=np.float64)
+        offsets = None
+        if self._occlusion_depth > 0.0:
+            offsets = shadow_offsets(obstacles, self._viewpoint, self._occlusion_depth)
+        return project_near(obstacles, skeleton, self._radii, float(self.params.rho), offsets, payloads)
 
     def forces(self, obstacles: np.ndarray, projection, payloads=None) -> JointForces:
-        """SPEC 5-6: ``joint_forces``'s result (its own code) from ``distance``'s projection
-        (with the same ``payloads``)."""
+        """SPEC 5-6: ``joint_forces``'s result (its own code) from ``distance``'s pairs (with the
+        same ``payloads``)."""
         p = self.params
         return _forces_result(
             obstacles, projection, self._radii.shape[0], float(p.v_max), float(p.rho), float(p.alpha), p.force_mode,

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mjca.distance import check_points, check_skeleton, project_onto_segments
+from mjca.distance import NearPairs, SegmentProjection, check_points, check_skeleton, project_onto_segments
 
 __all__ = [
     "DEFAULT_V_MAX",
@@ -301,7 +301,8 @@ def joint_forces(
 def _forces_result(points, proj, n: int, v_max: float, rho: float, alpha: float, mode: str,
                    payloads=None) -> JointForces:
     """``joint_forces``'s result from validated points and their projection (None: no points;
-    with ``payloads``, its columns n + p are theirs).
+    a ``SegmentProjection`` or the ``NearPairs`` of one with d_e < rho at least; with
+    ``payloads``, its columns n + p are theirs).
 
     The loops are compiled (``mjca._kernels.forces.segment_forces`` and ``merge_joints``, numba): the
     direction sums run over the points in index order.
@@ -310,8 +311,10 @@ def _forces_result(points, proj, n: int, v_max: float, rho: float, alpha: float,
 
     joints_of = np.zeros(0, dtype=np.int64) if payloads is None else np.asarray(payloads.joints, dtype=np.int64)
     rows = n + len(joints_of)
-    if proj is not None and proj.sigma.shape[1] != rows:
-        raise ValueError(f"the projection has {proj.sigma.shape[1]} columns, expected {rows} (segments + payloads)")
+    if isinstance(proj, SegmentProjection):
+        if proj.sigma.shape[1] != rows:
+            raise ValueError(f"the projection has {proj.sigma.shape[1]} columns, expected {rows} (segments + payloads)")
+        proj = NearPairs.from_projection(proj, rho)
     segment = np.zeros((rows, 2, 3))
     counts = np.zeros(rows, dtype=np.int64)
     index = np.full(rows, -1, dtype=np.int64)
@@ -319,8 +322,9 @@ def _forces_result(points, proj, n: int, v_max: float, rho: float, alpha: float,
     sig = np.full(rows, np.nan)
     if proj is not None:
         segment_forces(
-            proj.obstacle, proj.sigma, proj.closest, proj.axis_distance, proj.envelope_distance, v_max, rho, alpha,
-            mode == "all", DIRECTION_TOLERANCE, segment, counts, index, dist, sig,
+            proj.point, proj.column, proj.obstacle, proj.sigma, proj.closest, proj.axis_distance,
+            proj.envelope_distance, v_max, rho, alpha, mode == "all", DIRECTION_TOLERANCE, segment, counts, index,
+            dist, sig,
         )
     forces = np.zeros((n + 1, 3))
     squeezed = np.zeros(n + 1, dtype=bool)

@@ -42,7 +42,7 @@ import numpy as np
 
 from .backends import TIMED_STAGES, FastStages, FrameState, ReferenceStages
 from .camera import CameraIntrinsics
-from .distance import DistanceResult, distance_result, project_onto_segments, shadow_offsets
+from .distance import DistanceResult, project_near, shadow_offsets
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
 from .robot import Robot
@@ -212,18 +212,22 @@ class Pipeline:
                                             payloads), None
         segments = self._segments(points, q)
         if segments is None:
-            projection = project_onto_segments(points, skeleton, radii, payloads=payloads)
-            return (distance_result(points, radii, projection),
-                    _forces_result(points, projection, len(radii), v_max, rho, alpha, p.force_mode, payloads), None)
+            distance, pairs = project_near(points, skeleton, radii, rho, payloads=payloads)
+            return distance, _forces_result(points, pairs, len(radii), v_max, rho, alpha, p.force_mode, payloads), None
         starts, offsets, owner = segments
-        projection = project_onto_segments(starts, skeleton, radii, offsets=offsets, payloads=payloads)
-        full = distance_result(starts, radii, projection)
+        # the pairs nearer than rho only, point by point (no (points, segments) arrays). The
+        # forces' magnitudes are the segments' (d_e, S_k, O_min, sigma), their directions from
+        # the seen point O to P (``force_direction = "seen"``, the default), not from the
+        # segment's nearest point: on the bundled elbow scenario, directions from the shadow's
+        # nearest point, which may lie beside the link, pushed the elbow sideways under a hand
+        # coming down on it (closest true clearance 0.000 m, against 0.023 m seen)
+        full, pairs = project_near(starts, skeleton, radii, rho, offsets=offsets, payloads=payloads,
+                                   seen=p.force_direction == "seen")
         per_point = full.distances[: len(points)].copy()
         np.minimum.at(per_point, owner[len(points):], full.distances[len(points):])
         distance = DistanceResult(full.distance, full.obstacle_point, full.robot_point, full.surface_point,
                                   full.segment, per_point)
-        forces = _forces_result(starts, self._force_projection(starts, projection), len(radii), v_max, rho, alpha,
-                                p.force_mode, payloads)
+        forces = _forces_result(starts, pairs, len(radii), v_max, rho, alpha, p.force_mode, payloads)
         if len(starts) > len(points):  # name the point a reach stands for
             index = np.where(forces.nearest_index >= 0, owner[np.maximum(forces.nearest_index, 0)], -1)
             index.setflags(write=False)
@@ -235,19 +239,6 @@ class Pipeline:
         if not self.robot.payloads:
             return None
         return self.robot.posed_payloads(q, self._link_poses(q))
-
-    def _force_projection(self, starts: np.ndarray, projection):
-        """The projection the forces use: the segments' distances (magnitudes, S_k, O_min and
-        sigma), with each force pointing from the seen point O to P, not from the segment's
-        nearest point (``force_direction = "seen"``, the default). Measured on the bundled
-        elbow scenario: directions from the shadow's nearest point, which may lie beside the
-        link, pushed the elbow sideways under a hand coming down on it (closest true clearance
-        0.000 m, against 0.023 m with the seen points' directions)."""
-        if self.params.force_direction == "segment":
-            return projection
-        seen = np.ascontiguousarray(np.broadcast_to(starts[:, None, :], projection.obstacle.shape))
-        axis = np.linalg.norm(projection.closest - seen, axis=2)
-        return dataclasses.replace(projection, obstacle=seen, axis_distance=axis)
 
     def _envelope_mask(self, points: np.ndarray, q: np.ndarray) -> np.ndarray:
         """(N,) True for points within ``padding + hold_radius`` of the collision meshes: where a

@@ -145,17 +145,21 @@ class SelfFilter:
     def _near_parts(self, points: np.ndarray, q: np.ndarray, limit: float, poses: dict | None = None):
         """(part, indices of the points within its bounding sphere + limit, rotation,
         translation) for every part that has such points: one forward-kinematics call (none
-        with ``poses``, ``link_poses(q)``), one (N, parts) distance matrix."""
+        with ``poses``, ``link_poses(q)``), one compiled pass over the points per part
+        (``mjca._kernels.selffilter.near_parts``: no (N, parts, 3) temporaries)."""
         if poses is None:
             poses = self.robot.link_poses(q, self._links)
         rotations = np.stack([poses[p.link][:3, :3] for p in self.parts])
         translations = np.stack([poses[p.link][:3, 3] for p in self.parts])
         centers = np.einsum("pij,pj->pi", rotations, self._centers_link) + translations
         reach = self._radii + limit
-        gap_sq = ((points[:, None, :] - centers[None, :, :]) ** 2).sum(axis=2)
-        near = gap_sq <= reach[None, :] ** 2
-        for k in np.flatnonzero(near.any(axis=0)):
-            yield self.parts[k], np.flatnonzero(near[:, k]), rotations[k], translations[k]
+        from ._kernels.selffilter import near_parts  # numba: loaded on first use
+
+        near = np.empty((len(self.parts), points.shape[0]), dtype=np.bool_)  # (parts, N), not (N, parts, 3)
+        if not near_parts(np.ascontiguousarray(points), np.ascontiguousarray(centers), reach, near):
+            return
+        for k in np.flatnonzero(near.any(axis=1)):
+            yield self.parts[k], np.flatnonzero(near[k]), rotations[k], translations[k]
 
     def within(self, points_base: np.ndarray, q: np.ndarray, distance: float, poses: dict | None = None) -> np.ndarray:
         """(N,) True for the points within ``distance`` (m) of a posed collision mesh, or

@@ -332,3 +332,77 @@ def test_open3d_single_thread_query_is_the_same(panda, rng):
     a = part.scene.compute_signed_distance(o3d.core.Tensor(points)).numpy()
     b = part.scene.compute_signed_distance(o3d.core.Tensor(points), nthreads=1).numpy()
     np.testing.assert_array_equal(a, b)
+
+
+def test_project_near_is_the_dense_projection(panda, rng):
+    """The distance stage point by point (no (N, n) arrays): the dense projection's per-point
+    distances, nearest point and its pairs below the bound, bit for bit; the per-point
+    distances also against a numpy statement of SPEC 4 (a point's least |O - P| - R_k)."""
+    from mjca.distance import NearPairs, distance_result, project_near, project_onto_segments, shadow_offsets
+
+    skeleton = panda.skeleton_points(panda.home)
+    radii = np.asarray(panda.radii, dtype=np.float64)
+    points = skeleton[rng.integers(0, len(skeleton), 400)] + rng.normal(0.0, 0.25, (400, 3))
+    a, b = skeleton[:-1], skeleton[1:]
+    ab = b - a
+    sigma = np.clip(((points[:, None] - a) * ab).sum(axis=2) / (ab * ab).sum(axis=1), 0.0, 1.0)
+    oracle = (np.linalg.norm(points[:, None] - (a + sigma[..., None] * ab), axis=2) - radii).min(axis=1)
+    T_box, T_ball = np.eye(4), np.eye(4)
+    T_box[:3, 3], T_ball[:3, 3] = skeleton[-1] + [0.0, 0.0, -0.1], skeleton[3]
+    payloads = mjca.distance.PosedPayloads(("box", "ball"), ("panda_hand", "panda_link4"), np.array([0, 2]),
+                                           np.array([[0.05, 0.04, 0.08], [0.07, 0.0, 0.0]]), np.stack([T_box, T_ball]),
+                                           np.array([7, 3]))
+    offsets = shadow_offsets(points, np.array([1.8, 0.0, 0.9]), 0.1)
+    for off, pay, seen in ((None, None, False), (offsets, None, True), (offsets, None, False), (None, payloads, False),
+                           (offsets, payloads, True)):
+        dense = project_onto_segments(points, skeleton, radii, offsets=off, payloads=pay)
+        want = distance_result(points, radii, dense)
+        got, pairs = project_near(points, skeleton, radii, 0.3, offsets=off, payloads=pay, seen=seen)
+        np.testing.assert_array_equal(got.distances, want.distances)
+        assert got.segment == want.segment and got.distance == want.distance
+        for name in ("obstacle_point", "robot_point", "surface_point"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+        near = NearPairs.from_projection(dense, 0.3)
+        assert 0 < len(pairs.point) < dense.sigma.size
+        # the same pairs, each column's in point order (the payloads' are listed after the segments')
+        mine, theirs = np.lexsort((pairs.point, pairs.column)), np.lexsort((near.point, near.column))
+        pairs = NearPairs(*(getattr(pairs, f)[mine] for f in NearPairs.__dataclass_fields__))
+        near = NearPairs(*(getattr(near, f)[theirs] for f in NearPairs.__dataclass_fields__))
+        for name in ("point", "column", "sigma", "closest", "envelope_distance"):
+            np.testing.assert_array_equal(getattr(pairs, name), getattr(near, name))
+        if seen:  # the seen direction: from the point itself
+            np.testing.assert_array_equal(pairs.obstacle, points[pairs.point])
+            np.testing.assert_allclose(pairs.axis_distance, np.linalg.norm(pairs.closest - points[pairs.point], axis=1),
+                                       rtol=0, atol=1e-15)
+        else:
+            np.testing.assert_array_equal(pairs.obstacle, near.obstacle)
+            np.testing.assert_array_equal(pairs.axis_distance, near.axis_distance)
+        if off is None and pay is None:
+            np.testing.assert_allclose(got.distances, oracle, rtol=0, atol=1e-12)
+    # a payload's surface the nearest: P on it, P_e = P (R = 0)
+    T_far = np.eye(4)
+    T_far[:3, 3] = [1.0, 1.0, 0.5]
+    far = mjca.distance.PosedPayloads(("box",), ("panda_hand",), np.array([0]), np.array([[0.05, 0.04, 0.08]]),
+                                      T_far[None], np.array([7]))
+    two = np.array([[0.0, 0.0, 1.5], [1.07, 1.0, 0.5]])
+    got, _ = project_near(two, skeleton, radii, 0.3, payloads=far)
+    want = distance_result(two, radii, project_onto_segments(two, skeleton, radii, payloads=far))
+    assert got.segment == want.segment == len(radii) and got.distance == want.distance == pytest.approx(0.02)
+    np.testing.assert_array_equal(got.surface_point, [1.05, 1.0, 0.5])
+    np.testing.assert_array_equal(got.obstacle_point, want.obstacle_point)
+    # a buffer too small for the pairs grows: every point within the bound of every segment
+    got, pairs = project_near(points[:3], skeleton, radii, 100.0)
+    assert len(pairs.point) == 3 * len(radii)
+    np.testing.assert_array_equal(pairs.column, np.tile(np.arange(len(radii)), 3))
+
+
+def test_neighbour_counts_of_a_sparse_cloud_in_a_large_box(rng):
+    """Far more cubes than points: the grid takes coarser cubes, the counts stay exact."""
+    from mjca._kernels.neighbours import capped_neighbour_counts
+
+    points = np.concatenate([rng.uniform(-50.0, 50.0, (40, 3)), rng.normal(0.0, 0.03, (30, 3))])
+    d2 = ((points[:, None] - points[None]) ** 2).sum(axis=2)
+    for radius, cap in ((0.05, 2), (0.05, 100), (30.0, 5)):
+        out = np.empty(len(points), dtype=np.int64)
+        capped_neighbour_counts(points, radius, cap, out)
+        np.testing.assert_array_equal(out, np.minimum((d2 <= radius * radius).sum(axis=1) - 1, cap))

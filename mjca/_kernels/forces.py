@@ -33,24 +33,26 @@ def magnitudes(d, v_max, rho, alpha, out):
 
 
 @njit(**_JIT)
-def segment_forces(obstacle, sigma, closest, axis_distance, envelope, v_max, rho, alpha, all_points,
+def segment_forces(point, column, obstacle, sigma, closest, axis_distance, envelope, v_max, rho, alpha, all_points,
                    direction_tolerance, segment, counts, index, dist, sig):
     """SPEC 5-6 per segment, ``mjca.forces.joint_forces`` before the merge (8).
 
-    From a point-segment projection (``project``): S_k = the points with d_e < rho; O_min the
-    first of the smallest d_e; v of eq. (6) (0 at and beyond rho; the exponent capped at 700);
-    u = (P - O) / |P - O| with O = obstacle[i, k] (the point itself, or the nearest point of
-    its shadow; zero on the axis); the direction sums of eq. (11) over the points in
-    index order (or u(O_min) in the nearest mode), magnitudes (1 - sigma_min) v_min at A and
-    sigma_min v_min at B, a sum shorter than ``direction_tolerance`` giving zero.
+    From the pairs of a point-segment projection (``mjca.distance.NearPairs``: pair j is
+    point[j] against segment column[j], listed in point order for each segment): S_k = the
+    points with d_e < rho; O_min the first of the smallest d_e; v of eq. (6) (0 at and beyond
+    rho; the exponent capped at 700); u = (P - O) / |P - O| with O = obstacle[j] (the point
+    itself, or the nearest point of its shadow; zero on the axis); the direction sums of eq.
+    (11) over the points in index order (or u(O_min) in the nearest mode), magnitudes
+    (1 - sigma_min) v_min at A and sigma_min v_min at B, a sum shorter than
+    ``direction_tolerance`` giving zero.
 
     Writes segment (n, 2, 3), counts, index (-1: S_k empty), dist (inf), sig (NaN).
     """
-    n = obstacle.shape[0]
-    nseg = envelope.shape[1]
+    n_pairs = column.shape[0]
+    nseg = segment.shape[0]
     for k in range(nseg):
         cnt = 0
-        i_min = -1
+        j_min = -1
         d_min = np.inf
         sa0 = 0.0
         sa1 = 0.0
@@ -58,22 +60,24 @@ def segment_forces(obstacle, sigma, closest, axis_distance, envelope, v_max, rho
         sb0 = 0.0
         sb1 = 0.0
         sb2 = 0.0
-        for i in range(n):
-            d = envelope[i, k]
+        for j in range(n_pairs):
+            if column[j] != k:
+                continue
+            d = envelope[j]
             if not d < rho:
                 continue
             cnt += 1
             if d < d_min:
                 d_min = d
-                i_min = i
+                j_min = j
             if all_points:
                 v = repulsion(d, v_max, rho, alpha)
-                r = axis_distance[i, k]
+                r = axis_distance[j]
                 if r != 0.0:
-                    s = sigma[i, k]
-                    u0 = (closest[i, k, 0] - obstacle[i, k, 0]) / r
-                    u1 = (closest[i, k, 1] - obstacle[i, k, 1]) / r
-                    u2 = (closest[i, k, 2] - obstacle[i, k, 2]) / r
+                    s = sigma[j]
+                    u0 = (closest[j, 0] - obstacle[j, 0]) / r
+                    u1 = (closest[j, 1] - obstacle[j, 1]) / r
+                    u2 = (closest[j, 2] - obstacle[j, 2]) / r
                     wa = (1.0 - s) * v
                     wb = s * v
                     sa0 += wa * u0
@@ -91,17 +95,17 @@ def segment_forces(obstacle, sigma, closest, axis_distance, envelope, v_max, rho
             dist[k] = np.inf
             sig[k] = np.nan
             continue
-        s_min = sigma[i_min, k]
+        s_min = sigma[j_min]
         v_min = repulsion(d_min, v_max, rho, alpha)
-        index[k] = i_min
+        index[k] = point[j_min]
         dist[k] = d_min
         sig[k] = s_min
         if not all_points:
-            r = axis_distance[i_min, k]
+            r = axis_distance[j_min]
             if r != 0.0:
-                sa0 = (closest[i_min, k, 0] - obstacle[i_min, k, 0]) / r
-                sa1 = (closest[i_min, k, 1] - obstacle[i_min, k, 1]) / r
-                sa2 = (closest[i_min, k, 2] - obstacle[i_min, k, 2]) / r
+                sa0 = (closest[j_min, 0] - obstacle[j_min, 0]) / r
+                sa1 = (closest[j_min, 1] - obstacle[j_min, 1]) / r
+                sa2 = (closest[j_min, 2] - obstacle[j_min, 2]) / r
             sb0, sb1, sb2 = sa0, sa1, sa2
         na = math.sqrt(sa0 * sa0 + sa1 * sa1 + sa2 * sa2)
         nb = math.sqrt(sb0 * sb0 + sb1 * sb1 + sb2 * sb2)

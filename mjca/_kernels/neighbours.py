@@ -4,9 +4,9 @@ stage of the fast path (``mjca.fastpath.FastFrame.isolated_mask``).
 The obstacle space of a bare cell holds a few dozen points, but one of a furnished room holds
 thousands (a table top, a shelf inside the workspace: about 7000 at a 2 cm voxel grid), where a
 brute-force pair loop costs O(N^2). Here the points are binned into cubes of edge ``radius``
-(every neighbour within ``radius`` lies in one of the 27 cubes around a point's own), sorted by
-cube, and each point's count stops at ``cap``, the threshold asked about: O(N log N) to sort,
-then O(N cap) at most. The distance test is the reference's, |p_i - p_j|^2 <= r^2.
+(every neighbour within ``radius`` lies in one of the 27 cubes around a point's own), by a
+counting sort, and each point's count stops at ``cap``, the threshold asked about: O(N) to
+sort, then O(N cap) at most where the cubes are dense. The distance test is the reference's, |p_i - p_j|^2 <= r^2.
 """
 
 from __future__ import annotations
@@ -20,6 +20,11 @@ from . import JIT as _JIT
 @njit(**_JIT)
 def capped_neighbour_counts(points, radius, cap, out):
     """out[i] = min(cap, the number of other points within ``radius`` of point i).
+
+    The points are binned by counting sort into cubes of edge ``radius`` (a margin cube on
+    each side of their bounding box, so that the 27-cube walk never wraps): per cube its
+    points, contiguous (``start``, ``order``). Each point looks at its own cube first (where
+    most of its neighbours are), then the 26 around it, and stops at ``cap``.
 
     Args:
         points: (N, 3) float64, m, finite. radius: m, > 0. cap: int >= 1.
@@ -38,42 +43,62 @@ def capped_neighbour_counts(points, radius, cap, out):
         hi1 = max(hi1, points[i, 1])
         hi2 = max(hi2, points[i, 2])
     inv = 1.0 / radius
-    d0 = np.int64((hi0 - lo0) * inv) + 3  # a margin cube on each side: the 27-cube walk never wraps
+    d0 = np.int64((hi0 - lo0) * inv) + 3
     d1 = np.int64((hi1 - lo1) * inv) + 3
     d2 = np.int64((hi2 - lo2) * inv) + 3
+    if d0 * d1 * d2 > 8 * n + 4096:
+        # a sparse cloud over a large box: fewer cubes than the box holds, by a coarser edge
+        # (the walk below needs cubes of edge >= radius only)
+        scale = (d0 * d1 * d2 / (8.0 * n + 4096)) ** (1.0 / 3.0)
+        inv = inv / scale
+        d0 = np.int64((hi0 - lo0) * inv) + 3
+        d1 = np.int64((hi1 - lo1) * inv) + 3
+        d2 = np.int64((hi2 - lo2) * inv) + 3
     cells = np.empty(n, dtype=np.int64)
-    c0 = np.empty(n, dtype=np.int64)
-    c1 = np.empty(n, dtype=np.int64)
-    c2 = np.empty(n, dtype=np.int64)
+    start = np.zeros(d0 * d1 * d2 + 1, dtype=np.int32)
     for i in range(n):
-        c0[i] = np.int64((points[i, 0] - lo0) * inv) + 1
-        c1[i] = np.int64((points[i, 1] - lo1) * inv) + 1
-        c2[i] = np.int64((points[i, 2] - lo2) * inv) + 1
-        cells[i] = (c0[i] * d1 + c1[i]) * d2 + c2[i]
-    order = np.argsort(cells, kind="mergesort")
-    keys = cells[order]
+        c = ((np.int64((points[i, 0] - lo0) * inv) + 1) * d1 + (np.int64((points[i, 1] - lo1) * inv) + 1)) * d2 \
+            + np.int64((points[i, 2] - lo2) * inv) + 1
+        cells[i] = c
+        start[c + 1] += 1
+    for c in range(d0 * d1 * d2):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(n, dtype=np.int32)
+    sorted_points = np.empty((n, 3))
+    for i in range(n):
+        c = cells[i]
+        s = fill[c]
+        order[s] = i
+        sorted_points[s, 0] = points[i, 0]
+        sorted_points[s, 1] = points[i, 1]
+        sorted_points[s, 2] = points[i, 2]
+        fill[c] = s + 1
     r2 = radius * radius
-    for i in range(n):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+    stride0 = d1 * d2
+    for s_i in range(n):
+        i = order[s_i]
+        x, y, z = sorted_points[s_i, 0], sorted_points[s_i, 1], sorted_points[s_i, 2]
+        c = cells[i]
         count = 0
-        for a in range(-1, 2):
-            for b in range(-1, 2):
-                row = ((c0[i] + a) * d1 + (c1[i] + b)) * d2 + c2[i]
-                start = np.searchsorted(keys, row - 1)
-                stop = np.searchsorted(keys, row + 1, side="right")
-                for s in range(start, stop):
-                    j = order[s]
-                    if j == i:
-                        continue
-                    ex = x - points[j, 0]
-                    ey = y - points[j, 1]
-                    ez = z - points[j, 2]
-                    if ex * ex + ey * ey + ez * ez <= r2:
-                        count += 1
-                        if count >= cap:
-                            break
-                if count >= cap:
-                    break
+        # its own cube first, then the 26 around it (the own cube skipped there)
+        for a in range(-1, 27):
+            if a < 0:
+                cc = c
+            else:
+                if a == 13:
+                    continue
+                cc = c + (a // 9 - 1) * stride0 + ((a // 3) % 3 - 1) * d2 + (a % 3 - 1)
+            for s in range(start[cc], start[cc + 1]):
+                if s == s_i:
+                    continue
+                ex = x - sorted_points[s, 0]
+                ey = y - sorted_points[s, 1]
+                ez = z - sorted_points[s, 2]
+                if ex * ex + ey * ey + ez * ez <= r2:
+                    count += 1
+                    if count >= cap:
+                        break
             if count >= cap:
                 break
         out[i] = count

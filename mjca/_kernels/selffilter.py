@@ -145,3 +145,25 @@ def _triangle_distance_sq(x, y, z, tri):
     ey = apy - aby * v - acy * w
     ez = apz - abz * v - acz * w
     return ex * ex + ey * ey + ez * ez
+
+
+@njit(**_JIT)
+def near_parts(points, centers, reaches, near):
+    """near[i, p] = point i lies within reaches[p] of the posed bounding-sphere centre
+    centers[p] (base frame, m): |O - c|^2 <= reach^2, summed x, y, z (numpy's order, so the
+    same booleans as the numpy test this replaced). ``near``: (P, N) bool, written. Returns
+    the number of near pairs (``mjca.selffilter.SelfFilter``'s parts near the points)."""
+    n = points.shape[0]
+    n_parts = centers.shape[0]
+    count = 0
+    for p in range(n_parts):
+        c0, c1, c2 = centers[p, 0], centers[p, 1], centers[p, 2]
+        reach2 = reaches[p] * reaches[p]
+        for i in range(n):
+            d0 = points[i, 0] - c0
+            d1 = points[i, 1] - c1
+            d2 = points[i, 2] - c2
+            hit = d0 * d0 + d1 * d1 + d2 * d2 <= reach2
+            near[p, i] = hit
+            count += hit
+    return count
