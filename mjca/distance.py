@@ -163,10 +163,14 @@ def check_occlusion(viewpoint, occlusion_depth: float) -> tuple[np.ndarray | Non
 
 def shadow_offsets(points: np.ndarray, viewpoint: np.ndarray, occlusion_depth: float) -> np.ndarray:
     """(N, 3) each point's shadow as an offset: occlusion_depth (O - C) / |O - C| (m, base
-    frame), zero for a point at the viewpoint C (it has no ray)."""
-    rays = np.asarray(points, dtype=np.float64) - np.asarray(viewpoint, dtype=np.float64)
-    norm = np.linalg.norm(rays, axis=1, keepdims=True)
-    return np.divide(occlusion_depth * rays, norm, out=np.zeros_like(rays), where=norm > 0)
+    frame), zero for a point at the viewpoint C (it has no ray). Compiled
+    (``mjca._kernels.skeleton.shadow_offsets``)."""
+    from ._kernels.skeleton import shadow_offsets as kernel
+
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.empty_like(pts)
+    kernel(pts, np.ascontiguousarray(viewpoint, dtype=np.float64).reshape(3), float(occlusion_depth), out)
+    return out
 
 
 def project_payloads(points: np.ndarray, offsets: np.ndarray | None, payloads: PosedPayloads) -> SegmentProjection:

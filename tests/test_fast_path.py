@@ -406,3 +406,16 @@ def test_neighbour_counts_of_a_sparse_cloud_in_a_large_box(rng):
         out = np.empty(len(points), dtype=np.int64)
         capped_neighbour_counts(points, radius, cap, out)
         np.testing.assert_array_equal(out, np.minimum((d2 <= radius * radius).sum(axis=1) - 1, cap))
+
+
+def test_shadow_offsets_are_numpys(rng):
+    """The compiled shadows: numpy's formula bit for bit, zero at the viewpoint."""
+    from mjca.distance import shadow_offsets
+
+    c = np.array([1.8, -0.2, 0.9])
+    points = np.concatenate([c + rng.normal(0.0, 1.0, (500, 3)), c[None], c + [[1e-200, 0.0, 0.0]]])
+    rays = points - c
+    norm = np.linalg.norm(rays, axis=1, keepdims=True)
+    want = np.divide(0.1 * rays, norm, out=np.zeros_like(rays), where=norm > 0)
+    np.testing.assert_array_equal(shadow_offsets(points, c, 0.1), want)
+    assert not shadow_offsets(points, c, 0.1)[500].any()

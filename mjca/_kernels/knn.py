@@ -59,16 +59,71 @@ def _sum_k_smallest(buf, m, k, work):
 
 
 @njit(**_JIT)
+def _sum_k_smallest_near(buf, m, k, tau, work):
+    """``_sum_k_smallest`` where about k of buf[:m] are <= ``tau`` (the predecessor's k-th
+    squared distance): (the sum, a bound of the k-th smallest from above). One pass counts
+    the c values <= tau; a min/max chain over them finds the (k+1)-th smallest (c > k), or
+    over the others the k-th (c < k); a last pass sums the roots below it, and that value's
+    root for the rest (ties included). Far from k (more than 8 off), ``_sum_k_smallest``."""
+    c = 0
+    for a in range(m):
+        c += buf[a] <= tau
+    if c == k:
+        total = 0.0
+        hi = 0.0
+        for a in range(m):
+            x = buf[a]
+            take = x <= tau
+            total += math.sqrt(x) if take else 0.0
+            hi = max(hi, x if take else 0.0)
+        return total, hi
+    if c > k and c - k <= 8:
+        drop = c - k
+        for j in range(drop):
+            work[j] = -1.0
+        for a in range(m):
+            x = buf[a] if buf[a] <= tau else -1.0
+            for j in range(drop):
+                hi = max(work[j], x)
+                x = min(work[j], x)
+                work[j] = hi
+        threshold = work[drop - 1]  # the (k+1)-th smallest
+    elif c < k and k - c <= 8:
+        need = k - c
+        for j in range(need):
+            work[j] = np.inf
+        for a in range(m):
+            x = buf[a] if buf[a] > tau else np.inf
+            for j in range(need):
+                lo = min(work[j], x)
+                x = max(work[j], x)
+                work[j] = lo
+        threshold = work[need - 1]  # the k-th smallest
+    else:
+        total = _sum_k_smallest(buf, m, k, work)
+        return total, _kth_bound(buf, m, k, work)
+    total = 0.0
+    below = 0
+    for a in range(m):
+        x = buf[a]
+        take = x < threshold
+        total += math.sqrt(x) if take else 0.0
+        below += take
+    return total + (k - below) * math.sqrt(threshold), threshold
+
+
+@njit(**_JIT)
 def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, work, out):
     """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
 
     The points are hashed into a uniform grid of edge ``cell`` from ``origin`` (``dims`` cells
     per axis; every point must lie inside it) as linked lists: ``head`` (one int32 per cell,
     all -1 on entry and again on return), ``nxt`` and ``cells`` (one per point). For each point
-    every candidate within a radius r (the previous point's k-th distance, grown by 20 %) is
+    every candidate within a radius r (the previous point's k-th distance, grown by 10 %) is
     gathered from the cells of the (2s+1)^3 block around its cell (s = floor(r / cell) + 1)
     whose columns the ball of radius r touches; with at least k of them, the k
-    nearest of all points are the k nearest of those. Otherwise r grows and the point is
+    nearest of all points are the k nearest of those (picked with the predecessor's k-th
+    distance as a first threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is
     searched again; where the ball would cover more cells than four times the points, the
     search is brute force. d_i is the sum of the k smallest distances over k (k = min(m, N)), as
     Open3D computes it (its sum runs in ascending order, this one need not: the two differ by
@@ -99,6 +154,7 @@ def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, wor
     # a point's cell spans origin + [c, c + 1) * cell up to rounding, which `slack` covers
     slack = 1e-9 * (1.0 + abs(o0) + abs(o1) + abs(o2) + (nx + ny + nz) * cell)
     r = 1.5 * cell
+    tau = np.inf
     for i in range(n):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         c = cells[i]
@@ -162,9 +218,10 @@ def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, wor
             if m >= k:
                 break
             r *= 1.3
-        out[i] = _sum_k_smallest(buf, m, k, work) / k
+        total, tau = _sum_k_smallest_near(buf, m, k, tau, work)
+        out[i] = total / k
         # the next point is usually a neighbour: its k-th distance is about this one's
-        r = math.sqrt(_kth_bound(buf, m, k, work)) * 1.2 + slack
+        r = math.sqrt(tau) * 1.1 + slack
     for i in range(n):
         head[cells[i]] = -1
     return True

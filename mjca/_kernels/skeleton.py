@@ -331,3 +331,23 @@ def nearest_point(obstacle, closest, envelope, radii, distances, surface):
             best_k = k_min
     _surface(obstacle[best_i, best_k], closest[best_i, best_k], radii[best_k], surface)
     return best_i, best_k
+
+
+@njit(**_JIT)
+def shadow_offsets(points, viewpoint, depth, out):
+    """out[i] = depth (O_i - C) / |O_i - C|, zero where O_i = C (``mjca.distance.shadow_offsets``:
+    |.| summed x, y, z, then (depth (O - C)) / |O - C|, numpy's order of operations)."""
+    c0, c1, c2 = viewpoint[0], viewpoint[1], viewpoint[2]
+    for i in range(points.shape[0]):
+        r0 = points[i, 0] - c0
+        r1 = points[i, 1] - c1
+        r2 = points[i, 2] - c2
+        norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        if norm > 0.0:
+            out[i, 0] = (depth * r0) / norm
+            out[i, 1] = (depth * r1) / norm
+            out[i, 2] = (depth * r2) / norm
+        else:
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
