@@ -135,13 +135,14 @@ def memory() -> list[dict]:
     return rows
 
 
-def report(rows: list[dict], mem: list[dict], load: tuple) -> str:
+def report(rows: list[dict], mem: list[dict], load: tuple, command: str = "") -> str:
     info = machine()
     kinect = {r["cluttered"]: r["fast"]["median"] / r["pixels"] for r in rows if r["sensor"] == "kinect_v2"}
     lines = [
         "## Every sensor's size (issue 15)",
         "",
-        f"`.venv/bin/python benchmarks/sensors.py` on {info.get('cpu', platform.processor())}, "
+        f"`.venv/bin/python benchmarks/sensors.py{command}` ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC) on "
+        f"{info.get('cpu', platform.processor())}, "
         f"{info.get('cores', '?')} cores; load average {load[0]:.1f} before, {load[1]:.1f} after. Fast path "
         "(default parameters) and the paper-literal Open3D pipeline in alternating blocks on the same "
         "rendered frames; medians.",
@@ -199,7 +200,12 @@ def main(argv=None) -> int:
     import os
 
     if args.memory_only:
-        print("\n".join(memory_lines(memory())))
+        load0 = os.getloadavg()[0]
+        mem = memory()
+        print(f"`.venv/bin/python benchmarks/sensors.py --memory-only` ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} "
+              f"UTC) on {machine().get('cpu', platform.processor())}; load average {load0:.1f} before, "
+              f"{os.getloadavg()[0]:.1f} after.\n")
+        print("\n".join(memory_lines(mem)))
         return 0
 
     load0 = os.getloadavg()[0]
@@ -213,7 +219,8 @@ def main(argv=None) -> int:
     mem = [] if args.no_memory else memory()
     if not mem:
         mem = [{"width": w, "height": h, "peak_bytes": float("nan")} for w, h in MEMORY_SIZES]
-    print(report(rows, mem, (load0, os.getloadavg()[0])))
+    command = "".join(" " + a for a in (sys.argv[1:] if argv is None else argv))
+    print(report(rows, mem, (load0, os.getloadavg()[0]), command))
     return 0
 
 

@@ -31,7 +31,8 @@ on disk):
   voxels, linked lists in a grid allocated once for the crop box): each point gathers the
   candidates within a radius guessed from its predecessor's k-th distance (grown and searched
   again while fewer than k are inside it, brute force where the search would cover more
-  cells than points), then the k smallest; d_i, mu and sigma as Open3D forms them, Open3D's
+  cells than points), then the k smallest, found from the predecessor's k-th distance as a
+  first threshold; d_i, mu and sigma as Open3D forms them, Open3D's
   one-sided rule (or the paper's two-sided one).
 - **Self-filter**: the capsules first (``self_filter = "capsules"`` only); then each collision part decides its points without
   Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
@@ -41,9 +42,11 @@ on disk):
 - **Kinematics**: one Pinocchio forward-kinematics call per frame for the skeleton and every
   envelope link.
 - **Distance and forces**: the code of ``mjca.distance`` and ``mjca.forces`` itself (their
-  loops are compiled kernels too), on one shared point-segment projection, so the numbers
-  are those of ``skeleton_distance`` and ``joint_forces`` on the same obstacle points, the
-  carried payloads' surfaces included (segments n + p, ``mjca._kernels.payload.project_payloads``).
+  loops are compiled kernels too), point by point (``mjca.distance.project_near``: each
+  point's least distance and the pairs nearer than rho, which are all the forces read, with
+  no (points, segments) arrays), so the numbers are those of ``skeleton_distance`` and
+  ``joint_forces`` on the same obstacle points, the carried payloads' surfaces included
+  (segments n + p, ``mjca._kernels.payload.project_payloads``).
 
 Every per-frame buffer is allocated once (the per-voxel ones grow to the largest cloud seen;
 what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with distortion)
