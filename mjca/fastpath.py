@@ -31,7 +31,8 @@ on disk):
   voxels, linked lists in a grid allocated once for the crop box): each point gathers the
   candidates within a radius guessed from its predecessor's k-th distance (grown and searched
   again while fewer than k are inside it, brute force where the search would cover more
-  cells than points), then the k smallest; d_i, mu and sigma as Open3D forms them, Open3D's
+  cells than points), then the k smallest, found from the predecessor's k-th distance as a
+  first threshold; d_i, mu and sigma as Open3D forms them, Open3D's
   one-sided rule (or the paper's two-sided one).
 - **Self-filter**: the capsules first (``self_filter = "capsules"`` only); then each collision part decides its points without
   Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
@@ -41,9 +42,11 @@ on disk):
 - **Kinematics**: one Pinocchio forward-kinematics call per frame for the skeleton and every
   envelope link.
 - **Distance and forces**: the code of ``mjca.distance`` and ``mjca.forces`` itself (their
-  loops are compiled kernels too), on one shared point-segment projection, so the numbers
-  are those of ``skeleton_distance`` and ``joint_forces`` on the same obstacle points, the
-  carried payloads' surfaces included (segments n + p, ``mjca._kernels.payload.project_payloads``).
+  loops are compiled kernels too), point by point (``mjca.distance.project_near``: each
+  point's least distance and the pairs nearer than rho, which are all the forces read, with
+  no (points, segments) arrays), so the numbers are those of ``skeleton_distance`` and
+  ``joint_forces`` on the same obstacle points, the carried payloads' surfaces included
+  (segments n + p, ``mjca._kernels.payload.project_payloads``).
 
 Every per-frame buffer is allocated once (the per-voxel ones grow to the largest cloud seen;
 what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with distortion)
@@ -61,7 +64,7 @@ from ._kernels import selffilter as selffilter_kernels
 from ._kernels import skeleton as skeleton_kernels
 from ._kernels.neighbours import capped_neighbour_counts
 from .camera import CameraIntrinsics, depth_to_metres
-from .distance import DistanceResult, distance_result, project_onto_segments
+from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
     _KnnGrid,
     _mean_knn,
@@ -429,17 +432,20 @@ class FastFrame:
 
     def distance(self, obstacles: np.ndarray, skeleton: np.ndarray, payloads=None):
         """SPEC 4 (10.1 with ``occlusion = "shadow"``): ``skeleton_distance``'s result (its own
-        code, on the same projection), and the projection for ``forces``. ``payloads``: the
-        carried payloads at the skeleton's configuration (``Robot.posed_payloads``), SPEC 10.3."""
+        code, point by point: ``mjca.distance.project_near``), and the projection's pairs
+        nearer than rho for ``forces``. ``payloads``: the carried payloads at the skeleton's
+        configuration (``Robot.posed_payloads``), SPEC 10.3."""
         if obstacles.shape[0] == 0:
             return DistanceResult(np.inf, None, None, None, -1, np.empty(0)), None
-        projection = project_onto_segments(obstacles, skeleton, self._radii, self._viewpoint, self._occlusion_depth,
-                                           payloads=payloads)
-        return distance_result(obstacles, self._radii, projection), projection
+        obstacles = np.ascontiguousarray(obstacles, dtype=np.float64)
+        offsets = None
+        if self._occlusion_depth > 0.0:
+            offsets = shadow_offsets(obstacles, self._viewpoint, self._occlusion_depth)
+        return project_near(obstacles, skeleton, self._radii, float(self.params.rho), offsets, payloads)
 
     def forces(self, obstacles: np.ndarray, projection, payloads=None) -> JointForces:
-        """SPEC 5-6: ``joint_forces``'s result (its own code) from ``distance``'s projection
-        (with the same ``payloads``)."""
+        """SPEC 5-6: ``joint_forces``'s result (its own code) from ``distance``'s pairs (with the
+        same ``payloads``)."""
         p = self.params
         return _forces_result(
             obstacles, projection, self._radii.shape[0], float(p.v_max), float(p.rho), float(p.alpha), p.force_mode,
