@@ -3,11 +3,14 @@ escape closes on no obstacle, even where the dampers trade one side of a pincer 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from mjca.control import ControlParams, Controller, HoldTask
-from mjca.control.ssm import closing_rows
+from mjca.control.ssm import (CONE_ROWS, SSMParams, closing_rows, cone_normals, normal_cones, opens_separation,
+                              protective_separation, separation_speed_cap, stopping)
 from mjca.distance import skeleton_distance
 
 from control_fixtures import HOME, scripted_frame as _frame
@@ -67,3 +70,157 @@ def test_a_pincer_below_s_p_is_never_closed_on(panda):
     assert checked > 150
     assert worst <= 0.01
     assert clearance(q) >= 0.04 - 1e-3  # and it still does not sink in
+
+
+def test_separation_speed_cap_by_hand():
+    """v_h 1.6 m/s, T_r 0.069 s, C 0.02, Z_d 0.01, Z_r 0.001 m: S_p at rest = 1.6 x 0.069 +
+    0.031 = 0.1414 m; at d = 0.18 m, T_max = (0.18 - 0.1414) / 1.6 = 0.024125 s and the cap is
+    a_i T_max. A command on the cap's corner (every |qd_i| at it, the closest point still) has,
+    by the standard's formula, S_p = d exactly."""
+    params = SSMParams()
+    a = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+    rest = protective_separation(params, reaction=0.069, stopping_time=0.0, stopping_distance=0.0, v_r=0.0,
+                                 intrusion=0.02)
+    assert rest.protective_separation == pytest.approx(0.1414)
+    cap = separation_speed_cap(0.18, rest, a)
+    np.testing.assert_allclose(cap, a * (0.18 - 0.1414) / 1.6, rtol=1e-12)
+    qd = cap * np.array([1, -1, 1, -1, 1, -1, 1])
+    t_s, b = stopping(qd, a, 0.0)
+    at_cap = protective_separation(params, reaction=0.069, stopping_time=t_s, stopping_distance=b, v_r=0.0,
+                                   intrusion=0.02)
+    assert at_cap.protective_separation == pytest.approx(0.18)
+    # the terms of a moving arm give the same cap (only S_p at rest counts)
+    assert separation_speed_cap(0.18, at_cap, a) == pytest.approx(cap)
+    assert separation_speed_cap(0.14, rest, a) is None  # below S_p at rest: no speed is slow enough
+    assert separation_speed_cap(math.inf, rest, a) is None
+
+
+def test_opens_separation_by_hand():
+    """d = (0.10, 0.11, 0.20), S_p 0.3, tie 0.02: the first two are tied; rows (1, 0), (0, 1),
+    (-1, 0) m/rad. qd = (0.02, 0.01) recedes at 0.02 and 0.01 m/s: opens (at 0.01 m/s); qd =
+    (0.02, 0.005) does not (0.005 < 0.01), though the untied third approaches in both."""
+    a = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    d = np.array([0.10, 0.11, 0.20])
+    assert opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.02, 0.01]))
+    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.02, 0.005]))
+    # above S_p the floor is S_p: d_0 = 0.3 - nothing within 0.02 of it but none below
+    assert opens_separation(a, np.array([0.35, 0.36, 0.50]), 0.3, 0.02, 0.01, np.array([0.0, 0.0]))
+    assert opens_separation(np.empty((0, 2)), np.empty(0), 0.3, 0.02, 0.01, np.zeros(2))
+
+
+def test_opens_separation_along_the_cones():
+    """A tied damper whose own row recedes at 0.02 m/s but whose cone row (1, -1) approaches at
+    0.01 m/s does not open; a cone row of zeros (no cone) counts as met; the cones are asked
+    only for the tied dampers, and only once their own rows open."""
+    a = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    d = np.array([0.10, 0.11, 0.20])
+    asked = []
+
+    def cones(tied):
+        asked.append(list(tied))
+        rows = np.zeros((len(tied), 2, 2))
+        rows[0, 0] = [1.0, -1.0]
+        return rows
+
+    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.02, 0.03]), cones)  # 0.02 - 0.03 < 0.01
+    assert opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.05, 0.02]), cones)  # 0.03 >= 0.01
+    assert asked == [[0, 1], [0, 1]]
+    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.0, 0.02]), cones) and len(asked) == 2
+
+
+def test_cone_normals_hold_every_direction_of_the_cone(rng):
+    """For random normals and half-angles, every velocity that keeps the polygon's rows
+    (n_i^T v >= 0) keeps every direction of the round cone (m^T v >= 0, sampled on its rim):
+    checked against a brute-force sample of velocities; the rows are unit and tilted by
+    atan(tan(theta) / cos(pi / 4))."""
+    normal = rng.normal(size=(20, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    theta = rng.uniform(0.0, 1.0, 20)
+    rows = cone_normals(normal, theta)
+    assert rows.shape == (20, CONE_ROWS, 3)
+    np.testing.assert_allclose(np.linalg.norm(rows, axis=2), 1.0, atol=1e-12)
+    tilt = np.arccos(np.clip(np.einsum("cki,ci->ck", rows, normal), -1, 1))
+    np.testing.assert_allclose(tilt, np.arctan(np.tan(theta) / np.cos(np.pi / CONE_ROWS))[:, None] * np.ones(CONE_ROWS),
+                               atol=1e-9)
+    v = rng.normal(size=(2000, 3))
+    phi = np.linspace(0.0, 2 * np.pi, 90, endpoint=False)
+    for n, t, r in zip(normal, theta, rows):
+        e1 = np.cross(n, [0.3, -0.5, 0.8])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        rim = np.cos(t) * n + np.sin(t) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+        kept = v[(v @ r.T >= 0).all(axis=1)]
+        assert len(kept) > 0 and (kept @ rim.T >= -1e-12).all()
+
+
+def test_normal_cones_by_hand():
+    """A segment along x from (0, 0, 0) to (1, 0, 0), radius 0.1; an obstacle of three points
+    0.5 above its middle: (0.5, 0, 0.5) (the damper, d = 0.4), (0.55, 0, 0.505) (d 0.405) and
+    (0.7, 0, 0.55) (d 0.45), chained 0.1 m apart; another obstacle (0.5, 0, -0.42), far from
+    them. Within 0.02 of d = 0.4 the first two: theta = the angle between (0, 0, -1) and the
+    second's normal (0, 0, -1) (its axis point is straight below it) = 0. Within 0.06 the third
+    too: its normal is (0, 0, -1) as well (a cylinder's normals are all perpendicular to its
+    axis), so theta stays 0; the cone counts the other obstacle at no window."""
+    skeleton = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    points = np.array([[0.5, 0.0, 0.5], [0.55, 0.0, 0.505], [0.7, 0.0, 0.55], [0.5, 0.0, -0.42]])
+    theta = normal_cones(points, points[[0, 3]], np.array([0, 0]), skeleton, np.array([0.1]), 0.06, 0.2)
+    np.testing.assert_allclose(theta, [0.0, 0.0], atol=1e-12)
+    # beyond the segment's end the axis point is the end: a point at (1.2, 0, 0.4) has normal
+    # (-0.2, 0, -0.4) / |.|, 26.57 degrees from (0, 0, -1), d = 0.447 - 0.1 = 0.347; it is
+    # chained to the damper through (0.7, 0, 0.55) (d 0.45) and (0.95, 0, 0.5) (d 0.4) with a
+    # window of 0.06, not with a window of 0 (the chain is of the points within the window)
+    points = np.vstack([points[:3], [[0.95, 0.0, 0.5], [1.2, 0.0, 0.4]]])
+    theta = normal_cones(points, points[[0]], np.array([0]), skeleton, np.array([0.1]), 0.06, 0.3)
+    assert np.degrees(theta[0]) == pytest.approx(np.degrees(np.arctan2(0.2, 0.4)))
+    assert normal_cones(points, points[[0]], np.array([0]), skeleton, np.array([0.1]), 0.0, 0.3) == \
+        pytest.approx([0.0])
+
+
+def test_a_pincer_seen_from_one_side_is_not_closed_on_below_s_p(panda):
+    """A sphere (radius 0.04 m) 0.17 m from the forearm's envelope on one side, seen from above
+    (its upper half only: the perceived nearest point and normal are the visible side's), a
+    board of points 0.185 m on the other; both within stop_distance (0.20 m), both farther than
+    S_p at rest (about 0.13 m). The dampers ask the forearm to recede from both, which no
+    velocity meets; their least violation spent the joints' speed, S_p rose above the
+    separation with the arm's own speed, and the escape, receding from the visible points,
+    closed on the sphere's true surface at 0.02 m/s (6 such steps before the speed cap;
+    squeeze's residual). No step may be below S_p with the closest robot point closing on the
+    true surfaces (the sphere's exact distance, finite differences) faster than 0.01 m/s
+    (``ssm_speed_cap``)."""
+    q = HOME.copy()
+    ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams(ssm_speed_cap=True))
+    skeleton = panda.skeleton_points(q)
+    mid = 0.5 * (skeleton[1] + skeleton[2])
+    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    up = np.cross(side, axis)
+    r, radius = panda.radii[1], 0.04
+    grid = np.array([(u, v) for u in np.linspace(-0.15, 0.15, 7) for v in np.linspace(-0.15, 0.15, 7)])
+    board = mid - (r + 0.185) * side + grid[:, :1] * axis + grid[:, 1:] * up
+    centre = mid + (r + 0.17 + radius) * side
+    u = np.random.default_rng(0).normal(size=(400, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    points = np.vstack([centre + radius * u[u @ up > 0.0], board])
+
+    def clearance(qq):
+        skel = panda.skeleton_points(qq)
+        return min(skeleton_distance(centre[None], skel, panda.radii).distance - radius,
+                   skeleton_distance(board, skel, panda.radii).distance)
+
+    dt, delta, below, violating = 0.002, 1e-6, 0, 0
+    for i in range(250):
+        t = i * dt
+        if i % 16 == 0:
+            ctl.update(_frame(panda, q, points, t), t)
+        cmd = ctl.step(t, q)
+        assert np.isfinite(cmd.qd).all()
+        c = clearance(q)
+        closing = -(clearance(q + cmd.qd * delta) - c) / delta
+        if cmd.protective_separation is not None and c < cmd.protective_separation:
+            below += 1
+            violating += closing > 0.01
+        q = q + cmd.qd * dt
+    assert below > 50  # the case is below S_p (the arm's own speed) for a good part
+    assert violating == 0
+    assert clearance(q) >= 0.17 - 1e-3

@@ -143,6 +143,13 @@ class ControlParams(TomlParams):
             last command) to count as opening the separation; else the protective stop, m/s
             (with the QP, the stop is where its dampers cannot be met even in a still world).
             It is left once the separation is >= S_p + ``hysteresis`` for ``clear_time``.
+        ssm_speed_cap: with the QP escape, where the command's own speed puts the arm below S_p
+            and it does not open the separation (the command or the arm's measured velocity
+            approaches a point near the closest, along its normal-uncertainty cone), cap the
+            joint speeds at those whose S_p the separation allows (``ssm.separation_speed_cap``),
+            where that costs the dampers at most ``opening_speed`` of slack. Off by default:
+            it takes ``squeeze``'s SSM violation to 0 but costs ``pincer_board`` clearance
+            (``docs/control.md``).
     """
 
     TOML_TABLE = "control"
@@ -190,6 +197,7 @@ class ControlParams(TomlParams):
     position_uncertainty: float = 0.001
     slowdown_margin: float = 0.5
     opening_speed: float = 0.01
+    ssm_speed_cap: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -219,7 +227,7 @@ class ControlParams(TomlParams):
             object.__setattr__(self, name, _number(name, getattr(self, name), nonnegative=True))
         if self.velocity_scale > 1.0:
             raise InputError(f"velocity_scale must be in (0, 1], got {self.velocity_scale!r}")
-        for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm"):
+        for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.avoidance not in AVOIDANCE_MODES:

@@ -19,7 +19,8 @@ from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
 from .payload_dampers import payload_damper_rows
-from .ssm import closing_rows
+from .ssm import (CONE_ROWS, closing_rows, cone_rows, normal_cones, opens_separation, protective_at_rest,
+                  separation_speed_cap)
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
 
@@ -43,6 +44,8 @@ class QPEscape:
         self._unbounded = np.full(nq, np.inf)  # the still world's box: no acceleration bound
         self._acceleration = np.ascontiguousarray(self.limits.acceleration, dtype=np.float64)  # the braking damper's
         self._lookahead_pending = None  # (stamp, the inputs of its first pincer step) until needed
+        self._cones = (None, np.empty(0))  # (frame stamp, each damper's normal cone, rad: ssm.normal_cones)
+        self._last_step = None  # (t, q) of the last escape step: the arm's measured velocity
         floor = p.floor_height is not None
         # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
         # ESCAPE_RATE, the floor's on, height, d_i, d_s, d_i - d_s
@@ -63,6 +66,12 @@ class QPEscape:
         p, robot = self.params, self.robot
         margin, hold, influence, stop, band, gain, rate, floor, height, f_influence, f_stop, f_band = (
             self._escape_numbers)
+        # the arm's own velocity over the last step (it follows the commands with a lag): SSM
+        # counts the arm's motion, not the command's
+        last, self._last_step = self._last_step, (t, q.copy())
+        self._arm_velocity = None
+        if last is not None and 0.0 < t - last[0] <= 2.0 * h:
+            self._arm_velocity = (q - last[1]) / (t - last[0])
         points, segments = self._damper_points, self._damper_segments
         payload_rows = len(self._payload_owners) > 0 and jac_world is not None
         extra = self._no_payload_rows
@@ -141,10 +150,70 @@ class QPEscape:
                 if steered is not None and not steered.ok and len(b_all) > m:  # as the first solve
                     steered = solve(escape, a, b, lo, hi)
                 if steered is not None and steered.ok:
-                    return steered.qd, n_obstacle, float(steered.slack[:m].sum())
+                    return self._within_separation(steered, escape, a_all, b_all, lo, hi, m, a[:n_obstacle],
+                                                   distance, skeleton, jacobians, active)
         if no_escape is not None and p.no_escape_stop:
             return f"no escape: the velocity dampers need {no_escape:.4f} m/s of slack"
-        return solution.qd, n_obstacle, slack
+        return self._within_separation(solution, qd_nom, a_all, b_all, lo, hi, m, a[:n_obstacle], distance,
+                                       skeleton, jacobians, active)
+
+    def _within_separation(self, solution, objective, a, b, lo, hi, m, a_dampers, distance, skeleton, jacobians,
+                           active):
+        """(qd, active dampers, slack): the escape's answer, or where its own speed puts the arm
+        below S_p (``ssm.separation_speed_cap``) and it does not open the separation there
+        (``ssm.opens_separation`` against that S_p, along every normal of each tied damper's
+        normal-uncertainty cone; the command and the arm's measured velocity both), the same QP (the same ``objective``) with
+        the joint speeds capped: SPEC 10.6's speed scaling, below S_p the arm either moves away
+        or slows until it is not below."""
+        p, qd = self.params, solution.qd
+        if not (p.ssm and p.ssm_speed_cap):
+            return qd, len(distance), float(solution.slack[:m].sum())
+        terms = self.monitoring.terms
+        cap = separation_speed_cap(self.monitoring.separation, terms, self._acceleration)
+        if cap is not None and np.any(np.abs(qd) > cap):
+            # S_p at qd for a point that does not approach: its tied points must recede
+            t_s = float(np.max(np.abs(qd) / self._acceleration))
+            s_p = max(terms.protective_separation, protective_at_rest(terms) + terms.human_speed * t_s)
+            tie = 2.0 * p.perception_uncertainty
+
+            def cones(tied):
+                return self._cone_rows(skeleton, jacobians, active[tied], tie)
+
+            arm = self._arm_velocity
+            if not (opens_separation(a_dampers, distance, s_p, tie, p.opening_speed, qd, cones)
+                    and (arm is None or opens_separation(a_dampers, distance, s_p, tie, p.opening_speed, arm, cones))):
+                # the cap within this step's acceleration box: a joint above it decelerates at
+                # its limit
+                lo_c, hi_c = np.maximum(lo, np.minimum(-cap, hi)), np.minimum(hi, np.maximum(cap, lo))
+                capped = self._qp._solve(objective, a, b, lo_c, hi_c)
+                # only where the speed does not keep the dampers: an escape from an approaching
+                # obstacle needs it (measured on pincer_board: capped regardless, its clearance
+                # fell from 102 to 14 mm)
+                if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
+                    solution = capped
+        return solution.qd, len(distance), float(solution.slack[:m].sum())
+
+    def _cone_rows(self, skeleton, jacobians, dampers, tie):
+        """(t, CONE_ROWS, n_q) the normal-uncertainty cone rows of the active dampers ``dampers``
+        (indices into the obstacles' dampers, then the payloads') at this step (``ssm.cone_rows``;
+        zero rows for a payload's damper and one without a cone). The cones' angles
+        (``ssm.normal_cones``: the obstacle's points within ``tie`` of each damper's distance)
+        are the frame's, found at its first step that needs them."""
+        points, segments = self._damper_points, self._damper_segments
+        stamp, theta = self._cones
+        if stamp != self._frame_stamp or len(theta) != len(points):
+            theta = np.zeros(len(points))
+            if self._obstacles is not None and len(points):
+                theta = normal_cones(self._obstacles, points, segments, skeleton, self._radii, tie,
+                                     self.params.damper_separation)
+            self._cones = (self._frame_stamp, theta)
+        rows = np.zeros((len(dampers), CONE_ROWS, self.robot.nq))
+        own = np.flatnonzero(dampers < len(points))  # the obstacles' dampers (the payloads' after them)
+        own = own[theta[dampers[own]] > 0.0]
+        if len(own):
+            j = dampers[own]
+            rows[own] = cone_rows(points[j], segments[j], skeleton, jacobians, theta[j])
+        return rows
 
     def _floor_only(self, qd_nom, a, b, lo, hi):
         """The QP with the floor's dampers alone (no obstacle damper active)."""

@@ -25,8 +25,11 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["CLOSING_WEIGHT", "OPENING_WEIGHT", "Monitoring", "SSMParams", "SeparationMonitor", "SeparationTerms",
-           "closing_rows", "protective_separation", "reaction_time", "speed_scale", "stop_step", "stopping"]
+__all__ = ["CLOSING_WEIGHT", "CONE_ROWS", "MAX_CONE_ANGLE", "OPENING_WEIGHT", "Monitoring", "SSMParams",
+           "SeparationMonitor", "SeparationTerms", "closing_rows", "cone_normals", "cone_rows", "normal_cones",
+           "opens_separation", "protective_at_rest", "protective_separation", "reaction_time",
+           "separation_speed_cap",
+           "speed_scale", "stop_step", "stopping"]
 
 #: How many times a closing row's shortfall (``closing_rows``) costs in the QP escape what a
 #: velocity damper's does (the rows are scaled by it). The QP's L1 slack penalty would be exact
@@ -40,6 +43,15 @@ CLOSING_WEIGHT = 100.0
 #: The weight of ``closing_rows``' second rows (the opening margin): above a damper's, below
 #: the first rows'.
 OPENING_WEIGHT = 10.0
+
+#: How many rows stand for a normal-uncertainty cone (``cone_normals``): the fewest whose
+#: polygon of normals is a cone in 3-D (4: a square, each tilted by atan(sqrt(2) tan theta)).
+CONE_ROWS = 4
+
+#: rad: the widest tilt of a cone's rows (``cone_normals``). Rows tilted by 90 degrees or more
+#: from the normal leave no velocity but zero that keeps them all (their dual cone is empty):
+#: 80 degrees keeps a receding cone of at least 10 degrees half-angle.
+MAX_CONE_ANGLE = math.radians(80.0)
 
 
 @dataclass(frozen=True)
@@ -253,6 +265,185 @@ def closing_rows(a: np.ndarray, distance: np.ndarray, protective: float | None, 
     rows = np.vstack([weight * a[within], opening_weight * a[tied]])
     bounds = np.concatenate([-weight * gain * share, np.full(int(tied.sum()), opening_weight * opening)])
     return rows, bounds
+
+
+def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments: np.ndarray, skeleton: np.ndarray,
+                 radii: np.ndarray, window: float, link: float) -> np.ndarray:
+    """(m,) rad: each damper's normal-direction uncertainty, the half-angle theta_j of the cone
+    of normals of its obstacle's points that may be the obstacle's true nearest point.
+
+    The damper's normal n_j is the direction from its obstacle point O_j to the nearest point
+    of its segment's axis. The perceived points are the visible side's; the true nearest point
+    of the obstacle may be any of its points whose envelope distance to the segment is within
+    ``window`` of d_j (the perception's error on each distance: ``closing_rows``' tie), and a
+    row "no approach along n_j" does not keep the arm from closing on the surface there along
+    its own normal (measured on ``squeeze``: 3-4 degrees between the nearest visible point's
+    normal and the sphere's true one; along the surface at 1 m/s that closes at 0.02-0.07 m/s).
+    theta_j is the largest angle between n_j and the normal of such a point q (from q to the
+    nearest point of the same segment's axis) among the points of O_j's obstacle: the chain of
+    points less than ``link`` apart that holds O_j (as ``escape.obstacle_damper_points`` groups
+    them), among the points within the window of the nearest damper distance + ``window``.
+
+    Args:
+        points: (M, 3) the frame's obstacle points, base frame, m (the damper points among them).
+        damper_points: (m, 3) the dampers' obstacle points O_j, m; damper_segments: (m,) k_j.
+        skeleton: (n+1, 3) m; radii: (n,) m. window: m, >= 0. link: m, > 0.
+
+    Returns (m,) theta_j in [0, pi] (0 where O_j is not among ``points`` or has no neighbour in
+    the window)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from ..distance import project_onto_segments
+
+    if not (math.isfinite(window) and window >= 0 and math.isfinite(link) and link > 0):
+        raise ValueError(f"window must be >= 0 and link > 0 (m), got {window!r}, {link!r}")
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    damper_points = np.asarray(damper_points, dtype=np.float64).reshape(-1, 3)
+    damper_segments = np.asarray(damper_segments, dtype=np.int64)
+    theta = np.zeros(len(damper_points))
+    if len(points) == 0 or len(damper_points) == 0:
+        return theta
+    radii = np.asarray(radii, dtype=np.float64)
+    own = project_onto_segments(damper_points, skeleton, radii)
+    d_own = own.envelope_distance[np.arange(len(damper_points)), damper_segments]
+    proj = project_onto_segments(points, skeleton, radii)
+    near = np.flatnonzero(proj.envelope_distance.min(axis=1) <= d_own.max() + window)
+    if near.size == 0:
+        return theta
+    tree = cKDTree(points[near])
+    pairs = tree.query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(near.size, near.size))
+    _, label = connected_components(graph, directed=False)
+    gap, where = tree.query(damper_points)
+    for j, k in enumerate(damper_segments):
+        if gap[j] > 1e-9:  # not a point of this frame
+            continue
+        chosen = near[(label == label[where[j]]) & (proj.envelope_distance[near, k] <= d_own[j] + window)]
+        normals = proj.closest[chosen, k] - points[chosen]
+        length = np.linalg.norm(normals, axis=1)
+        normals, n_j = normals[length > 1e-12] / length[length > 1e-12, None], own.closest[j, k] - damper_points[j]
+        if len(normals) == 0 or np.linalg.norm(n_j) < 1e-12:
+            continue
+        n_j = n_j / np.linalg.norm(n_j)
+        theta[j] = float(np.arccos(np.clip(normals @ n_j, -1.0, 1.0)).max())
+    return theta
+
+
+def cone_normals(normal: np.ndarray, theta: np.ndarray, count: int = CONE_ROWS) -> np.ndarray:
+    """(c, count, 3) unit normals whose cone holds every direction within theta of ``normal``:
+    n_i = cos(t) n + sin(t) (cos(phi_i) e_1 + sin(phi_i) e_2), phi_i = 2 pi i / count, with
+    tan(t) = tan(theta) / cos(pi / count) (the polygon the n_i span at unit height then
+    circumscribes the circle of radius tan(theta)), t capped at ``MAX_CONE_ANGLE``.
+
+    Why: a velocity v with n_i^T v >= 0 for every i has m^T v >= 0 for every unit m within theta
+    of n (m is a nonnegative combination of the n_i): a polyhedral inner approximation of "no
+    approach along any normal of the cone", linear in v, so a QP row each.
+
+    Args:
+        normal: (c, 3) unit normals. theta: (c,) half-angles, rad, in [0, pi/2). count: >= 3."""
+    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
+    theta = np.asarray(theta, dtype=np.float64).reshape(-1)
+    if count < 3:
+        raise ValueError(f"count must be >= 3 (a cone in 3-D), got {count!r}")
+    if theta.shape[0] != normal.shape[0] or not (np.isfinite(theta).all() and (theta >= 0).all()):
+        raise ValueError(f"theta must be ({normal.shape[0]},) finite and >= 0, got {theta!r}")
+    # e_1: normal x the axis it is least along (never parallel to it); e_2 = normal x e_1
+    axis = np.eye(3)[np.argmin(np.abs(normal), axis=1)]
+    e1 = np.cross(normal, axis)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(normal, e1)
+    tilt = np.minimum(np.arctan(np.tan(np.minimum(theta, MAX_CONE_ANGLE)) / math.cos(math.pi / count)),
+                      MAX_CONE_ANGLE)
+    phi = 2.0 * math.pi * np.arange(count) / count
+    side = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
+    return np.cos(tilt)[:, None, None] * normal[:, None] + np.sin(tilt)[:, None, None] * side
+
+
+def cone_rows(points: np.ndarray, segments: np.ndarray, skeleton: np.ndarray, jacobians: np.ndarray,
+              theta: np.ndarray, count: int = CONE_ROWS) -> np.ndarray:
+    """(c, count, n_q) the rows n_i^T J_P of ``cone_normals`` around each damper's normal, m/rad:
+    at the point P of segment k nearest the obstacle point O (sigma along the axis, J_P =
+    (1 - sigma) J_k + sigma J_(k+1), the interpolation of ``damper_rows``), n = (P - O) / |P - O|.
+    A point on the axis (|P - O| < 1e-12) gets zero rows (it constrains nothing).
+
+    Args:
+        points: (c, 3) m; segments: (c,); skeleton: (n+1, 3) m; jacobians: (n+1, 3, n_q) m/rad;
+        theta: (c,) rad."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    segments = np.asarray(segments, dtype=np.int64)
+    start, end = skeleton[segments], skeleton[segments + 1]
+    axis = end - start
+    length2 = np.einsum("ij,ij->i", axis, axis)
+    sigma = np.clip(np.einsum("ij,ij->i", points - start, axis) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    sigma = np.where(length2 > 0, sigma, 0.0)
+    normal = start + sigma[:, None] * axis - points
+    norm = np.linalg.norm(normal, axis=1)
+    ok = norm >= 1e-12
+    normal = np.where(ok[:, None], normal / np.where(ok, norm, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
+    jac = (1.0 - sigma)[:, None, None] * jacobians[segments] + sigma[:, None, None] * jacobians[segments + 1]
+    rows = np.einsum("cki,cin->ckn", cone_normals(normal, theta, count), jac)
+    return np.where(ok[:, None, None], rows, 0.0)
+
+
+def protective_at_rest(terms: SeparationTerms) -> float:
+    """S_p,0 = v_h T_r + C + Z_d + Z_r, m: S_p of a robot at rest (T_s = B = 0, v_r = 0) with the
+    v_h, T_r, C, Z_d and Z_r of ``terms``. A robot point that does not approach (v_r <= 0) and
+    moves at qd has S_p = S_p,0 + v_h T_s(qd)."""
+    return terms.human_speed * terms.reaction_time + terms.intrusion + terms.perception + terms.position
+
+
+def separation_speed_cap(separation: float, terms: SeparationTerms, deceleration: np.ndarray) -> np.ndarray | None:
+    """(n,) rad/s: the joint speeds at which S_p does not exceed the separation, |qd_i| <=
+    a_i T_max with T_max = (d - S_p,0) / v_h; None where none does (d <= S_p,0).
+
+    S_p,0 = v_h T_r + C + Z_d + Z_r is S_p at rest (T_s = 0, v_r = 0, B = 0), with the v_h,
+    T_r, C, Z_d, Z_r of ``terms``. Within the cap T_s = max_i |qd_i| / a_i <= T_max, so for a
+    robot point that does not approach (v_r <= 0, as ``closing_rows`` asks below S_p)
+    S_p = v_h (T_r + T_s) + C + Z_d + Z_r <= d: the separation is not below S_p, whatever the
+    direction of the motion. This is the standard's speed scaling applied to the robot's own
+    term: S_p grows with the robot's speed (v_h T_s is 0.16-0.3 m for an escape at 1-2 rad/s),
+    so a fast motion between obstacles that the arm could stand still beside puts the arm below
+    S_p by itself (measured on ``squeeze``: the obstacles still 0.18 m away, S_p at rest 0.141
+    m, the escape's least violation at the joints' velocity limits, S_p 0.2-0.33 m).
+
+    Args:
+        separation: d, m. terms: this step's ``protective_separation``. deceleration: (n,) a_i,
+            rad/s^2, > 0."""
+    if not math.isfinite(separation) or terms.human_speed <= 0.0:
+        return None
+    t_max = (separation - protective_at_rest(terms)) / terms.human_speed
+    if not t_max > 0.0:
+        return None
+    return np.asarray(deceleration, dtype=np.float64) * t_max
+
+
+def opens_separation(a: np.ndarray, distance: np.ndarray, protective: float, tie: float, opening: float,
+                     qd: np.ndarray, cones=None) -> bool:
+    """Whether qd opens the separation: every damper within ``tie`` of the closest (``closing_rows``'
+    tied points, d_j - min(min_k d_k, S_p) <= tie) recedes at least ``opening`` m/s, a_j qd >=
+    opening, and, where ``cones`` is given, along every normal of its normal-uncertainty cone
+    (``cone_rows``: c_ji qd >= opening for each i; a zero row, no cone, counts as met). True
+    without dampers.
+
+    Args:
+        a: (m, n_q) the dampers' rows, m/rad; distance: (m,) m; protective: S_p, m; tie: m;
+            opening: m/s; qd: (n_q,) rad/s. cones: a callable taking the tied dampers' (t,)
+            indices and giving their (t, count, n_q) cone rows, m/rad (computed only when the
+            tied dampers' own rows open), or None."""
+    distance = np.asarray(distance, dtype=np.float64)
+    if len(distance) == 0:
+        return True
+    qd = np.asarray(qd, dtype=np.float64)
+    tied = np.flatnonzero(distance - min(float(distance.min()), float(protective)) <= tie)
+    if not np.all(np.asarray(a, dtype=np.float64)[tied] @ qd >= opening):
+        return False
+    if cones is None:
+        return True
+    rows = np.asarray(cones(tied), dtype=np.float64).reshape(-1, len(qd))
+    rows = rows[np.abs(rows).sum(axis=1) > 0.0]
+    return bool(np.all(rows @ qd >= opening))
 
 
 @dataclass(frozen=True)
