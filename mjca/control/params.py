@@ -147,7 +147,8 @@ class ControlParams(TomlParams):
             and it does not open the separation (the command or the arm's measured velocity
             approaches a point near the closest, along its normal-uncertainty cone), cap the
             joint speeds at those whose S_p the separation allows (``ssm.separation_speed_cap``),
-            where that costs the dampers at most ``opening_speed`` of slack. Off by default:
+            where that costs the dampers at most ``opening_speed`` of slack and the obstacles
+            near are still (each segment's approach speed v_k T_r <= Z_d). Off by default:
             it takes ``squeeze``'s SSM violation to 0 but costs ``pincer_board`` clearance
             (``docs/control.md``).
     """

@@ -170,7 +170,7 @@ class QPEscape:
             return qd, len(distance), float(solution.slack[:m].sum())
         terms = self.monitoring.terms
         cap = separation_speed_cap(self.monitoring.separation, terms, self._acceleration)
-        if cap is not None and np.any(np.abs(qd) > cap):
+        if cap is not None and np.any(np.abs(qd) > cap) and self._obstacles_still(active, terms):
             # S_p at qd for a point that does not approach: its tied points must recede
             t_s = float(np.max(np.abs(qd) / self._acceleration))
             s_p = max(terms.protective_separation, protective_at_rest(terms) + terms.human_speed * t_s)
@@ -192,6 +192,21 @@ class QPEscape:
                 if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
                     solution = capped
         return solution.qd, len(distance), float(solution.slack[:m].sum())
+
+    def _obstacles_still(self, active, terms) -> bool:
+        """Whether the active dampers' obstacles are still to within the perception's
+        uncertainty over one reaction time: each of their segments' approach speed v_k has
+        v_k T_r <= Z_d (no approach speeds: still). Slowing the arm is safe only then: an
+        obstacle that approaches is escaped at the dampers' pace (measured on pincer_board:
+        the cap slowed the escape from the board while the sphere fell at 1 m/s, 102 -> 59 mm)."""
+        approach = self.approach
+        if approach is None or not self.params.approach_prediction:
+            return True
+        points = len(self._damper_points)
+        segments = self._damper_segments[active[active < points]]
+        speeds = np.asarray(approach.speeds, dtype=np.float64)[segments]
+        speeds = speeds[np.isfinite(speeds)]
+        return not len(speeds) or float(speeds.max()) * terms.reaction_time <= terms.perception
 
     def _cone_rows(self, skeleton, jacobians, dampers, tie):
         """(t, CONE_ROWS, n_q) the normal-uncertainty cone rows of the active dampers ``dampers``
