@@ -282,7 +282,8 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
     theta_j is the largest angle between n_j and the normal of such a point q (from q to the
     nearest point of the same segment's axis) among the points of O_j's obstacle: the chain of
     points less than ``link`` apart that holds O_j (as ``escape.obstacle_damper_points`` groups
-    them), among the points within the window of the nearest damper distance + ``window``.
+    them), chained among the points whose envelope distance is at most the largest d_j +
+    ``window``.
 
     Args:
         points: (M, 3) the frame's obstacle points, base frame, m (the damper points among them).
