@@ -15,7 +15,8 @@ inside another counts for itself only), so the library is timed exactly as it ru
 
 - rendering: ``ClosedLoop.render`` (posing the meshes, ray casting), the noise excluded;
 - noise: ``KinectV2Noise.apply`` and ``to_millimetres`` (the fast path's fused kernel);
-- ground truth: ``ClosedLoop.truth`` (the clearances and the end-effector point);
+- ground truth: ``ClosedLoop.truth`` (the clearances and the end-effector point) and
+  ``closing_speed``;
 - pipeline: ``Pipeline.process``; control: ``Controller.step`` and ``update``;
 - writing: the ``SessionWriter`` and ``Ros2Encoder`` calls, the obstacles' scene and the close;
 - waiting: the main thread waiting for a frame made in the frames' thread (fast path);
@@ -63,7 +64,9 @@ class StageClock:
         import threading
 
         self.seconds = dict.fromkeys(STAGES, 0.0)
+        self.cpu = dict.fromkeys(STAGES, 0.0)  # the calling thread's CPU seconds (time.thread_time)
         self.main = dict.fromkeys(STAGES, 0.0)
+        self.main_cpu = dict.fromkeys(STAGES, 0.0)
         self.calls = dict.fromkeys(STAGES, 0)
         self._local = threading.local()
         self._main_thread = threading.main_thread()
@@ -72,8 +75,9 @@ class StageClock:
     def wrap(self, stage: str, func, *, main_only: bool = False):
         import threading
 
-        perf = time.perf_counter
+        perf, thread_cpu = time.perf_counter, time.thread_time
         local, seconds, main, calls, lock = self._local, self.seconds, self.main, self.calls, self._lock
+        cpu, main_cpu = self.cpu, self.main_cpu
         main_thread = self._main_thread
 
         def timed(*args, **kwargs):
@@ -81,21 +85,24 @@ class StageClock:
             if main_only and not on_main:
                 return func(*args, **kwargs)
             stack = local.__dict__.setdefault("stack", [])
-            frame = [0.0]  # time spent in nested timed calls
+            frame = [0.0, 0.0]  # wall and CPU time spent in nested timed calls
             stack.append(frame)
-            t0 = perf()
+            t0, c0 = perf(), thread_cpu()
             try:
                 return func(*args, **kwargs)
             finally:
-                elapsed = perf() - t0
+                elapsed, used = perf() - t0, thread_cpu() - c0
                 stack.pop()
                 with lock:
                     seconds[stage] += elapsed - frame[0]
+                    cpu[stage] += used - frame[1]
                     if on_main:
                         main[stage] += elapsed - frame[0]
+                        main_cpu[stage] += used - frame[1]
                     calls[stage] += 1
                 if stack:
                     stack[-1][0] += elapsed
+                    stack[-1][1] += used
 
         timed.__wrapped__ = func
         return timed
@@ -117,6 +124,7 @@ def _patches(clock: StageClock):
         (loop_module, "to_millimetres", "noise"),
         (ClosedLoop, "truth", "ground truth"),
         (ClosedLoop, "clearance", "ground truth"),
+        (ClosedLoop, "closing_speed", "ground truth"),
         (Pipeline, "process", "pipeline"),
         (Controller, "step", "control"),
         (Controller, "update", "control"),
@@ -166,13 +174,22 @@ def timed_simulation(scenario, out_path: Path, *, path: str) -> dict:
             kwargs["reference"] = True
         if path == "serial" and "overlap" in parameters:
             kwargs["overlap"] = False
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         summary = loop_module.simulate(scenario, out_path, **kwargs)
-        total, cpu = time.perf_counter() - t0, time.process_time() - c0
+        total, cpu, main_cpu = time.perf_counter() - t0, time.process_time() - c0, time.thread_time() - m0
     loop_s = total - setup[0]
     seconds = dict(clock.seconds)
     seconds["other"] = loop_s - sum(v for k, v in clock.main.items() if k != "other")
+    stage_cpu = dict(clock.cpu)
+    # CPU: "other" is the main thread's outside its timed stages (set-up excluded); "threads" the
+    # rest of the process: the frames' thread outside its timed stages, the writer's thread
+    # (message records, compression), the noise draws' thread, Open3D's and numpy's workers
+    main_loop = main_cpu - setup[1]
+    stage_cpu["other"] = main_loop - sum(v for k, v in clock.main_cpu.items() if k != "other")
+    stage_cpu["threads"] = (cpu - setup[1]) - main_loop - sum(
+        v - clock.main_cpu[k] for k, v in clock.cpu.items() if k != "other")
     return {"total_s": total, "setup_s": setup[0], "loop_s": loop_s, "cpu_s": cpu - setup[1], "stages": seconds,
+            "stage_cpu": stage_cpu,
             "calls": clock.calls, "frames": summary.frames, "steps": summary.steps, "duration": scenario.duration,
             "min_clearance_m": summary.min_clearance_m}
 
@@ -253,6 +270,48 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
+CPU_STAGES = ("rendering", "noise", "ground truth", "pipeline", "control", "writing", "other", "threads")
+
+
+def cpu_table(rows: list[dict]) -> list[str]:
+    """Markdown: CPU seconds per simulated second by stage (each thread's own CPU time in the
+    stage's calls, ``time.thread_time``: what the stage costs whatever the machine's load)."""
+    head = "| scenario | path | **CPU s per simulated s** | " + " | ".join(CPU_STAGES) + " |"
+    lines = [head, "| --- | --- | ---: | " + " | ".join("---:" for _ in CPU_STAGES) + " |"]
+    for r in rows:
+        d = r["duration"]
+        cpu = r.get("stage_cpu")
+        cells = [f"{cpu[s] / d:.2f}" if cpu is not None and s in cpu else "-" for s in CPU_STAGES]
+        lines.append(f"| {r['scenario']} | {r['path']} | **{r['cpu_s'] / d:.2f}** | " + " | ".join(cells) + " |")
+    return lines
+
+
+def baseline_rows(folder: str, name: str, duration: float | None, *, one_core: bool = False) -> list[dict]:
+    """The fast path of an older mjca (a folder holding ``git archive COMMIT | tar -x``: its
+    own ``benchmarks/simulation.py`` and ``mjca``) on ``name``, in a child process (under
+    ``taskset -c 0`` with ``one_core``); its rows, labelled."""
+    import json
+    import subprocess
+
+    root = Path(folder).resolve()
+    script = root / "benchmarks" / "simulation.py"
+    if not script.exists():
+        raise SystemExit(f"--baseline {folder}: no benchmarks/simulation.py there")
+    cmd = (["taskset", "-c", "0"] if one_core else []) + [sys.executable, str(script), name, "--path", "fast",
+                                                          "--json"]
+    if duration is not None:
+        cmd += ["--duration", str(duration)]
+    print(f"simulating {name}, the baseline ({root}) ...", file=sys.stderr, flush=True)
+    env = dict(os.environ, PYTHONPATH=str(root))
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=str(root), env=env)
+    if run.returncode != 0:
+        raise RuntimeError(run.stderr)
+    rows = json.loads(run.stdout.strip().splitlines()[-1])
+    for row in rows:
+        row["path"] = "fast, baseline" + (", one core (`taskset -c 0`)" if one_core else "")
+    return rows
+
+
 def one_core(name: str, duration: float | None = None, paths=("fast", "serial")) -> list[dict]:
     """The fast and serial paths on one core (``taskset -c 0``) in a fresh process; [] without
     taskset."""
@@ -285,20 +344,44 @@ def main(argv=None) -> int:
     parser.add_argument("--path", choices=PATHS, action="append", help="a path to run (again: several; "
                         "default all three)")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON (one line)")
+    parser.add_argument("--baseline", metavar="DIR", default=None,
+                        help="also run an older mjca's fast path (DIR: `git archive COMMIT | tar -x -C DIR`) before "
+                             "each scenario's paths, one process at a time")
+    parser.add_argument("--one-core", action="store_true",
+                        help="also the first scenario's fast path on one core (`taskset -c 0`; the baseline's too)")
     args = parser.parse_args(argv)
     paths = tuple(args.path) if args.path else PATHS
     load = os.getloadavg()
-    rows = run(args.scenarios, args.duration, paths)
+    rows = []
+    for name in args.scenarios:
+        if args.baseline:
+            rows += baseline_rows(args.baseline, name, args.duration)
+        rows += run([name], args.duration, paths)
+    if args.one_core and args.scenarios:
+        if args.baseline:
+            rows += baseline_rows(args.baseline, args.scenarios[0], args.duration, one_core=True)
+        rows += one_core(args.scenarios[0], args.duration, paths=("fast",))
     if args.json:
         print(json.dumps(rows))
         return 0
     print("\n".join(table(rows)))
+    print()
+    print("\n".join(cpu_table(rows)))
     for r in rows:
         if "difference" in r:
             print(f"{r['scenario']}: fast vs reference: depth {r['difference']['depth_mm']} mm, "
                   f"clearances {r['difference']['clearance_m']:.3g} m")
         if "same_bytes_as_serial" in r:
             print(f"{r['scenario']}: fast and serial recordings byte for byte the same: {r['same_bytes_as_serial']}")
+    for r in rows:
+        if r["path"].startswith("fast, baseline"):
+            mine = next((x for x in rows if x["scenario"] == r["scenario"]
+                         and x["path"] == r["path"].replace("fast, baseline", "fast")), None)
+            if mine is not None:
+                print(f"{r['scenario']} ({r['path'].replace('fast, baseline', 'fast')}): CPU per simulated s "
+                      f"{r['cpu_s'] / r['duration']:.2f} (baseline) -> {mine['cpu_s'] / mine['duration']:.2f}, "
+                      f"{r['cpu_s'] / mine['cpu_s']:.2f}x less; real-time factor {r['duration'] / r['loop_s']:.2f} -> "
+                      f"{mine['duration'] / mine['loop_s']:.2f}")
     print(f"load average before {load[0]:.2f}, after {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -177,6 +177,7 @@ class ClosedLoop:
             self._part_vertices = [np.asarray(part.vertices, dtype=np.float64) for _, part in parts]
             self._part_faces = [np.asarray(part.faces) for _, part in parts]
             self._surfaces = [o.surface() for o in scenario.obstacles]
+            self._posed_obstacles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # i: (centre, vertices)
             self._draws = None  # the noise's draws, made a frame ahead from the first frame on
             self._terms = None if self.noise is None else NoiseTerms(self.noise, *self._scene.static_images)
 
@@ -206,10 +207,18 @@ class ClosedLoop:
         poses = self.frame_robot.link_poses(q, self._links)
         groups = [MeshGroup([posed_vertices(v, poses[link]) for v, link in zip(self._part_vertices, self._part_links)],
                             self._part_faces)]
-        for obstacle, surface in zip(self.scenario.obstacles, self._surfaces):
-            shift = np.eye(4)  # ObstacleSpec.mesh: apply_translation's matrix
-            shift[:3, 3] = obstacle.center(t)
-            groups.append(MeshGroup([posed_vertices(surface.vertices, shift)], [surface.faces]))
+        for i, (obstacle, surface) in enumerate(zip(self.scenario.obstacles, self._surfaces)):
+            center = obstacle.center(t)
+            known = self._posed_obstacles.get(i)
+            if known is None or not np.array_equal(known[0], center):
+                shift = np.eye(4)  # ObstacleSpec.mesh: apply_translation's matrix
+                shift[:3, 3] = center
+                vertices = posed_vertices(surface.vertices, shift)
+                if vertices is surface.vertices or vertices.base is not None:  # the shortcut: the mesh's own
+                    vertices = vertices.copy()
+                vertices.flags.writeable = False  # the same array while the obstacle stays (SceneRenderer's cache)
+                known = self._posed_obstacles[i] = (center, vertices)
+            groups.append(MeshGroup([known[1]], [surface.faces]))
         return groups
 
     def truth(self, q: np.ndarray, t: float) -> tuple[float, int, float | None, float, np.ndarray]:
@@ -225,15 +234,13 @@ class ClosedLoop:
         the obstacle held where it is at t): -(c(q + qd delta) - c(q)) / delta. 0 without one."""
         if nearest < 0:
             return 0.0
+        if not self.reference:
+            return self._truth.closing_speed(q, qd, t, nearest, delta)
         robot = self.robot
         ahead = np.clip(q + qd * delta, robot.lower, robot.upper)
-        if not self.reference:
-            now = float(self._truth.envelope(np.ascontiguousarray(robot.skeleton_points(q)), t)[0][nearest])
-            later = float(self._truth.envelope(np.ascontiguousarray(robot.skeleton_points(ahead)), t)[0][nearest])
-        else:
-            obstacle = self.scenario.obstacles[nearest]
-            now = envelope_clearance(obstacle, t, robot.skeleton_points(q), robot.radii)[0]
-            later = envelope_clearance(obstacle, t, robot.skeleton_points(ahead), robot.radii)[0]
+        obstacle = self.scenario.obstacles[nearest]
+        now = envelope_clearance(obstacle, t, robot.skeleton_points(q), robot.radii)[0]
+        later = envelope_clearance(obstacle, t, robot.skeleton_points(ahead), robot.radii)[0]
         return -(later - now) / delta
 
     def clearance(self, q: np.ndarray, t: float) -> tuple[float, int, float | None, float]:

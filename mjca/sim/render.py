@@ -113,7 +113,9 @@ class MeshGroup:
     """Triangle meshes that move together (the robot, one obstacle), posed in the base frame.
 
     Attributes:
-        vertices: per mesh, (V, 3) float64 vertices, base frame, m.
+        vertices: per mesh, (V, 3) float64 vertices, base frame, m. A read-only array handed
+            in again (the very object) is taken to hold the same numbers as before: its pixel
+            box and float32 copy are kept (``SceneRenderer``).
         faces: per mesh, (F, 3) integer vertex indices.
     """
 
@@ -175,6 +177,9 @@ class SceneRenderer:
         self._depth_static, self._cos_static = depth.reshape(shape), cosine.reshape(shape)
         self._faces: dict[tuple[int, int], o3d.core.Tensor] = {}
         self._face_arrays: dict[tuple[int, int], np.ndarray] = {}
+        # (group, mesh): a read-only vertex array seen again (the very object) keeps its pixel
+        # box and float32 tensor: an obstacle that did not move since the last frame
+        self._vertex_cache: dict[tuple[int, int], list] = {}
         self.rays_cast = 0
         #: the flat pixel indices (ascending) the last ``render`` cast: elsewhere its images
         #: are the static ones (``static_images``)
@@ -210,12 +215,36 @@ class SceneRenderer:
         m, h, w = self.margin_px, self.intrinsics.height, self.intrinsics.width
         return (max(0, rows[0] - m), min(h, rows[-1] + 1 + m), max(0, cols[0] - m), min(w, cols[-1] + 1 + m))
 
+    def _known(self, i: int, k: int, vertices) -> list | None:
+        """[vertices, pixel box, float32 tensor or None] of mesh k of group i where that very
+        array was posed in the last frame (a read-only array: an obstacle that stayed)."""
+        known = self._vertex_cache.get((i, k))
+        if known is not None and known[0] is vertices:
+            return known
+        if isinstance(vertices, np.ndarray) and not vertices.flags.writeable:
+            known = self._vertex_cache[(i, k)] = [vertices, self._pixel_box(np.asarray(vertices, dtype=np.float64)), None]
+            return known
+        self._vertex_cache.pop((i, k), None)
+        return None
+
+    def _box_of(self, i: int, k: int, vertices):
+        known = self._known(i, k, vertices)
+        return self._pixel_box(np.asarray(vertices, dtype=np.float64)) if known is None else known[1]
+
+    def _vertex_tensor(self, i: int, k: int, vertices) -> o3d.core.Tensor:
+        known = self._known(i, k, vertices)
+        if known is None:
+            return o3d.core.Tensor(np.asarray(vertices, dtype=np.float32))
+        if known[2] is None:
+            known[2] = o3d.core.Tensor(np.asarray(vertices, dtype=np.float32))
+        return known[2]
+
     def reachable_rays(self, groups: list[MeshGroup]) -> np.ndarray:
         """Flat indices (ascending) of the pixels whose rays can hit a group's triangles."""
         mask = np.zeros((self.intrinsics.height, self.intrinsics.width), dtype=bool)
-        for group in groups:
-            for vertices in group.vertices:
-                box = self._pixel_box(np.asarray(vertices, dtype=np.float64))
+        for i, group in enumerate(groups):
+            for k, vertices in enumerate(group.vertices):
+                box = self._box_of(i, k, vertices)
                 if box is None:
                     return np.arange(self._rays.shape[0])
                 v0, v1, u0, u1 = box
@@ -244,7 +273,7 @@ class SceneRenderer:
                 for vertices, faces in self._static:
                     scene.add_triangles(vertices, faces)
             for k, (vertices, faces) in enumerate(zip(group.vertices, group.faces)):
-                scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)), self._face_tensor(i, k, faces))
+                scene.add_triangles(self._vertex_tensor(i, k, vertices), self._face_tensor(i, k, faces))
         if self.static_index >= len(groups):
             for vertices, faces in self._static:
                 scene.add_triangles(vertices, faces)

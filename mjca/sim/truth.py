@@ -305,6 +305,8 @@ class GroundTruth:
         self._centers = np.zeros((n, 3))
         self._moving = np.zeros(n)
         self._static = np.zeros(n)
+        self._ahead = np.zeros(n)
+        self._last = None  # (q, t, capsule clearances) of the last clearance call
         self._payloads0 = robot.posed_payloads(q0)  # None without payloads
 
     def envelope(self, skeleton: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -317,19 +319,48 @@ class GroundTruth:
                               self._box_half, self._static)
         return self._moving, self._static
 
-    def clearance(self, q: np.ndarray, t: float):
-        """(clearance, nearest obstacle, mesh clearance or None, static clearance, (n+1, 3)
-        skeleton at q): the reference's figures at (q, t), m."""
+    def _kinematics(self, q: np.ndarray) -> np.ndarray:
+        """One Pinocchio pass at q into this object's data (``Robot.skeleton_points``' very
+        calls: the same numbers); the (n+1, 3) skeleton, base frame, m."""
         robot, pin, data = self.robot, self._pin, self._data
         qp = np.empty(robot.nq)
         qp[robot.pinocchio_order] = robot.check_q(q)
         pin.forwardKinematics(robot.model, data, qp)
         pin.updateFramePlacements(robot.model, data)
         oMf = data.oMf
-        skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
+        return np.array([oMf[i].translation for i in self._skeleton_ids])
+
+    def closing_speed(self, q: np.ndarray, qd: np.ndarray, t: float, nearest: int, delta: float = 1e-4) -> float:
+        """``mjca.sim.loop.ClosedLoop.closing_speed``: -(c(q + qd delta) - c(q)) / delta of the
+        capsules' clearance to obstacle ``nearest`` at t, m/s (0 without one). c(q) is the
+        last ``clearance`` call's where that was at this very (q, t): one kinematics pass
+        and one compiled call (the ahead's) instead of two of each; the same numbers."""
+        if nearest < 0:
+            return 0.0
+        robot, K = self.robot, self._K
+        q = np.asarray(q, dtype=np.float64)
+        last = self._last
+        if last is not None and last[1] == t and np.array_equal(last[0], q):
+            now = float(last[2][nearest])
+        else:
+            now = float(self.envelope(np.ascontiguousarray(self._kinematics(q)), t)[0][nearest])
+        ahead = np.clip(q + qd * delta, robot.lower, robot.upper)
+        K.obstacle_centers(float(t), self._times, self._coords, self._starts, self._centers)
+        K.envelope_clearances(np.ascontiguousarray(self._kinematics(ahead)), self._radii, self._shapes, self._centers,
+                              self._halves, self._radius, self._box_half, self._ahead)
+        return -(float(self._ahead[nearest]) - now) / delta
+
+    def clearance(self, q: np.ndarray, t: float):
+        """(clearance, nearest obstacle, mesh clearance or None, static clearance, (n+1, 3)
+        skeleton at q): the reference's figures at (q, t), m."""
+        robot, pin = self.robot, self._pin
+        skeleton = self._kinematics(q)
+        oMf = self._data.oMf
+        self._last = None
         if not self.obstacles:
             return np.inf, -1, None, np.inf, skeleton
         moving, static = self.envelope(np.ascontiguousarray(skeleton), t)
+        self._last = (np.array(q, dtype=np.float64), t, moving.copy())  # the capsules' alone (closing_speed)
         if self._payloads0 is not None:  # the payloads' surfaces are envelope too (SPEC 10.3)
             payloads = robot.posed_payloads(q, {link: oMf[robot.model.getFrameId(link, pin.FrameType.BODY)].homogeneous
                                                 for link in set(self._payloads0.links)})
