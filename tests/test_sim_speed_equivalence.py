@@ -166,3 +166,51 @@ def test_ground_truth_matches_the_reference_on_every_shape(both):
             assert abs(a[2] - b[2]) <= 1e-9
         np.testing.assert_array_equal(a[4], b[4])
     assert meshes > 5
+
+
+def test_closing_speed_from_the_steps_kinematics_is_the_references(both):
+    """GroundTruth.closing_speed takes c(q) from the clearance call at the very (q, t) before
+    it: the same number as computing it afresh, and the reference's to 1e-6 m/s (differences of
+    clearances equal to 1e-12 m over delta 1e-4)."""
+    scenario = _with_box(both[0])
+    fast = ClosedLoop(scenario)
+    ref = ClosedLoop(scenario, fast.robot, reference=True)
+    alone = ClosedLoop(scenario, fast.robot)  # no clearance call before its closing_speed
+    rng = np.random.default_rng(7)
+    for _ in range(12):
+        q = np.clip(fast.q0 + rng.normal(0.0, 0.25, 7), fast.robot.lower, fast.robot.upper)
+        qd = rng.normal(0.0, 0.5, 7)
+        t = rng.uniform(0.0, scenario.duration)
+        nearest = fast.truth(q, t)[1]
+        got = fast.closing_speed(q, qd, t, nearest)
+        assert got == alone.closing_speed(q, qd, t, nearest)
+        assert abs(got - ref.closing_speed(q, qd, t, nearest)) <= 1e-6
+        # another q than the last clearance call's: computed afresh, not taken from it
+        other = np.clip(q + 0.05, fast.robot.lower, fast.robot.upper)
+        assert fast.closing_speed(other, qd, t, nearest) == alone.closing_speed(other, qd, t, nearest)
+
+
+def test_an_obstacle_that_stayed_is_rendered_from_its_kept_arrays(both):
+    """The posed vertices of an obstacle that did not move are the same read-only array frame
+    after frame, and SceneRenderer keeps its pixel box and tensor: the images are those of
+    fresh arrays, and a moved obstacle (a new array) is seen where it went."""
+    scenario = both[0]
+    loop = ClosedLoop(scenario)
+    kept = loop._mesh_groups(loop.q0, 0.5)
+    again = loop._mesh_groups(loop.q0, 0.6)  # the sphere's path ends at 0.5 s: it stays
+    assert again[1].vertices[0] is kept[1].vertices[0] and not kept[1].vertices[0].flags.writeable
+    fresh = [MeshGroup([np.array(v) for v in g.vertices], g.faces) for g in again]
+    renderer = SceneRenderer(loop.intrinsics, loop.T_base_camera, loop.static_meshes, static_index=1)
+    first = renderer.render(kept)
+    second = renderer.render(again)
+    other = SceneRenderer(loop.intrinsics, loop.T_base_camera, loop.static_meshes, static_index=1)
+    for a, b in zip(second, other.render(fresh)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(first, second):
+        np.testing.assert_array_equal(a, b)
+    moved = loop._mesh_groups(loop.q0, 0.1)
+    assert moved[1].vertices[0] is not kept[1].vertices[0]
+    for a, b in zip(renderer.render(moved), other.render([MeshGroup([np.array(v) for v in g.vertices], g.faces)
+                                                          for g in moved])):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(renderer.render(moved)[0], first[0])
