@@ -248,6 +248,8 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
 
 #: Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 MESH_CHECK_DISTANCE = 0.25
+#: Margin (m) of GroundTruth's box bounds against the rounding of Open3D's float32 distances.
+_BOUND_MARGIN = 1e-6
 
 
 class GroundTruth:
@@ -302,6 +304,13 @@ class GroundTruth:
         self._part_link = np.array([self._links.index(p.link) for p in self._parts], dtype=np.intp)
         self._part_centers = np.array([p.center_link for p in self._parts]).reshape(-1, 3)
         self._part_radii = np.array([p.radius for p in self._parts])
+        # each part's axis-aligned box in its link frame (envelope_parts' order: the links'
+        # collision meshes one after another)
+        meshes = [np.asarray(m.vertices, dtype=np.float64) for ms in robot.collision_meshes.values() for m in ms]
+        if len(meshes) != len(self._parts):
+            raise RuntimeError("the envelope parts are not the robot's collision meshes")
+        self._part_box_centers = np.array([0.5 * (v.min(axis=0) + v.max(axis=0)) for v in meshes]).reshape(-1, 3)
+        self._part_box_halves = np.array([0.5 * (v.max(axis=0) - v.min(axis=0)) for v in meshes]).reshape(-1, 3)
         self._centers = np.zeros((n, 3))
         self._moving = np.zeros(n)
         self._static = np.zeros(n)
@@ -406,6 +415,14 @@ class GroundTruth:
         near = np.flatnonzero((bounds <= best).any(axis=1))
         for k in near[np.argsort(bounds[near].min(axis=1), kind="stable")]:
             rows = np.flatnonzero(bounds[k] <= best)
+            if rows.size > 1:
+                # a tighter bound, the signed distance to the part's box in its link frame (the
+                # mesh lies in it: inside the mesh too it is never above the mesh's signed
+                # distance), less a margin for the float32 queries' rounding
+                p_link = (probes[rows] - translations[k]) @ rotations[k]
+                outside = np.abs(p_link - self._part_box_centers[k]) - self._part_box_halves[k]
+                box = np.sqrt((np.maximum(outside, 0.0) ** 2).sum(axis=1)) + np.minimum(outside.max(axis=1), 0.0)
+                rows = rows[box - radius - _BOUND_MARGIN <= best]
             if rows.size:
                 best = min(best, query(k, rows))
         if obstacle.shape == "box" and best > 0:
