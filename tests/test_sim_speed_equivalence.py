@@ -214,3 +214,24 @@ def test_an_obstacle_that_stayed_is_rendered_from_its_kept_arrays(both):
                                                           for g in moved])):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(renderer.render(moved)[0], first[0])
+
+
+def test_a_parts_box_bounds_its_signed_distance_from_below(both):
+    """GroundTruth's box bound: the signed distance to a part's axis-aligned box (link frame)
+    is never above the mesh's own (Open3D's, five-ray sign), outside, between and inside."""
+    from mjca.selffilter import signed_distance
+    from mjca.sim.truth import GroundTruth
+
+    loop = ClosedLoop(both[0])
+    truth = GroundTruth(loop.robot, both[0].obstacles, loop.q0)
+    rng = np.random.default_rng(4)
+    inside = 0
+    for k, part in enumerate(truth._parts):
+        c, h = truth._part_box_centers[k], truth._part_box_halves[k]
+        p = c + rng.uniform(-1.5, 1.5, (400, 3)) * h
+        q = np.abs(p - c) - h
+        box = np.sqrt((np.maximum(q, 0.0) ** 2).sum(axis=1)) + np.minimum(q.max(axis=1), 0.0)
+        mesh = signed_distance(part.scene, p, nthreads=1, recheck_below=-1.0)  # every point's sign voted
+        assert (box - 1e-6 <= mesh).all()
+        inside += int((mesh < 0).sum())
+    assert inside > 100  # points inside the meshes were checked too
