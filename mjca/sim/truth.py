@@ -248,6 +248,8 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
 
 #: Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 MESH_CHECK_DISTANCE = 0.25
+#: Margin (m) of GroundTruth's box bounds against the rounding of Open3D's float32 distances.
+_BOUND_MARGIN = 1e-6
 
 
 class GroundTruth:
@@ -302,9 +304,18 @@ class GroundTruth:
         self._part_link = np.array([self._links.index(p.link) for p in self._parts], dtype=np.intp)
         self._part_centers = np.array([p.center_link for p in self._parts]).reshape(-1, 3)
         self._part_radii = np.array([p.radius for p in self._parts])
+        # each part's axis-aligned box in its link frame (envelope_parts' order: the links'
+        # collision meshes one after another)
+        meshes = [np.asarray(m.vertices, dtype=np.float64) for ms in robot.collision_meshes.values() for m in ms]
+        if len(meshes) != len(self._parts):
+            raise RuntimeError("the envelope parts are not the robot's collision meshes")
+        self._part_box_centers = np.array([0.5 * (v.min(axis=0) + v.max(axis=0)) for v in meshes]).reshape(-1, 3)
+        self._part_box_halves = np.array([0.5 * (v.max(axis=0) - v.min(axis=0)) for v in meshes]).reshape(-1, 3)
         self._centers = np.zeros((n, 3))
         self._moving = np.zeros(n)
         self._static = np.zeros(n)
+        self._ahead = np.zeros(n)
+        self._last = None  # (q, t, capsule clearances) of the last clearance call
         self._payloads0 = robot.posed_payloads(q0)  # None without payloads
 
     def envelope(self, skeleton: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -317,19 +328,48 @@ class GroundTruth:
                               self._box_half, self._static)
         return self._moving, self._static
 
-    def clearance(self, q: np.ndarray, t: float):
-        """(clearance, nearest obstacle, mesh clearance or None, static clearance, (n+1, 3)
-        skeleton at q): the reference's figures at (q, t), m."""
+    def _kinematics(self, q: np.ndarray) -> np.ndarray:
+        """One Pinocchio pass at q into this object's data (``Robot.skeleton_points``' very
+        calls: the same numbers); the (n+1, 3) skeleton, base frame, m."""
         robot, pin, data = self.robot, self._pin, self._data
         qp = np.empty(robot.nq)
         qp[robot.pinocchio_order] = robot.check_q(q)
         pin.forwardKinematics(robot.model, data, qp)
         pin.updateFramePlacements(robot.model, data)
         oMf = data.oMf
-        skeleton = np.array([oMf[i].translation for i in self._skeleton_ids])
+        return np.array([oMf[i].translation for i in self._skeleton_ids])
+
+    def closing_speed(self, q: np.ndarray, qd: np.ndarray, t: float, nearest: int, delta: float = 1e-4) -> float:
+        """``mjca.sim.loop.ClosedLoop.closing_speed``: -(c(q + qd delta) - c(q)) / delta of the
+        capsules' clearance to obstacle ``nearest`` at t, m/s (0 without one). c(q) is the
+        last ``clearance`` call's where that was at this very (q, t): one kinematics pass
+        and one compiled call (the ahead's) instead of two of each; the same numbers."""
+        if nearest < 0:
+            return 0.0
+        robot, K = self.robot, self._K
+        q = np.asarray(q, dtype=np.float64)
+        last = self._last
+        if last is not None and last[1] == t and np.array_equal(last[0], q):
+            now = float(last[2][nearest])
+        else:
+            now = float(self.envelope(np.ascontiguousarray(self._kinematics(q)), t)[0][nearest])
+        ahead = np.clip(q + qd * delta, robot.lower, robot.upper)
+        K.obstacle_centers(float(t), self._times, self._coords, self._starts, self._centers)
+        K.envelope_clearances(np.ascontiguousarray(self._kinematics(ahead)), self._radii, self._shapes, self._centers,
+                              self._halves, self._radius, self._box_half, self._ahead)
+        return -(float(self._ahead[nearest]) - now) / delta
+
+    def clearance(self, q: np.ndarray, t: float):
+        """(clearance, nearest obstacle, mesh clearance or None, static clearance, (n+1, 3)
+        skeleton at q): the reference's figures at (q, t), m."""
+        robot, pin = self.robot, self._pin
+        skeleton = self._kinematics(q)
+        oMf = self._data.oMf
+        self._last = None
         if not self.obstacles:
             return np.inf, -1, None, np.inf, skeleton
         moving, static = self.envelope(np.ascontiguousarray(skeleton), t)
+        self._last = (np.array(q, dtype=np.float64), t, moving.copy())  # the capsules' alone (closing_speed)
         if self._payloads0 is not None:  # the payloads' surfaces are envelope too (SPEC 10.3)
             payloads = robot.posed_payloads(q, {link: oMf[robot.model.getFrameId(link, pin.FrameType.BODY)].homogeneous
                                                 for link in set(self._payloads0.links)})
@@ -375,6 +415,14 @@ class GroundTruth:
         near = np.flatnonzero((bounds <= best).any(axis=1))
         for k in near[np.argsort(bounds[near].min(axis=1), kind="stable")]:
             rows = np.flatnonzero(bounds[k] <= best)
+            if rows.size > 1:
+                # a tighter bound, the signed distance to the part's box in its link frame (the
+                # mesh lies in it: inside the mesh too it is never above the mesh's signed
+                # distance), less a margin for the float32 queries' rounding
+                p_link = (probes[rows] - translations[k]) @ rotations[k]
+                outside = np.abs(p_link - self._part_box_centers[k]) - self._part_box_halves[k]
+                box = np.sqrt((np.maximum(outside, 0.0) ** 2).sum(axis=1)) + np.minimum(outside.max(axis=1), 0.0)
+                rows = rows[box - radius - _BOUND_MARGIN <= best]
             if rows.size:
                 best = min(best, query(k, rows))
         if obstacle.shape == "box" and best > 0:
