@@ -413,10 +413,10 @@ def qp_shortcut(qd_nom, a, b, lo, hi, eps, w1, w2, codes, count, tol, tol_dual):
 
 @njit(cache=True, nogil=True)
 def closing_rows_into(a, distance, protective, band, gain, opening, tie, weight, opening_weight, rows, bounds):
-    """``mjca.control.ssm.closing_rows`` (its law, its operations), compiled, into (k, nq)
-    ``rows`` and (k,) ``bounds``: returns k. a: (m, nq); distance: (m,); protective: S_p, m.
-    The controller uses it only where it gives ``closing_rows``' own answers
-    (``Controller`` probes the two against each other once; else ``closing_rows`` runs)."""
+    """The body of ``mjca.control.ssm.closing_rows`` (the law and its reasons are written
+    there; this is its one definition, which ``closing_rows`` and the QP step's
+    ``control_step`` both call), into (k, nq) ``rows`` and (k,) ``bounds``: returns k.
+    a: (m, nq); distance: (m,); protective: S_p, m; rows and bounds at least 2 m long."""
     m, nq = a.shape
     if m == 0:
         return 0

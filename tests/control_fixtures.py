@@ -35,3 +35,20 @@ def numpy_damper_rows(panda, ctl, q, t):
         d = np.linalg.norm(P - o) - panda.radii[k] - v * (t - ctl._frame_stamp)
         out.append((n @ ((1 - sigma) * jac[k] + sigma * jac[k + 1]), d, v))
     return out
+
+
+def numpy_closing_rows(a, distance, protective, band, gain, opening, tie, weight, opening_weight):
+    """``mjca.control.ssm.closing_rows``' law restated in numpy (the oracle of its compiled
+    body): with r_j = d_j - min(min d, S_p), a row weight * a_j, bound -weight * gain *
+    max(r_j - tie, 0) / (band - tie), for each r_j < band; then opening_weight * a_j, bound
+    opening_weight * opening, for each r_j <= tie."""
+    a = np.asarray(a, dtype=np.float64)
+    if protective is None or len(a) == 0:
+        return np.empty((0, a.shape[1] if a.ndim == 2 else 0)), np.empty(0)
+    distance = np.asarray(distance, dtype=np.float64)
+    r = distance - min(float(distance.min()), float(protective))
+    within, tied = r < band, r <= tie
+    share = np.maximum(r[within] - tie, 0.0) / (band - tie)
+    rows = np.vstack([weight * a[within], opening_weight * a[tied]])
+    bounds = np.concatenate([-weight * gain * share, np.full(int(tied.sum()), opening_weight * opening)])
+    return rows, bounds

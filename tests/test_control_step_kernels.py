@@ -1,18 +1,16 @@
 """The control step's fused kernels (issue 16's benchmark: one compiled call for the geometry and
 S_p, one for the command and the escape's rows) against independent statements: the skeleton
 against Pinocchio's own forward kinematics, S_p against ``mjca.control.ssm``'s functions on a
-damper row recomputed in numpy, the compiled closing rows against ``ssm.closing_rows``, and a
+damper row recomputed in numpy, ``ssm.closing_rows`` (compiled) against its law in numpy, and a
 controller's monitoring against the same functions on Pinocchio's Jacobians."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from control_fixtures import HOME, scripted_frame
+from control_fixtures import HOME, numpy_closing_rows, scripted_frame
 
-import mjca.control.qp_escape as qp_escape
 from mjca import _control_kernels as ck
-from mjca import _escape_kernels as ek
 from mjca.control import ControlParams, Controller, HoldTask
 from mjca.control.ssm import CLOSING_WEIGHT, OPENING_WEIGHT, closing_rows, protective_separation, speed_scale, stopping
 
@@ -77,7 +75,9 @@ def test_compiled_monitor_equals_the_ssm_functions(panda, rng, held):
         assert got["clear"] == float(separation >= s_p + params.hysteresis)
 
 
-def test_compiled_closing_rows_are_closing_rows(rng):
+def test_the_closing_rows_are_their_law_restated_in_numpy(rng):
+    """ssm.closing_rows (its compiled body, which the QP step's kernel calls too) against the
+    law restated in numpy (control_fixtures.numpy_closing_rows), row for row."""
     band, gain, opening, tie = 0.04, 1.0, 0.01, 0.02
     seen_rows = 0
     for _ in range(200):
@@ -86,39 +86,15 @@ def test_compiled_closing_rows_are_closing_rows(rng):
         distance = rng.uniform(0.0, 0.3, m)
         distance[rng.random(m) < 0.3] = distance.min(initial=0.1)  # ties with the closest
         protective = rng.uniform(-0.1, 0.4)
+        want_rows, want_bounds = numpy_closing_rows(a, distance, protective, band, gain, opening, tie,
+                                                    CLOSING_WEIGHT, OPENING_WEIGHT)
         rows, bounds = closing_rows(a, distance, protective, band, gain, opening, tie)
-        out_rows, out_bounds = np.empty((2 * m, 7)), np.empty(2 * m)
-        count = ek.closing_rows_into(a, distance, protective, band, gain, opening, tie, CLOSING_WEIGHT,
-                                     OPENING_WEIGHT, out_rows, out_bounds)
-        stale = ("the compiled closing rows (_escape_kernels.closing_rows_into) no longer mirror "
-                 "ssm.closing_rows: update them (the controller runs closing_rows meanwhile)")
-        assert count == len(bounds), stale
-        np.testing.assert_array_equal(out_rows[:count], rows, err_msg=stale)
-        np.testing.assert_array_equal(out_bounds[:count], bounds, err_msg=stale)
-        seen_rows += count
+        assert rows.shape == want_rows.shape
+        np.testing.assert_allclose(rows, want_rows, rtol=1e-15, atol=0)
+        np.testing.assert_allclose(bounds, want_bounds, rtol=1e-15, atol=1e-18)
+        seen_rows += len(bounds)
     assert seen_rows > 200  # first and second rows both occur
-
-
-def test_a_changed_closing_law_runs_as_written(panda, monkeypatch):
-    """The controller compiles the closing rows only where the compiled rows are
-    ``closing_rows``' own: a law changed in ``closing_rows`` alone is not shadowed."""
-    params = ControlParams()
-    assert Controller(panda, HoldTask(panda.end_effector(HOME)), params)._closing_vector[0] == 1.0
-
-    def halved(a, distance, protective, band, gain, opening=0.0, tie=0.0, weight=CLOSING_WEIGHT,
-               opening_weight=OPENING_WEIGHT):
-        rows, bounds = closing_rows(a, distance, protective, band, gain, opening, tie, weight, opening_weight)
-        return rows, 0.5 * bounds
-
-    monkeypatch.setattr(qp_escape, "closing_rows", halved)
-    ctl = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
-    assert ctl._closing_vector[0] == 0.0
-    points = panda.skeleton_points(HOME)[3] + np.array([[0.2, 0.0, 0.0], [0.0, 0.2, 0.0]])
-    seen = []
-    monkeypatch.setattr(qp_escape, "closing_rows", lambda *args, **kw: seen.append(1) or halved(*args, **kw))
-    ctl.update(scripted_frame(panda, HOME, points, 0.0), 0.0)
-    command = ctl.step(0.002, HOME)
-    assert command.dampers > 0 and seen  # the changed law was called
+    assert closing_rows(np.ones((2, 7)), np.array([0.1, 0.2]), None, band, gain)[0].shape == (0, 7)
 
 
 def test_a_controllers_monitoring_is_the_ssm_functions_at_its_step(panda):

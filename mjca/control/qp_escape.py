@@ -18,7 +18,7 @@ import numpy as np
 from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
-from .ssm import (CLOSING_WEIGHT, CONE_ROWS, OPENING_WEIGHT, closing_rows, cone_rows, normal_cones, opens_separation,
+from .ssm import (CLOSING_WEIGHT, CONE_ROWS, OPENING_WEIGHT, cone_rows, normal_cones, opens_separation,
                   protective_at_rest, separation_speed_cap)
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
@@ -26,33 +26,6 @@ __all__ = ["ESCAPE_RATE", "QPEscape"]
 #: m/s: the pace at which an escape must recede from each damper that asks it to, in the
 #: still-world test of "no escape" (ten times the slack that counts as a damper met).
 ESCAPE_RATE = 10 * SLACK_TOLERANCE
-
-
-def closing_rows_agree(band: float, gain: float, opening: float, tie: float, weight: float,
-                       opening_weight: float, probes: int = 40) -> bool:
-    """Whether ``mjca._escape_kernels.closing_rows_into`` gives ``ssm.closing_rows``' own rows
-    and bounds (to the bit) on ``probes`` seeded random instances with these numbers: damper
-    distances spread about S_p and about one another within the band and the tie, some
-    instances without a damper, S_p above or below every distance. The controller compiles
-    the rows only where it does: a law changed in ``closing_rows`` alone runs as written."""
-    from .. import _escape_kernels
-
-    rng = np.random.default_rng(17)
-    for n in range(probes):
-        m, nq = int(rng.integers(0, 9)), 7
-        a = rng.normal(size=(m, nq))
-        base = rng.uniform(0.0, 0.4)
-        steps = rng.choice([0.0, tie, 0.5 * tie, band, 0.5 * band], m) * rng.integers(0, 3, m)
-        distance = base + steps + rng.uniform(0.0, 2.0 * band, m) * (n % 2)
-        protective = base + rng.uniform(-0.2, 0.2) if n % 5 else float(distance.min(initial=base))
-        rows, bounds = closing_rows(a, distance, protective, band, gain, opening, tie, weight, opening_weight)
-        out_rows, out_bounds = np.empty((2 * m, nq)), np.empty(2 * m)
-        k = _escape_kernels.closing_rows_into(a, distance, float(protective), band, gain, opening, tie, weight,
-                                              opening_weight, out_rows, out_bounds)
-        if rows.shape != (k, nq) or not np.array_equal(rows, out_rows[:k]) \
-                or not np.array_equal(bounds, out_bounds[:k]):
-            return False
-    return True
 
 
 class QPEscape:
@@ -84,11 +57,11 @@ class QPEscape:
         # ``_escape_kernels.control_step``'s numbers (``ESCAPE_NUMBERS``): these, the frame's age
         # (per step) and the braking damper's T_r (per frame; -1: none)
         self._escape_vector = np.array([*map(float, self._escape_numbers), 0.0, -1.0])
-        # ssm.closing_rows' numbers (``_escape_kernels.CLOSING_NUMBERS``), its rows compiled in the
-        # step's kernel where the compiled rows give closing_rows' own (``closing_rows_agree``)
+        # ssm.closing_rows' numbers (``_escape_kernels.CLOSING_NUMBERS``): its rows are written by
+        # the step's kernel (the same compiled body, ``closing_rows_into``) where SSM is on
         tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
         closing = (tie + p.hysteresis, p.damper_gain, p.opening_speed, tie, CLOSING_WEIGHT, OPENING_WEIGHT)
-        on = p.ssm and p.avoidance == "qp" and closing_rows_agree(*closing)
+        on = p.ssm and p.avoidance == "qp"
         self._closing_vector = np.array([float(on), *map(float, closing)])
         self._closing_on = bool(on)
 
@@ -101,8 +74,7 @@ class QPEscape:
         the active set, the floor's rows, the pincer test) came with the step's command from
         one compiled call (``mjca._escape_kernels.control_step``, of ``escape_rows``; each part
         held to numpy by the tests): its buffers hold n_obstacle active dampers' rows, then
-        n_floor floor rows, then n_closing rows of ``ssm.closing_rows`` where it compiled them
-        (``closing_rows_agree``). A damper of a point on the skeleton's axis has no direction to
+        n_floor floor rows, then n_closing rows of ``ssm.closing_rows`` (where SSM is on). A damper of a point on the skeleton's axis has no direction to
         escape in (a zero row): the self-filter keeps none there; one that slipped through
         constrains nothing. Each obstacle moved on since the frame at its segment's approach
         speed."""
@@ -127,16 +99,8 @@ class QPEscape:
         if self._closing_on:  # the step's kernel wrote them after the dampers
             a_all, b_all = self._a_rows[:m + n_closing], self._b_rows[:m + n_closing]
             b_close = b_all[m:]
-        else:
-            distance = self._distance_rows[:n_obstacle]
-            protective = self._ssm_values[4] if p.ssm else None  # S_p (the step's monitoring)
-            tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
-            a_close, b_close = closing_rows(a[:n_obstacle], distance, protective, tie + p.hysteresis,
-                                            p.damper_gain, p.opening_speed, tie)
-            a_all, b_all = a, b
-            if len(b_close):
-                a_all = np.concatenate((a, a_close))  # new, C-contiguous arrays
-                b_all = np.concatenate((b, b_close))
+        else:  # SSM off: no S_p, no closing rows
+            a_all, b_all, b_close = a, b, b[:0]
         solution = solve(qd_nom, a_all, b_all, lo, hi)
         if not solution.ok and len(b_close):  # the weighted rows' scale: the dampers' QP alone
             a_all, b_all = a, b

@@ -254,17 +254,17 @@ def closing_rows(a: np.ndarray, distance: np.ndarray, protective: float | None, 
     Returns:
         ((r, n_q) weighted rows, (r,) weighted bounds): the first rows, then the second.
     """
-    a = np.asarray(a, dtype=np.float64)
+    from .._escape_kernels import closing_rows_into  # the law's one body, which the QP step's kernel calls
+
+    a = np.ascontiguousarray(a, dtype=np.float64)
     nq = a.shape[1] if a.ndim == 2 else 0
     if protective is None or len(a) == 0:
         return np.empty((0, nq)), np.empty(0)
-    distance = np.asarray(distance, dtype=np.float64)
-    r = distance - min(float(distance.min()), float(protective))
-    within, tied = r < band, r <= tie
-    share = np.maximum(r[within] - tie, 0.0) / (band - tie)
-    rows = np.vstack([weight * a[within], opening_weight * a[tied]])
-    bounds = np.concatenate([-weight * gain * share, np.full(int(tied.sum()), opening_weight * opening)])
-    return rows, bounds
+    distance = np.ascontiguousarray(distance, dtype=np.float64)
+    rows, bounds = np.empty((2 * len(a), nq)), np.empty(2 * len(a))
+    k = closing_rows_into(a, distance, float(protective), float(band), float(gain), float(opening), float(tie),
+                          float(weight), float(opening_weight), rows, bounds)
+    return rows[:k], bounds[:k]
 
 
 def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments: np.ndarray, skeleton: np.ndarray,
