@@ -16,6 +16,17 @@ from mjca.distance import skeleton_distance
 from control_fixtures import HOME, scripted_frame as _frame
 
 
+def _segment_frame(panda, q):
+    """The middle of skeleton segment 1 (joints 1-2) at q, its axis and two normals (one
+    horizontal, ``side``; ``up`` the third), unit vectors: where the pincers' sides are put."""
+    skeleton = panda.skeleton_points(q)
+    mid = 0.5 * (skeleton[1] + skeleton[2])
+    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    return mid, axis, side, np.cross(side, axis)
+
+
 def test_closing_rows_by_hand():
     """d = (0.10, 0.105, 0.14, 0.30), S_p 0.2, tie 0.02, band 0.07, gain 1, opening 0.01:
     d_0 = 0.10; r = (0, 0.005, 0.04, 0.20): rows for the first three, bounds 0, 0 and
@@ -40,12 +51,7 @@ def test_a_pincer_below_s_p_is_never_closed_on(panda):
     closed on one side at 0.5 m/s."""
     q = HOME.copy()
     ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams())
-    skeleton = panda.skeleton_points(q)
-    mid = 0.5 * (skeleton[1] + skeleton[2])
-    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
-    side = np.cross(axis, [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
-    up = np.cross(side, axis)
+    mid, axis, side, up = _segment_frame(panda, q)
     r = panda.radii[1]
     grid = np.array([(u, v) for u in np.linspace(-0.15, 0.15, 7) for v in np.linspace(-0.15, 0.15, 7)])
     board = mid - (r + 0.06) * side + grid[:, :1] * axis + grid[:, 1:] * up
@@ -189,12 +195,7 @@ def test_a_pincer_seen_from_one_side_is_not_closed_on_below_s_p(panda):
     (``ssm_speed_cap``)."""
     q = HOME.copy()
     ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams(ssm_speed_cap=True))
-    skeleton = panda.skeleton_points(q)
-    mid = 0.5 * (skeleton[1] + skeleton[2])
-    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
-    side = np.cross(axis, [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
-    up = np.cross(side, axis)
+    mid, axis, side, up = _segment_frame(panda, q)
     r, radius = panda.radii[1], 0.04
     grid = np.array([(u, v) for u in np.linspace(-0.15, 0.15, 7) for v in np.linspace(-0.15, 0.15, 7)])
     board = mid - (r + 0.185) * side + grid[:, :1] * axis + grid[:, 1:] * up

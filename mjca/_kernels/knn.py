@@ -12,6 +12,21 @@ from . import JIT as _JIT
 
 
 @njit(**_JIT)
+def _sum_below(buf, m, k, threshold):
+    """Sum of the square roots of the k smallest of buf[:m], given a ``threshold`` with at
+    most k of them below it and every one of the k smallest at or below it (the k-th or the
+    (k+1)-th smallest, ties and all): those below it, then its root for each of the rest."""
+    total = 0.0
+    below = 0
+    for a in range(m):
+        x = buf[a]
+        take = x < threshold
+        total += math.sqrt(x) if take else 0.0
+        below += take
+    return total + (k - below) * math.sqrt(threshold)
+
+
+@njit(**_JIT)
 def _sum_k_smallest(buf, m, k, work):
     """Sum of the square roots of the k smallest of buf[:m] (m >= k), branch-free where it counts.
 
@@ -35,14 +50,7 @@ def _sum_k_smallest(buf, m, k, work):
                 total += math.sqrt(buf[a])
             return total
         threshold = work[drop - 1]  # the smallest of the drop largest
-        total = 0.0
-        below = 0
-        for a in range(m):
-            x = buf[a]
-            take = x < threshold
-            total += math.sqrt(x) if take else 0.0
-            below += take
-        return total + (k - below) * math.sqrt(threshold)
+        return _sum_below(buf, m, k, threshold)
     for j in range(k):
         work[j] = np.inf
     for a in range(m):
@@ -102,14 +110,7 @@ def _sum_k_smallest_near(buf, m, k, tau, work):
     else:
         total = _sum_k_smallest(buf, m, k, work)
         return total, _kth_bound(buf, m, k, work)
-    total = 0.0
-    below = 0
-    for a in range(m):
-        x = buf[a]
-        take = x < threshold
-        total += math.sqrt(x) if take else 0.0
-        below += take
-    return total + (k - below) * math.sqrt(threshold), threshold
+    return _sum_below(buf, m, k, threshold), threshold
 
 
 @njit(**_JIT)
