@@ -148,9 +148,9 @@ class ControlParams(TomlParams):
             approaches a point near the closest, along its normal-uncertainty cone), cap the
             joint speeds at those whose S_p the separation allows (``ssm.separation_speed_cap``),
             where that costs the dampers at most ``opening_speed`` of slack and the obstacles
-            near are still (each segment's approach speed v_k T_r <= Z_d). On by default:
-            it takes ``squeeze``'s SSM violation to 0 at the same clearance and leaves every
-            other bundled scenario and a seeded family of 20 as they were (``docs/control.md``).
+            near are still (each segment's approach speed v_k T_r <= Z_d). Off by default:
+            it takes ``squeeze``'s SSM violation to 0 but costs ``pincer_board`` clearance
+            (``docs/control.md``).
     """
 
     TOML_TABLE = "control"
@@ -198,7 +198,7 @@ class ControlParams(TomlParams):
     position_uncertainty: float = 0.001
     slowdown_margin: float = 0.5
     opening_speed: float = 0.01
-    ssm_speed_cap: bool = True
+    ssm_speed_cap: bool = False
 
     def __post_init__(self) -> None:
         positive = (
