@@ -149,8 +149,10 @@ class ControlParams(TomlParams):
             joint speeds at those whose S_p the separation allows (``ssm.separation_speed_cap``),
             where that costs the dampers at most ``opening_speed`` of slack and the obstacles
             near are still (each segment's approach speed v_k T_r <= Z_d). Off by default:
-            it takes ``squeeze``'s SSM violation to 0 but costs ``pincer_board`` clearance
-            (``docs/control.md``).
+            it takes ``squeeze``'s SSM violation to 0 at the same clearance and leaves the other
+            bundled scenarios and a seeded family of 20 as they were, but a step that it caps
+            solves the QP again: 4.8 times the step's median where every step is capped
+            (``benchmarks/speed_cap_cost.py``, the ``inside`` case; ``docs/control.md``).
     """
 
     TOML_TABLE = "control"
