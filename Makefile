@@ -12,8 +12,10 @@ setup:
 demo: setup
 	$(VENV)/bin/mjca demo
 
+# One worker a core (pytest-xdist), whole files to a worker: a file's module fixtures (the
+# simulated sessions its tests share) are made once.
 test: setup
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n auto --dist loadfile
 
 # Renders and simulates its inputs once (cached in benchmarks/.cache/; the 60 s recording takes
 # several minutes), then times everything in one run; see benchmarks/run.py.
