@@ -26,3 +26,16 @@ def panda() -> mjca.Robot:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+# The files whose tests take longest (the simulated paper experiments, the Dask sweeps, the
+# progress and CLI runs in subprocesses, the trimesh oracles) are handed out first, so that
+# under `make test` (pytest-xdist, whole files to a worker) no worker is left with one of them
+# while the others have finished. Within a file the order stays as written.
+LONG_FILES = ("test_sim_loop.py", "test_sweep.py", "test_cli_progress.py", "test_cli.py", "test_selffilter.py",
+              "test_examples.py", "test_payload_distance.py", "test_sim_speed_equivalence.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))

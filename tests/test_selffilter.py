@@ -7,17 +7,34 @@ from mjca.distance import project_onto_segments
 from mjca.sim.render import robot_meshes_base
 
 
-def oracle_clearance(robot, q, points, capsules=True):
-    """Each point's distance to the nearest envelope (capsule surface, with ``capsules``, or
-    posed mesh), by trimesh."""
-    proj = project_onto_segments(points, robot.skeleton_points(q), robot.radii)
-    capsule = proj.envelope_distance.min(axis=1) if capsules else np.full(len(points), np.inf)
+def oracle_mesh_clearance(robot, q, points):
+    """(N,) m: each point's signed distance to the nearest posed collision mesh, by trimesh."""
     mesh = np.full(len(points), np.inf)
     for part in robot_meshes_base(robot, q):
         closest, dist, _ = trimesh.proximity.closest_point(part, points)
         inside = part.contains(points)
         mesh = np.minimum(mesh, np.where(inside, -dist, dist))
+    return mesh
+
+
+def oracle_clearance(robot, q, points, capsules=True, mesh=None):
+    """Each point's distance to the nearest envelope (capsule surface, with ``capsules``, or
+    posed mesh), by trimesh; ``mesh``: the meshes' part, when already computed."""
+    proj = project_onto_segments(points, robot.skeleton_points(q), robot.radii)
+    capsule = proj.envelope_distance.min(axis=1) if capsules else np.full(len(points), np.inf)
+    if mesh is None:
+        mesh = oracle_mesh_clearance(robot, q, points)
     return np.minimum(capsule, mesh)
+
+
+@pytest.fixture(scope="module")
+def home_cloud(panda):
+    """3000 points about the Panda at home and their trimesh mesh clearance: the slow part of
+    the oracle, shared by both envelopes' tests."""
+    q = panda.home
+    center = panda.skeleton_points(q).mean(axis=0)
+    points = center + np.random.default_rng(12345).uniform(-0.6, 0.6, (3000, 3))
+    return points, oracle_mesh_clearance(panda, q, points)
 
 
 def test_points_on_the_collision_meshes_are_removed(panda, rng):
@@ -30,13 +47,12 @@ def test_points_on_the_collision_meshes_are_removed(panda, rng):
 
 
 @pytest.mark.parametrize("capsules", [False, True])
-def test_removal_matches_an_independent_oracle(panda, rng, capsules):
+def test_removal_matches_an_independent_oracle(panda, home_cloud, capsules):
     """Meshes only (the default, SPEC 10.2): removed iff within the padding of a collision mesh;
     with the capsules (the paper's SPEC 3) also within R_k + padding of the skeleton."""
     q = panda.home
-    center = panda.skeleton_points(q).mean(axis=0)
-    points = center + rng.uniform(-0.6, 0.6, (3000, 3))
-    clearance = oracle_clearance(panda, q, points, capsules)
+    points, mesh = home_cloud
+    clearance = oracle_clearance(panda, q, points, capsules, mesh=mesh)
     kept, keep = mjca.remove_robot(points, panda, q, capsules=capsules)
     pad = panda.padding
     clear = np.abs(clearance - pad) > 1e-4  # leave out float32 ties at the boundary
