@@ -1,5 +1,8 @@
 import os
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,3 +42,23 @@ LONG_FILES = ("test_sim_loop.py", "test_sweep.py", "test_cli_progress.py", "test
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONG_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))
+
+
+def pytest_configure(config):
+    """Under pytest-xdist, compile numba's kernels once, before the workers start.
+
+    On a fresh checkout numba's on-disk cache is empty, and a cold compile of the kernels a
+    simulation uses costs about 100 CPU s (`mjca simulate` of the tiny scenario: 120 s of CPU
+    cold, 6 s warm, measured 2026-12-17 at load 15). Without this, each worker and each mjca
+    process the first tests start (Dask workers, the experiments' pool) compiled the same
+    kernels at once. A failure here is left to the tests to show."""
+    if not getattr(config.option, "numprocesses", None) or hasattr(config, "workerinput"):
+        return
+    from test_cli import TINY
+
+    with tempfile.TemporaryDirectory(prefix="mjca-warm-") as folder:
+        scenario = Path(folder) / "tiny.toml"
+        scenario.write_text(TINY)
+        mjca_bin = Path(sys.executable).parent / "mjca"
+        subprocess.run([str(mjca_bin), "simulate", str(scenario), "-o", str(Path(folder) / "tiny.mcap"), "-q"],
+                       cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=900, check=False)
