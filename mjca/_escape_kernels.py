@@ -446,7 +446,8 @@ def closing_rows_into(a, distance, protective, band, gain, opening, tie, weight,
 def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previous, q_posture, target, v_des,
                  attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
                  points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
-                 acceleration, box, a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out):
+                 acceleration, box, a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers,
+                 codes, filled, qd_first, slack_first):
     """A control step's command in one call (``Controller._control``): ``control_core`` and,
     where ``qp``, the escape's geometry (``escape_rows``) for its command.
 
@@ -460,13 +461,23 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             b_still_out, distance_out (r_max,), active_out (r_max,) int64: its rows (r_max at
             least three times the damper points and extra rows, plus the skeleton's points).
         closing: ``CLOSING_NUMBERS``' values; ssm_out: the step's ``monitor_numbers`` out.
+        qp_numbers: ``EscapeQP.numbers`` (eps, w1, w2, the certificate's tolerances); codes,
+            filled: ``EscapeQP.codes`` and ``filled`` (the recent active sets per row count,
+            reordered as ``EscapeQP._solve`` does); qd_first (nq,), slack_first (r_max,): the
+            escape's first solve's answer.
 
     Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
-    closing rows k): ``control_core``'s ok and error; the escape's rows are the first c +
-    floor rows of the buffers, then (where closing[0] > 0) k rows of ``closing_rows_into`` of
-    the c obstacle dampers (b_still_out not set for them); its active dampers' indices and
-    distances the first c. Where ``qp``, there are no rows at all and ``ok``, out's qd is
-    clip(qd, lo, hi) and its qdd (qd - qd_previous) / h.
+    closing rows k, how, slack, need): ``control_core``'s ok and error; the escape's rows are the
+    first c + floor rows of the buffers, then (where closing[0] > 0) k rows of
+    ``closing_rows_into`` of the c obstacle dampers (b_still_out not set for them); its active
+    dampers' indices and distances the first c. Where ``qp``, there are no rows at all and
+    ``ok``, out's qd is clip(qd, lo, hi) and its qdd (qd - qd_previous) / h. Where there are
+    rows, the escape's first QP (``QPEscape._escape``: this step's qd as the objective, every
+    row, the acceleration's box) through ``qp_shortcut``: how is its answer's (-2 the box
+    projection, >= 0 a certified active set, -1 none: proxsuite's to solve; -3 no rows), in
+    qd_first and the first c + floor + k of slack_first, slack the sum of the first c + floor
+    (the dampers' and the floor's, not the closing rows'), need the largest b of those (-inf:
+    no row).
     """
     nq = q.shape[0]
     nf = skeleton.shape[0]
@@ -485,7 +496,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         out[2 * nq + k] = f_att[k]
         out[4 * nq + 3 + k] = skeleton[nf - 1, k]
     if not ok or not qp:
-        return ok, error, 0, 0, False, 0
+        return ok, error, 0, 0, False, 0, -3, 0.0, -np.inf
     lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = escape_rows(
         q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
         extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
@@ -512,4 +523,24 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     if closing[0] > 0.0 and c > 0:
         k = closing_rows_into(a[:c], distance, ssm_out[4], closing[1], closing[2], closing[3], closing[4],
                               closing[5], closing[6], a_out[r:], b_out[r:])
-    return ok, error, c, n_floor, squeezed, k
+    how, slack, need = -3, 0.0, -np.inf
+    for j in range(r):
+        need = max(need, b_out[j])
+    if r > 0:
+        rows = r + k
+        guesses = codes[rows]
+        qd_s, slack_s, how = qp_shortcut(qd, a_out[:rows], b_out[:rows], lo, hi, qp_numbers[0], qp_numbers[1],
+                                         qp_numbers[2], guesses, filled[rows], qp_numbers[3], qp_numbers[4])
+        if how > 0:  # the certified set first (``EscapeQP._solve``)
+            for i in range(guesses.shape[1]):
+                swap = guesses[0, i]
+                guesses[0, i] = guesses[how, i]
+                guesses[how, i] = swap
+        if how != -1:
+            for i in range(nq):
+                qd_first[i] = qd_s[i]
+            for j in range(rows):
+                slack_first[j] = slack_s[j]
+            for j in range(r):
+                slack += slack_s[j]
+    return ok, error, c, n_floor, squeezed, k, how, slack, need

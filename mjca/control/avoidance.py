@@ -196,8 +196,28 @@ class EscapeQP:
         self._qps: dict[int, object] = {}
         self._matrices: dict[int, tuple] = {}
         # per damper count m: the last GUESSES distinct active sets proxsuite's (or a certified)
-        # answer had, most recent first ((GUESSES, n_q + m) codes, how many are filled)
-        self._guesses: dict[int, tuple[np.ndarray, list]] = {}
+        # answer had, most recent first: codes[m] (GUESSES, n_q + capacity), its first n_q + m
+        # columns used, and how many rows of it are filled, filled[m]. One array for every m,
+        # so that the control step's kernel (``_escape_kernels.control_step``) reads and
+        # reorders them as ``solve`` does
+        self.codes = np.zeros((0, GUESSES, self.nq), dtype=np.int64)
+        self.filled = np.zeros(0, dtype=np.int64)
+        self.reserve(8)
+        #: ``qp_shortcut``'s numbers: eps, w1, w2, the certificate's tolerances
+        self.numbers = np.array([self.regularisation, self.slack_linear, self.slack_quadratic, CERTIFY_PRIMAL,
+                                 CERTIFY_DUAL])
+
+    def reserve(self, rows: int) -> None:
+        """Room for the active sets of up to ``rows`` dampers (kept: the arrays grow)."""
+        if rows < len(self.filled):
+            return
+        capacity = max(rows + 1, 2 * len(self.filled))
+        codes = np.zeros((capacity, GUESSES, self.nq + capacity), dtype=np.int64)
+        old = self.codes
+        codes[:old.shape[0], :, :old.shape[2]] = old
+        filled = np.zeros(capacity, dtype=np.int64)
+        filled[:len(self.filled)] = self.filled
+        self.codes, self.filled = codes, filled
 
     def _qp(self, m: int):
         qp = self._qps.get(m)
@@ -241,10 +261,12 @@ class EscapeQP:
         strictly convex: then it is the one minimiser, to ``CERTIFY_PRIMAL`` and
         ``CERTIFY_DUAL``). A step's dampers move little from the last step's, so its active set
         mostly stays; proxsuite is called only where none holds."""
-        nq, m = self.nq, b.shape[0]
-        codes, filled = self._guesses.get(m) or self._new_guesses(m)
+        m = b.shape[0]
+        if m >= len(self.filled):
+            self.reserve(m)
+        codes = self.codes[m]
         qd, slack, row = self._kernels.qp_shortcut(qd_nom, a, b, lo, hi, self.regularisation, self.slack_linear,
-                                                   self.slack_quadratic, codes, filled[0], CERTIFY_PRIMAL,
+                                                   self.slack_quadratic, codes, self.filled[m], CERTIFY_PRIMAL,
                                                    CERTIFY_DUAL)
         if row == -2:  # no damper binds (or none at all): the box projection is the QP's answer
             return QPSolution(qd, slack, True)
@@ -252,6 +274,15 @@ class EscapeQP:
             if row:
                 codes[[0, row]] = codes[[row, 0]]
             return QPSolution(qd, slack, True)
+        return self._solve_proxsuite(qd_nom, a, b, lo, hi)
+
+    def _solve_proxsuite(self, qd_nom: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.ndarray,
+                         hi: np.ndarray) -> QPSolution:
+        """``_solve`` by proxsuite, for a QP whose shortcut (``qp_shortcut``) found no answer
+        (the control step's kernel tried it); its answer's active set becomes the first guess."""
+        nq, m = self.nq, b.shape[0]
+        if m >= len(self.filled):
+            self.reserve(m)
         hessian, c, upper, box_lo, box_hi, gradient = self._arrays(m)
         gradient[:nq] = -qd_nom
         c[:, :nq] = a
@@ -267,23 +298,18 @@ class EscapeQP:
         # the slack the command really needs: each damper's shortfall at the qd that is sent
         slack = np.maximum(b - a @ qd, 0.0)
         if ok:  # its active set: the next steps' first guess
-            self._remember(codes, filled, self._kernels.active_set(qd, a, b, lo, hi, ACTIVE_DELTA))
+            self._remember(m, self._kernels.active_set(qd, a, b, lo, hi, ACTIVE_DELTA))
         return QPSolution(qd, slack, ok)
 
-    def _new_guesses(self, m: int):
-        guesses = (np.zeros((GUESSES, self.nq + m), dtype=np.int64), [0])
-        self._guesses[m] = guesses
-        return guesses
-
-    @staticmethod
-    def _remember(codes: np.ndarray, filled: list, code: np.ndarray) -> None:
-        """Put active set ``code`` first among the guesses (once: a repeat moves up)."""
-        n = filled[0]
-        same = np.flatnonzero((codes[:n] == code).all(axis=1))
+    def _remember(self, m: int, code: np.ndarray) -> None:
+        """Put active set ``code`` ((n_q + m,)) first among the guesses for m dampers (once: a
+        repeat moves up)."""
+        codes, n, width = self.codes[m], int(self.filled[m]), len(code)
+        same = np.flatnonzero((codes[:n, :width] == code).all(axis=1))
         last = same[0] if len(same) else min(n, len(codes) - 1)
         codes[1:last + 1] = codes[:last].copy()
-        codes[0] = code
-        filled[0] = max(n, last + 1)
+        codes[0, :width] = code
+        self.filled[m] = max(n, last + 1)
 
     def _arrays(self, m: int):
         """The QP's matrices for m dampers, built once (the parts that change are overwritten):

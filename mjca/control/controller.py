@@ -40,7 +40,7 @@ import numpy as np
 
 from ..distance import skeleton_distance
 from .approach import ApproachEstimate, ApproachEstimator
-from .avoidance import EscapeQP
+from .avoidance import SLACK_TOLERANCE, EscapeQP
 from .command import Command, _check_forces, repulsive_torque
 from .escape import obstacle_damper_points
 from .filters import SavitzkyGolay, joint_limits
@@ -186,6 +186,9 @@ class Controller(QPEscape, ProtectiveStop):
         self._b_still_rows = np.zeros(rows)
         self._active_rows = np.zeros(rows, dtype=np.int64)
         self._distance_rows = np.zeros(rows)
+        self._slack_first = np.zeros(rows)
+        if self._qp is not None:
+            self._qp.reserve(rows)
 
     @property
     def monitoring(self) -> Monitoring | None:
@@ -223,6 +226,7 @@ class Controller(QPEscape, ProtectiveStop):
             self._escape_vector, np.empty((0, 3)), np.empty(0, dtype=np.int64), self._radii, *self._no_payload_rows,
             self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
             self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
+            *self._qp_arrays(),
         )
         self._qd_previous[:] = 0.0
         if qp:
@@ -231,6 +235,15 @@ class Controller(QPEscape, ProtectiveStop):
             self._qp.solve(np.zeros(nq), np.ones((1, nq)), np.ones(1), -np.ones(nq), np.ones(nq))
             if robot.payloads:
                 payload_damper_rows(robot, q, jac_world, skeleton[-1:].copy(), np.zeros(1, dtype=np.int64))
+
+    def _qp_arrays(self) -> tuple:
+        """``control_step``'s arguments for the escape's first solve: the QP's numbers, its
+        recent active sets (``EscapeQP.codes``, ``filled``: they grow, so read at each step)
+        and the answer's buffers."""
+        qp = self._qp
+        if qp is None:
+            return self._no_qp_numbers, self._no_codes, self._no_filled, self._qd_first, self._slack_first
+        return qp.numbers, qp.codes, qp.filled, self._qd_first, self._slack_first
 
     # -- read-only views ------------------------------------------------------------------
 
@@ -575,23 +588,34 @@ class Controller(QPEscape, ProtectiveStop):
                 self._rows_capacity(need)
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
         out = np.empty(self._out_size)
-        ok, error, n_obstacle, n_floor, squeezed, n_closing = self._escape_kernels.control_step(
+        ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need = self._escape_kernels.control_step(
             self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
             self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row, sg_buffer,
             sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector, self._damper_points,
             self._damper_segments, self._radii, extra[0], extra[1], extra[2], self._escape_speeds,
             self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
-            self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
+            self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays(),
         )
         if not ok or not math.isfinite(states.task_time):
             return None
         nq = self._nq
         qd, qdd = out[:nq], out[nq:2 * nq]
-        dampers, slack = 0, 0.0
+        dampers = 0
         if qp:
             if n_obstacle or n_floor:
+                self._escape_step(t, q, h)
+            if how == -3:  # no row: the kernel's clip(qd, lo, hi) and its qdd
+                slack = 0.0
+            elif how != -1 and (n_obstacle == 0 or not (slack > SLACK_TOLERANCE or self._speed_cap_on
+                                                          or squeezed and not self._pincer_idle(need))):
+                # the kernel's first solve is the escape (``QPEscape._escape`` would return it:
+                # the floor's rows alone, or every damper met, no pincer to steer out of, no
+                # speed cap)
+                qd, dampers = self._qd_first.copy(), n_obstacle or n_floor
+                qdd = (qd - qd_previous) / h
+            else:
                 escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor, squeezed,
-                                      n_closing)
+                                      n_closing, how)
                 if isinstance(escape, str):
                     if below and escape.startswith("no escape"):
                         # below S_p and no velocity opens the dampers even in a still world
@@ -600,7 +624,6 @@ class Controller(QPEscape, ProtectiveStop):
                     return self._stop(t, q, escape)
                 qd, dampers, slack = escape
                 qdd = (qd - qd_previous) / h
-            # (no row at all: the kernel's clip(qd, lo, hi) and its qdd)
             self._qd[:] = qd
             self._qdd[:] = qdd
         elif below and not (monitor.held and self._opens(qd, robot_speed)):

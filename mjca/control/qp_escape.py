@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .approach import segment_distances
-from .avoidance import SLACK_TOLERANCE
+from .avoidance import SLACK_TOLERANCE, QPSolution
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
 from .ssm import (CLOSING_WEIGHT, CONE_ROWS, OPENING_WEIGHT, cone_rows, normal_cones, opens_separation,
                   protective_at_rest, separation_speed_cap)
@@ -44,7 +44,16 @@ class QPEscape:
         self._acceleration = np.ascontiguousarray(self.limits.acceleration, dtype=np.float64)  # the braking damper's
         self._lookahead_pending = None  # (stamp, the inputs of its first pincer step) until needed
         self._cones = (None, np.empty(0))  # (frame stamp, each damper's normal cone, rad: ssm.normal_cones)
-        self._last_step = None  # (t, q) of the last escape step: the arm's measured velocity
+        # the last two escape steps' (t, q), for the arm's measured velocity (``_arm_velocity``)
+        self._arm_t: float | None = None
+        self._arm_q = (np.zeros(nq), np.zeros(nq))  # (this escape step's q, the last one's)
+        self._arm_dt, self._arm_valid = 0.0, False
+        self._speed_cap_on = bool(p.ssm and p.ssm_speed_cap)  # ``_within_separation`` may cap
+        self._qd_first = np.zeros(nq)  # the step kernel's first solve (``_escape_kernels.control_step``)
+        self._slack_first = np.zeros(0)
+        self._no_codes = np.zeros((1, 1, nq), dtype=np.int64)  # the forces mode's (no QP): unread
+        self._no_filled = np.zeros(1, dtype=np.int64)
+        self._no_qp_numbers = np.zeros(5)
         floor = p.floor_height is not None
         # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
         # ESCAPE_RATE, the floor's on, height, d_i, d_s, d_i - d_s
@@ -65,8 +74,39 @@ class QPEscape:
         self._closing_vector = np.array([float(on), *map(float, closing)])
         self._closing_on = bool(on)
 
+    def _escape_step(self, t: float, q: np.ndarray, h: float) -> None:
+        """Note an escape step at (t, q), h s after the last step: the arm's own velocity over
+        the last step (it follows the commands with a lag; SSM counts the arm's motion, not the
+        command's), ``_arm_velocity``, is of the last two escape steps where they are at most
+        2 h apart."""
+        last, self._arm_t = self._arm_t, t
+        new, old = self._arm_q[1], self._arm_q[0]
+        new[:] = q
+        self._arm_q = (new, old)
+        self._arm_valid = last is not None and 0.0 < t - last <= 2.0 * h
+        if self._arm_valid:
+            self._arm_dt = t - last
+
+    @property
+    def _arm_velocity(self) -> np.ndarray | None:
+        """(n_q,) rad/s: the arm's measured velocity at this escape step (``_escape_step``), or
+        None (no escape step just before it)."""
+        if not self._arm_valid:
+            return None
+        return (self._arm_q[0] - self._arm_q[1]) / self._arm_dt
+
+    def _first_solution(self, how: int, qd_nom, a, b, lo, hi):
+        """The escape's first QP (qd_nom, rows a and b, the box lo, hi): the step kernel's answer
+        where its shortcut found one (``how`` != -1; ``_escape_kernels.control_step``), else
+        proxsuite's (the kernel tried the shortcut); ``how`` None: solved here."""
+        if how is None:
+            return self._qp._solve(qd_nom, a, b, lo, hi)
+        if how == -1:
+            return self._qp._solve_proxsuite(qd_nom, a, b, lo, hi)
+        return QPSolution(self._qd_first.copy(), self._slack_first[:len(b)].copy(), True)
+
     def _escape(self, t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed,
-                n_closing=0):
+                n_closing=0, how=None):
         """The QP escape (``mjca.control.avoidance``): (qd, active dampers, slack), or the
         reason to stop. The carried payloads' dampers (``payload_dampers``) join the
         skeleton's rows, with the approach speed of the segment that ends at the payload's
@@ -77,21 +117,18 @@ class QPEscape:
         n_floor floor rows, then n_closing rows of ``ssm.closing_rows`` (where SSM is on). A damper of a point on the skeleton's axis has no direction to
         escape in (a zero row): the self-filter keeps none there; one that slipped through
         constrains nothing. Each obstacle moved on since the frame at its segment's approach
-        speed."""
+        speed. ``how``: the step kernel's first solve (``_first_solution``; None: none, this
+        step is noted here, ``_escape_step``, else the caller noted it)."""
         p = self.params
-        # the arm's own velocity over the last step (it follows the commands with a lag): SSM
-        # counts the arm's motion, not the command's
-        last, self._last_step = self._last_step, (t, q.copy())
-        self._arm_velocity = None
-        if last is not None and 0.0 < t - last[0] <= 2.0 * h:
-            self._arm_velocity = (q - last[1]) / (t - last[0])
+        if how is None:
+            self._escape_step(t, q, h)
         box, r = self._box, n_obstacle + n_floor
         lo, hi = box[0], box[1]
         a, b = self._a_rows[:r], self._b_rows[:r]
         if n_obstacle == 0:
             if n_floor == 0:
                 return np.clip(qd_nom, lo, hi), 0, 0.0
-            return self._floor_only(qd_nom, a, b, lo, hi)  # the floor's rows alone
+            return self._floor_only(qd_nom, a, b, lo, hi, how)  # the floor's rows alone
         solve = self._qp._solve  # the kernel's arrays: float64, contiguous, of the right shapes
         # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
         # the dampers, in the escape's solves only (slack and the still-world test: dampers')
@@ -101,7 +138,7 @@ class QPEscape:
             b_close = b_all[m:]
         else:  # SSM off: no S_p, no closing rows
             a_all, b_all, b_close = a, b, b[:0]
-        solution = solve(qd_nom, a_all, b_all, lo, hi)
+        solution = self._first_solution(how, qd_nom, a_all, b_all, lo, hi)
         if not solution.ok and len(b_close):  # the weighted rows' scale: the dampers' QP alone
             a_all, b_all = a, b
             solution = solve(qd_nom, a, b, lo, hi)
@@ -221,6 +258,17 @@ class QPEscape:
             rows[own] = cone_rows(points[j], segments[j], skeleton, jacobians, theta[j])
         return rows
 
+    def _pincer_idle(self, need: float) -> bool:
+        """In a pincer (``squeezed``), whether ``_escape``'s look-ahead would neither steer this
+        step nor note anything: no damper asks the arm to recede (``need``, the rows' largest
+        b, <= 0) and this frame's look-ahead is already computed or its inputs held
+        (``_lookahead_direction``)."""
+        if need > 0.0:
+            return False
+        stamp = self._frame_stamp
+        pending = self._lookahead_pending
+        return self._lookahead[0] == stamp or (pending is not None and pending[0] == stamp)
+
     def _lookahead_points(self, n_obstacle: int):
         """(points, segments, active) of the look-ahead: the damper points (the payloads' after
         them, as the step's rows) and the indices of this step's n_obstacle active dampers."""
@@ -230,9 +278,10 @@ class QPEscape:
             segments = np.concatenate([segments, self._payload_segments])
         return points, segments, self._active_rows[:n_obstacle]
 
-    def _floor_only(self, qd_nom, a, b, lo, hi):
-        """The QP with the floor's dampers alone (no obstacle damper active)."""
-        solution = self._qp._solve(qd_nom, a, b, lo, hi)
+    def _floor_only(self, qd_nom, a, b, lo, hi, how=None):
+        """The QP with the floor's dampers alone (no obstacle damper active; ``how``: the step
+        kernel's solve of it, ``_first_solution``)."""
+        solution = self._first_solution(how, qd_nom, a, b, lo, hi)
         if not solution.ok:
             return "the escape QP found no solution"
         return solution.qd, len(b), solution.slack_total
