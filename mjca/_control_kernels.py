@@ -37,6 +37,16 @@ SSM_OUT = ("robot_speed", "human_speed", "stopping_time", "stopping_distance", "
 
 
 @njit(cache=True, nogil=True)
+def all_finite(x):
+    """Whether every value of the 1-D float array x is finite (``Controller.step``'s check of
+    q at a call's cost: numpy's reductions cost several times more)."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def solve_spd(a, b):
     """x with a x = b, a (n, n) symmetric positive definite (Cholesky, no pivoting)."""
     n = a.shape[0]

@@ -447,7 +447,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
                  attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
                  points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
                  acceleration, box, a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers,
-                 codes, filled, qd_first, slack_first):
+                 codes, filled, qd_first, slack_first, steer, steer_numbers, qd_steered):
     """A control step's command in one call (``Controller._control``): ``control_core`` and,
     where ``qp``, the escape's geometry (``escape_rows``) for its command.
 
@@ -465,9 +465,12 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             filled: ``EscapeQP.codes`` and ``filled`` (the recent active sets per row count,
             reordered as ``EscapeQP._solve`` does); qd_first (nq,), slack_first (r_max,): the
             escape's first solve's answer.
+        steer (nq,), steer_numbers (on, the point's speed along steer, m/s per unit, the slack
+            that counts as none: ``SLACK_TOLERANCE``), qd_steered
+            (nq,): in a pincer, the frame's look-ahead escape and its steered solve's answer.
 
     Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
-    closing rows k, how, slack, need): ``control_core``'s ok and error; the escape's rows are the
+    closing rows k, how, slack, need, how_steered, slack_steered): ``control_core``'s ok and error; the escape's rows are the
     first c + floor rows of the buffers, then (where closing[0] > 0) k rows of
     ``closing_rows_into`` of the c obstacle dampers (b_still_out not set for them); its active
     dampers' indices and distances the first c. Where ``qp``, there are no rows at all and
@@ -477,7 +480,12 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     projection, >= 0 a certified active set, -1 none: proxsuite's to solve; -3 no rows), in
     qd_first and the first c + floor + k of slack_first, slack the sum of the first c + floor
     (the dampers' and the floor's, not the closing rows'), need the largest b of those (-inf:
-    no row).
+    no row). Where steer_numbers[0] > 0 (the frame's look-ahead found an escape), the pincer
+    test holds, a damper asks the arm to recede (need > 0) and the first answer needs no slack
+    (slack <= steer_numbers[2]: no still-world solve), the escape's steered QP
+    (``QPEscape._escape``: the objective steer scaled to need at the worst damper's point, every
+    row) through ``qp_shortcut`` as well: how_steered as how (-3: not tried), its answer in
+    qd_steered, slack_steered its sum over the first c + floor rows.
     """
     nq = q.shape[0]
     nf = skeleton.shape[0]
@@ -496,7 +504,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         out[2 * nq + k] = f_att[k]
         out[4 * nq + 3 + k] = skeleton[nf - 1, k]
     if not ok or not qp:
-        return ok, error, 0, 0, False, 0, -3, 0.0, -np.inf
+        return ok, error, 0, 0, False, 0, -3, 0.0, -np.inf, -3, 0.0
     lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = escape_rows(
         q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
         extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
@@ -543,4 +551,26 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
                 slack_first[j] = slack_s[j]
             for j in range(r):
                 slack += slack_s[j]
-    return ok, error, c, n_floor, squeezed, k, how, slack, need
+    how_steered, slack_steered = -3, 0.0
+    if steer_numbers[0] > 0.0 and squeezed and c > 0 and need > 0.0 and how != -1 and slack <= steer_numbers[2]:
+        rows = r + k
+        guesses = codes[rows]
+        speed = steer_numbers[1]
+        scale = min(1.0, need / speed) if speed > 0.0 else 1.0
+        objective = np.empty(nq)
+        for i in range(nq):
+            objective[i] = steer[i] * scale
+        qd_s, slack_s, how_steered = qp_shortcut(objective, a_out[:rows], b_out[:rows], lo, hi, qp_numbers[0],
+                                                 qp_numbers[1], qp_numbers[2], guesses, filled[rows], qp_numbers[3],
+                                                 qp_numbers[4])
+        if how_steered > 0:
+            for i in range(guesses.shape[1]):
+                swap = guesses[0, i]
+                guesses[0, i] = guesses[how_steered, i]
+                guesses[how_steered, i] = swap
+        if how_steered != -1:
+            for i in range(nq):
+                qd_steered[i] = qd_s[i]
+            for j in range(r):
+                slack_steered += slack_s[j]
+    return ok, error, c, n_floor, squeezed, k, how, slack, need, how_steered, slack_steered

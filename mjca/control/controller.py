@@ -54,6 +54,8 @@ from .tasks import _task_vector
 
 __all__ = ["Command", "Controller", "ESCAPE_RATE", "repulsive_torque"]
 
+_FLOAT64 = np.dtype(np.float64)
+
 class Controller(QPEscape, ProtectiveStop):
     """The motion controller of SPEC 7 (see the module docstring for the design).
 
@@ -242,8 +244,10 @@ class Controller(QPEscape, ProtectiveStop):
         and the answer's buffers."""
         qp = self._qp
         if qp is None:
-            return self._no_qp_numbers, self._no_codes, self._no_filled, self._qd_first, self._slack_first
-        return qp.numbers, qp.codes, qp.filled, self._qd_first, self._slack_first
+            return (self._no_qp_numbers, self._no_codes, self._no_filled, self._qd_first, self._slack_first,
+                    self._steer, self._steer_numbers, self._qd_steered)
+        return (qp.numbers, qp.codes, qp.filled, self._qd_first, self._slack_first, self._steer, self._steer_numbers,
+                self._qd_steered)
 
     # -- read-only views ------------------------------------------------------------------
 
@@ -418,9 +422,9 @@ class Controller(QPEscape, ProtectiveStop):
                 increasing.
         """
         # the checks of ``Robot.check_q`` and ``_number``, at a float64 vector's and a float's cost
-        if type(q) is not np.ndarray or q.dtype != np.float64 or q.shape != self._q_shape \
-                or not math.isfinite(q.sum()):
-            q = self.robot.check_q(q, "q")  # raises, or (a sum that overflows) passes q
+        if type(q) is not np.ndarray or q.dtype is not _FLOAT64 or q.shape != self._q_shape \
+                or not self._kernels.all_finite(q):
+            q = self.robot.check_q(q, "q")  # raises, or (another float64 dtype object) passes q
         if type(t) is not float or not math.isfinite(t):
             t = _number("t", t)
         if q_stamp is None:
@@ -438,8 +442,9 @@ class Controller(QPEscape, ProtectiveStop):
             if reason:
                 return self._stop(t, q, reason)
         try:
-            with np.errstate(all="ignore"):
-                command = self._control(t, q, h)
+            # (no np.errstate here: a step's numbers are the kernels', each checked finite
+            # there, ``ok``; the rare steps with numpy arithmetic of their own enter one)
+            command = self._control(t, q, h)
         except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError, OverflowError):
             return self._stop(t, q, "numerical failure")
         except (ValueError, TypeError) as exc:  # a task giving a non-finite or malformed point, among others
@@ -563,7 +568,7 @@ class Controller(QPEscape, ProtectiveStop):
             rate, below, clear, robot_speed = values[8], values[9] > 0.0, values[10] > 0.0, values[0]
         mode = states.step(t, h, distance, q, self._pause_clear, at_target, rate, clear)
         if mode == "protective_stop":
-            return self._protective_stop(t, q, h, skeleton, jacobians)
+            return self._stop_protective(t, q, h, skeleton, jacobians)
 
         # -- forces, torques, smoothing and limits (SPEC 7; the module docstring's equations), and
         # in the QP mode the escape's geometry, in one compiled call
@@ -587,8 +592,10 @@ class Controller(QPEscape, ProtectiveStop):
             if len(self._b_rows) < need:
                 self._rows_capacity(need)
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
+            self._steer_on()
         out = np.empty(self._out_size)
-        ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need = self._escape_kernels.control_step(
+        (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered,
+         slack_steered) = self._escape_kernels.control_step(
             self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
             self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row, sg_buffer,
             sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector, self._damper_points,
@@ -602,25 +609,32 @@ class Controller(QPEscape, ProtectiveStop):
         qd, qdd = out[:nq], out[nq:2 * nq]
         dampers = 0
         if qp:
-            if n_obstacle or n_floor:
+            fast = self._fast_escape
+            if fast and (n_obstacle or n_floor):
                 self._escape_step(t, q, h)
             if how == -3:  # no row: the kernel's clip(qd, lo, hi) and its qdd
                 slack = 0.0
-            elif how != -1 and (n_obstacle == 0 or not (slack > SLACK_TOLERANCE or self._speed_cap_on
+            elif fast and how != -1 and (n_obstacle == 0 or not (slack > SLACK_TOLERANCE or self._speed_cap_on
                                                           or squeezed and not self._pincer_idle(need))):
                 # the kernel's first solve is the escape (``QPEscape._escape`` would return it:
                 # the floor's rows alone, or every damper met, no pincer to steer out of, no
                 # speed cap)
                 qd, dampers = self._qd_first.copy(), n_obstacle or n_floor
                 qdd = (qd - qd_previous) / h
+            elif fast and (how_steered == -2 or how_steered >= 0):
+                # the kernel's steered solve (in a pincer, along the frame's look-ahead escape) is
+                # the escape, as ``QPEscape._escape``'s
+                qd, dampers, slack = self._qd_steered.copy(), n_obstacle, slack_steered
+                qdd = (qd - qd_previous) / h
             else:
-                escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor, squeezed,
-                                      n_closing, how)
+                with np.errstate(all="ignore"):
+                    escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor,
+                                          squeezed, n_closing, how if fast else None)
                 if isinstance(escape, str):
                     if below and escape.startswith("no escape"):
                         # below S_p and no velocity opens the dampers even in a still world
                         states.protective_stop(q)
-                        return self._protective_stop(t, q, h, skeleton, jacobians, qd_previous.copy())
+                        return self._stop_protective(t, q, h, skeleton, jacobians, qd_previous.copy())
                     return self._stop(t, q, escape)
                 qd, dampers, slack = escape
                 qdd = (qd - qd_previous) / h
@@ -630,11 +644,16 @@ class Controller(QPEscape, ProtectiveStop):
             # the forces law, below S_p, and its command does not open the separation: the
             # protective stop (from the last command; this one is dropped)
             states.protective_stop(q)
-            return self._protective_stop(t, q, h, skeleton, jacobians, qd_previous.copy())
+            return self._stop_protective(t, q, h, skeleton, jacobians, qd_previous.copy())
         return Command(qd, mode, t, states.task_time, self._min_distance(), target, out[4 * nq + 3:], error, qdd,
                        out[2 * nq:2 * nq + 3], out[2 * nq + 3:3 * nq + 3], out[3 * nq + 3:4 * nq + 3],
                        states.avoid_entries, "", dampers, slack,
                        *((self._ssm_values[4], rate, robot_speed) if p.ssm else ()))
+
+    def _stop_protective(self, *args) -> Command:
+        """``_protective_stop`` (its numpy arithmetic's warnings off, as the escape's)."""
+        with np.errstate(all="ignore"):
+            return self._protective_stop(*args)
 
     def _opens(self, qd: np.ndarray, robot_speed: float) -> bool:
         """``SeparationMonitor.opening`` at this step: the held point's row (this step's, from

@@ -49,11 +49,18 @@ class QPEscape:
         self._arm_q = (np.zeros(nq), np.zeros(nq))  # (this escape step's q, the last one's)
         self._arm_dt, self._arm_valid = 0.0, False
         self._speed_cap_on = bool(p.ssm and p.ssm_speed_cap)  # ``_within_separation`` may cap
+        # the step takes the kernel's answers where ``_escape`` would return them (False: every
+        # escape step solved here, ``_escape``'s own sequence: the tests' reference)
+        self._fast_escape = True
         self._qd_first = np.zeros(nq)  # the step kernel's first solve (``_escape_kernels.control_step``)
         self._slack_first = np.zeros(0)
         self._no_codes = np.zeros((1, 1, nq), dtype=np.int64)  # the forces mode's (no QP): unread
         self._no_filled = np.zeros(1, dtype=np.int64)
         self._no_qp_numbers = np.zeros(5)
+        # the frame's look-ahead escape for the step kernel's steered solve (``_lookahead_direction``)
+        self._steer = np.zeros(nq)
+        self._steer_numbers = np.array([0.0, 0.0, SLACK_TOLERANCE])  # on, point speed, tolerance
+        self._qd_steered = np.zeros(nq)
         floor = p.floor_height is not None
         # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
         # ESCAPE_RATE, the floor's on, height, d_i, d_s, d_i - d_s
@@ -262,10 +269,10 @@ class QPEscape:
         """In a pincer (``squeezed``), whether ``_escape``'s look-ahead would neither steer this
         step nor note anything: no damper asks the arm to recede (``need``, the rows' largest
         b, <= 0) and this frame's look-ahead is already computed or its inputs held
-        (``_lookahead_direction``)."""
-        if need > 0.0:
-            return False
+        (``_lookahead_direction``), or one does and the frame's look-ahead found no escape."""
         stamp = self._frame_stamp
+        if need > 0.0:  # steered unless the frame's look-ahead found no escape
+            return self._lookahead[0] == stamp and self._lookahead[1] is None
         pending = self._lookahead_pending
         return self._lookahead[0] == stamp or (pending is not None and pending[0] == stamp)
 
@@ -325,4 +332,14 @@ class QPEscape:
         direction = lookahead_escape(q, escape_candidates(jacobian, self.limits.velocity), LOOKAHEAD_HORIZON,
                                      robot.lower, robot.upper, distances_of, closing)
         self._lookahead = (self._frame_stamp, direction)
+        if direction is not None:  # the step kernel's steered solve (``_escape``'s, compiled)
+            self._steer[:] = direction
+            self._steer_numbers[1] = float(np.linalg.norm(jacobian @ direction))
         return direction
+
+    def _steer_on(self) -> bool:
+        """Whether this frame's look-ahead found an escape (the step kernel steers with it)."""
+        stamp, direction = self._lookahead
+        on = stamp == self._frame_stamp and direction is not None and not self._speed_cap_on and self._fast_escape
+        self._steer_numbers[0] = 1.0 if on else 0.0
+        return on
