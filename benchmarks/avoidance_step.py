@@ -17,7 +17,7 @@ three cases:
 
 In each case the modes are stepped in alternating blocks of 100 so that both see the same
 machine load; medians and 95th percentiles of the per-step wall time (``time.perf_counter``),
-the ratio of the medians, and how many QP steps called proxsuite (the rest: no damper, or the
+the ratio of the medians, the minima (the least loaded steps), and how many QP steps called proxsuite (the rest: no damper, or the
 box projection meets every damper, or a recent active set is certified, ``EscapeQP.solve``).
 
 ``--baseline DIR`` times an older mjca beside this one in the same run (``git archive COMMIT
@@ -184,7 +184,8 @@ def row(label: str, r: dict) -> str:
     seen = ", ".join(f"{k} {v}" for k, v in sorted(r["states"]["qp"].items()))
     return (f"| {label} | {np.median(f):.1f} | {np.percentile(f, 95):.1f} | {np.median(p):.1f} | "
             f"{np.percentile(p, 95):.1f} | {np.median(p) / np.median(f):.2f} | "
-            f"{r['proxsuite_steps']} of {len(p)} ({r['solves']} solves) | {np.median(d):.0f}, {max(d)} | {seen} |")
+            f"{r['proxsuite_steps']} of {len(p)} ({r['solves']} solves) | {np.median(d):.0f}, {max(d)} | {seen} | "
+            f"{f.min():.1f} | {p.min():.1f} |")
 
 
 def main(argv=None) -> int:
@@ -202,8 +203,9 @@ def main(argv=None) -> int:
 
     robot = mjca.Robot.load("panda")
     baseline = Worker(args.baseline) if args.baseline else None
-    print("| case | forces median us | forces p95 | qp median us | qp p95 | qp / forces | qp steps with proxsuite | active dampers (median, max) | qp states |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("| case | forces median us | forces p95 | qp median us | qp p95 | qp / forces | qp steps with proxsuite | "
+          "active dampers (median, max) | qp states | forces min | qp min |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
     try:
         for case in args.cases.split(","):
             r, before = run_case(robot, case, args.steps, baseline=baseline)
@@ -212,7 +214,7 @@ def main(argv=None) -> int:
             print(row(case, r), flush=True)
             if before is not None:
                 ratio = np.median(before["times"]["qp"]) / np.median(r["times"]["qp"])
-                print(f"| {case}: qp median, baseline / this code | | | {ratio:.2f}x | | | | | |", flush=True)
+                print(f"| {case}: qp median, baseline / this code | | | {ratio:.2f}x | | | | | | | |", flush=True)
     finally:
         if baseline is not None:
             baseline.close()
