@@ -466,11 +466,11 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             reordered as ``EscapeQP._solve`` does); qd_first (nq,), slack_first (r_max,): the
             escape's first solve's answer.
         steer (nq,), steer_numbers (on, the point's speed along steer, m/s per unit, the slack
-            that counts as none: ``SLACK_TOLERANCE``), qd_steered
+            that counts as none: ``SLACK_TOLERANCE``, then four flags, see final), qd_steered
             (nq,): in a pincer, the frame's look-ahead escape and its steered solve's answer.
 
     Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
-    closing rows k, how, slack, need, how_steered, slack_steered): ``control_core``'s ok and error; the escape's rows are the
+    closing rows k, how, slack, need, how_steered, slack_steered, final): ``control_core``'s ok and error; the escape's rows are the
     first c + floor rows of the buffers, then (where closing[0] > 0) k rows of
     ``closing_rows_into`` of the c obstacle dampers (b_still_out not set for them); its active
     dampers' indices and distances the first c. Where ``qp``, there are no rows at all and
@@ -485,7 +485,10 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     (slack <= steer_numbers[2]: no still-world solve), the escape's steered QP
     (``QPEscape._escape``: the objective steer scaled to need at the worst damper's point, every
     row) through ``qp_shortcut`` as well: how_steered as how (-3: not tried), its answer in
-    qd_steered, slack_steered its sum over the first c + floor rows.
+    qd_steered, slack_steered its sum over the first c + floor rows. final: 1 where the first
+    answer is the escape's command, 2 the steered one (``QPEscape._escape``'s conditions, with
+    steer_numbers[3:7]'s flags), then written to out's qd and qdd and to qd_state, qdd_state as
+    where there are no rows; 0: the escape is the caller's to solve.
     """
     nq = q.shape[0]
     nf = skeleton.shape[0]
@@ -504,7 +507,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         out[2 * nq + k] = f_att[k]
         out[4 * nq + 3 + k] = skeleton[nf - 1, k]
     if not ok or not qp:
-        return ok, error, 0, 0, False, 0, -3, 0.0, -np.inf, -3, 0.0
+        return ok, error, 0, 0, False, 0, -3, 0.0, -np.inf, -3, 0.0, 0
     lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = escape_rows(
         q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
         extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
@@ -525,8 +528,11 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     if r == 0:
         for i in range(nq):
             v = min(max(qd[i], lo[i]), hi[i])
+            a_i = (v - qd_previous[i]) / h
             out[i] = v
-            out[nq + i] = (v - qd_previous[i]) / h
+            out[nq + i] = a_i
+            qd_state[i] = v
+            qdd_state[i] = a_i
     k = 0
     if closing[0] > 0.0 and c > 0:
         k = closing_rows_into(a[:c], distance, ssm_out[4], closing[1], closing[2], closing[3], closing[4],
@@ -573,4 +579,30 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
                 qd_steered[i] = qd_s[i]
             for j in range(r):
                 slack_steered += slack_s[j]
-    return ok, error, c, n_floor, squeezed, k, how, slack, need, how_steered, slack_steered
+    # the command, where one of these answers is the escape's (``QPEscape._escape`` would return
+    # it: steer_numbers[3] > 0 where the step may take them, [4] the frame's look-ahead is
+    # computed, [5] it found no escape, [6] its inputs are held)
+    final = 0
+    if r > 0 and steer_numbers[3] > 0.0:
+        if how != -1:
+            if c == 0:  # the floor's rows alone
+                final = 1
+            elif slack <= steer_numbers[2]:
+                if not squeezed:
+                    final = 1
+                elif need > 0.0:  # a pincer with nothing to steer along
+                    if steer_numbers[4] > 0.0 and steer_numbers[5] > 0.0:
+                        final = 1
+                elif steer_numbers[4] > 0.0 or steer_numbers[6] > 0.0:  # nothing asks to recede
+                    final = 1
+        if final == 0 and (how_steered == -2 or how_steered >= 0):
+            final = 2
+    if final > 0:
+        for i in range(nq):
+            v = qd_first[i] if final == 1 else qd_steered[i]
+            a_i = (v - qd_previous[i]) / h
+            out[i] = v
+            out[nq + i] = a_i
+            qd_state[i] = v
+            qdd_state[i] = a_i
+    return ok, error, c, n_floor, squeezed, k, how, slack, need, how_steered, slack_steered, final

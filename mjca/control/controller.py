@@ -40,7 +40,7 @@ import numpy as np
 
 from ..distance import skeleton_distance
 from .approach import ApproachEstimate, ApproachEstimator
-from .avoidance import SLACK_TOLERANCE, EscapeQP
+from .avoidance import EscapeQP
 from .command import Command, _check_forces, repulsive_torque
 from .escape import obstacle_damper_points
 from .filters import SavitzkyGolay, joint_limits
@@ -594,8 +594,8 @@ class Controller(QPEscape, ProtectiveStop):
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
             self._steer_on()
         out = np.empty(self._out_size)
-        (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered,
-         slack_steered) = self._escape_kernels.control_step(
+        (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
+         final) = self._escape_kernels.control_step(
             self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
             self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row, sg_buffer,
             sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector, self._damper_points,
@@ -612,20 +612,14 @@ class Controller(QPEscape, ProtectiveStop):
             fast = self._fast_escape
             if fast and (n_obstacle or n_floor):
                 self._escape_step(t, q, h)
-            if how == -3:  # no row: the kernel's clip(qd, lo, hi) and its qdd
+            if final == 1:  # the kernel's first solve is the escape's answer (``QPEscape._escape``
+                # would return it: the floor's rows alone, or every damper met, no pincer to
+                # steer out of, no speed cap); the kernel wrote the command
+                dampers = n_obstacle or n_floor
+            elif final == 2:  # its steered solve (in a pincer, along the frame's look-ahead escape)
+                dampers, slack = n_obstacle, slack_steered
+            elif how == -3:  # no row: the kernel's clip(qd, lo, hi) and its qdd
                 slack = 0.0
-            elif fast and how != -1 and (n_obstacle == 0 or not (slack > SLACK_TOLERANCE or self._speed_cap_on
-                                                          or squeezed and not self._pincer_idle(need))):
-                # the kernel's first solve is the escape (``QPEscape._escape`` would return it:
-                # the floor's rows alone, or every damper met, no pincer to steer out of, no
-                # speed cap)
-                qd, dampers = self._qd_first.copy(), n_obstacle or n_floor
-                qdd = (qd - qd_previous) / h
-            elif fast and (how_steered == -2 or how_steered >= 0):
-                # the kernel's steered solve (in a pincer, along the frame's look-ahead escape) is
-                # the escape, as ``QPEscape._escape``'s
-                qd, dampers, slack = self._qd_steered.copy(), n_obstacle, slack_steered
-                qdd = (qd - qd_previous) / h
             else:
                 with np.errstate(all="ignore"):
                     escape = self._escape(t, q, h, skeleton, jacobians, qd, qd_previous, n_obstacle, n_floor,
@@ -638,8 +632,8 @@ class Controller(QPEscape, ProtectiveStop):
                     return self._stop(t, q, escape)
                 qd, dampers, slack = escape
                 qdd = (qd - qd_previous) / h
-            self._qd[:] = qd
-            self._qdd[:] = qdd
+                self._qd[:] = qd
+                self._qdd[:] = qdd
         elif below and not (monitor.held and self._opens(qd, robot_speed)):
             # the forces law, below S_p, and its command does not open the separation: the
             # protective stop (from the last command; this one is dropped)

@@ -59,7 +59,9 @@ class QPEscape:
         self._no_qp_numbers = np.zeros(5)
         # the frame's look-ahead escape for the step kernel's steered solve (``_lookahead_direction``)
         self._steer = np.zeros(nq)
-        self._steer_numbers = np.array([0.0, 0.0, SLACK_TOLERANCE])  # on, point speed, tolerance
+        # on, point speed, tolerance; the step may take the kernel's answers, the frame's
+        # look-ahead computed, found none, its inputs held (``_steer_on``)
+        self._steer_numbers = np.array([0.0, 0.0, SLACK_TOLERANCE, 0.0, 0.0, 0.0, 0.0])
         self._qd_steered = np.zeros(nq)
         floor = p.floor_height is not None
         # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
@@ -265,17 +267,6 @@ class QPEscape:
             rows[own] = cone_rows(points[j], segments[j], skeleton, jacobians, theta[j])
         return rows
 
-    def _pincer_idle(self, need: float) -> bool:
-        """In a pincer (``squeezed``), whether ``_escape``'s look-ahead would neither steer this
-        step nor note anything: no damper asks the arm to recede (``need``, the rows' largest
-        b, <= 0) and this frame's look-ahead is already computed or its inputs held
-        (``_lookahead_direction``), or one does and the frame's look-ahead found no escape."""
-        stamp = self._frame_stamp
-        if need > 0.0:  # steered unless the frame's look-ahead found no escape
-            return self._lookahead[0] == stamp and self._lookahead[1] is None
-        pending = self._lookahead_pending
-        return self._lookahead[0] == stamp or (pending is not None and pending[0] == stamp)
-
     def _lookahead_points(self, n_obstacle: int):
         """(points, segments, active) of the look-ahead: the damper points (the payloads' after
         them, as the step's rows) and the indices of this step's n_obstacle active dampers."""
@@ -337,9 +328,19 @@ class QPEscape:
             self._steer_numbers[1] = float(np.linalg.norm(jacobian @ direction))
         return direction
 
-    def _steer_on(self) -> bool:
-        """Whether this frame's look-ahead found an escape (the step kernel steers with it)."""
+    def _steer_on(self) -> None:
+        """The step kernel's flags (``_steer_numbers``): whether this frame's look-ahead found an
+        escape (the kernel steers with it), and ``_escape``'s conditions for taking the kernel's
+        answers (``_escape_kernels.control_step``'s final): no speed cap (``_within_separation``
+        returns the answer as it is), the frame's look-ahead computed, found none, its inputs
+        held (``_lookahead_direction``: a pincer step that would neither steer nor note one)."""
         stamp, direction = self._lookahead
-        on = stamp == self._frame_stamp and direction is not None and not self._speed_cap_on and self._fast_escape
-        self._steer_numbers[0] = 1.0 if on else 0.0
-        return on
+        decided = stamp == self._frame_stamp
+        take = self._fast_escape and not self._speed_cap_on
+        pending = self._lookahead_pending
+        numbers = self._steer_numbers
+        numbers[0] = 1.0 if take and decided and direction is not None else 0.0
+        numbers[3] = 1.0 if take else 0.0
+        numbers[4] = 1.0 if decided else 0.0
+        numbers[5] = 1.0 if direction is None else 0.0
+        numbers[6] = 1.0 if pending is not None and pending[0] == self._frame_stamp else 0.0
