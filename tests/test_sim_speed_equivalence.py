@@ -216,22 +216,78 @@ def test_an_obstacle_that_stayed_is_rendered_from_its_kept_arrays(both):
     assert not np.array_equal(renderer.render(moved)[0], first[0])
 
 
-def test_a_parts_box_bounds_its_signed_distance_from_below(both):
-    """GroundTruth's box bound: the signed distance to a part's axis-aligned box (link frame)
-    is never above the mesh's own (Open3D's, five-ray sign), outside, between and inside."""
+def test_a_parts_bounds_hold_its_signed_distance_between_them(both):
+    """GroundTruth's bounds of a part's signed distance (Open3D's, five-ray sign), outside,
+    between and inside: its planes' (convex hull and box, ``_sim_kernels.probe_bounds``) never
+    above; the exact distance to its triangles (``pair_distances``) Open3D's magnitude to
+    1e-6 m (GroundTruth allows 1e-5); a brute-force check of the planes against qhull's."""
+    from scipy.spatial import ConvexHull
+
     from mjca.selffilter import signed_distance
+    from mjca.sim import _sim_kernels as K
     from mjca.sim.truth import GroundTruth
 
     loop = ClosedLoop(both[0])
     truth = GroundTruth(loop.robot, both[0].obstacles, loop.q0)
+    part_scene_faces = [m.faces for ms in loop.robot.collision_meshes.values() for m in ms]
+    raised = np.zeros(2, dtype=int)  # the box's planes over the sphere's, the hull's over the box's
     rng = np.random.default_rng(4)
     inside = 0
+    rotation = np.ascontiguousarray(np.linalg.qr(rng.normal(size=(3, 3)))[0])  # a pose of the part
+    translation = rng.normal(size=3)
     for k, part in enumerate(truth._parts):
-        c, h = truth._part_box_centers[k], truth._part_box_halves[k]
-        p = c + rng.uniform(-1.5, 1.5, (400, 3)) * h
-        q = np.abs(p - c) - h
-        box = np.sqrt((np.maximum(q, 0.0) ** 2).sum(axis=1)) + np.minimum(q.max(axis=1), 0.0)
-        mesh = signed_distance(part.scene, p, nthreads=1, recheck_below=-1.0)  # every point's sign voted
-        assert (box - 1e-6 <= mesh).all()
+        v = truth._part_vertices[k]
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        p_link = c + rng.uniform(-1.5, 1.5, (400, 3)) * np.maximum(h, 0.01)
+        p_base = np.ascontiguousarray(p_link @ rotation.T + translation)
+        mesh = signed_distance(part.scene, p_link, nthreads=1, recheck_below=-1.0)  # every point's sign voted
+        bounds = np.empty((1, len(p_base)))
+        lo_k, hi_k = truth._plane_starts[k], truth._plane_starts[k + 1]
+        args = (p_base, rotation[None], translation[None], (rotation @ part.center_link + translation)[None],
+                np.array([part.radius]), np.array([-np.inf]), truth._plane_normals[lo_k:hi_k], truth._plane_offsets[lo_k:hi_k],
+                np.array([0, hi_k - lo_k]), 0.0, 1e-6)
+        K.probe_bounds(*args, 0.0, -1, bounds)
+        sphere = bounds.copy()
+        K.probe_bounds(*args, 0.5, 6, bounds)  # the box's planes, the pairs under 0.5 m
+        box = bounds.copy()
+        K.probe_bounds(*args, np.inf, 0, bounds)  # all the planes, every pair
+        assert (sphere <= box).all() and (box <= bounds).all() and (bounds[0] <= mesh).all()
+        raised += [int((box > sphere).sum()), int((bounds > box).sum())]
+        assert (bounds[0] <= mesh).all()
+        hull = ConvexHull(v).equations  # qhull's planes, brute force: the kernel's bound is theirs
+        plane = (p_link @ hull[:, :3].T + hull[:, 3]).max(axis=1) - 1e-6
+        np.testing.assert_allclose(np.maximum(bounds[0], plane), bounds[0], rtol=0, atol=1e-9)
+        exact = np.empty(len(p_base))  # the exact distance to the triangles: Open3D's magnitude
+        K.pair_distances(p_base, rotation[None], translation[None], v, np.array([0, len(v)]),
+                         np.asarray(part_scene_faces[k], dtype=np.int64), np.array([0, len(part_scene_faces[k])]),
+                         np.zeros(len(p_base), dtype=np.int64), np.arange(len(p_base)), exact)
+        np.testing.assert_allclose(np.abs(mesh), exact, rtol=0, atol=1e-6)
+        outside = bounds[0] > 0  # outside the hull: the signed distance is the distance
+        np.testing.assert_allclose(mesh[outside], exact[outside], rtol=0, atol=1e-6)
+        assert outside.sum() > 100
         inside += int((mesh < 0).sum())
+        assert (bounds[0] > mesh - 0.01).mean() > 0.5  # tight: mostly within 1 cm of the truth
     assert inside > 100  # points inside the meshes were checked too
+    assert (raised > 1000).all()
+
+
+def test_ground_truth_step_after_step_near_a_board_is_the_references(both):
+    """Consecutive control steps with a board sliding past the arm and a sphere beside it: each
+    mesh clearance starts from the pair of the step before (``GroundTruth._argmin``), and is
+    the reference's to 1e-9 m."""
+    scenario = Scenario.from_dict({**BUSY, "obstacles": [
+        {"shape": "box", "size": [0.4, 0.04, 0.4], "path": [[0.0, 0.1, -0.45, 0.6], [0.3, 0.1, -0.2, 0.6]]},
+        {"shape": "sphere", "radius": 0.04, "path": [[0.0, 0.2, 0.3, 0.5], [0.3, 0.2, 0.12, 0.6]]}]})
+    fast = ClosedLoop(scenario)
+    ref = ClosedLoop(scenario, fast.robot, reference=True)
+    checked = 0
+    for i in range(0, 150, 15):
+        t = i * fast.dt
+        q = fast.q0 + 0.2 * np.sin(np.arange(7) + 4.0 * t)
+        a, b = ref.truth(q, t), fast.truth(q, t)
+        assert (a[2] is None) == (b[2] is None) and a[1] == b[1]
+        if a[2] is not None:
+            assert abs(a[2] - b[2]) <= 1e-9, (t, a[2], b[2])
+            checked += 1
+    assert checked > 6 and set(fast._truth._argmin) == {0, 1}

@@ -221,3 +221,168 @@ def envelope_clearances(skeleton, radii, shapes, centers, halves, radius, box_ha
             if d < best:
                 best = d
         out[o] = best
+
+
+# --------------------------------------------------------------------------- mesh clearance bounds
+
+
+@njit(**_JIT_HELD)
+def probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, cutoff, planes, out):
+    """out (K, P): lower bounds (m) of each part's signed distance at each probe, less ``radius``.
+
+    ``planes`` < 0: the parts' bounding spheres' bounds, |p - c| - r (inf for every probe of
+    a part whose ``part_lower``, a bound of them all, exceeds ``cutoff``). Otherwise the bounds in
+    ``out`` not above ``cutoff`` are raised to their part's planes' (max over its bounding
+    planes of n.p + o, less ``margin``: the planes of a convex set holding the mesh, whose
+    signed distance is never above the mesh's), the first ``planes`` of each part's (0: all);
+    the planes stop as soon as one puts the bound above ``cutoff``.
+
+    Args:
+        probes: (P, 3) base frame, m. rotations, translations: (K, 3, 3), (K, 3) the parts'
+            link poses in the base frame. centers: (K, 3) the parts' bounding-sphere centres,
+            base frame. part_radii: (K,) m. part_lower: (K,) m. normals, offsets: (M, 3) unit outward normals and
+            (M,) offsets of the planes, link frames, one part's after another's from
+            ``plane_starts`` (K + 1,). radius: the obstacle's, m. margin, cutoff: m.
+    """
+    for k in range(rotations.shape[0]):
+        lo, hi = plane_starts[k], plane_starts[k + 1]
+        if planes > 0:
+            hi = min(hi, lo + planes)
+        if planes < 0 and part_lower[k] > cutoff:
+            for j in range(probes.shape[0]):
+                out[k, j] = np.inf
+            continue
+        if planes < 0:
+            cx, cy, cz = centers[k, 0], centers[k, 1], centers[k, 2]
+            r = part_radii[k] + radius
+            for j in range(probes.shape[0]):
+                x, y, z = probes[j, 0] - cx, probes[j, 1] - cy, probes[j, 2] - cz
+                out[k, j] = math.sqrt(x * x + y * y + z * z) - r
+            continue
+        limit = cutoff + radius + margin  # a plane value above it puts the bound above cutoff
+        for j in range(probes.shape[0]):
+            if not out[k, j] <= cutoff:
+                continue
+            x = probes[j, 0] - translations[k, 0]
+            y = probes[j, 1] - translations[k, 1]
+            z = probes[j, 2] - translations[k, 2]
+            px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+            py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+            pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+            plane = -np.inf
+            for m in range(lo, hi):
+                d = normals[m, 0] * px + normals[m, 1] * py + normals[m, 2] * pz + offsets[m]
+                if d > plane:
+                    plane = d
+                    if plane > limit:
+                        break
+            plane -= radius + margin
+            if plane > out[k, j]:
+                out[k, j] = plane
+
+
+@njit(**_JIT_HELD)
+def _point_triangle_sq(px, py, pz, vertices, a, b, c):
+    """Squared distance from p to triangle (a, b, c) of ``vertices`` (Ericson 5.1.5), m^2."""
+    ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
+    abx, aby, abz = vertices[b, 0] - ax, vertices[b, 1] - ay, vertices[b, 2] - az
+    acx, acy, acz = vertices[c, 0] - ax, vertices[c, 1] - ay, vertices[c, 2] - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = _dot(abx, aby, abz, apx, apy, apz)
+    d2 = _dot(acx, acy, acz, apx, apy, apz)
+    if d1 <= 0.0 and d2 <= 0.0:
+        qx, qy, qz = ax, ay, az
+    else:
+        bpx, bpy, bpz = px - vertices[b, 0], py - vertices[b, 1], pz - vertices[b, 2]
+        d3 = _dot(abx, aby, abz, bpx, bpy, bpz)
+        d4 = _dot(acx, acy, acz, bpx, bpy, bpz)
+        cpx, cpy, cpz = px - vertices[c, 0], py - vertices[c, 1], pz - vertices[c, 2]
+        d5 = _dot(abx, aby, abz, cpx, cpy, cpz)
+        d6 = _dot(acx, acy, acz, cpx, cpy, cpz)
+        vc = d1 * d4 - d3 * d2
+        vb = d5 * d2 - d1 * d6
+        va = d3 * d6 - d5 * d4
+        if d3 >= 0.0 and d4 <= d3:
+            qx, qy, qz = vertices[b, 0], vertices[b, 1], vertices[b, 2]
+        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+            s = d1 / (d1 - d3)
+            qx, qy, qz = ax + s * abx, ay + s * aby, az + s * abz
+        elif d6 >= 0.0 and d5 <= d6:
+            qx, qy, qz = vertices[c, 0], vertices[c, 1], vertices[c, 2]
+        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+            s = d2 / (d2 - d6)
+            qx, qy, qz = ax + s * acx, ay + s * acy, az + s * acz
+        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+            s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+            bcx, bcy, bcz = vertices[c, 0] - vertices[b, 0], vertices[c, 1] - vertices[b, 1], vertices[c, 2] - vertices[b, 2]
+            qx, qy, qz = vertices[b, 0] + s * bcx, vertices[b, 1] + s * bcy, vertices[b, 2] + s * bcz
+        else:
+            denom = 1.0 / (va + vb + vc)
+            v = vb * denom
+            w = vc * denom
+            qx, qy, qz = ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w
+    dx, dy, dz = px - qx, py - qy, pz - qz
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(**_JIT_HELD)
+def refine_bounds(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, order, radius,
+                  tolerance, upper, bounds):
+    """Raise the bounds of the (part, probe) pairs ``order`` (flat indices into ``bounds``, by
+    ascending bound) that could hold the minimum to the exact distance to the part's triangles
+    less ``tolerance``, where the probe lies outside the part's hull (bound > -radius: the
+    mesh's signed distance is then that distance, to the queries' rounding); returns the
+    least upper bound of the minimum found (each exact distance plus ``tolerance``, or
+    ``upper``), m. The pairs are visited until one's bound exceeds it.
+
+    Args:
+        vertices: (V, 3) the parts' vertices, link frames, one part's after another's from
+            ``vertex_starts``. faces: (F, 3) their triangles, indices within the part, from
+            ``face_starts``. radius: the obstacle's, m. bounds: (K, P), as ``probe_bounds``.
+    """
+    n_probes = bounds.shape[1]
+    for i in range(order.shape[0]):
+        k, j = order[i] // n_probes, order[i] % n_probes
+        bound = bounds[k, j]
+        if bound > upper:
+            break
+        x = probes[j, 0] - translations[k, 0]
+        y = probes[j, 1] - translations[k, 1]
+        z = probes[j, 2] - translations[k, 2]
+        px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+        py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+        pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+        v0 = vertex_starts[k]
+        part = vertices[v0:vertex_starts[k + 1]]
+        best = np.inf
+        for f in range(face_starts[k], face_starts[k + 1]):
+            d = _point_triangle_sq(px, py, pz, part, faces[f, 0], faces[f, 1], faces[f, 2])
+            if d < best:
+                best = d
+        exact = math.sqrt(best) - radius
+        upper = min(upper, exact + tolerance)
+        if bound > -radius and exact - tolerance > bound:
+            bounds[k, j] = exact - tolerance
+    return upper
+
+
+@njit(**_JIT_HELD)
+def pair_distances(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, ks, js, out):
+    """out[i]: the exact distance (m) from probe js[i] (base frame) to part ks[i]'s triangles
+    (``refine_bounds``' arrays), float64."""
+    for i in range(ks.shape[0]):
+        k, j = ks[i], js[i]
+        x = probes[j, 0] - translations[k, 0]
+        y = probes[j, 1] - translations[k, 1]
+        z = probes[j, 2] - translations[k, 2]
+        px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+        py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+        pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+        part = vertices[vertex_starts[k]:vertex_starts[k + 1]]
+        best = np.inf
+        for f in range(face_starts[k], face_starts[k + 1]):
+            d = _point_triangle_sq(px, py, pz, part, faces[f, 0], faces[f, 1], faces[f, 2])
+            if d < best:
+                best = d
+        out[i] = math.sqrt(best)

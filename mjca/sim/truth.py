@@ -248,8 +248,36 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
 
 #: Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 MESH_CHECK_DISTANCE = 0.25
-#: Margin (m) of GroundTruth's box bounds against the rounding of Open3D's float32 distances.
+#: Margin (m) of GroundTruth's plane bounds against the rounding of Open3D's float32 distances.
 _BOUND_MARGIN = 1e-6
+#: Margin (m) of GroundTruth's upper bounds (a vertex's distance) against the same rounding.
+_UPPER_MARGIN = 1e-5
+#: GroundTruth's exact (float64) distances to a part's triangles are held within this of
+#: Open3D's float32 ones (m): lower and upper bounds of the queries' values.
+_EXACT_TOLERANCE = 1e-5
+
+
+def _bounding_planes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((M, 3) unit normals, (M,) offsets): planes n.p + o = 0 with every vertex on their inner
+    side (n.v + o <= 0: the offsets taken from the vertices themselves, so qhull's rounding
+    cannot cut a vertex off), the faces of the vertices' convex hull and of their axis-aligned
+    box, coplanar facets once. The max over them of n.p + o is a lower bound of the signed
+    distance at p of any closed surface through those vertices (the convex hull's own, inside
+    it; the distance to one of its planes, outside), m."""
+    from scipy.spatial import ConvexHull
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    normals = [np.vstack([np.eye(3), -np.eye(3)])]
+    try:
+        normals.append(ConvexHull(vertices).equations[:, :3])
+    except Exception:  # noqa: BLE001 -- a flat or degenerate part: its box alone
+        pass
+    normals = np.vstack(normals)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    _, first = np.unique(np.round(normals, 9), axis=0, return_index=True)
+    normals = np.ascontiguousarray(normals[np.sort(first)])
+    offsets = -(vertices @ normals.T).max(axis=0)
+    return normals, np.ascontiguousarray(offsets)
 
 
 class GroundTruth:
@@ -309,13 +337,22 @@ class GroundTruth:
         meshes = [np.asarray(m.vertices, dtype=np.float64) for ms in robot.collision_meshes.values() for m in ms]
         if len(meshes) != len(self._parts):
             raise RuntimeError("the envelope parts are not the robot's collision meshes")
-        self._part_box_centers = np.array([0.5 * (v.min(axis=0) + v.max(axis=0)) for v in meshes]).reshape(-1, 3)
-        self._part_box_halves = np.array([0.5 * (v.max(axis=0) - v.min(axis=0)) for v in meshes]).reshape(-1, 3)
+        self._part_vertices = [np.ascontiguousarray(v) for v in meshes]
+        faces = [np.asarray(m.faces, dtype=np.int64) for ms in robot.collision_meshes.values() for m in ms]
+        self._vertices = np.ascontiguousarray(np.vstack(meshes) if meshes else np.zeros((0, 3)))
+        self._vertex_starts = np.cumsum([0] + [len(v) for v in meshes]).astype(np.int64)
+        self._faces = np.ascontiguousarray(np.vstack(faces) if faces else np.zeros((0, 3), dtype=np.int64))
+        self._face_starts = np.cumsum([0] + [len(f) for f in faces]).astype(np.int64)
+        planes = [_bounding_planes(v) for v in meshes]
+        self._plane_normals = np.ascontiguousarray(np.vstack([n for n, _ in planes]) if planes else np.zeros((0, 3)))
+        self._plane_offsets = np.ascontiguousarray(np.concatenate([o for _, o in planes]) if planes else np.zeros(0))
+        self._plane_starts = np.cumsum([0] + [len(o) for _, o in planes]).astype(np.int64)
         self._centers = np.zeros((n, 3))
         self._moving = np.zeros(n)
         self._static = np.zeros(n)
         self._ahead = np.zeros(n)
         self._last = None  # (q, t, capsule clearances) of the last clearance call
+        self._argmin: dict[int, tuple[int, int]] = {}  # obstacle: its last mesh clearance's (part, probe)
         self._payloads0 = robot.posed_payloads(q0)  # None without payloads
 
     def envelope(self, skeleton: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -389,40 +426,67 @@ class GroundTruth:
 
     def _mesh_clearance(self, i: int, t: float, q: np.ndarray, poses: np.ndarray) -> float:
         """``mesh_clearance`` of obstacle i: the minimum over the envelope parts and the probes
-        of the signed distance minus the radius, as there, with fewer queries. A probe's
-        distance to a part's bounding sphere bounds its signed distance from below, so a
-        (part, probe) pair whose bound exceeds a value already found cannot be the minimum:
-        the nearest pair is queried first, then only the pairs that could still be lower.
-        ``poses``: (L, 4, 4) T_base_link of the parts' links (sorted by name) at q."""
+        of the signed distance minus the radius, as there, with fewer queries. Each (part,
+        probe) pair has a lower bound of its signed distance (``_sim_kernels.probe_bounds``:
+        the part's bounding sphere, and the planes of its convex hull and box, less a margin
+        for the float32 queries' rounding) and a pair whose bound exceeds a value already
+        found cannot be the minimum: the pair of least bound is queried first, then, part by
+        part, only the pairs that could still be lower. The bounds are made tight only for
+        the pairs under an upper bound of the minimum (the nearest vertex of the part whose
+        bounding sphere is nearest). ``poses``: (L, 4, 4) T_base_link of the parts' links
+        (sorted by name) at q."""
+        K = self._K
         obstacle = self.obstacles[i]
         probes, radius = _probes(obstacle, t, 41, self._grids.get(i))
+        probes = np.ascontiguousarray(probes, dtype=np.float64)
         parts = self._parts
         part_poses = poses[self._part_link]
         rotations = np.ascontiguousarray(part_poses[:, :3, :3])
         translations = np.ascontiguousarray(part_poses[:, :3, 3])
-        centers = np.einsum("pij,pj->pi", rotations, self._part_centers) + translations
-        # (parts, probes) lower bounds of signed distance - radius
-        bounds = np.sqrt(((probes[None, :, :] - centers[:, None, :]) ** 2).sum(axis=2))
-        bounds -= (self._part_radii + radius)[:, None]
+        centers = np.ascontiguousarray(np.einsum("pij,pj->pi", rotations, self._part_centers) + translations)
+        mesh_args = (self._vertices, self._vertex_starts, self._faces, self._face_starts)
+        exact = np.empty(1)
+
+        def upper_at(k: int, j: int) -> float:
+            """An upper bound of the minimum: the pair's exact distance to the triangles, less
+            the radius, plus the queries' rounding."""
+            K.pair_distances(probes, rotations, translations, *mesh_args, np.array([k]), np.array([j]), exact)
+            return float(exact[0]) - radius + _EXACT_TOLERANCE
+
+        n_parts, n_probes = len(parts), probes.shape[0]
+        last = self._argmin.get(i)  # the pair of the minimum last time: near it still
+        upper = upper_at(*last) if last is not None and last[1] < n_probes else np.inf
+        part_lower = np.full(n_parts, -np.inf)
+        if obstacle.shape == "box":  # every probe is on the box: no nearer a centre outside it than the box
+            outside = point_box_distance(centers, obstacle.center(t), obstacle.size)
+            part_lower = np.where(outside > 0, outside, -np.inf) - self._part_radii
+        bounds = np.empty((n_parts, n_probes))
+        args = (probes, rotations, translations, centers, self._part_radii, part_lower, self._plane_normals,
+                self._plane_offsets, self._plane_starts, float(radius), _BOUND_MARGIN)
+        K.probe_bounds(*args, upper, -1, bounds)  # the bounding spheres'
         k0, j0 = np.unravel_index(int(np.argmin(bounds)), bounds.shape)
+        upper = min(upper, upper_at(k0, j0))
+        K.probe_bounds(*args, upper, 6, bounds)  # the boxes' planes (6)
+        K.probe_bounds(*args, upper, 0, bounds)  # the hulls'
+        flat = bounds.reshape(-1)
+        order = np.flatnonzero(flat <= upper)
+        order = order[np.argsort(flat[order], kind="stable")]
+        # the exact distances to the triangles, pair by pair, while they could be the minimum
+        upper = K.refine_bounds(probes, rotations, translations, *mesh_args, order, float(radius), _EXACT_TOLERANCE,
+                                upper, bounds)
 
         def query(k: int, rows: np.ndarray) -> float:
             p_link = (probes[rows] - translations[k]) @ rotations[k]
             return float(signed_distance(parts[k].scene, p_link, nthreads=1).min()) - radius
 
+        k0, j0 = np.unravel_index(int(np.argmin(bounds)), bounds.shape)
+        self._argmin[i] = (int(k0), int(j0))
         best = query(k0, np.array([j0]))
         bounds[k0, j0] = np.inf  # queried
+        bounds[bounds > upper] = np.inf  # the minimum is not above upper: these cannot be it
         near = np.flatnonzero((bounds <= best).any(axis=1))
         for k in near[np.argsort(bounds[near].min(axis=1), kind="stable")]:
             rows = np.flatnonzero(bounds[k] <= best)
-            if rows.size > 1:
-                # a tighter bound, the signed distance to the part's box in its link frame (the
-                # mesh lies in it: inside the mesh too it is never above the mesh's signed
-                # distance), less a margin for the float32 queries' rounding
-                p_link = (probes[rows] - translations[k]) @ rotations[k]
-                outside = np.abs(p_link - self._part_box_centers[k]) - self._part_box_halves[k]
-                box = np.sqrt((np.maximum(outside, 0.0) ** 2).sum(axis=1)) + np.minimum(outside.max(axis=1), 0.0)
-                rows = rows[box - radius - _BOUND_MARGIN <= best]
             if rows.size:
                 best = min(best, query(k, rows))
         if obstacle.shape == "box" and best > 0:
