@@ -386,3 +386,80 @@ def pair_distances(probes, rotations, translations, vertices, vertex_starts, fac
             if d < best:
                 best = d
         out[i] = math.sqrt(best)
+
+
+@njit(**_JIT_HELD)
+def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals, offsets, plane_starts, vertices,
+                    vertex_starts, faces, face_starts, radius, box_center, box_half, margin, tolerance, last_k,
+                    last_j, bounds):
+    """The (part, probe) pairs that can hold the minimum of the parts' signed distances at the
+    probes less ``radius`` (``truth.GroundTruth._mesh_clearance``): ``bounds`` (K, P) their
+    lower bounds, inf for the pairs that cannot; returns (an upper bound of the minimum, the
+    part and probe of the least bound), m.
+
+    The upper bound: the exact distance to the triangles (``pair_distances``) plus
+    ``tolerance`` of the pair (last_k, last_j) (the last minimum's; last_k < 0: none) and of
+    the pair nearest by bounding sphere. The lower bounds, each as far as needed: the bounding
+    spheres' (a box obstacle's probes lie on the box: a part whose bounding sphere is farther
+    from the box than the upper bound has none), the 6 box planes', the hull's
+    (``probe_bounds``), then, by ascending bound while one is under the upper bound, the exact
+    distance to the triangles less ``tolerance`` outside the hull.
+
+    Args:
+        probes: (P, 3) base frame, m. poses: (L, 4, 4) T_base_link of the parts' links.
+        part_link: (K,) each part's row in ``poses``. part_centers: (K, 3) bounding-sphere
+            centres, link frames. part_radii: (K,) m. normals, offsets, plane_starts: as
+            ``probe_bounds``. vertices, vertex_starts, faces, face_starts: as
+            ``refine_bounds``. box_center, box_half: (3,) the box obstacle's (box_half[0] < 0:
+            not a box). margin: of the plane bounds, m.
+    """
+    n_parts, n_probes = part_link.shape[0], probes.shape[0]
+    rotations = np.empty((n_parts, 3, 3))
+    translations = np.empty((n_parts, 3))
+    centers = np.empty((n_parts, 3))
+    part_lower = np.full(n_parts, -np.inf)
+    for k in range(n_parts):
+        T = poses[part_link[k]]
+        for a in range(3):
+            translations[k, a] = T[a, 3]
+            for b in range(3):
+                rotations[k, a, b] = T[a, b]
+        for a in range(3):
+            centers[k, a] = (T[a, 0] * part_centers[k, 0] + T[a, 1] * part_centers[k, 1]
+                             + T[a, 2] * part_centers[k, 2]) + T[a, 3]
+        if box_half[0] >= 0:
+            outside = _point_box(centers[k, 0], centers[k, 1], centers[k, 2], box_center, box_half)
+            if outside > 0:
+                part_lower[k] = outside - part_radii[k] - margin
+    ks = np.empty(1, dtype=np.int64)
+    js = np.empty(1, dtype=np.int64)
+    exact = np.empty(1)
+    upper = np.inf
+    if last_k >= 0 and last_k < n_parts and last_j < n_probes:
+        ks[0], js[0] = last_k, last_j
+        pair_distances(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, ks, js, exact)
+        upper = exact[0] - radius + tolerance
+    probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, upper, -1, bounds)
+    flat = bounds.reshape(-1)
+    for i in range(flat.shape[0]):
+        flat[i] -= margin  # the sphere's radius is float64's, the queries' mesh float32's
+    i0 = np.argmin(flat)
+    ks[0], js[0] = i0 // n_probes, i0 % n_probes
+    pair_distances(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, ks, js, exact)
+    upper = min(upper, exact[0] - radius + tolerance)
+    probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, upper, 6, bounds)
+    probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, upper, 0, bounds)
+    order = np.flatnonzero(flat <= upper)
+    order = order[np.argsort(flat[order], kind="mergesort")]
+    upper = refine_bounds(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, order,
+                          radius, tolerance, upper, bounds)
+    best, i0 = np.inf, 0
+    for i in range(flat.shape[0]):
+        if flat[i] > upper:
+            flat[i] = np.inf
+        elif flat[i] < best:
+            best, i0 = flat[i], i
+    return upper, i0 // n_probes, i0 % n_probes

@@ -250,8 +250,7 @@ def mesh_clearance(obstacle: ObstacleSpec, t: float, robot: Robot, q: np.ndarray
 MESH_CHECK_DISTANCE = 0.25
 #: Margin (m) of GroundTruth's plane bounds against the rounding of Open3D's float32 distances.
 _BOUND_MARGIN = 1e-6
-#: Margin (m) of GroundTruth's upper bounds (a vertex's distance) against the same rounding.
-_UPPER_MARGIN = 1e-5
+_NO_BOX = np.full(3, -1.0)
 #: GroundTruth's exact (float64) distances to a part's triangles are held within this of
 #: Open3D's float32 ones (m): lower and upper bounds of the queries' values.
 _EXACT_TOLERANCE = 1e-5
@@ -427,63 +426,37 @@ class GroundTruth:
     def _mesh_clearance(self, i: int, t: float, q: np.ndarray, poses: np.ndarray) -> float:
         """``mesh_clearance`` of obstacle i: the minimum over the envelope parts and the probes
         of the signed distance minus the radius, as there, with fewer queries. Each (part,
-        probe) pair has a lower bound of its signed distance (``_sim_kernels.probe_bounds``:
-        the part's bounding sphere, and the planes of its convex hull and box, less a margin
-        for the float32 queries' rounding) and a pair whose bound exceeds a value already
-        found cannot be the minimum: the pair of least bound is queried first, then, part by
-        part, only the pairs that could still be lower. The bounds are made tight only for
-        the pairs under an upper bound of the minimum (the nearest vertex of the part whose
-        bounding sphere is nearest). ``poses``: (L, 4, 4) T_base_link of the parts' links
-        (sorted by name) at q."""
+        probe) pair has a lower bound of its signed distance (``_sim_kernels.mesh_candidates``:
+        the part's bounding sphere, the planes of its box and convex hull, the exact float64
+        distance to its triangles outside the hull; less margins for the float32 queries'
+        rounding), and the minimum an upper bound (that exact distance, plus the margin, at the
+        last step's pair and at the nearest by bounding sphere): a pair whose bound exceeds
+        the upper bound or a value already found cannot be the minimum. The pair of least
+        bound is queried first, then, part by part, only the pairs that could still be lower:
+        mostly one query. ``poses``: (L, 4, 4) T_base_link of the parts' links (sorted by
+        name) at q."""
         K = self._K
         obstacle = self.obstacles[i]
         probes, radius = _probes(obstacle, t, 41, self._grids.get(i))
         probes = np.ascontiguousarray(probes, dtype=np.float64)
         parts = self._parts
+        bounds = np.empty((len(parts), probes.shape[0]))
+        box_center, box_half = (obstacle.center(t), self._box_half[i]) if obstacle.shape == "box" else (_NO_BOX, _NO_BOX)
+        last_k, last_j = self._argmin.get(i, (-1, -1))
+        upper, k0, j0 = K.mesh_candidates(probes, poses, self._part_link, self._part_centers, self._part_radii,
+                                          self._plane_normals, self._plane_offsets, self._plane_starts, self._vertices,
+                                          self._vertex_starts, self._faces, self._face_starts, float(radius),
+                                          box_center, box_half, _BOUND_MARGIN, _EXACT_TOLERANCE, last_k, last_j, bounds)
+        self._argmin[i] = (int(k0), int(j0))
         part_poses = poses[self._part_link]
-        rotations = np.ascontiguousarray(part_poses[:, :3, :3])
-        translations = np.ascontiguousarray(part_poses[:, :3, 3])
-        centers = np.ascontiguousarray(np.einsum("pij,pj->pi", rotations, self._part_centers) + translations)
-        mesh_args = (self._vertices, self._vertex_starts, self._faces, self._face_starts)
-        exact = np.empty(1)
-
-        def upper_at(k: int, j: int) -> float:
-            """An upper bound of the minimum: the pair's exact distance to the triangles, less
-            the radius, plus the queries' rounding."""
-            K.pair_distances(probes, rotations, translations, *mesh_args, np.array([k]), np.array([j]), exact)
-            return float(exact[0]) - radius + _EXACT_TOLERANCE
-
-        n_parts, n_probes = len(parts), probes.shape[0]
-        last = self._argmin.get(i)  # the pair of the minimum last time: near it still
-        upper = upper_at(*last) if last is not None and last[1] < n_probes else np.inf
-        part_lower = np.full(n_parts, -np.inf)
-        if obstacle.shape == "box":  # every probe is on the box: no nearer a centre outside it than the box
-            outside = point_box_distance(centers, obstacle.center(t), obstacle.size)
-            part_lower = np.where(outside > 0, outside, -np.inf) - self._part_radii
-        bounds = np.empty((n_parts, n_probes))
-        args = (probes, rotations, translations, centers, self._part_radii, part_lower, self._plane_normals,
-                self._plane_offsets, self._plane_starts, float(radius), _BOUND_MARGIN)
-        K.probe_bounds(*args, upper, -1, bounds)  # the bounding spheres'
-        k0, j0 = np.unravel_index(int(np.argmin(bounds)), bounds.shape)
-        upper = min(upper, upper_at(k0, j0))
-        K.probe_bounds(*args, upper, 6, bounds)  # the boxes' planes (6)
-        K.probe_bounds(*args, upper, 0, bounds)  # the hulls'
-        flat = bounds.reshape(-1)
-        order = np.flatnonzero(flat <= upper)
-        order = order[np.argsort(flat[order], kind="stable")]
-        # the exact distances to the triangles, pair by pair, while they could be the minimum
-        upper = K.refine_bounds(probes, rotations, translations, *mesh_args, order, float(radius), _EXACT_TOLERANCE,
-                                upper, bounds)
 
         def query(k: int, rows: np.ndarray) -> float:
-            p_link = (probes[rows] - translations[k]) @ rotations[k]
+            T = part_poses[k]
+            p_link = (probes[rows] - T[:3, 3]) @ T[:3, :3]
             return float(signed_distance(parts[k].scene, p_link, nthreads=1).min()) - radius
 
-        k0, j0 = np.unravel_index(int(np.argmin(bounds)), bounds.shape)
-        self._argmin[i] = (int(k0), int(j0))
         best = query(k0, np.array([j0]))
         bounds[k0, j0] = np.inf  # queried
-        bounds[bounds > upper] = np.inf  # the minimum is not above upper: these cannot be it
         near = np.flatnonzero((bounds <= best).any(axis=1))
         for k in near[np.argsort(bounds[near].min(axis=1), kind="stable")]:
             rows = np.flatnonzero(bounds[k] <= best)
@@ -491,6 +464,7 @@ class GroundTruth:
                 best = min(best, query(k, rows))
         if obstacle.shape == "box" and best > 0:
             # a vertex inside the box needs its part's bounding sphere to reach the box
+            centers = np.einsum("pij,pj->pi", part_poses[:, :3, :3], self._part_centers) + part_poses[:, :3, 3]
             reach = point_box_distance(centers, obstacle.center(t), obstacle.size) - self._part_radii <= 0
             if reach.any() and _box_touches_meshes(obstacle, t, self.robot, dict(zip(self._links, poses)), q):
                 return 0.0
