@@ -259,8 +259,8 @@ def test_a_parts_bounds_hold_its_signed_distance_between_them(both):
         plane = (p_link @ hull[:, :3].T + hull[:, 3]).max(axis=1) - 1e-6
         np.testing.assert_allclose(np.maximum(bounds[0], plane), bounds[0], rtol=0, atol=1e-9)
         exact = np.empty(len(p_base))  # the exact distance to the triangles: Open3D's magnitude
-        K.pair_distances(p_base, rotation[None], translation[None], v, np.array([0, len(v)]),
-                         np.asarray(part_scene_faces[k], dtype=np.int64), np.array([0, len(part_scene_faces[k])]),
+        K.pair_distances(p_base, rotation[None], translation[None], np.ascontiguousarray(v[part_scene_faces[k]]),
+                         np.array([0, len(part_scene_faces[k])]),
                          np.zeros(len(p_base), dtype=np.int64), np.arange(len(p_base)), exact)
         np.testing.assert_allclose(np.abs(mesh), exact, rtol=0, atol=1e-6)
         outside = bounds[0] > 0  # outside the hull: the signed distance is the distance

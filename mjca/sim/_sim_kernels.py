@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .._kernels.selffilter import _triangle_distance_sq  # the one point-triangle distance (Ericson 5.1.5)
+
 _JIT = dict(cache=True, nogil=True, fastmath=False, boundscheck=False)
 # The ground truth's kernels take microseconds, at every control step of the main thread: they
 # keep the GIL, since taking it back after each would wait for the frames' thread (simulate's
@@ -283,51 +285,7 @@ def probe_bounds(probes, rotations, translations, centers, part_radii, part_lowe
 
 
 @njit(**_JIT_HELD)
-def _point_triangle_sq(px, py, pz, vertices, a, b, c):
-    """Squared distance from p to triangle (a, b, c) of ``vertices`` (Ericson 5.1.5), m^2."""
-    ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
-    abx, aby, abz = vertices[b, 0] - ax, vertices[b, 1] - ay, vertices[b, 2] - az
-    acx, acy, acz = vertices[c, 0] - ax, vertices[c, 1] - ay, vertices[c, 2] - az
-    apx, apy, apz = px - ax, py - ay, pz - az
-    d1 = _dot(abx, aby, abz, apx, apy, apz)
-    d2 = _dot(acx, acy, acz, apx, apy, apz)
-    if d1 <= 0.0 and d2 <= 0.0:
-        qx, qy, qz = ax, ay, az
-    else:
-        bpx, bpy, bpz = px - vertices[b, 0], py - vertices[b, 1], pz - vertices[b, 2]
-        d3 = _dot(abx, aby, abz, bpx, bpy, bpz)
-        d4 = _dot(acx, acy, acz, bpx, bpy, bpz)
-        cpx, cpy, cpz = px - vertices[c, 0], py - vertices[c, 1], pz - vertices[c, 2]
-        d5 = _dot(abx, aby, abz, cpx, cpy, cpz)
-        d6 = _dot(acx, acy, acz, cpx, cpy, cpz)
-        vc = d1 * d4 - d3 * d2
-        vb = d5 * d2 - d1 * d6
-        va = d3 * d6 - d5 * d4
-        if d3 >= 0.0 and d4 <= d3:
-            qx, qy, qz = vertices[b, 0], vertices[b, 1], vertices[b, 2]
-        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-            s = d1 / (d1 - d3)
-            qx, qy, qz = ax + s * abx, ay + s * aby, az + s * abz
-        elif d6 >= 0.0 and d5 <= d6:
-            qx, qy, qz = vertices[c, 0], vertices[c, 1], vertices[c, 2]
-        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-            s = d2 / (d2 - d6)
-            qx, qy, qz = ax + s * acx, ay + s * acy, az + s * acz
-        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-            s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-            bcx, bcy, bcz = vertices[c, 0] - vertices[b, 0], vertices[c, 1] - vertices[b, 1], vertices[c, 2] - vertices[b, 2]
-            qx, qy, qz = vertices[b, 0] + s * bcx, vertices[b, 1] + s * bcy, vertices[b, 2] + s * bcz
-        else:
-            denom = 1.0 / (va + vb + vc)
-            v = vb * denom
-            w = vc * denom
-            qx, qy, qz = ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w
-    dx, dy, dz = px - qx, py - qy, pz - qz
-    return dx * dx + dy * dy + dz * dz
-
-
-@njit(**_JIT_HELD)
-def refine_bounds(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, order, radius,
+def refine_bounds(probes, rotations, translations, triangles, face_starts, order, radius,
                   tolerance, upper, bounds):
     """Raise the bounds of the (part, probe) pairs ``order`` (flat indices into ``bounds``, by
     ascending bound) that could hold the minimum to the exact distance to the part's triangles
@@ -337,9 +295,8 @@ def refine_bounds(probes, rotations, translations, vertices, vertex_starts, face
     ``upper``), m. The pairs are visited until one's bound exceeds it.
 
     Args:
-        vertices: (V, 3) the parts' vertices, link frames, one part's after another's from
-            ``vertex_starts``. faces: (F, 3) their triangles, indices within the part, from
-            ``face_starts``. radius: the obstacle's, m. bounds: (K, P), as ``probe_bounds``.
+        triangles: (F, 3, 3) the parts' triangles (rows: corners), link frames, one part's
+            after another's from ``face_starts`` (K + 1,). radius: the obstacle's, m. bounds: (K, P), as ``probe_bounds``.
     """
     n_probes = bounds.shape[1]
     for i in range(order.shape[0]):
@@ -353,11 +310,9 @@ def refine_bounds(probes, rotations, translations, vertices, vertex_starts, face
         px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
         py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
         pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
-        v0 = vertex_starts[k]
-        part = vertices[v0:vertex_starts[k + 1]]
         best = np.inf
         for f in range(face_starts[k], face_starts[k + 1]):
-            d = _point_triangle_sq(px, py, pz, part, faces[f, 0], faces[f, 1], faces[f, 2])
+            d = _triangle_distance_sq(px, py, pz, triangles[f])
             if d < best:
                 best = d
         exact = math.sqrt(best) - radius
@@ -368,7 +323,7 @@ def refine_bounds(probes, rotations, translations, vertices, vertex_starts, face
 
 
 @njit(**_JIT_HELD)
-def pair_distances(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, ks, js, out):
+def pair_distances(probes, rotations, translations, triangles, face_starts, ks, js, out):
     """out[i]: the exact distance (m) from probe js[i] (base frame) to part ks[i]'s triangles
     (``refine_bounds``' arrays), float64."""
     for i in range(ks.shape[0]):
@@ -379,18 +334,17 @@ def pair_distances(probes, rotations, translations, vertices, vertex_starts, fac
         px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
         py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
         pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
-        part = vertices[vertex_starts[k]:vertex_starts[k + 1]]
         best = np.inf
         for f in range(face_starts[k], face_starts[k + 1]):
-            d = _point_triangle_sq(px, py, pz, part, faces[f, 0], faces[f, 1], faces[f, 2])
+            d = _triangle_distance_sq(px, py, pz, triangles[f])
             if d < best:
                 best = d
         out[i] = math.sqrt(best)
 
 
 @njit(**_JIT_HELD)
-def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals, offsets, plane_starts, vertices,
-                    vertex_starts, faces, face_starts, radius, box_center, box_half, margin, tolerance, last_k,
+def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals, offsets, plane_starts, triangles,
+                    face_starts, radius, box_center, box_half, margin, tolerance, last_k,
                     last_j, bounds):
     """The (part, probe) pairs that can hold the minimum of the parts' signed distances at the
     probes less ``radius`` (``truth.GroundTruth._mesh_clearance``): ``bounds`` (K, P) their
@@ -409,7 +363,7 @@ def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals,
         probes: (P, 3) base frame, m. poses: (L, 4, 4) T_base_link of the parts' links.
         part_link: (K,) each part's row in ``poses``. part_centers: (K, 3) bounding-sphere
             centres, link frames. part_radii: (K,) m. normals, offsets, plane_starts: as
-            ``probe_bounds``. vertices, vertex_starts, faces, face_starts: as
+            ``probe_bounds``. triangles, face_starts: as
             ``refine_bounds``. box_center, box_half: (3,) the box obstacle's (box_half[0] < 0:
             not a box). margin: of the plane bounds, m.
     """
@@ -437,7 +391,7 @@ def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals,
     upper = np.inf
     if last_k >= 0 and last_k < n_parts and last_j < n_probes:
         ks[0], js[0] = last_k, last_j
-        pair_distances(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, ks, js, exact)
+        pair_distances(probes, rotations, translations, triangles, face_starts, ks, js, exact)
         upper = exact[0] - radius + tolerance
     probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
                  radius, margin, upper, -1, bounds)
@@ -446,7 +400,7 @@ def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals,
         flat[i] -= margin  # the sphere's radius is float64's, the queries' mesh float32's
     i0 = np.argmin(flat)
     ks[0], js[0] = i0 // n_probes, i0 % n_probes
-    pair_distances(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, ks, js, exact)
+    pair_distances(probes, rotations, translations, triangles, face_starts, ks, js, exact)
     upper = min(upper, exact[0] - radius + tolerance)
     probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
                  radius, margin, upper, 6, bounds)
@@ -454,7 +408,7 @@ def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals,
                  radius, margin, upper, 0, bounds)
     order = np.flatnonzero(flat <= upper)
     order = order[np.argsort(flat[order], kind="mergesort")]
-    upper = refine_bounds(probes, rotations, translations, vertices, vertex_starts, faces, face_starts, order,
+    upper = refine_bounds(probes, rotations, translations, triangles, face_starts, order,
                           radius, tolerance, upper, bounds)
     best, i0 = np.inf, 0
     for i in range(flat.shape[0]):

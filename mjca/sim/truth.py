@@ -338,9 +338,8 @@ class GroundTruth:
             raise RuntimeError("the envelope parts are not the robot's collision meshes")
         self._part_vertices = [np.ascontiguousarray(v) for v in meshes]
         faces = [np.asarray(m.faces, dtype=np.int64) for ms in robot.collision_meshes.values() for m in ms]
-        self._vertices = np.ascontiguousarray(np.vstack(meshes) if meshes else np.zeros((0, 3)))
-        self._vertex_starts = np.cumsum([0] + [len(v) for v in meshes]).astype(np.int64)
-        self._faces = np.ascontiguousarray(np.vstack(faces) if faces else np.zeros((0, 3), dtype=np.int64))
+        self._triangles = np.ascontiguousarray(np.vstack([v[f] for v, f in zip(meshes, faces)]) if faces
+                                               else np.zeros((0, 3, 3)))
         self._face_starts = np.cumsum([0] + [len(f) for f in faces]).astype(np.int64)
         planes = [_bounding_planes(v) for v in meshes]
         self._plane_normals = np.ascontiguousarray(np.vstack([n for n, _ in planes]) if planes else np.zeros((0, 3)))
@@ -444,8 +443,8 @@ class GroundTruth:
         box_center, box_half = (obstacle.center(t), self._box_half[i]) if obstacle.shape == "box" else (_NO_BOX, _NO_BOX)
         last_k, last_j = self._argmin.get(i, (-1, -1))
         upper, k0, j0 = K.mesh_candidates(probes, poses, self._part_link, self._part_centers, self._part_radii,
-                                          self._plane_normals, self._plane_offsets, self._plane_starts, self._vertices,
-                                          self._vertex_starts, self._faces, self._face_starts, float(radius),
+                                          self._plane_normals, self._plane_offsets, self._plane_starts, self._triangles,
+                                          self._face_starts, float(radius),
                                           box_center, box_half, _BOUND_MARGIN, _EXACT_TOLERANCE, last_k, last_j, bounds)
         self._argmin[i] = (int(k0), int(j0))
         part_poses = poses[self._part_link]
