@@ -6,6 +6,10 @@
   adds, multiplies, compares and rounds, in the reference's order (IEEE, no fast-math).
 - ``envelope_clearances``: ``truth.envelope_clearance`` of every obstacle, for the moving
   robot and for the robot held at q0, with ``np.interp``'s formula for the obstacles' paths.
+- ``mesh_candidates``: the (part, probe) pairs of ``truth.mesh_clearance`` that can hold its
+  minimum, by lower bounds (bounding spheres, the planes of the parts' boxes and hulls, the
+  exact distance to their triangles) and an upper bound, so that Open3D's signed distance is
+  asked only there (``truth.GroundTruth._mesh_clearance``).
 
 Compiled into an empty cache in a few seconds (once per machine and source version), loaded
 from numba's cache afterwards (see ``mjca._kernels``).
