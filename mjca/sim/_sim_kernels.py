@@ -6,6 +6,10 @@
   adds, multiplies, compares and rounds, in the reference's order (IEEE, no fast-math).
 - ``envelope_clearances``: ``truth.envelope_clearance`` of every obstacle, for the moving
   robot and for the robot held at q0, with ``np.interp``'s formula for the obstacles' paths.
+- ``mesh_candidates``: the (part, probe) pairs of ``truth.mesh_clearance`` that can hold its
+  minimum, by lower bounds (bounding spheres, the planes of the parts' boxes and hulls, the
+  exact distance to their triangles) and an upper bound, so that Open3D's signed distance is
+  asked only there (``truth.GroundTruth._mesh_clearance``).
 
 Compiled into an empty cache in a few seconds (once per machine and source version), loaded
 from numba's cache afterwards (see ``mjca._kernels``).
@@ -17,6 +21,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from .._kernels.selffilter import _triangle_distance_sq  # the one point-triangle distance (Ericson 5.1.5)
 
 _JIT = dict(cache=True, nogil=True, fastmath=False, boundscheck=False)
 # The ground truth's kernels take microseconds, at every control step of the main thread: they
@@ -221,3 +227,197 @@ def envelope_clearances(skeleton, radii, shapes, centers, halves, radius, box_ha
             if d < best:
                 best = d
         out[o] = best
+
+
+# --------------------------------------------------------------------------- mesh clearance bounds
+
+
+@njit(**_JIT_HELD)
+def probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, cutoff, planes, out):
+    """out (K, P): lower bounds (m) of each part's signed distance at each probe, less ``radius``.
+
+    ``planes`` < 0: the parts' bounding spheres' bounds, |p - c| - r (inf for every probe of
+    a part whose ``part_lower``, a bound of them all, exceeds ``cutoff``). Otherwise the bounds in
+    ``out`` not above ``cutoff`` are raised to their part's planes' (max over its bounding
+    planes of n.p + o, less ``margin``: the planes of a convex set holding the mesh, whose
+    signed distance is never above the mesh's), the first ``planes`` of each part's (0: all);
+    the planes stop as soon as one puts the bound above ``cutoff``.
+
+    Args:
+        probes: (P, 3) base frame, m. rotations, translations: (K, 3, 3), (K, 3) the parts'
+            link poses in the base frame. centers: (K, 3) the parts' bounding-sphere centres,
+            base frame. part_radii: (K,) m. part_lower: (K,) m. normals, offsets: (M, 3) unit outward normals and
+            (M,) offsets of the planes, link frames, one part's after another's from
+            ``plane_starts`` (K + 1,). radius: the obstacle's, m. margin, cutoff: m.
+    """
+    for k in range(rotations.shape[0]):
+        lo, hi = plane_starts[k], plane_starts[k + 1]
+        if planes > 0:
+            hi = min(hi, lo + planes)
+        if planes < 0 and part_lower[k] > cutoff:
+            for j in range(probes.shape[0]):
+                out[k, j] = np.inf
+            continue
+        if planes < 0:
+            cx, cy, cz = centers[k, 0], centers[k, 1], centers[k, 2]
+            r = part_radii[k] + radius
+            for j in range(probes.shape[0]):
+                x, y, z = probes[j, 0] - cx, probes[j, 1] - cy, probes[j, 2] - cz
+                out[k, j] = math.sqrt(x * x + y * y + z * z) - r
+            continue
+        limit = cutoff + radius + margin  # a plane value above it puts the bound above cutoff
+        for j in range(probes.shape[0]):
+            if not out[k, j] <= cutoff:
+                continue
+            x = probes[j, 0] - translations[k, 0]
+            y = probes[j, 1] - translations[k, 1]
+            z = probes[j, 2] - translations[k, 2]
+            px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+            py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+            pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+            plane = -np.inf
+            for m in range(lo, hi):
+                d = normals[m, 0] * px + normals[m, 1] * py + normals[m, 2] * pz + offsets[m]
+                if d > plane:
+                    plane = d
+                    if plane > limit:
+                        break
+            plane -= radius + margin
+            if plane > out[k, j]:
+                out[k, j] = plane
+
+
+@njit(**_JIT_HELD)
+def refine_bounds(probes, rotations, translations, triangles, face_starts, order, radius,
+                  tolerance, upper, bounds):
+    """Raise the bounds of the (part, probe) pairs ``order`` (flat indices into ``bounds``, by
+    ascending bound) that could hold the minimum to the exact distance to the part's triangles
+    less ``tolerance``, where the probe lies outside the part's hull (bound > -radius: the
+    mesh's signed distance is then that distance, to the queries' rounding); returns the
+    least upper bound of the minimum found (each exact distance plus ``tolerance``, or
+    ``upper``), m. The pairs are visited until one's bound exceeds it.
+
+    Args:
+        triangles: (F, 3, 3) the parts' triangles (rows: corners), link frames, one part's
+            after another's from ``face_starts`` (K + 1,). radius: the obstacle's, m. bounds: (K, P), as ``probe_bounds``.
+    """
+    n_probes = bounds.shape[1]
+    for i in range(order.shape[0]):
+        k, j = order[i] // n_probes, order[i] % n_probes
+        bound = bounds[k, j]
+        if bound > upper:
+            break
+        x = probes[j, 0] - translations[k, 0]
+        y = probes[j, 1] - translations[k, 1]
+        z = probes[j, 2] - translations[k, 2]
+        px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+        py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+        pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+        best = np.inf
+        for f in range(face_starts[k], face_starts[k + 1]):
+            d = _triangle_distance_sq(px, py, pz, triangles[f])
+            if d < best:
+                best = d
+        exact = math.sqrt(best) - radius
+        upper = min(upper, exact + tolerance)
+        if bound > -radius and exact - tolerance > bound:
+            bounds[k, j] = exact - tolerance
+    return upper
+
+
+@njit(**_JIT_HELD)
+def pair_distances(probes, rotations, translations, triangles, face_starts, ks, js, out):
+    """out[i]: the exact distance (m) from probe js[i] (base frame) to part ks[i]'s triangles
+    (``refine_bounds``' arrays), float64."""
+    for i in range(ks.shape[0]):
+        k, j = ks[i], js[i]
+        x = probes[j, 0] - translations[k, 0]
+        y = probes[j, 1] - translations[k, 1]
+        z = probes[j, 2] - translations[k, 2]
+        px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+        py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+        pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+        best = np.inf
+        for f in range(face_starts[k], face_starts[k + 1]):
+            d = _triangle_distance_sq(px, py, pz, triangles[f])
+            if d < best:
+                best = d
+        out[i] = math.sqrt(best)
+
+
+@njit(**_JIT_HELD)
+def mesh_candidates(probes, poses, part_link, part_centers, part_radii, normals, offsets, plane_starts, triangles,
+                    face_starts, radius, box_center, box_half, margin, tolerance, last_k,
+                    last_j, bounds):
+    """The (part, probe) pairs that can hold the minimum of the parts' signed distances at the
+    probes less ``radius`` (``truth.GroundTruth._mesh_clearance``): ``bounds`` (K, P) their
+    lower bounds, inf for the pairs that cannot; returns (an upper bound of the minimum, the
+    part and probe of the least bound), m.
+
+    The upper bound: the exact distance to the triangles (``pair_distances``) plus
+    ``tolerance`` of the pair (last_k, last_j) (the last minimum's; last_k < 0: none) and of
+    the pair nearest by bounding sphere. The lower bounds, each as far as needed: the bounding
+    spheres' (a box obstacle's probes lie on the box: a part whose bounding sphere is farther
+    from the box than the upper bound has none), the 6 box planes', the hull's
+    (``probe_bounds``), then, by ascending bound while one is under the upper bound, the exact
+    distance to the triangles less ``tolerance`` outside the hull.
+
+    Args:
+        probes: (P, 3) base frame, m. poses: (L, 4, 4) T_base_link of the parts' links.
+        part_link: (K,) each part's row in ``poses``. part_centers: (K, 3) bounding-sphere
+            centres, link frames. part_radii: (K,) m. normals, offsets, plane_starts: as
+            ``probe_bounds``. triangles, face_starts: as
+            ``refine_bounds``. box_center, box_half: (3,) the box obstacle's (box_half[0] < 0:
+            not a box). margin: of the plane bounds, m.
+    """
+    n_parts, n_probes = part_link.shape[0], probes.shape[0]
+    rotations = np.empty((n_parts, 3, 3))
+    translations = np.empty((n_parts, 3))
+    centers = np.empty((n_parts, 3))
+    part_lower = np.full(n_parts, -np.inf)
+    for k in range(n_parts):
+        T = poses[part_link[k]]
+        for a in range(3):
+            translations[k, a] = T[a, 3]
+            for b in range(3):
+                rotations[k, a, b] = T[a, b]
+        for a in range(3):
+            centers[k, a] = (T[a, 0] * part_centers[k, 0] + T[a, 1] * part_centers[k, 1]
+                             + T[a, 2] * part_centers[k, 2]) + T[a, 3]
+        if box_half[0] >= 0:
+            outside = _point_box(centers[k, 0], centers[k, 1], centers[k, 2], box_center, box_half)
+            if outside > 0:
+                part_lower[k] = outside - part_radii[k] - margin
+    ks = np.empty(1, dtype=np.int64)
+    js = np.empty(1, dtype=np.int64)
+    exact = np.empty(1)
+    upper = np.inf
+    if last_k >= 0 and last_k < n_parts and last_j < n_probes:
+        ks[0], js[0] = last_k, last_j
+        pair_distances(probes, rotations, translations, triangles, face_starts, ks, js, exact)
+        upper = exact[0] - radius + tolerance
+    probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, upper, -1, bounds)
+    flat = bounds.reshape(-1)
+    for i in range(flat.shape[0]):
+        flat[i] -= margin  # the sphere's radius is float64's, the queries' mesh float32's
+    i0 = np.argmin(flat)
+    ks[0], js[0] = i0 // n_probes, i0 % n_probes
+    pair_distances(probes, rotations, translations, triangles, face_starts, ks, js, exact)
+    upper = min(upper, exact[0] - radius + tolerance)
+    probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, upper, 6, bounds)
+    probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
+                 radius, margin, upper, 0, bounds)
+    order = np.flatnonzero(flat <= upper)
+    order = order[np.argsort(flat[order], kind="mergesort")]
+    upper = refine_bounds(probes, rotations, translations, triangles, face_starts, order,
+                          radius, tolerance, upper, bounds)
+    best, i0 = np.inf, 0
+    for i in range(flat.shape[0]):
+        if flat[i] > upper:
+            flat[i] = np.inf
+        elif flat[i] < best:
+            best, i0 = flat[i], i
+    return upper, i0 // n_probes, i0 % n_probes
