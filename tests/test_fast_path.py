@@ -224,6 +224,28 @@ def test_voxel_grid_is_open3d(rng):
         fastpath.voxel_downsample_fast(pts, 0.0)
 
 
+def test_voxel_grid_runs_are_open3d(rng):
+    """Points in runs of one voxel, voxels revisited after others (a row of pixels crossing
+    voxels, the next row coming back to them), fed in chunks that cut runs, into a table that
+    grows mid-run: Open3D's centroids bit for bit (a voxel's running sum held across its run is
+    the same sum in the same order); and a voxel index out of range after a run."""
+    centres = rng.uniform(-0.4, 0.4, (60, 3))
+    visits = rng.integers(0, 60, 400)
+    runs = [centres[v] + rng.uniform(-0.009, 0.009, (int(rng.integers(1, 12)), 3)) for v in visits]
+    pts = np.concatenate(runs)
+    anchor = np.full(3, -0.6)
+    expected = voxel_downsample(pts, 0.02, anchor)
+    matching(expected, fastpath.voxel_downsample_fast(pts, 0.02, anchor), 0.0)
+    grid = fastpath._VoxelGrid(0.02, 2)
+    grid.begin(anchor)
+    for a in range(0, len(pts), 37):
+        chunk = np.ascontiguousarray(pts[a:a + 37])
+        assert grid.add(chunk, len(chunk))
+    matching(expected, grid.finish().copy(), 0.0)
+    far = np.concatenate([pts[:50], [[1e5, 0.0, 0.0]], pts[50:80]])
+    matching(voxel_downsample(far, 0.02, anchor), fastpath.voxel_downsample_fast(far, 0.02, anchor), 1e-12)
+
+
 @pytest.mark.parametrize("n", [2, 3, 19, 20, 21, 300, 3000])
 def test_outlier_removal_is_open3d(rng, n):
     clusters = rng.normal(size=(4, 3))

@@ -33,6 +33,11 @@ def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slo
     per slot its key and table position (``slot_keys``, ``slot_pos``), sum and count, room for
     S / 2 slots.
 
+    Consecutive points mostly fall into one voxel (a row of pixels crosses a voxel in a few):
+    the current voxel's sum and count are held in registers while its run lasts and stored
+    when the key changes (the same additions in the same order, so the same sums bit for bit,
+    without a load and store per point).
+
     Returns (points used, m): fewer points than n where the table is half full (the caller
     grows it with ``voxel_rehash`` and goes on from there), or (-1, m) where a voxel index
     does not fit 21 bits (the caller falls back to numpy).
@@ -45,40 +50,60 @@ def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slo
     shift = np.uint64(64 - bits)
     limit = size // 2
     a0, a1, a2 = anchor[0], anchor[1], anchor[2]
+    last = _EMPTY  # the key of the voxel whose running sum is held (no voxel yet)
+    slot = 0
+    sx = sy = sz = 0.0
+    count = np.int64(0)
     for i in range(n):
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
         ix = np.int64(math.floor((x - a0) / voxel_size)) + _OFFSET
         iy = np.int64(math.floor((y - a1) / voxel_size)) + _OFFSET
         iz = np.int64(math.floor((z - a2) / voxel_size)) + _OFFSET
         if ix < 0 or iy < 0 or iz < 0 or ix > _MASK21 or iy > _MASK21 or iz > _MASK21:
+            _store(sums, counts, slot, last, sx, sy, sz, count)
             return -1, m
         key = (ix << 42) | (iy << 21) | iz
-        h = _hash(key, shift, mask)
-        while True:
-            k = table_keys[h]
-            if k == key:
-                slot = table_slots[h]
-                break
-            if k == _EMPTY:
-                if m >= limit:
-                    return i, m
-                table_keys[h] = key
-                table_slots[h] = m
-                slot_keys[m] = key
-                slot_pos[m] = h
-                slot = m
-                sums[m, 0] = 0.0
-                sums[m, 1] = 0.0
-                sums[m, 2] = 0.0
-                counts[m] = 0
-                m += 1
-                break
-            h = (h + np.uint64(1)) & mask
-        sums[slot, 0] += x
-        sums[slot, 1] += y
-        sums[slot, 2] += z
-        counts[slot] += 1
+        if key != last:
+            _store(sums, counts, slot, last, sx, sy, sz, count)
+            h = _hash(key, shift, mask)
+            while True:
+                k = table_keys[h]
+                if k == key:
+                    slot = table_slots[h]
+                    break
+                if k == _EMPTY:
+                    if m >= limit:
+                        return i, m
+                    table_keys[h] = key
+                    table_slots[h] = m
+                    slot_keys[m] = key
+                    slot_pos[m] = h
+                    slot = m
+                    sums[m, 0] = 0.0
+                    sums[m, 1] = 0.0
+                    sums[m, 2] = 0.0
+                    counts[m] = 0
+                    m += 1
+                    break
+                h = (h + np.uint64(1)) & mask
+            last = key
+            sx, sy, sz, count = sums[slot, 0], sums[slot, 1], sums[slot, 2], counts[slot]
+        sx += x
+        sy += y
+        sz += z
+        count += 1
+    _store(sums, counts, slot, last, sx, sy, sz, count)
     return n, m
+
+
+@njit(**_JIT)
+def _store(sums, counts, slot, key, sx, sy, sz, count):
+    """Write a held running sum back to its slot (none held while key is -1)."""
+    if key != _EMPTY:
+        sums[slot, 0] = sx
+        sums[slot, 1] = sy
+        sums[slot, 2] = sz
+        counts[slot] = count
 
 
 @njit(**_JIT)
