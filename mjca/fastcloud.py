@@ -39,9 +39,11 @@ class _Scratch:
         n = max(int(n), 2 * self.capacity, 1024)
         self.capacity = n
         self.d = np.empty(n)
-        self.cell_points = np.empty(n, dtype=np.int32)
         self.cells = np.empty(n, dtype=np.int64)
+        self.order = np.empty(n, dtype=np.int64)
+        self.sorted_points = np.empty((3, n))
         self.buf = np.empty(n)
+        self.near = np.empty(n)
         self.inside = np.empty(n, dtype=np.bool_)
         self.amb_part = np.empty(n, dtype=np.int64)
         self.amb_index = np.empty(n, dtype=np.int64)
@@ -134,8 +136,8 @@ def _voxelize_numpy(points: np.ndarray, voxel_size: float, anchor: np.ndarray) -
 
 
 class _KnnGrid:
-    """The kNN search grid: origin, cell edge, dims and its per-cell list heads (all -1 between
-    calls), allocated once for a box (the crop box) or per call for a cloud's bounding box."""
+    """The kNN search grid: origin, cell edge, dims and its per-cell starts (CSR, rebuilt by
+    each call), allocated once for a box (the crop box) or per call for a cloud's bounding box."""
 
     def __init__(self, lower: np.ndarray, upper: np.ndarray, cell: float):
         extent = np.maximum(np.asarray(upper, dtype=np.float64) - lower, 0.0)
@@ -145,7 +147,7 @@ class _KnnGrid:
         self.cell = cell
         self.origin = np.asarray(lower, dtype=np.float64) - cell
         self.dims = (np.floor(extent / cell) + 3).astype(np.int64)
-        self.head = np.full(int(np.prod(self.dims)), -1, dtype=np.int32)
+        self.start = np.zeros(int(np.prod(self.dims)) + 1, dtype=np.int32)
 
 
 def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch) -> np.ndarray:
@@ -154,15 +156,16 @@ def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scra
     k = min(int(neighbors), n)
     out = scratch.d[:n]
     work = np.empty(max(k, 16))
+    sorted_points = scratch.sorted_points  # (3, capacity): its rows contiguous
     if not knn_kernels.mean_knn_distances(
-        points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
-        scratch.buf, work, out,
+        points, k, grid.origin, grid.cell, grid.dims, grid.start, scratch.cells, scratch.order, sorted_points,
+        scratch.buf, scratch.near, work, out,
     ):
         # a point outside the grid: a grid for this cloud's own bounding box
         grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell)
         knn_kernels.mean_knn_distances(
-            points, k, grid.origin, grid.cell, grid.dims, grid.head, scratch.cell_points, scratch.cells,
-            scratch.buf, work, out,
+            points, k, grid.origin, grid.cell, grid.dims, grid.start, scratch.cells, scratch.order, sorted_points,
+            scratch.buf, scratch.near, work, out,
         )
     return out
 

@@ -27,8 +27,9 @@ on disk):
   floor((p - anchor) / voxel_size), each voxel's points summed in input order and divided by
   their count (bit for bit the same centroids); voxels found through an open-addressing hash
   that grows with the voxels (not the points).
-- **Statistical outliers**: exact k nearest neighbours from a uniform grid (cells of four
-  voxels, linked lists in a grid allocated once for the crop box): each point gathers the
+- **Statistical outliers**: exact k nearest neighbours from a uniform grid (cells of three
+  voxels over the crop box, allocated once; the points counting-sorted into it each frame, so
+  that a column of cells is one contiguous run, searched in that order): each point gathers the
   candidates within a radius guessed from its predecessor's k-th distance (grown and searched
   again while fewer than k are inside it, brute force where the search would cover more
   cells than points), then the k smallest, found from the predecessor's k-th distance as a
@@ -85,8 +86,8 @@ __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"
 # Link-frame bounding boxes are grown by this much on top of the padding (m): Open3D holds the
 # meshes and queries in float32 (about 1e-7 m at a metre).
 _BOX_MARGIN = 1e-5
-# kNN grid edge, in voxel sizes (measured: 2-4 voxels, fewer cells beat fewer candidates).
-_KNN_CELL_VOXELS = 4.0
+# kNN grid edge, in voxel sizes (measured on furnished-room frames: 3 beats 2 and 4 by 10-20 %).
+_KNN_CELL_VOXELS = 3.0
 # The image pass hands its points to the voxel grid in chunks of at most this many (a fixed
 # 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame).
 _CHUNK_POINTS = 1 << 16

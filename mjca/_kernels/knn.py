@@ -114,32 +114,36 @@ def _sum_k_smallest_near(buf, m, k, tau, work):
 
 
 @njit(**_JIT)
-def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, work, out):
+def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorted_points, buf, near, work, out):
     """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
 
-    The points are hashed into a uniform grid of edge ``cell`` from ``origin`` (``dims`` cells
-    per axis; every point must lie inside it) as linked lists: ``head`` (one int32 per cell,
-    all -1 on entry and again on return), ``nxt`` and ``cells`` (one per point). For each point
-    every candidate within a radius r (the previous point's k-th distance, grown by 10 %) is
-    gathered from the cells of the (2s+1)^3 block around its cell (s = floor(r / cell) + 1)
-    whose columns the ball of radius r touches; with at least k of them, the k
-    nearest of all points are the k nearest of those (picked with the predecessor's k-th
-    distance as a first threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is
-    searched again; where the ball would cover more cells than four times the points, the
-    search is brute force. d_i is the sum of the k smallest distances over k (k = min(m, N)), as
-    Open3D computes it (its sum runs in ascending order, this one need not: the two differ by
-    rounding, about 1e-17 m).
+    The points are counting-sorted into a uniform grid of edge ``cell`` from ``origin``
+    (``dims`` cells per axis, z the fastest; every point must lie inside it): ``start`` holds
+    each cell's first position in the sorted order (CSR, one int32 per cell and one more,
+    rebuilt by each call), ``sorted_points`` their coordinates (3, N), axis by axis, so that the
+    cells of a column from z = a to z = b are one contiguous run. The points are searched in
+    that order (a point's predecessor is then a neighbour): every candidate within a radius r
+    (the previous point's k-th distance, grown by 10 %) is gathered from the columns of the
+    (2s+1)^3 block around its cell (s = floor(r / cell) + 1) that the ball of radius r touches,
+    their squared distances computed run by run (no branch, no list to follow) and those within
+    r kept; with at least k of them, the k nearest of all points are the k nearest of those
+    (picked with the predecessor's k-th distance as a first threshold, ``_sum_k_smallest_near``).
+    Otherwise r grows and the point is searched again; where the ball would cover more cells
+    than four times the points, the search is brute force. d_i is the sum of the k smallest
+    distances over k (k = min(m, N)), as Open3D computes it (its sum runs in ascending order,
+    this one need not: the two differ by rounding, about 1e-17 m).
 
     Args:
         points: (N, 3). k: neighbours (1 <= k <= N). origin: (3,). cell: m. dims: (3,) int64.
-        head: int32 (prod(dims),). nxt: int32 (N,). cells: int64 (N,). buf: float64 (N,).
-        work: float64 (k,). out: float64 (N,) receives d_i.
+        start: int32 (prod(dims) + 1,). cells, order: int64 (N,). sorted_points: float64 (3, >= N).
+        buf, near: float64 (N,). work: float64 (k,). out: float64 (N,) receives d_i.
 
-    Returns False (and does nothing) where a point lies outside the grid.
+    Returns False (and does nothing else) where a point lies outside the grid.
     """
     n = points.shape[0]
     o0, o1, o2 = origin[0], origin[1], origin[2]
     nx, ny, nz = dims[0], dims[1], dims[2]
+    n_cells = nx * ny * nz
     for i in range(n):
         fx = (points[i, 0] - o0) / cell
         fy = (points[i, 1] - o1) / cell
@@ -147,17 +151,34 @@ def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, wor
         if not (0.0 <= fx < nx and 0.0 <= fy < ny and 0.0 <= fz < nz):
             return False
         cells[i] = (int(fx) * ny + int(fy)) * nz + int(fz)
+    for c in range(n_cells + 1):
+        start[c] = 0
+    for i in range(n):
+        start[cells[i] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    # scatter (start[c] advancing to the cell's end), then shift the starts back
+    xs = sorted_points[0]
+    ys = sorted_points[1]
+    zs = sorted_points[2]
     for i in range(n):
         c = cells[i]
-        cells[i] = c
-        nxt[i] = head[c]
-        head[c] = i
+        p = start[c]
+        start[c] = p + 1
+        order[p] = i
+        xs[p] = points[i, 0]
+        ys[p] = points[i, 1]
+        zs[p] = points[i, 2]
+    for c in range(n_cells, 0, -1):
+        start[c] = start[c - 1]
+    start[0] = 0
     # a point's cell spans origin + [c, c + 1) * cell up to rounding, which `slack` covers
     slack = 1e-9 * (1.0 + abs(o0) + abs(o1) + abs(o2) + (nx + ny + nz) * cell)
     r = 1.5 * cell
     tau = np.inf
-    for i in range(n):
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+    for q in range(n):
+        i = order[q]
+        px, py, pz = xs[q], ys[q], zs[q]
         c = cells[i]
         cz = c % nz
         cy = (c // nz) % ny
@@ -172,10 +193,10 @@ def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, wor
             s = int(r / cell) + 1
             if (2 * s + 1) ** 3 > 4 * n:
                 for j in range(n):
-                    ex = px - points[j, 0]
-                    ey = py - points[j, 1]
-                    ez = pz - points[j, 2]
-                    buf[j] = ex * ex + ey * ey + ez * ez
+                    ex = px - xs[j]
+                    ey = py - ys[j]
+                    ez = pz - zs[j]
+                    near[j] = ex * ex + ey * ey + ez * ez
                 m = n
                 break
             m = 0
@@ -183,6 +204,8 @@ def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, wor
             x1 = min(cx + s, nx - 1)
             y0 = max(cy - s, 0)
             y1 = min(cy + s, ny - 1)
+            za = max(cz - s, 0)
+            zb = min(cz + s, nz - 1)
             for x in range(x0, x1 + 1):
                 dx = x - cx
                 gx = 0.0
@@ -203,28 +226,28 @@ def mean_knn_distances(points, k, origin, cell, dims, head, nxt, cells, buf, wor
                     gxy2 = gx2 + (gy * gy if gy > 0.0 else 0.0)
                     if gxy2 > r2:
                         continue
-                    za = max(cz - s, 0)
-                    zb = min(cz + s, nz - 1)
                     base = (x * ny + y) * nz
-                    for z in range(za, zb + 1):
-                        j = head[base + z]
-                        while j >= 0:
-                            ex = px - points[j, 0]
-                            ey = py - points[j, 1]
-                            ez = pz - points[j, 2]
-                            d2 = ex * ex + ey * ey + ez * ez
-                            buf[m] = d2
-                            m += d2 <= r2
-                            j = nxt[j]
+                    a = start[base + za]
+                    b = start[base + zb + 1]
+                    for j in range(a, b):  # one run: vectorised
+                        ex = px - xs[j]
+                        ey = py - ys[j]
+                        ez = pz - zs[j]
+                        buf[m + j - a] = ex * ex + ey * ey + ez * ez
+                    m += b - a
+            kept = 0
+            for j in range(m):  # those within r, branch-free
+                d2 = buf[j]
+                near[kept] = d2
+                kept += d2 <= r2
+            m = kept
             if m >= k:
                 break
             r *= 1.3
-        total, tau = _sum_k_smallest_near(buf, m, k, tau, work)
+        total, tau = _sum_k_smallest_near(near, m, k, tau, work)
         out[i] = total / k
         # the next point is usually a neighbour: its k-th distance is about this one's
         r = math.sqrt(tau) * 1.1 + slack
-    for i in range(n):
-        head[cells[i]] = -1
     return True
 
 
