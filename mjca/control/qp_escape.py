@@ -16,10 +16,9 @@ from __future__ import annotations
 import numpy as np
 
 from .approach import segment_distances
-from .avoidance import SLACK_TOLERANCE
+from .avoidance import SLACK_TOLERANCE, EscapeQP
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
-from .ssm import (CLOSING_WEIGHT, CONE_ROWS, OPENING_WEIGHT, cone_rows, normal_cones, opens_separation,
-                  protective_at_rest, separation_speed_cap)
+from .ssm import CLOSING_WEIGHT, CONE_ROWS, MAX_CONE_ANGLE, OPENING_WEIGHT, normal_cones
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
 
@@ -153,73 +152,73 @@ class QPEscape:
         (``ssm.opens_separation`` against that S_p, along every normal of each tied damper's
         normal-uncertainty cone; the command and the arm's measured velocity both), the same QP (the same ``objective``) with
         the joint speeds capped: SPEC 10.6's speed scaling, below S_p the arm either moves away
-        or slows until it is not below."""
+        or slows until it is not below. The test and the capped box are one compiled call
+        (``mjca._ssm_kernels.speed_cap_box``, held to those numpy functions by the tests; it
+        caps only where the active dampers' obstacles are still); the capped QP is solved as
+        the first (the active-set certificate, proxsuite where none holds), with its own
+        recent active sets."""
         p, qd = self.params, solution.qd
         if not (p.ssm and p.ssm_speed_cap):
             return qd, n_obstacle, float(solution.slack[:m].sum())
-        # this step's active dampers (the kernel's buffers): perceived distances and indices
-        distance, active = self._distance_rows[:n_obstacle], self._active_rows[:n_obstacle]
-        terms = self.monitoring.terms
-        cap = separation_speed_cap(self.monitoring.separation, terms, self._acceleration)
-        if cap is not None and np.any(np.abs(qd) > cap) and self._obstacles_still(active, terms):
-            # S_p at qd for a point that does not approach: its tied points must recede
-            t_s = float(np.max(np.abs(qd) / self._acceleration))
-            s_p = max(terms.protective_separation, protective_at_rest(terms) + terms.human_speed * t_s)
-            tie = 2.0 * p.perception_uncertainty
-
-            def cones(tied):
-                return self._cone_rows(skeleton, jacobians, active[tied], tie)
-
-            arm = self._arm_velocity
-            if not (opens_separation(a_dampers, distance, s_p, tie, p.opening_speed, qd, cones)
-                    and (arm is None or opens_separation(a_dampers, distance, s_p, tie, p.opening_speed, arm, cones))):
-                # the cap within this step's acceleration box: a joint above it decelerates at
-                # its limit
-                lo_c, hi_c = np.maximum(lo, np.minimum(-cap, hi)), np.minimum(hi, np.maximum(cap, lo))
-                capped = self._qp._solve(objective, a, b, lo_c, hi_c)
-                # only where the speed does not keep the dampers: an escape from an approaching
-                # obstacle needs it (measured on pincer_board: capped regardless, its clearance
-                # fell from 102 to 14 mm)
-                if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
-                    solution = capped
+        kernels, numbers, box = self._speed_cap_arrays()
+        kernel = kernels.speed_cap_box
+        values = self._ssm_values  # this step's ``monitor_numbers`` (``SSM_OUT``)
+        numbers[0], numbers[1], numbers[2], numbers[3], numbers[4] = (
+            self._ssm_separation, values[4], values[1], values[11], values[7])
+        arm = self._arm_velocity
+        points, stamp_theta = self._damper_points, self._cones
+        theta = stamp_theta[1] if stamp_theta[0] == self._frame_stamp and len(stamp_theta[1]) == len(points) \
+            else self._no_theta
+        args = (qd, self._no_arm if arm is None else arm, arm is not None, a_dampers, self._distance_rows[:n_obstacle],
+                self._active_rows[:n_obstacle], points, self._damper_segments, self._escape_speeds, skeleton,
+                jacobians, self._acceleration)
+        code = kernel(*args, theta, theta is not self._no_theta, numbers, lo, hi, box)
+        if code == kernels.CONES_NEEDED:  # the frame's cones, once (ssm.normal_cones)
+            code = kernel(*args, self._frame_cones(skeleton), True, numbers, lo, hi, box)
+        if code == kernels.CAPPED:
+            capped = self._capped_qp._solve(objective, a, b, box[0], box[1])
+            # only where the speed does not keep the dampers: an escape from an approaching
+            # obstacle needs it (measured on pincer_board: capped regardless, its clearance
+            # fell from 102 to 14 mm)
+            if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
+                solution = capped
         return solution.qd, n_obstacle, float(solution.slack[:m].sum())
 
-    def _obstacles_still(self, active, terms) -> bool:
-        """Whether the active dampers' obstacles are still to within the perception's
-        uncertainty over one reaction time: each of their segments' approach speed v_k has
-        v_k T_r <= Z_d (no approach speeds: still). Slowing the arm is safe only then: an
-        obstacle that approaches is escaped at the dampers' pace (measured on pincer_board:
-        the cap slowed the escape from the board while the sphere fell at 1 m/s, 102 -> 59 mm)."""
-        approach = self.approach
-        if approach is None or not self.params.approach_prediction:
-            return True
-        points = len(self._damper_points)
-        segments = self._damper_segments[active[active < points]]
-        speeds = np.asarray(approach.speeds, dtype=np.float64)[segments]
-        speeds = speeds[np.isfinite(speeds)]
-        return not len(speeds) or float(speeds.max()) * terms.reaction_time <= terms.perception
+    def _speed_cap_arrays(self):
+        """(``mjca._ssm_kernels``, its ``CAP_NUMBERS`` numbers, the (2, n_q) capped box), built
+        at the first step that asks (the constants filled once: ControlParams is frozen)."""
+        arrays = getattr(self, "_speed_cap", None)
+        if arrays is None:
+            from .. import _ssm_kernels  # numba, loaded with the first step that needs it
 
-    def _cone_rows(self, skeleton, jacobians, dampers, tie):
-        """(t, CONE_ROWS, n_q) the normal-uncertainty cone rows of the active dampers ``dampers``
-        (indices into the obstacles' dampers, then the payloads') at this step (``ssm.cone_rows``;
-        zero rows for a payload's damper and one without a cone). The cones' angles
-        (``ssm.normal_cones``: the obstacle's points within ``tie`` of each damper's distance)
-        are the frame's, found at its first step that needs them."""
+            p, terms = self.params, self._monitor._terms
+            numbers = np.zeros(len(_ssm_kernels.CAP_NUMBERS))
+            numbers[5], numbers[6] = terms.perception_uncertainty, terms.position_uncertainty
+            numbers[7], numbers[8] = 2.0 * p.perception_uncertainty, p.opening_speed  # the tie: closing_rows'
+            numbers[9], numbers[10] = CONE_ROWS, MAX_CONE_ANGLE
+            arrays = (_ssm_kernels, numbers, np.zeros((2, self.robot.nq)))
+            self._speed_cap = arrays
+            self._no_theta = np.zeros(0)
+            self._no_arm = np.zeros(self.robot.nq)
+            # the capped QP's own recent active sets (``EscapeQP.solve``'s guesses): shared with
+            # the first solve's, each would push the other's out and fail its certificate first
+            q = self._qp
+            self._capped_qp = EscapeQP(q.nq, q.regularisation, q.slack_linear, q.slack_quadratic, q.eps_abs)
+        return arrays
+
+    def _frame_cones(self, skeleton):
+        """(P,) rad: the held frame's normal-uncertainty cone of each obstacle damper
+        (``ssm.normal_cones``: the obstacle's points within the tie of each damper's distance),
+        found at its first step that needs them and kept for its other steps."""
         points, segments = self._damper_points, self._damper_segments
         stamp, theta = self._cones
         if stamp != self._frame_stamp or len(theta) != len(points):
             theta = np.zeros(len(points))
             if self._obstacles is not None and len(points):
-                theta = normal_cones(self._obstacles, points, segments, skeleton, self._radii, tie,
-                                     self.params.damper_separation)
+                theta = normal_cones(self._obstacles, points, segments, skeleton, self._radii,
+                                     2.0 * self.params.perception_uncertainty, self.params.damper_separation)
             self._cones = (self._frame_stamp, theta)
-        rows = np.zeros((len(dampers), CONE_ROWS, self.robot.nq))
-        own = np.flatnonzero(dampers < len(points))  # the obstacles' dampers (the payloads' after them)
-        own = own[theta[dampers[own]] > 0.0]
-        if len(own):
-            j = dampers[own]
-            rows[own] = cone_rows(points[j], segments[j], skeleton, jacobians, theta[j])
-        return rows
+        return theta
 
     def _lookahead_points(self, n_obstacle: int):
         """(points, segments, active) of the look-ahead: the damper points (the payloads' after

@@ -1,0 +1,205 @@
+"""Compiled pieces of ``ControlParams.ssm_speed_cap`` (SPEC 10.6; numba, cached on disk like
+``mjca._escape_kernels``): the QP escape's test of whether its command's own speed puts the
+arm below S_p without opening the separation, and the capped box of its second solve
+(``QPEscape._within_separation``), in one call.
+
+``speed_cap_box`` is the composition of ``mjca.control.ssm``'s numpy functions
+(``separation_speed_cap``, ``opens_separation`` with ``cone_rows``' normal-uncertainty cones)
+and of the obstacles' stillness test; the tests hold them together. Compiled, a step's test
+costs a few microseconds where the numpy calls cost about a millisecond (measured on
+``benchmarks/speed_cap_cost.py``'s ``inside`` case: 0.8 ms of ``cone_rows`` and 0.55 ms of
+``opens_separation`` a step, against 36 proxsuite calls in 3000 solves: the capped solve itself
+was already the active-set certificate's).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["speed_cap_box", "cone_speeds", "CAP_NUMBERS", "KEEP", "CAPPED", "CONES_NEEDED"]
+
+# The order of ``speed_cap_box``'s ``numbers``: the held separation d (m), S_p (m), v_h (m/s),
+# T_r (s), C, Z_d, Z_r (m), the tie (m), the opening speed (m/s), the cones' row count and
+# their widest tilt (rad).
+CAP_NUMBERS = ("separation", "protective", "human_speed", "reaction", "intrusion", "perception", "position",
+               "tie", "opening", "cone_rows", "max_cone_angle")
+# ``speed_cap_box``'s answers: the command stands; the capped box is written (solve again);
+# the tied dampers' normal cones are needed first (``ssm.normal_cones``; call again with them).
+KEEP, CAPPED, CONES_NEEDED = 0, 1, -1
+
+
+@njit(cache=True, nogil=True)
+def cone_speeds(point, segment, skeleton, jacobians, theta, count, max_angle, qd, out):
+    """The rates n_i^T J_P qd (m/s) of ``ssm.cone_rows``' ``count`` rows around one damper
+    (obstacle point (3,) ``point`` of ``segment``, half-angle ``theta`` rad), into (count,)
+    ``out``, NaN for a row that is zero (``opens_separation`` drops those: no constraint; all
+    of them where the point is on the segment's axis). skeleton (n+1, 3) m, jacobians
+    (n+1, 3, nq) m/rad, qd (nq,) rad/s."""
+    k = segment
+    nq = qd.shape[0]
+    axis = skeleton[k + 1] - skeleton[k]
+    length2 = axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]
+    sigma = 0.0
+    if length2 > 0.0:
+        sigma = ((point[0] - skeleton[k, 0]) * axis[0] + (point[1] - skeleton[k, 1]) * axis[1]
+                 + (point[2] - skeleton[k, 2]) * axis[2]) / length2
+        sigma = min(max(sigma, 0.0), 1.0)
+    n = skeleton[k] + sigma * axis - point
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    if not norm >= 1e-12:
+        for c in range(count):
+            out[c] = math.nan
+        return
+    n /= norm
+    jac = (1.0 - sigma) * jacobians[k] + sigma * jacobians[k + 1]  # J_P, (3, nq)
+    # e_1 = n x (the axis n is least along; the first of equals, as numpy's argmin), e_2 = n x e_1
+    least = 0
+    for r in range(1, 3):
+        if abs(n[r]) < abs(n[least]):
+            least = r
+    e = np.zeros(3)
+    e[least] = 1.0
+    e1 = np.empty(3)
+    e1[0] = n[1] * e[2] - n[2] * e[1]
+    e1[1] = n[2] * e[0] - n[0] * e[2]
+    e1[2] = n[0] * e[1] - n[1] * e[0]
+    e1 /= math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+    e2 = np.empty(3)
+    e2[0] = n[1] * e1[2] - n[2] * e1[1]
+    e2[1] = n[2] * e1[0] - n[0] * e1[2]
+    e2[2] = n[0] * e1[1] - n[1] * e1[0]
+    tilt = min(math.atan(math.tan(min(theta, max_angle)) / math.cos(math.pi / count)), max_angle)
+    for c in range(count):
+        phi = 2.0 * math.pi * c / count
+        normal = math.cos(tilt) * n + math.sin(tilt) * (math.cos(phi) * e1 + math.sin(phi) * e2)
+        rate = 0.0
+        size = 0.0
+        for i in range(nq):
+            row = normal[0] * jac[0, i] + normal[1] * jac[1, i] + normal[2] * jac[2, i]
+            size += abs(row)
+            rate += row * qd[i]
+        out[c] = rate if size > 0.0 else math.nan
+
+
+@njit(cache=True, nogil=True)
+def _opens(a, tied, nt, qd, opening, cones, active, n_points, theta, points, segments, skeleton, jacobians,
+           count, max_angle, rates):
+    """``ssm.opens_separation`` of qd over the nt ``tied`` dampers: 1 where it opens, 0 where
+    not, -1 where the tied dampers' own rows open and their cones are not known (``cones``
+    False). A payload's damper (active index >= n_points) or one with theta 0 has no cone."""
+    for t in range(nt):
+        s = 0.0
+        for i in range(qd.shape[0]):
+            s += a[tied[t], i] * qd[i]
+        if not s >= opening:
+            return 0
+    if not cones:
+        return -1
+    for t in range(nt):
+        j = active[tied[t]]
+        if j >= n_points or not theta[j] > 0.0:
+            continue
+        cone_speeds(points[j], segments[j], skeleton, jacobians, theta[j], count, max_angle, qd, rates)
+        for c in range(count):
+            if rates[c] < opening:  # (NaN: a zero row, met)
+                return 0
+    return 1
+
+
+@njit(cache=True, nogil=True)
+def speed_cap_box(qd, arm, has_arm, a, distance, active, points, segments, speeds, skeleton, jacobians,
+                  deceleration, theta, cones, numbers, lo, hi, box):
+    """Whether the QP escape's command qd must be solved again with the joint speeds capped
+    (``QPEscape._within_separation``), and that box: ``KEEP``, ``CAPPED`` (box (2, nq) holds
+    lo_c, hi_c) or ``CONES_NEEDED`` (call again with ``cones`` True and ``theta`` of the frame).
+
+    CAPPED where all of these hold (the numpy functions of ``mjca.control.ssm``):
+    - the cap exists, |qd_i| <= cap_i = a_i (d - S_p,0) / v_h with S_p,0 = v_h T_r + C + Z_d +
+      Z_r (``separation_speed_cap``; none where d is not finite, v_h <= 0 or d <= S_p,0), and
+      some joint exceeds it;
+    - the active dampers' obstacles are still to within the perception's uncertainty over one
+      reaction time: the largest finite approach speed v_k of their segments (payloads'
+      dampers not counted) has v_k T_r <= Z_d (no ``speeds``: still). Slowing the arm is safe
+      only then: an obstacle that approaches is escaped at the dampers' pace (measured on
+      pincer_board: the cap slowed the escape from the board while the sphere fell at 1 m/s,
+      102 -> 59 mm);
+    - qd, or the arm's measured velocity ``arm`` (where ``has_arm``), does not open the
+      separation (``opens_separation`` against S_p' = max(S_p, S_p,0 + v_h max_i |qd_i| / a_i),
+      the tie and the opening speed, along each tied damper's cone, ``cone_rows``).
+    The box is lo_c = max(lo, min(-cap, hi)), hi_c = min(hi, max(cap, lo)): within this step's
+    acceleration box, a joint above the cap decelerating at its limit.
+
+    Args:
+        qd, arm: (nq,) rad/s. a: (c, nq) the active obstacle dampers' rows, m/rad; distance:
+            (c,) their distances, m; active: (c,) their indices into the damper points (the
+            payloads' from len(points) on). points: (P, 3) the obstacles' damper points, m;
+            segments: (P,) theirs. speeds: (n,) the segments' approach speeds, m/s (NaN: none),
+            or (0,). skeleton (n+1, 3) m, jacobians (n+1, 3, nq) m/rad. deceleration: (nq,)
+            rad/s^2, > 0. theta: (P,) the cones' half-angles, rad (read only where ``cones``).
+            numbers: ``CAP_NUMBERS``' values. lo, hi: (nq,) this step's box, rad/s.
+    """
+    nq = qd.shape[0]
+    separation, protective, v_h, reaction = numbers[0], numbers[1], numbers[2], numbers[3]
+    perception = numbers[5]
+    tie, opening = numbers[7], numbers[8]
+    count = int(numbers[9])
+    max_angle = numbers[10]
+    if not math.isfinite(separation) or not v_h > 0.0:
+        return KEEP
+    at_rest = v_h * reaction + numbers[4] + perception + numbers[6]
+    t_max = (separation - at_rest) / v_h
+    if not t_max > 0.0:
+        return KEEP
+    over = False
+    t_s = 0.0
+    for i in range(nq):
+        if abs(qd[i]) > deceleration[i] * t_max:
+            over = True
+        t_s = max(t_s, abs(qd[i]) / deceleration[i])
+    if not over:
+        return KEEP
+    c = distance.shape[0]
+    n_points = points.shape[0]
+    if speeds.shape[0] > 0:  # the obstacles still over one reaction time
+        fastest = -math.inf
+        for r in range(c):
+            j = active[r]
+            if j < n_points:
+                v = speeds[segments[j]]
+                if math.isfinite(v):
+                    fastest = max(fastest, v)
+        if fastest > -math.inf and not fastest * reaction <= perception:
+            return KEEP
+    s_p = max(protective, at_rest + v_h * t_s)
+    if c > 0:
+        low = s_p
+        for r in range(c):
+            low = min(low, distance[r])
+        tied = np.empty(c, dtype=np.int64)
+        nt = 0
+        for r in range(c):
+            if distance[r] - low <= tie:
+                tied[nt] = r
+                nt += 1
+        rates = np.empty(count)
+        opens = _opens(a, tied, nt, qd, opening, cones, active, n_points, theta, points, segments, skeleton,
+                       jacobians, count, max_angle, rates)
+        if opens < 0:
+            return CONES_NEEDED
+        if opens > 0 and has_arm:
+            opens = _opens(a, tied, nt, arm, opening, cones, active, n_points, theta, points, segments, skeleton,
+                           jacobians, count, max_angle, rates)
+            if opens < 0:
+                return CONES_NEEDED
+        if opens > 0:
+            return KEEP
+    else:
+        return KEEP  # no damper: opens_separation holds
+    for i in range(nq):
+        cap = deceleration[i] * t_max
+        box[0, i] = max(lo[i], min(-cap, hi[i]))
+        box[1, i] = min(hi[i], max(cap, lo[i]))
+    return CAPPED
