@@ -19,7 +19,9 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["speed_cap_box", "cone_speeds", "CAP_NUMBERS", "KEEP", "CAPPED", "CONES_NEEDED"]
+from ._escape_kernels import closing_rows_into
+
+__all__ = ["speed_cap_box", "cone_speeds", "predicted_rows_into", "CAP_NUMBERS", "KEEP", "CAPPED", "CONES_NEEDED"]
 
 # The order of ``speed_cap_box``'s ``numbers``: the held separation d (m), S_p (m), v_h (m/s),
 # T_r (s), C, Z_d, Z_r (m), the tie (m), the opening speed (m/s), the cones' row count and
@@ -203,3 +205,73 @@ def speed_cap_box(qd, arm, has_arm, a, distance, active, points, segments, speed
         box[0, i] = max(lo[i], min(-cap, hi[i]))
         box[1, i] = min(hi[i], max(cap, lo[i]))
     return CAPPED
+
+
+@njit(cache=True, nogil=True)
+def _first_bounds(a, distance, protective, band, gain, tie, weight, rows, bounds, scratch):
+    """``closing_rows_into``'s first rows of (c,) ``distance``, as (c,) per-damper bounds in
+    ``bounds`` (-inf: no row) and (c, nq) weighted rows in ``rows`` (a damper without a row:
+    unset); scratch: (2 c,) for the second rows it also writes."""
+    c = distance.shape[0]
+    closing_rows_into(a, distance, protective, band, gain, 0.0, tie, weight, 1.0, rows, scratch)
+    low = protective
+    k = 0
+    for j in range(c):
+        low = min(low, distance[j])
+    for j in range(c):
+        k += distance[j] - low < band
+    for j in range(c - 1, -1, -1):  # the first rows are the dampers within the band, in order
+        if distance[j] - low < band:
+            k -= 1
+            bounds[j] = scratch[k]
+            if k != j:
+                rows[j] = rows[k]  # (k <= j, from the last: row k is not needed again)
+        else:
+            bounds[j] = -math.inf
+
+
+@njit(cache=True, nogil=True)
+def predicted_rows_into(a, distance, active, damper_speeds, payload_segments, speeds, horizon, protective, band, gain,
+                        tie, weight, qd, rows, bounds, scratch_rows, scratch_bounds):
+    """The body of ``mjca.control.ssm.predicted_closing_rows`` into (k, nq) ``rows`` and (k,)
+    ``bounds``: (k, whether qd (nq,) breaks one of them by more than 1e-9 m/s x weight).
+    a: (c, nq); distance: (c,) the dampers' distances, m; active: (c,) their indices into the
+    damper points (P of them, each with its obstacle's approach speed in (P,) ``damper_speeds``,
+    m/s, NaN: none), then the payloads' (their segments ``payload_segments``, whose approach
+    speeds are (n,) ``speeds``'); rows, scratch_rows: (2 c, nq); bounds: (4 c,);
+    scratch_bounds: (3 c,)."""
+    c, nq = a.shape
+    if c == 0:
+        return 0, False
+    predicted = np.empty(c)
+    moving = False
+    n_points = damper_speeds.shape[0]
+    for j in range(c):
+        i = active[j]
+        if i < n_points:
+            v = damper_speeds[i]
+        elif speeds.shape[0] > 0:
+            v = speeds[payload_segments[i - n_points]]
+        else:
+            v = math.nan
+        v = max(v, 0.0) if math.isfinite(v) else 0.0
+        moving = moving or v > 0.0
+        predicted[j] = distance[j] - v * horizon
+    if not moving:
+        return 0, False
+    now = scratch_bounds[:c]
+    _first_bounds(a, distance, protective, band, gain, tie, weight, scratch_rows, now, scratch_bounds[c:])
+    ahead = bounds[c:2 * c]
+    _first_bounds(a, predicted, protective, band, gain, tie, weight, rows, ahead, bounds[2 * c:])
+    k = 0
+    broken = False
+    for j in range(c):
+        if ahead[j] > now[j]:  # the prediction's row is the tighter (or the only one)
+            rate = 0.0
+            for i in range(nq):
+                rows[k, i] = rows[j, i]
+                rate += rows[j, i] * qd[i]
+            bounds[k] = ahead[j]
+            broken = broken or rate < ahead[j] - 1e-9 * weight
+            k += 1
+    return k, broken

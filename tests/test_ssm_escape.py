@@ -10,7 +10,8 @@ import pytest
 
 from mjca.control import ControlParams, Controller, HoldTask
 from mjca.control.ssm import (CONE_ROWS, SSMParams, closing_rows, cone_normals, normal_cones, opens_separation,
-                              protective_separation, separation_speed_cap, stopping)
+                              damper_approach_speeds, predicted_closing_rows, protective_separation,
+                              separation_speed_cap, stopping)
 from mjca.distance import skeleton_distance
 
 from control_fixtures import HOME, scripted_frame as _frame
@@ -40,6 +41,62 @@ def test_closing_rows_by_hand():
     rows, bounds = closing_rows(a, np.array([0.25, 0.26, 0.30, 0.40]), 0.2, 0.07, 1.0, 0.01, 0.02)
     assert len(rows) == 2 and bounds == pytest.approx(100 * -np.array([0.03, 0.04]) / 0.05)
     assert closing_rows(a, np.ones(4), None, 0.07, 1.0)[0].shape == (0, 2)  # ssm off: none
+
+
+def test_predicted_closing_rows_by_hand():
+    """Dampers at d = (0.30, 0.20, 0.24) m, the last one's obstacle approaching at 1 m/s, T =
+    0.07 s, S_p 0.27, band 0.07, tie 0.02, gain 1 m/s, weight 100. As they are: the closest
+    0.20 (no approach), the third 0.04 farther: -1 x (0.04 - 0.02) / 0.05 = -0.4 m/s allowed,
+    the first beyond the band. Predicted: (0.30, 0.20, 0.17): the third is the closest (bound
+    0, tighter than -0.4), the second 0.03 farther (-0.2, looser than its 0): one row, the
+    third's, 100 a_3 qd >= 0. Without an approach (NaN, receding) none."""
+    a = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    d = np.array([0.30, 0.20, 0.24])
+    rows, bounds = predicted_closing_rows(a, d, np.array([0.0, 0.0, 1.0]), 0.07, 0.27, 0.07, 1.0, 0.02)
+    np.testing.assert_allclose(rows, [[100.0, 100.0]])
+    np.testing.assert_allclose(bounds, [0.0], atol=1e-12)
+    # the same damper moving slower: predicted 0.225, 0.025 farther than the closest: -0.1 m/s
+    rows, bounds = predicted_closing_rows(a, d, np.array([0.0, 0.0, 0.25]), 0.06, 0.27, 0.07, 1.0, 0.02)
+    np.testing.assert_allclose(bounds, [-100.0 * 0.005 / 0.05])
+    # a point beyond the band predicted the closest (0.30 - 2 x 0.07 = 0.16): its only row, no
+    # approach; the second, 0.04 farther than it now, keeps its own tighter row
+    rows, bounds = predicted_closing_rows(a, d, np.array([2.0, 0.0, 0.0]), 0.07, 0.27, 0.07, 1.0, 0.02)
+    np.testing.assert_allclose(rows, [[100.0, 0.0]])
+    np.testing.assert_allclose(bounds, [0.0], atol=1e-12)
+    for still in (np.array([np.nan, 0.0, -1.0]), np.zeros(3)):
+        assert len(predicted_closing_rows(a, d, still, 0.07, 0.27, 0.07, 1.0, 0.02)[1]) == 0
+
+
+def test_damper_approach_speeds_of_scripted_obstacles():
+    """A vertical arm (segments 0-0.3 and 0.3-0.6 m, radius 0.05), a still obstacle point at
+    x = 0.25 m and one coming along -x at 1 m/s (from x = -0.30 m), both beside segment 0,
+    frames 1/30 s apart, the arm moving 2 cm toward the still one between them (0.6 m/s, were it
+    counted): each damper reads its own
+    obstacle's speed (0 and 1 m/s exactly: the arm's motion is not counted), filtered (a
+    constant speed stays), a point new to a segment has none, and the moving one's speed does
+    not leak onto the still one's (the segment's nearest)."""
+    radii = np.array([0.05, 0.05])
+    dt, v = 1.0 / 30.0, 1.0
+
+    def skeleton(i):
+        return np.array([[0.02 * i, 0.0, 0.0], [0.02 * i, 0.0, 0.3], [0.02 * i, 0.0, 0.6]])
+
+    previous = None
+    for i in range(3):
+        points = np.array([[0.25, 0.0, 0.15], [-0.30 + v * dt * i, 0.0, 0.15], [0.0, 0.3 + 0.05 * i, 0.45]])
+        segments = np.array([0, 0, 1]) if i < 2 else np.array([0, 0, 0])
+        speeds, distances = damper_approach_speeds(points, segments, skeleton(i), radii, previous,
+                                                   dt if previous else 0.0, 0.10, 0.05)
+        expected = np.abs(points[:2, 0] - 0.02 * i) - 0.05  # beside segment 0's axis
+        np.testing.assert_allclose(distances[:2], expected, atol=1e-12)
+        if i == 0:
+            assert np.isnan(speeds).all()
+        else:
+            np.testing.assert_allclose(speeds[:2], [0.0, v], atol=1e-9)
+            # the third: segment 1's in frame 1 (moved 5 cm: the same obstacle), segment 0's in
+            # frame 2 (no damper of segment 0 near it before): none
+            assert (math.isfinite(speeds[2]) and abs(speeds[2]) < 3.0) if i == 1 else np.isnan(speeds[2])
+        previous = (points, segments, skeleton(i), distances, speeds)
 
 
 def test_a_pincer_below_s_p_is_never_closed_on(panda):

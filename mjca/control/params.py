@@ -200,7 +200,7 @@ class ControlParams(TomlParams):
     position_uncertainty: float = 0.001
     slowdown_margin: float = 0.5
     opening_speed: float = 0.01
-    ssm_speed_cap: bool = False
+    ssm_speed_cap: bool = True
 
     def __post_init__(self) -> None:
         positive = (

@@ -18,7 +18,7 @@ import numpy as np
 from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE, EscapeQP
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
-from .ssm import CLOSING_WEIGHT, CONE_ROWS, MAX_CONE_ANGLE, OPENING_WEIGHT, normal_cones
+from .ssm import CLOSING_WEIGHT, CONE_ROWS, MAX_CONE_ANGLE, OPENING_WEIGHT, damper_approach_speeds, normal_cones
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
 
@@ -157,7 +157,10 @@ class QPEscape:
         caps only where the active dampers' obstacles are still); the capped QP is solved as
         the first (the active-set certificate, proxsuite where none holds), with its own
         recent active sets."""
-        p, qd = self.params, solution.qd
+        p = self.params
+        if self._closing_on and p.approach_prediction:  # the rows ahead (ssm.predicted_closing_rows)
+            solution, a, b = self._predicted_rows(solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton)
+        qd = solution.qd
         if not (p.ssm and p.ssm_speed_cap):
             return qd, n_obstacle, float(solution.slack[:m].sum())
         kernels, numbers, box = self._speed_cap_arrays()
@@ -183,6 +186,56 @@ class QPEscape:
             if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
                 solution = capped
         return solution.qd, n_obstacle, float(solution.slack[:m].sum())
+
+    def _predicted_rows(self, solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton):
+        """(solution, a, b): ``ssm.predicted_closing_rows`` of this step's active dampers over
+        the reaction time T_r of S_p (each obstacle damper at its own obstacle's approach speed,
+        ``_damper_speeds``; a payload's at its segment's), with the QP's rows and bounds (a, b) grown by them where
+        there are any; the QP solved again with them where the answer breaks one (its own
+        ``EscapeQP``: its recent active sets are the re-solve's). The closing rows' numbers
+        (band, gain, tie, weight) are the step's kernel's (``_closing_vector``)."""
+        c = n_obstacle
+        buffers = getattr(self, "_ahead", None)
+        if buffers is None or len(buffers[1]) < 4 * c:
+            from .. import _ssm_kernels  # numba, loaded with the first step that needs it
+
+            size = max(c, 8)
+            nq = self.robot.nq
+            q = self._qp
+            buffers = (np.empty((2 * size, nq)), np.empty(4 * size), np.empty((2 * size, nq)), np.empty(3 * size),
+                       _ssm_kernels.predicted_rows_into,
+                       EscapeQP(q.nq, q.regularisation, q.slack_linear, q.slack_quadratic, q.eps_abs))
+            self._ahead = buffers
+        rows, bounds, scratch_rows, scratch_bounds, kernel, qp = buffers
+        values, closing = self._ssm_values, self._closing_vector  # (on, band, gain, opening, tie, weight, ...)
+        k, broken = kernel(a_dampers, self._distance_rows[:c], self._active_rows[:c], self._damper_speeds(skeleton),
+                           self._payload_segments, self._escape_speeds, values[11], values[4], closing[1], closing[2],
+                           closing[4], closing[5], solution.qd, rows, bounds, scratch_rows, scratch_bounds)
+        if k == 0:
+            return solution, a, b
+        a, b = np.vstack([a, rows[:k]]), np.concatenate([b, bounds[:k]])
+        if broken:
+            ahead = qp._solve(objective, a, b, lo, hi)
+            if ahead.ok:
+                solution = ahead
+        return solution, a, b
+
+    def _damper_speeds(self, skeleton):
+        """(P,) m/s: the held frame's damper points' obstacles' approach speeds
+        (``ssm.damper_approach_speeds``), found at the first step of each frame that needs them,
+        on the skeleton of that step (the previous frame's: the one of its own first such step)."""
+        track = getattr(self, "_damper_track", None)
+        stamp = self._frame_stamp
+        if track is not None and track[0] == stamp:
+            return track[1]
+        previous, dt = None, 0.0
+        if track is not None and stamp is not None and track[0] is not None and stamp > track[0]:
+            previous, dt = track[2], stamp - track[0]
+        points, segments = self._damper_points, self._damper_segments
+        speeds, distances = damper_approach_speeds(points, segments, skeleton, self._radii, previous, dt,
+                                                   self.params.damper_separation, self.params.approach_time_constant)
+        self._damper_track = (stamp, speeds, (points, segments, skeleton.copy(), distances, speeds))
+        return speeds
 
     def _speed_cap_arrays(self):
         """(``mjca._ssm_kernels``, its ``CAP_NUMBERS`` numbers, the (2, n_q) capped box), built

@@ -26,8 +26,9 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["CLOSING_WEIGHT", "CONE_ROWS", "MAX_CONE_ANGLE", "OPENING_WEIGHT", "Monitoring", "SSMParams",
-           "SeparationMonitor", "SeparationTerms", "closing_rows", "cone_normals", "cone_rows", "normal_cones",
-           "opens_separation", "protective_at_rest", "protective_separation", "reaction_time",
+           "SeparationMonitor", "SeparationTerms", "closing_rows", "cone_normals", "cone_rows", "damper_approach_speeds",
+           "normal_cones",
+           "opens_separation", "predicted_closing_rows", "protective_at_rest", "protective_separation", "reaction_time",
            "separation_speed_cap",
            "speed_scale", "stop_step", "stopping"]
 
@@ -265,6 +266,106 @@ def closing_rows(a: np.ndarray, distance: np.ndarray, protective: float | None, 
     k = closing_rows_into(a, distance, float(protective), float(band), float(gain), float(opening), float(tie),
                           float(weight), float(opening_weight), rows, bounds)
     return rows[:k], bounds[:k]
+
+
+def damper_approach_speeds(points: np.ndarray, segments: np.ndarray, skeleton: np.ndarray, radii: np.ndarray,
+                           previous, dt: float, link: float, time_constant: float,
+                           max_speed: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Each damper's obstacle's own approach speed (SPEC 10.4, per obstacle where
+    ``mjca.control.approach`` is per segment): ((P,) m/s, positive approaching, NaN: none;
+    (P,) the dampers' distances at ``skeleton``, m, for the next frame's ``previous``).
+
+    A damper j (obstacle point O_j of segment k_j; ``escape.obstacle_damper_points``: one per
+    obstacle and segment) is the obstacle of the previous frame's damper of the same segment
+    nearest it, if nearer than ``link`` (the dampers' separation: two obstacles' dampers are
+    farther apart). Both distances are taken on the previous frame's skeleton, so that the
+    arm's motion between the frames is not counted (as ``approach``'s):
+
+        v_raw_j = -(d_k(O_j, S_prev) - d_k(O_prev, S_prev)) / dt,  clipped to +-max_speed
+        v_j     = v_prev + beta (v_raw_j - v_prev),  beta = 1 - exp(-dt / tau)  (v_prev NaN: v_raw_j)
+
+    Why: the segment's speed is that of its nearest obstacle only; a second obstacle that
+    approaches while the first is the nearest reads 0 (measured on ``pincer_board``: the sphere
+    falling at 1 m/s beside the board, the segment's speed about 0 until the sphere was the
+    nearest).
+
+    Args:
+        points: (P, 3) this frame's damper points, m; segments: (P,) theirs. skeleton: (n+1, 3)
+            the arm's skeleton at this frame, m; radii: (n,) m. previous: the last frame's
+            (points (Q, 3), segments (Q,), skeleton (n+1, 3), distances (Q,), speeds (Q,)), or
+            None. dt: s since it (> 0). link, time_constant, max_speed: m, s, m/s (> 0).
+    """
+    from ..distance import project_onto_segments
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    segments = np.asarray(segments, dtype=np.int64)
+    radii = np.asarray(radii, dtype=np.float64)
+    rows = np.arange(len(points))
+    distances = project_onto_segments(points, skeleton, radii).envelope_distance[rows, segments] if len(points) \
+        else np.empty(0)
+    speeds = np.full(len(points), np.nan)
+    if previous is None or not len(points) or not (math.isfinite(dt) and dt > 0):
+        return speeds, distances
+    old_points, old_segments, old_skeleton, old_distances, old_speeds = previous
+    if not len(old_points):
+        return speeds, distances
+    gap = np.linalg.norm(points[:, None] - old_points[None], axis=2)
+    gap = np.where(segments[:, None] == old_segments[None], gap, np.inf)
+    match = np.argmin(gap, axis=1)
+    seen = gap[rows, match] < link
+    if not seen.any():
+        return speeds, distances
+    against = project_onto_segments(points[seen], old_skeleton, radii).envelope_distance[
+        np.arange(int(seen.sum())), segments[seen]]
+    raw = np.clip(-(against - old_distances[match[seen]]) / dt, -max_speed, max_speed)
+    old = old_speeds[match[seen]]
+    beta = 1.0 - math.exp(-dt / time_constant)
+    speeds[seen] = np.where(np.isfinite(old), old + beta * (raw - old), raw)
+    return speeds, distances
+
+
+def predicted_closing_rows(a: np.ndarray, distance: np.ndarray, approach: np.ndarray, horizon: float,
+                           protective: float, band: float, gain: float, tie: float,
+                           weight: float = CLOSING_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
+    """``closing_rows``' first rows ("no approach", the band's allowance) on the distances
+    predicted over ``horizon``, d_j - max(0, v_j) T (SPEC 10.4), where they are tighter than the
+    rows on the distances as they are: the rows of the points that may become the closest
+    within a reaction time because their obstacle approaches.
+
+    Why: ``closing_rows`` lets a point up to the band farther than the closest be approached,
+    as fast as it could be without becoming the closest by the arm's motion; an obstacle that
+    itself approaches makes it the closest sooner, before the arm can brake (measured on
+    ``pincer_board``: the arm receding from the board at 0.36 m/s was allowed 0.4 m/s toward
+    a sphere 4 cm farther, falling at 1 m/s; the sphere became the closest 15 ms later, the arm
+    closing on it at 0.42 m/s below S_p). On the predicted distances the sphere is tied with
+    the closest T_r ahead, and approaching it is not allowed. Kept beside the rows as they are
+    (the closest point now stays the closest now); each damper's bound is the larger of the two.
+
+    Args:
+        a: (c, n_q) the dampers' rows, m/rad. distance: (c,) their distances, m. approach:
+            (c,) their obstacles' approach speeds, m/s (NaN: none; <= 0: not moving closer).
+        horizon: T, s (>= 0). protective: S_p, m. band, gain, tie, weight: ``closing_rows``'.
+
+    Returns:
+        ((k, n_q) weighted rows, (k,) weighted bounds), k <= c: the dampers whose predicted
+        bound is the larger (or the only one), in their order.
+    """
+    from .._ssm_kernels import predicted_rows_into  # the law's one body, which the QP step calls
+
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    c, nq = a.shape
+    distance = np.ascontiguousarray(distance, dtype=np.float64)
+    approach = np.ascontiguousarray(approach, dtype=np.float64)
+    if distance.shape != (c,) or approach.shape != (c,):
+        raise ValueError(f"distance and approach must be ({c},), got {distance.shape} and {approach.shape}")
+    if not (math.isfinite(horizon) and horizon >= 0):
+        raise ValueError(f"horizon must be finite and >= 0 (s), got {horizon!r}")
+    rows, bounds = np.empty((2 * c, nq)), np.empty(4 * c)
+    k, _ = predicted_rows_into(a, distance, np.arange(c), approach, np.empty(0, dtype=np.int64), np.empty(0),
+                               float(horizon), float(protective),
+                               float(band), float(gain), float(tie), float(weight), np.zeros(nq), rows, bounds,
+                               np.empty((2 * c, nq)), np.empty(3 * c))
+    return rows[:k].copy(), bounds[:k].copy()
 
 
 def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments: np.ndarray, skeleton: np.ndarray,
