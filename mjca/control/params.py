@@ -119,7 +119,9 @@ class ControlParams(TomlParams):
             xi (``docs/control.md``: without it an escape from a hand dived 0.28 m below it).
         approach_prediction: use the obstacles' approach speeds: the state machine enters
             avoid on the predicted distance min_k(d_k - max(0, v_k) T_r) and the dampers count
-            the obstacles' speeds (False: the paper's, distances as seen).
+            the obstacles' speeds; with ``ssm`` and the QP, its closing rows also hold on the
+            distances predicted over S_p's T_r at each damper's own obstacle's approach speed
+            (``ssm.predicted_closing_rows``) (False: the paper's, distances as seen).
         approach_time_constant: tau of the approach speeds' filter, s.
         reaction_time: T_r of the prediction, s; None: measured, the last frame interval plus
             the age of a frame at its first step (the camera period and its latency).
@@ -148,10 +150,11 @@ class ControlParams(TomlParams):
             approaches a point near the closest, along its normal-uncertainty cone), cap the
             joint speeds at those whose S_p the separation allows (``ssm.separation_speed_cap``),
             where that costs the dampers at most ``opening_speed`` of slack and the obstacles
-            near are still (each segment's approach speed v_k T_r <= Z_d). Off by default:
-            it takes ``squeeze``'s SSM violation to 0 at the same clearance and leaves the other
-            bundled scenarios and a seeded family of 20 as they were, but a step that it caps
-            solves the QP again: 4.8 times the step's median where every step is capped
+            near are still (each segment's approach speed v_k T_r <= Z_d). On by default: it
+            takes ``squeeze``'s SSM violation to 0 at the same clearance and leaves the other
+            bundled scenarios as they were; its test and capped box are one compiled call and
+            the capped QP is certified on its own recent active sets, so that where every step
+            is capped the step's median is about 1.2-1.4 times the uncapped one's
             (``benchmarks/speed_cap_cost.py``, the ``inside`` case; ``docs/control.md``).
     """
 

@@ -237,6 +237,22 @@ class QPEscape:
         self._damper_track = (stamp, speeds, (points, segments, skeleton.copy(), distances, speeds))
         return speeds
 
+    def warm_up_ssm(self) -> None:
+        """Load (or, the first time on a machine, compile) ``mjca._ssm_kernels`` now, on scratch
+        arrays, so that the first step near an obstacle is as fast as the others (for
+        ``Controller._warm_up``; otherwise they load at that step)."""
+        if self._qp is None or not self._closing_on:
+            return
+        kernels, numbers, box = self._speed_cap_arrays()
+        nq, n = self.robot.nq, len(self._radii)
+        one, rows = np.zeros(nq), np.zeros((1, nq))
+        index, skeleton, jacobians = np.zeros(1, dtype=np.int64), np.zeros((n + 1, 3)), np.zeros((n + 1, 3, nq))
+        points = np.ones((1, 3))
+        kernels.speed_cap_box(one, one, False, rows, np.ones(1), index, points, index, np.zeros(n), skeleton,
+                              jacobians, np.ones(nq), np.zeros(1), True, numbers, one, one, box)
+        kernels.predicted_rows_into(rows, np.ones(1), index, np.zeros(1), index, np.zeros(n), 0.1, 0.2, 0.07, 1.0,
+                                    0.02, 100.0, one, np.zeros((2, nq)), np.zeros(4), np.zeros((2, nq)), np.zeros(3))
+
     def _speed_cap_arrays(self):
         """(``mjca._ssm_kernels``, its ``CAP_NUMBERS`` numbers, the (2, n_q) capped box), built
         at the first step that asks (the constants filled once: ControlParams is frozen)."""
