@@ -183,3 +183,16 @@ def test_the_capped_qp_is_the_minimiser_on_random_capped_instances(seed):
         np.testing.assert_allclose(sol.qd, _independent(qd_nom, a, b, lo_c, hi_c, qp), atol=1e-7)
         np.testing.assert_allclose(sol.slack, np.maximum(b - a @ sol.qd, 0.0), atol=1e-12)
     assert sum(h >= 0 for h in how) >= 20 and -1 in how, how
+
+
+def test_warm_up_ssm_loads_the_kernels_without_touching_a_step(panda):
+    """``QPEscape.warm_up_ssm`` (for ``Controller._warm_up``) gives each kernel a compiled
+    signature and leaves the controller's state as it was (no frame, no command)."""
+    from mjca.control import ControlParams, Controller, HoldTask
+
+    from control_fixtures import HOME
+
+    ctl = Controller(panda, HoldTask(panda.end_effector(HOME)), ControlParams())
+    ctl.warm_up_ssm()
+    assert sk.speed_cap_box.signatures and sk.predicted_rows_into.signatures
+    assert ctl._frame_stamp is None and not np.any(ctl._qd)

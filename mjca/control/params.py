@@ -154,7 +154,7 @@ class ControlParams(TomlParams):
             takes ``squeeze``'s SSM violation to 0 at the same clearance and leaves the other
             bundled scenarios as they were; its test and capped box are one compiled call and
             the capped QP is certified on its own recent active sets, so that where every step
-            is capped the step's median is about 1.2-1.4 times the uncapped one's
+            is capped the step's median is 1.17 times the uncapped one's (1.07-1.08 elsewhere)
             (``benchmarks/speed_cap_cost.py``, the ``inside`` case; ``docs/control.md``).
     """
 
