@@ -447,7 +447,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
                  attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
                  points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
                  acceleration, box, a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers,
-                 codes, filled, qd_first, slack_first, steer, steer_numbers, qd_steered):
+                 codes, filled, qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal):
     """A control step's command in one call (``Controller._control``): ``control_core`` and,
     where ``qp``, the escape's geometry (``escape_rows``) for its command.
 
@@ -468,6 +468,9 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         steer (nq,), steer_numbers (on, the point's speed along steer, m/s per unit, the slack
             that counts as none: ``SLACK_TOLERANCE``, then four flags, see final), qd_steered
             (nq,): in a pincer, the frame's look-ahead escape and its steered solve's answer.
+        qd_nominal (nq,): where final > 0, this step's qd before the escape (the objective of
+            the first solve: ``QPEscape._fast_separation`` solves again from it where SSM may
+            cap the escape's speed).
 
     Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
     closing rows k, how, slack, need, how_steered, slack_steered, final): ``control_core``'s ok and error; the escape's rows are the
@@ -599,6 +602,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             final = 2
     if final > 0:
         for i in range(nq):
+            qd_nominal[i] = qd[i]
             v = qd_first[i] if final == 1 else qd_steered[i]
             a_i = (v - qd_previous[i]) / h
             out[i] = v

@@ -7,6 +7,7 @@ closing on the forearm, closed loop."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mjca.control import ControlParams, Controller, HoldTask
 
@@ -28,13 +29,25 @@ def _blobs(panda, t):
     return np.vstack([c + 0.02 * rng.normal(size=(25, 3)) for c in centres])
 
 
-def test_compiled_escape_gives_the_python_sequences_commands(panda):
-    params = ControlParams(avoidance="qp")  # SSM on: the closing rows join the dampers
+@pytest.mark.parametrize("settings", [{}, {"ssm_speed_cap": False, "approach_prediction": False}],
+                         ids=["defaults", "no-cap-no-prediction"])
+def test_compiled_escape_gives_the_python_sequences_commands(panda, settings):
+    """The defaults (SSM on: the closing rows join the dampers; the speed cap and the closing
+    rows ahead: the kernel's answers go through ``_within_separation``, ``_fast_separation``)
+    and without those two (the kernel's answers are the commands)."""
+    params = ControlParams(avoidance="qp", **settings)
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow._fast_escape = False
     kernel = fast._escape_kernels.control_step
-    seen = {"first": 0, "steered": 0}
+    seen = {"first": 0, "steered": 0, "separation": 0}
+    separation = fast._fast_separation
+
+    def counted(*args):
+        seen["separation"] += 1
+        return separation(*args)
+
+    fast._fast_separation = counted
 
     def spy(*args):
         out = kernel(*args)
@@ -61,4 +74,5 @@ def test_compiled_escape_gives_the_python_sequences_commands(panda):
             q = q + 0.002 * b.qd
         t += 0.002
     assert seen["first"] > 100 and seen["steered"] > 0  # both compiled answers were taken
+    assert (seen["separation"] > 50) == (not settings)  # and went through _within_separation
     assert "avoid" in states

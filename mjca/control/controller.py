@@ -245,9 +245,9 @@ class Controller(QPEscape, ProtectiveStop):
         qp = self._qp
         if qp is None:
             return (self._no_qp_numbers, self._no_codes, self._no_filled, self._qd_first, self._slack_first,
-                    self._steer, self._steer_numbers, self._qd_steered)
+                    self._steer, self._steer_numbers, self._qd_steered, self._qd_nominal)
         return (qp.numbers, qp.codes, qp.filled, self._qd_first, self._slack_first, self._steer, self._steer_numbers,
-                self._qd_steered)
+                self._qd_steered, self._qd_nominal)
 
     # -- read-only views ------------------------------------------------------------------
 
@@ -612,9 +612,18 @@ class Controller(QPEscape, ProtectiveStop):
             fast = self._fast_escape
             if fast and (n_obstacle or n_floor):
                 self._escape_step(t, q, h)
-            if final == 1:  # the kernel's first solve is the escape's answer (``QPEscape._escape``
+            if final and n_obstacle and self._speed_cap_on:
+                # the kernel's answer is the one ``_escape`` hands to ``_within_separation``, which
+                # may change it (the speed cap, the closing rows ahead): that last call only
+                with np.errstate(all="ignore"):
+                    qd, dampers, slack = self._fast_separation(final, n_obstacle, n_floor, n_closing,
+                                                               slack_steered, need, skeleton, jacobians)
+                qdd = (qd - qd_previous) / h
+                self._qd[:] = qd
+                self._qdd[:] = qdd
+            elif final == 1:  # the kernel's first solve is the escape's answer (``QPEscape._escape``
                 # would return it: the floor's rows alone, or every damper met, no pincer to
-                # steer out of, no speed cap); the kernel wrote the command
+                # steer out of); the kernel wrote the command
                 dampers = n_obstacle or n_floor
             elif final == 2:  # its steered solve (in a pincer, along the frame's look-ahead escape)
                 dampers, slack = n_obstacle, slack_steered

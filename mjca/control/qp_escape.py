@@ -16,10 +16,9 @@ from __future__ import annotations
 import numpy as np
 
 from .approach import segment_distances
-from .avoidance import SLACK_TOLERANCE, QPSolution
+from .avoidance import SLACK_TOLERANCE, EscapeQP, QPSolution
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
-from .ssm import (CLOSING_WEIGHT, CONE_ROWS, OPENING_WEIGHT, cone_rows, normal_cones, opens_separation,
-                  protective_at_rest, separation_speed_cap)
+from .ssm import CLOSING_WEIGHT, CONE_ROWS, MAX_CONE_ANGLE, OPENING_WEIGHT, damper_approach_speeds, normal_cones
 
 __all__ = ["ESCAPE_RATE", "QPEscape"]
 
@@ -48,11 +47,16 @@ class QPEscape:
         self._arm_t: float | None = None
         self._arm_q = (np.zeros(nq), np.zeros(nq))  # (this escape step's q, the last one's)
         self._arm_dt, self._arm_valid = 0.0, False
-        self._speed_cap_on = bool(p.ssm and p.ssm_speed_cap)  # ``_within_separation`` may cap
+        # ``_within_separation`` may change the escape's answer: the speed cap, the closing rows
+        # ahead (``_predicted_rows``); then the kernel's answers go through it
+        # (``_fast_separation``), else the step takes them as they are
+        self._speed_cap_on = bool(p.ssm and p.ssm_speed_cap) or bool(
+            p.ssm and p.avoidance == "qp" and p.approach_prediction)
         # the step takes the kernel's answers where ``_escape`` would return them (False: every
         # escape step solved here, ``_escape``'s own sequence: the tests' reference)
         self._fast_escape = True
         self._qd_first = np.zeros(nq)  # the step kernel's first solve (``_escape_kernels.control_step``)
+        self._qd_nominal = np.zeros(nq)  # its objective, where the kernel's answer is final
         self._slack_first = np.zeros(0)
         self._no_codes = np.zeros((1, 1, nq), dtype=np.int64)  # the forces mode's (no QP): unread
         self._no_filled = np.zeros(1, dtype=np.int64)
@@ -193,79 +197,172 @@ class QPEscape:
         return self._within_separation(solution, qd_nom, a_all, b_all, lo, hi, m, a[:n_obstacle], skeleton,
                                        jacobians, n_obstacle)
 
+    def _fast_separation(self, final, n_obstacle, n_floor, n_closing, slack_steered, need, skeleton, jacobians):
+        """(qd, active dampers, slack): ``_escape``'s last call, ``_within_separation``, on the
+        step kernel's answer (``_escape_kernels.control_step``'s final: 1 its first solve, from
+        this step's nominal qd; 2 its steered one, from the frame's look-ahead escape scaled as
+        ``_escape`` scales it), with the rows ``_escape`` would hand it."""
+        r = n_obstacle + n_floor
+        box = self._box
+        a = self._a_rows[:r]
+        if self._closing_on:
+            a_all, b_all = self._a_rows[:r + n_closing], self._b_rows[:r + n_closing]
+        else:
+            a_all, b_all = a, self._b_rows[:r]
+        if final == 1:
+            solution = QPSolution(self._qd_first.copy(), self._slack_first[:len(b_all)].copy(), True)
+            objective = self._qd_nominal.copy()
+        else:
+            speed = self._steer_numbers[1]
+            objective = self._steer * (min(1.0, need / speed) if speed > 0.0 else 1.0)
+            slack = np.zeros(len(b_all))
+            slack[0] = slack_steered  # (only its sum over the dampers' and floor's rows is read)
+            solution = QPSolution(self._qd_steered.copy(), slack, True)
+        return self._within_separation(solution, objective, a_all, b_all, box[0], box[1], r, a[:n_obstacle], skeleton,
+                                       jacobians, n_obstacle)
+
     def _within_separation(self, solution, objective, a, b, lo, hi, m, a_dampers, skeleton, jacobians, n_obstacle):
         """(qd, active dampers, slack): the escape's answer, or where its own speed puts the arm
         below S_p (``ssm.separation_speed_cap``) and it does not open the separation there
         (``ssm.opens_separation`` against that S_p, along every normal of each tied damper's
         normal-uncertainty cone; the command and the arm's measured velocity both), the same QP (the same ``objective``) with
         the joint speeds capped: SPEC 10.6's speed scaling, below S_p the arm either moves away
-        or slows until it is not below."""
-        p, qd = self.params, solution.qd
+        or slows until it is not below. The test and the capped box are one compiled call
+        (``mjca._ssm_kernels.speed_cap_box``, held to those numpy functions by the tests; it
+        caps only where the active dampers' obstacles are still); the capped QP is solved as
+        the first (the active-set certificate, proxsuite where none holds), with its own
+        recent active sets."""
+        p = self.params
+        if self._closing_on and p.approach_prediction:  # the rows ahead (ssm.predicted_closing_rows)
+            solution, a, b = self._predicted_rows(solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton)
+        qd = solution.qd
         if not (p.ssm and p.ssm_speed_cap):
             return qd, n_obstacle, float(solution.slack[:m].sum())
-        # this step's active dampers (the kernel's buffers): perceived distances and indices
-        distance, active = self._distance_rows[:n_obstacle], self._active_rows[:n_obstacle]
-        terms = self.monitoring.terms
-        cap = separation_speed_cap(self.monitoring.separation, terms, self._acceleration)
-        if cap is not None and np.any(np.abs(qd) > cap) and self._obstacles_still(active, terms):
-            # S_p at qd for a point that does not approach: its tied points must recede
-            t_s = float(np.max(np.abs(qd) / self._acceleration))
-            s_p = max(terms.protective_separation, protective_at_rest(terms) + terms.human_speed * t_s)
-            tie = 2.0 * p.perception_uncertainty
-
-            def cones(tied):
-                return self._cone_rows(skeleton, jacobians, active[tied], tie)
-
-            arm = self._arm_velocity
-            if not (opens_separation(a_dampers, distance, s_p, tie, p.opening_speed, qd, cones)
-                    and (arm is None or opens_separation(a_dampers, distance, s_p, tie, p.opening_speed, arm, cones))):
-                # the cap within this step's acceleration box: a joint above it decelerates at
-                # its limit
-                lo_c, hi_c = np.maximum(lo, np.minimum(-cap, hi)), np.minimum(hi, np.maximum(cap, lo))
-                capped = self._qp._solve(objective, a, b, lo_c, hi_c)
-                # only where the speed does not keep the dampers: an escape from an approaching
-                # obstacle needs it (measured on pincer_board: capped regardless, its clearance
-                # fell from 102 to 14 mm)
-                if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
-                    solution = capped
+        kernels, numbers, box = self._speed_cap_arrays()
+        kernel = kernels.speed_cap_box
+        values = self._ssm_values  # this step's ``monitor_numbers`` (``SSM_OUT``)
+        numbers[0], numbers[1], numbers[2], numbers[3], numbers[4] = (
+            self._ssm_separation, values[4], values[1], values[11], values[7])
+        arm = self._arm_velocity
+        points, stamp_theta = self._damper_points, self._cones
+        theta = stamp_theta[1] if stamp_theta[0] == self._frame_stamp and len(stamp_theta[1]) == len(points) \
+            else self._no_theta
+        args = (qd, self._no_arm if arm is None else arm, arm is not None, a_dampers, self._distance_rows[:n_obstacle],
+                self._active_rows[:n_obstacle], points, self._damper_segments, self._escape_speeds, skeleton,
+                jacobians, self._acceleration)
+        code = kernel(*args, theta, theta is not self._no_theta, numbers, lo, hi, box)
+        if code == kernels.CONES_NEEDED:  # the frame's cones, once (ssm.normal_cones)
+            code = kernel(*args, self._frame_cones(skeleton), True, numbers, lo, hi, box)
+        if code == kernels.CAPPED:
+            capped = self._capped_qp._solve(objective, a, b, box[0], box[1])
+            # only where the speed does not keep the dampers: an escape from an approaching
+            # obstacle needs it (measured on pincer_board: capped regardless, its clearance
+            # fell from 102 to 14 mm)
+            if capped.ok and float(capped.slack[:m].sum()) <= float(solution.slack[:m].sum()) + p.opening_speed:
+                solution = capped
         return solution.qd, n_obstacle, float(solution.slack[:m].sum())
 
-    def _obstacles_still(self, active, terms) -> bool:
-        """Whether the active dampers' obstacles are still to within the perception's
-        uncertainty over one reaction time: each of their segments' approach speed v_k has
-        v_k T_r <= Z_d (no approach speeds: still). Slowing the arm is safe only then: an
-        obstacle that approaches is escaped at the dampers' pace (measured on pincer_board:
-        the cap slowed the escape from the board while the sphere fell at 1 m/s, 102 -> 59 mm)."""
-        approach = self.approach
-        if approach is None or not self.params.approach_prediction:
-            return True
-        points = len(self._damper_points)
-        segments = self._damper_segments[active[active < points]]
-        speeds = np.asarray(approach.speeds, dtype=np.float64)[segments]
-        speeds = speeds[np.isfinite(speeds)]
-        return not len(speeds) or float(speeds.max()) * terms.reaction_time <= terms.perception
+    def _predicted_rows(self, solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton):
+        """(solution, a, b): ``ssm.predicted_closing_rows`` of this step's active dampers over
+        the reaction time T_r of S_p (each obstacle damper at its own obstacle's approach speed,
+        ``_damper_speeds``; a payload's at its segment's), with the QP's rows and bounds (a, b) grown by them where
+        there are any; the QP solved again with them where the answer breaks one (its own
+        ``EscapeQP``: its recent active sets are the re-solve's). The closing rows' numbers
+        (band, gain, tie, weight) are the step's kernel's (``_closing_vector``)."""
+        c = n_obstacle
+        buffers = getattr(self, "_ahead", None)
+        if buffers is None or len(buffers[1]) < 4 * c:
+            from .. import _ssm_kernels  # numba, loaded with the first step that needs it
 
-    def _cone_rows(self, skeleton, jacobians, dampers, tie):
-        """(t, CONE_ROWS, n_q) the normal-uncertainty cone rows of the active dampers ``dampers``
-        (indices into the obstacles' dampers, then the payloads') at this step (``ssm.cone_rows``;
-        zero rows for a payload's damper and one without a cone). The cones' angles
-        (``ssm.normal_cones``: the obstacle's points within ``tie`` of each damper's distance)
-        are the frame's, found at its first step that needs them."""
+            size = max(c, 8)
+            nq = self.robot.nq
+            q = self._qp
+            buffers = (np.empty((2 * size, nq)), np.empty(4 * size), np.empty((2 * size, nq)), np.empty(3 * size),
+                       _ssm_kernels.predicted_rows_into,
+                       EscapeQP(q.nq, q.regularisation, q.slack_linear, q.slack_quadratic, q.eps_abs))
+            self._ahead = buffers
+        rows, bounds, scratch_rows, scratch_bounds, kernel, qp = buffers
+        values, closing = self._ssm_values, self._closing_vector  # (on, band, gain, opening, tie, weight, ...)
+        k, broken = kernel(a_dampers, self._distance_rows[:c], self._active_rows[:c], self._damper_speeds(skeleton),
+                           self._payload_segments, self._escape_speeds, values[11], values[4], closing[1], closing[2],
+                           closing[4], closing[5], solution.qd, rows, bounds, scratch_rows, scratch_bounds)
+        if k == 0:
+            return solution, a, b
+        a, b = np.vstack([a, rows[:k]]), np.concatenate([b, bounds[:k]])
+        if broken:
+            ahead = qp._solve(objective, a, b, lo, hi)
+            if ahead.ok:
+                solution = ahead
+        return solution, a, b
+
+    def _damper_speeds(self, skeleton):
+        """(P,) m/s: the held frame's damper points' obstacles' approach speeds
+        (``ssm.damper_approach_speeds``), found at the first step of each frame that needs them,
+        on the skeleton of that step (the previous frame's: the one of its own first such step)."""
+        track = getattr(self, "_damper_track", None)
+        stamp = self._frame_stamp
+        if track is not None and track[0] == stamp:
+            return track[1]
+        previous, dt = None, 0.0
+        if track is not None and stamp is not None and track[0] is not None and stamp > track[0]:
+            previous, dt = track[2], stamp - track[0]
+        points, segments = self._damper_points, self._damper_segments
+        speeds, distances = damper_approach_speeds(points, segments, skeleton, self._radii, previous, dt,
+                                                   self.params.damper_separation, self.params.approach_time_constant)
+        self._damper_track = (stamp, speeds, (points, segments, skeleton.copy(), distances, speeds))
+        return speeds
+
+    def warm_up_ssm(self) -> None:
+        """Load (or, the first time on a machine, compile) ``mjca._ssm_kernels`` now, on scratch
+        arrays, so that the first step near an obstacle is as fast as the others (for
+        ``Controller._warm_up``; otherwise they load at that step)."""
+        if self._qp is None or not self._closing_on:
+            return
+        kernels, numbers, box = self._speed_cap_arrays()
+        nq, n = self.robot.nq, len(self._radii)
+        one, rows = np.zeros(nq), np.zeros((1, nq))
+        index, skeleton, jacobians = np.zeros(1, dtype=np.int64), np.zeros((n + 1, 3)), np.zeros((n + 1, 3, nq))
+        points = np.ones((1, 3))
+        kernels.speed_cap_box(one, one, False, rows, np.ones(1), index, points, index, np.zeros(n), skeleton,
+                              jacobians, np.ones(nq), np.zeros(1), True, numbers, one, one, box)
+        kernels.predicted_rows_into(rows, np.ones(1), index, np.zeros(1), index, np.zeros(n), 0.1, 0.2, 0.07, 1.0,
+                                    0.02, 100.0, one, np.zeros((2, nq)), np.zeros(4), np.zeros((2, nq)), np.zeros(3))
+
+    def _speed_cap_arrays(self):
+        """(``mjca._ssm_kernels``, its ``CAP_NUMBERS`` numbers, the (2, n_q) capped box), built
+        at the first step that asks (the constants filled once: ControlParams is frozen)."""
+        arrays = getattr(self, "_speed_cap", None)
+        if arrays is None:
+            from .. import _ssm_kernels  # numba, loaded with the first step that needs it
+
+            p, terms = self.params, self._monitor._terms
+            numbers = np.zeros(len(_ssm_kernels.CAP_NUMBERS))
+            numbers[5], numbers[6] = terms.perception_uncertainty, terms.position_uncertainty
+            numbers[7], numbers[8] = 2.0 * p.perception_uncertainty, p.opening_speed  # the tie: closing_rows'
+            numbers[9], numbers[10] = CONE_ROWS, MAX_CONE_ANGLE
+            arrays = (_ssm_kernels, numbers, np.zeros((2, self.robot.nq)))
+            self._speed_cap = arrays
+            self._no_theta = np.zeros(0)
+            self._no_arm = np.zeros(self.robot.nq)
+            # the capped QP's own recent active sets (``EscapeQP.solve``'s guesses): shared with
+            # the first solve's, each would push the other's out and fail its certificate first
+            q = self._qp
+            self._capped_qp = EscapeQP(q.nq, q.regularisation, q.slack_linear, q.slack_quadratic, q.eps_abs)
+        return arrays
+
+    def _frame_cones(self, skeleton):
+        """(P,) rad: the held frame's normal-uncertainty cone of each obstacle damper
+        (``ssm.normal_cones``: the obstacle's points within the tie of each damper's distance),
+        found at its first step that needs them and kept for its other steps."""
         points, segments = self._damper_points, self._damper_segments
         stamp, theta = self._cones
         if stamp != self._frame_stamp or len(theta) != len(points):
             theta = np.zeros(len(points))
             if self._obstacles is not None and len(points):
-                theta = normal_cones(self._obstacles, points, segments, skeleton, self._radii, tie,
-                                     self.params.damper_separation)
+                theta = normal_cones(self._obstacles, points, segments, skeleton, self._radii,
+                                     2.0 * self.params.perception_uncertainty, self.params.damper_separation)
             self._cones = (self._frame_stamp, theta)
-        rows = np.zeros((len(dampers), CONE_ROWS, self.robot.nq))
-        own = np.flatnonzero(dampers < len(points))  # the obstacles' dampers (the payloads' after them)
-        own = own[theta[dampers[own]] > 0.0]
-        if len(own):
-            j = dampers[own]
-            rows[own] = cone_rows(points[j], segments[j], skeleton, jacobians, theta[j])
-        return rows
+        return theta
 
     def _lookahead_points(self, n_obstacle: int):
         """(points, segments, active) of the look-ahead: the damper points (the payloads' after
@@ -336,7 +433,7 @@ class QPEscape:
         held (``_lookahead_direction``: a pincer step that would neither steer nor note one)."""
         stamp, direction = self._lookahead
         decided = stamp == self._frame_stamp
-        take = self._fast_escape and not self._speed_cap_on
+        take = self._fast_escape
         pending = self._lookahead_pending
         numbers = self._steer_numbers
         numbers[0] = 1.0 if take and decided and direction is not None else 0.0
