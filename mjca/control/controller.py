@@ -237,6 +237,7 @@ class Controller(QPEscape, ProtectiveStop):
             self._qp.solve(np.zeros(nq), np.ones((1, nq)), np.ones(1), -np.ones(nq), np.ones(nq))
             if robot.payloads:
                 payload_damper_rows(robot, q, jac_world, skeleton[-1:].copy(), np.zeros(1, dtype=np.int64))
+            self.warm_up_ssm()  # the speed cap's and the closing rows ahead's kernels
 
     def _qp_arrays(self) -> tuple:
         """``control_step``'s arguments for the escape's first solve: the QP's numbers, its
