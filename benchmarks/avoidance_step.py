@@ -71,11 +71,12 @@ def offset_at(case: str, t: float) -> float:
 class CaseRun:
     """One case's two controllers (forces, qp), stepped a block of each mode at a time."""
 
-    def __init__(self, robot, case: str, block: int = 100):
+    def __init__(self, robot, case: str, block: int = 100, settings: dict | None = None):
         from mjca.control import ControlParams, Controller, HoldTask
 
         self.robot, self.case, self.block = robot, case, block
-        self.controllers = {m: Controller(robot, HoldTask(robot.end_effector(HOME)), ControlParams(avoidance=m))
+        self.controllers = {m: Controller(robot, HoldTask(robot.end_effector(HOME)),
+                                          ControlParams(avoidance=m, **(settings or {})))
                             for m in ("forces", "qp")}
         self.solves = [0]
         qp = self.controllers["qp"]._qp
@@ -119,10 +120,12 @@ class CaseRun:
                 "proxsuite_steps": int(self.proxsuite_steps), "solves": self.solves[0]}
 
 
-def run_case(robot, case: str, steps: int, block: int = 100, baseline=None) -> tuple[dict, dict | None]:
+def run_case(robot, case: str, steps: int, block: int = 100, baseline=None,
+             settings: dict | None = None) -> tuple[dict, dict | None]:
     """The case's result and, with a ``baseline`` worker (``Worker``), the baseline code's,
-    the two stepped in alternating blocks (this code's forces, qp, then the baseline's)."""
-    run = CaseRun(robot, case, block)
+    the two stepped in alternating blocks (this code's forces, qp, then the baseline's; the
+    ``settings``, ControlParams fields, are this code's only: the baseline runs its defaults)."""
+    run = CaseRun(robot, case, block, settings)
     if baseline is not None:
         baseline.send(f"case {case} {block}")
     for b in range(steps // block + 1):  # the first block of each is the warm-up
@@ -195,8 +198,19 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", metavar="DIR", default=None,
                     help="also time the mjca package in DIR (e.g. git archive COMMIT mjca | tar -x -C DIR), "
                          "its blocks alternating with this code's")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
+                    help="a ControlParams field for this code's controllers (true/false or a number; "
+                         "repeatable), e.g. --set ssm_speed_cap=false")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    settings = {}
+    for item in args.settings:
+        name, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set {item!r}: expected NAME=VALUE")
+        settings[name] = {"true": True, "false": False}.get(value.lower(), None)
+        if settings[name] is None:
+            settings[name] = float(value)
     if args.worker:
         return worker()
     import mjca
@@ -208,7 +222,7 @@ def main(argv=None) -> int:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
     try:
         for case in args.cases.split(","):
-            r, before = run_case(robot, case, args.steps, baseline=baseline)
+            r, before = run_case(robot, case, args.steps, baseline=baseline, settings=settings)
             if before is not None:
                 print(row(f"{case} (baseline)", before), flush=True)
             print(row(case, r), flush=True)
