@@ -289,6 +289,24 @@ def probe_bounds(probes, rotations, translations, centers, part_radii, part_lowe
 
 
 @njit(**_JIT_HELD)
+def _part_distance(probes, j, rotations, translations, k, triangles, face_starts):
+    """The exact distance (m, float64) from probe j (base frame) to part k's triangles (its link
+    frame: rotations[k], translations[k]; faces face_starts[k] to face_starts[k + 1])."""
+    x = probes[j, 0] - translations[k, 0]
+    y = probes[j, 1] - translations[k, 1]
+    z = probes[j, 2] - translations[k, 2]
+    px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
+    py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
+    pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+    best = np.inf
+    for f in range(face_starts[k], face_starts[k + 1]):
+        d = _triangle_distance_sq(px, py, pz, triangles[f])
+        if d < best:
+            best = d
+    return math.sqrt(best)
+
+
+@njit(**_JIT_HELD)
 def refine_bounds(probes, rotations, translations, triangles, face_starts, order, radius,
                   tolerance, upper, bounds):
     """Raise the bounds of the (part, probe) pairs ``order`` (flat indices into ``bounds``, by
@@ -308,18 +326,7 @@ def refine_bounds(probes, rotations, translations, triangles, face_starts, order
         bound = bounds[k, j]
         if bound > upper:
             break
-        x = probes[j, 0] - translations[k, 0]
-        y = probes[j, 1] - translations[k, 1]
-        z = probes[j, 2] - translations[k, 2]
-        px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
-        py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
-        pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
-        best = np.inf
-        for f in range(face_starts[k], face_starts[k + 1]):
-            d = _triangle_distance_sq(px, py, pz, triangles[f])
-            if d < best:
-                best = d
-        exact = math.sqrt(best) - radius
+        exact = _part_distance(probes, j, rotations, translations, k, triangles, face_starts) - radius
         upper = min(upper, exact + tolerance)
         if bound > -radius and exact - tolerance > bound:
             bounds[k, j] = exact - tolerance
@@ -332,18 +339,7 @@ def pair_distances(probes, rotations, translations, triangles, face_starts, ks, 
     (``refine_bounds``' arrays), float64."""
     for i in range(ks.shape[0]):
         k, j = ks[i], js[i]
-        x = probes[j, 0] - translations[k, 0]
-        y = probes[j, 1] - translations[k, 1]
-        z = probes[j, 2] - translations[k, 2]
-        px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
-        py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
-        pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
-        best = np.inf
-        for f in range(face_starts[k], face_starts[k + 1]):
-            d = _triangle_distance_sq(px, py, pz, triangles[f])
-            if d < best:
-                best = d
-        out[i] = math.sqrt(best)
+        out[i] = _part_distance(probes, j, rotations, translations, k, triangles, face_starts)
 
 
 @njit(**_JIT_HELD)
