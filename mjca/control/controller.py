@@ -613,7 +613,7 @@ class Controller(QPEscape, ProtectiveStop):
             fast = self._fast_escape
             if fast and (n_obstacle or n_floor):
                 self._escape_step(t, q, h)
-            if final and n_obstacle and self._speed_cap_on:
+            if final and n_obstacle and self._separation_on:
                 # the kernel's answer is the one ``_escape`` hands to ``_within_separation``, which
                 # may change it (the speed cap, the closing rows ahead): that last call only
                 with np.errstate(all="ignore"):

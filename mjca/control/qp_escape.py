@@ -50,7 +50,7 @@ class QPEscape:
         # ``_within_separation`` may change the escape's answer: the speed cap, the closing rows
         # ahead (``_predicted_rows``); then the kernel's answers go through it
         # (``_fast_separation``), else the step takes them as they are
-        self._speed_cap_on = bool(p.ssm and p.ssm_speed_cap) or bool(
+        self._separation_on = bool(p.ssm and p.ssm_speed_cap) or bool(
             p.ssm and p.avoidance == "qp" and p.approach_prediction)
         # the step takes the kernel's answers where ``_escape`` would return them (False: every
         # escape step solved here, ``_escape``'s own sequence: the tests' reference)
