@@ -443,6 +443,16 @@ def closing_rows_into(a, distance, protective, band, gain, opening, tie, weight,
 
 
 @njit(cache=True, nogil=True)
+def _certified_first(guesses, how):
+    """Swap recent active set ``how`` of (S, n_q) int64 ``guesses`` into row 0, as
+    ``EscapeQP._solve`` reorders its guesses after a certified one."""
+    for i in range(guesses.shape[1]):
+        swap = guesses[0, i]
+        guesses[0, i] = guesses[how, i]
+        guesses[how, i] = swap
+
+
+@njit(cache=True, nogil=True)
 def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previous, q_posture, target, v_des,
                  attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
                  points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
@@ -549,10 +559,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         qd_s, slack_s, how = qp_shortcut(qd, a_out[:rows], b_out[:rows], lo, hi, qp_numbers[0], qp_numbers[1],
                                          qp_numbers[2], guesses, filled[rows], qp_numbers[3], qp_numbers[4])
         if how > 0:  # the certified set first (``EscapeQP._solve``)
-            for i in range(guesses.shape[1]):
-                swap = guesses[0, i]
-                guesses[0, i] = guesses[how, i]
-                guesses[how, i] = swap
+            _certified_first(guesses, how)
         if how != -1:
             for i in range(nq):
                 qd_first[i] = qd_s[i]
@@ -573,10 +580,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
                                                  qp_numbers[1], qp_numbers[2], guesses, filled[rows], qp_numbers[3],
                                                  qp_numbers[4])
         if how_steered > 0:
-            for i in range(guesses.shape[1]):
-                swap = guesses[0, i]
-                guesses[0, i] = guesses[how_steered, i]
-                guesses[how_steered, i] = swap
+            _certified_first(guesses, how_steered)
         if how_steered != -1:
             for i in range(nq):
                 qd_steered[i] = qd_s[i]

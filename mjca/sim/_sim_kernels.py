@@ -233,6 +233,19 @@ def envelope_clearances(skeleton, radii, shapes, centers, halves, radius, box_ha
 
 
 @njit(**_JIT_HELD)
+def _in_link(probes, j, rotations, translations, k):
+    """(x, y, z) m: probe j of (P, 3) ``probes`` (base frame) in part k's link frame
+    (``rotations[k]`` (3, 3) and ``translations[k]`` (3,): the link's pose in the base frame,
+    so the point is R^T (p - t))."""
+    x = probes[j, 0] - translations[k, 0]
+    y = probes[j, 1] - translations[k, 1]
+    z = probes[j, 2] - translations[k, 2]
+    return (rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z,
+            rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z,
+            rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z)
+
+
+@njit(**_JIT_HELD)
 def probe_bounds(probes, rotations, translations, centers, part_radii, part_lower, normals, offsets, plane_starts,
                  radius, margin, cutoff, planes, out):
     """out (K, P): lower bounds (m) of each part's signed distance at each probe, less ``radius``.
@@ -270,12 +283,7 @@ def probe_bounds(probes, rotations, translations, centers, part_radii, part_lowe
         for j in range(probes.shape[0]):
             if not out[k, j] <= cutoff:
                 continue
-            x = probes[j, 0] - translations[k, 0]
-            y = probes[j, 1] - translations[k, 1]
-            z = probes[j, 2] - translations[k, 2]
-            px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
-            py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
-            pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+            px, py, pz = _in_link(probes, j, rotations, translations, k)
             plane = -np.inf
             for m in range(lo, hi):
                 d = normals[m, 0] * px + normals[m, 1] * py + normals[m, 2] * pz + offsets[m]
@@ -292,12 +300,7 @@ def probe_bounds(probes, rotations, translations, centers, part_radii, part_lowe
 def _part_distance(probes, j, rotations, translations, k, triangles, face_starts):
     """The exact distance (m, float64) from probe j (base frame) to part k's triangles (its link
     frame: rotations[k], translations[k]; faces face_starts[k] to face_starts[k + 1])."""
-    x = probes[j, 0] - translations[k, 0]
-    y = probes[j, 1] - translations[k, 1]
-    z = probes[j, 2] - translations[k, 2]
-    px = rotations[k, 0, 0] * x + rotations[k, 1, 0] * y + rotations[k, 2, 0] * z
-    py = rotations[k, 0, 1] * x + rotations[k, 1, 1] * y + rotations[k, 2, 1] * z
-    pz = rotations[k, 0, 2] * x + rotations[k, 1, 2] * y + rotations[k, 2, 2] * z
+    px, py, pz = _in_link(probes, j, rotations, translations, k)
     best = np.inf
     for f in range(face_starts[k], face_starts[k + 1]):
         d = _triangle_distance_sq(px, py, pz, triangles[f])
