@@ -189,6 +189,10 @@ class Controller(QPEscape, ProtectiveStop):
         self._active_rows = np.zeros(rows, dtype=np.int64)
         self._distance_rows = np.zeros(rows)
         self._slack_first = np.zeros(rows)
+        # the rows of ``_within_separation``'s solves, grown by the closing rows ahead (at most
+        # one a damper: ``_separation_kernels.qp_step``)
+        self._a_grown = np.zeros((2 * rows, nq))
+        self._b_grown = np.zeros(2 * rows)
         if self._qp is not None:
             self._qp.reserve(rows)
 
@@ -232,6 +236,20 @@ class Controller(QPEscape, ProtectiveStop):
         )
         self._qd_previous[:] = 0.0
         if qp:
+            from .. import _separation_kernels  # numba: the QP step's one call
+
+            self._separation_kernels = _separation_kernels
+            _separation_kernels.qp_step(
+                self._mass, self._jacobians, np.zeros((self._n_joints, 3)), self._skeleton, q, np.zeros(nq),
+                np.zeros(nq), self._qd_previous, q.copy(), self._skeleton[-1].copy(), np.zeros(3), True, True,
+                self._gains, np.zeros(w), np.zeros((w, nq)), 0, self._bounds, self.params.dt,
+                np.empty(self._out_size), qp, self._unbounded, self._escape_vector, np.empty((0, 3)),
+                np.empty(0, dtype=np.int64), self._radii, *self._no_payload_rows, self._escape_speeds,
+                self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
+                self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays(),
+                np.zeros(6), np.zeros(4), np.zeros((2, nq)), *self._separation_inputs(0.0)[3:],
+            )
+            self._qd_previous[:] = 0.0
             kernels.velocity_box(q, np.zeros(nq), self._bounds[0], self._bounds[1], self._bounds[2], self._bounds[3],
                                  0.1, 0.1, self.params.dt)
             self._qp.solve(np.zeros(nq), np.ones((1, nq)), np.ones(1), -np.ones(nq), np.ones(nq))
@@ -595,27 +613,41 @@ class Controller(QPEscape, ProtectiveStop):
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
             self._steer_on()
         out = np.empty(self._out_size)
-        (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
-         final) = self._escape_kernels.control_step(
-            self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
-            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row, sg_buffer,
-            sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector, self._damper_points,
-            self._damper_segments, self._radii, extra[0], extra[1], extra[2], self._escape_speeds,
-            self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
-            self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays(),
-        )
+        if qp:  # the step's command, the escape and ``_within_separation`` in one compiled call
+            (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
+             final, separated, slack_separated) = self._separation_kernels.qp_step(
+                self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
+                self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row,
+                sg_buffer, sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector,
+                self._damper_points, self._damper_segments, self._radii, extra[0], extra[1], extra[2],
+                self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
+                self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
+                *self._qp_arrays(), *self._separation_inputs(t),
+            )
+        else:
+            (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
+             final) = self._escape_kernels.control_step(
+                self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
+                self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row,
+                sg_buffer, sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector,
+                self._damper_points, self._damper_segments, self._radii, extra[0], extra[1], extra[2],
+                self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
+                self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
+                *self._qp_arrays(),
+            )
         if not ok or not math.isfinite(states.task_time):
             return None
         nq = self._nq
         qd, qdd = out[:nq], out[nq:2 * nq]
         dampers = 0
         if qp:
-            fast = self._fast_escape
-            if fast and (n_obstacle or n_floor):
-                self._escape_step(t, q, h)
-            if final and n_obstacle and self._separation_on:
+            fast = self._fast_escape  # (the kernel noted the escape step, ``_escape_step``, where fast)
+            if separated == 1:  # ``_within_separation`` ran in the kernel and wrote the command
+                dampers, slack = n_obstacle, slack_separated
+            elif final and n_obstacle and self._separation_on:
                 # the kernel's answer is the one ``_escape`` hands to ``_within_separation``, which
-                # may change it (the speed cap, the closing rows ahead): that last call only
+                # may change it (the speed cap, the closing rows ahead): that last call only, here
+                # where it needs Python (proxsuite, the frame's first damper speeds or cones)
                 with np.errstate(all="ignore"):
                     qd, dampers, slack = self._fast_separation(final, n_obstacle, n_floor, n_closing,
                                                                slack_steered, need, skeleton, jacobians)

@@ -44,9 +44,10 @@ class QPEscape:
         self._lookahead_pending = None  # (stamp, the inputs of its first pincer step) until needed
         self._cones = (None, np.empty(0))  # (frame stamp, each damper's normal cone, rad: ssm.normal_cones)
         # the last two escape steps' (t, q), for the arm's measured velocity (``_arm_velocity``)
-        self._arm_t: float | None = None
-        self._arm_q = (np.zeros(nq), np.zeros(nq))  # (this escape step's q, the last one's)
-        self._arm_dt, self._arm_valid = 0.0, False
+        # (``_separation_kernels.ARM_NUMBERS``: a last escape step, its t, the velocity's
+        # interval, valid; the step's kernel updates them where it takes the escape's answers)
+        self._arm = np.zeros(4)
+        self._arm_q = np.zeros((2, nq))  # (this escape step's q, the last one's)
         # ``_within_separation`` may change the escape's answer: the speed cap, the closing rows
         # ahead (``_predicted_rows``); then the kernel's answers go through it
         # (``_fast_separation``), else the step takes them as they are
@@ -86,27 +87,68 @@ class QPEscape:
         on = p.ssm and p.avoidance == "qp"
         self._closing_vector = np.array([float(on), *map(float, closing)])
         self._closing_on = bool(on)
+        # ``_separation_kernels.qp_step``'s flags and t (``SEPARATION_NUMBERS``; ``_separation_inputs``)
+        self._separation = np.zeros(6)
+        self._separation[1] = float(self._closing_on and p.approach_prediction)
+        self._separation[2] = float(bool(p.ssm and p.ssm_speed_cap))
+        self._no_ahead = (np.zeros((0, nq)), np.zeros(0), np.zeros((0, nq)), np.zeros(0),
+                          np.zeros((1, 1, nq), dtype=np.int64), np.zeros(0, dtype=np.int64))
 
     def _escape_step(self, t: float, q: np.ndarray, h: float) -> None:
         """Note an escape step at (t, q), h s after the last step: the arm's own velocity over
         the last step (it follows the commands with a lag; SSM counts the arm's motion, not the
         command's), ``_arm_velocity``, is of the last two escape steps where they are at most
-        2 h apart."""
-        last, self._arm_t = self._arm_t, t
-        new, old = self._arm_q[1], self._arm_q[0]
-        new[:] = q
-        self._arm_q = (new, old)
-        self._arm_valid = last is not None and 0.0 < t - last <= 2.0 * h
-        if self._arm_valid:
-            self._arm_dt = t - last
+        2 h apart (``_separation_kernels._escape_step`` is this, compiled)."""
+        arm, arm_q = self._arm, self._arm_q
+        has_last, last = arm[0] > 0.0, float(arm[1])
+        arm[0], arm[1] = 1.0, t
+        arm_q[1] = arm_q[0]
+        arm_q[0] = q
+        valid = has_last and 0.0 < t - last <= 2.0 * h
+        arm[3] = 1.0 if valid else 0.0
+        if valid:
+            arm[2] = t - last
 
     @property
     def _arm_velocity(self) -> np.ndarray | None:
         """(n_q,) rad/s: the arm's measured velocity at this escape step (``_escape_step``), or
         None (no escape step just before it)."""
-        if not self._arm_valid:
+        if not self._arm[3] > 0.0:
             return None
-        return (self._arm_q[0] - self._arm_q[1]) / self._arm_dt
+        return (self._arm_q[0] - self._arm_q[1]) / self._arm[2]
+
+    def _separation_inputs(self, t: float) -> tuple:
+        """``_separation_kernels.qp_step``'s arguments after ``control_step``'s: its flags
+        (``_separation``: on where the step takes the kernel's answers and ``_within_separation``
+        may change them; the frame's damper speeds and cones found), the arm's state, and the
+        buffers and recent active sets of ``_predicted_rows`` and of the capped solve (dummies
+        until their first Python call builds them: the kernel then leaves the step to Python)."""
+        numbers = self._separation
+        numbers[0] = 1.0 if self._separation_on and self._fast_escape else 0.0
+        numbers[5] = t
+        stamp = self._frame_stamp
+        track = getattr(self, "_damper_track", None)
+        found = track is not None and track[0] == stamp
+        numbers[3] = 1.0 if found else 0.0
+        cone_stamp, theta = self._cones
+        cones = cone_stamp == stamp and len(theta) == len(self._damper_points)
+        numbers[4] = 1.0 if cones else 0.0
+        ahead = getattr(self, "_ahead", None)
+        if ahead is None:
+            rows, bounds, scratch_rows, scratch_bounds, codes, filled = self._no_ahead
+        else:
+            rows, bounds, scratch_rows, scratch_bounds, qp = ahead[0], ahead[1], ahead[2], ahead[3], ahead[5]
+            codes, filled = qp.codes, qp.filled
+        cap = getattr(self, "_speed_cap", None)
+        if cap is None:
+            cap_numbers, cap_box, capped_codes, capped_filled = self._no_qp_numbers, self._box[:2], *self._no_ahead[4:]
+        else:
+            cap_numbers, cap_box = cap[1], cap[2]
+            capped_codes, capped_filled = self._capped_qp.codes, self._capped_qp.filled
+        return (numbers, self._arm, self._arm_q, track[1] if found else self._no_speeds, self._payload_segments,
+                self._a_grown, self._b_grown, rows, bounds, scratch_rows, scratch_bounds, codes, filled,
+                theta if cones else self._no_speeds, self._monitor.numbers, cap_numbers, cap_box, capped_codes,
+                capped_filled)
 
     def _first_solution(self, how: int, qd_nom, a, b, lo, hi):
         """The escape's first QP (qd_nom, rows a and b, the box lo, hi): the step kernel's answer
