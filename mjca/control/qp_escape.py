@@ -67,6 +67,7 @@ class QPEscape:
         # on, point speed, tolerance; the step may take the kernel's answers, the frame's
         # look-ahead computed, found none, its inputs held (``_steer_on``)
         self._steer_numbers = np.array([0.0, 0.0, SLACK_TOLERANCE, 0.0, 0.0, 0.0, 0.0])
+        self._steer_flags = (0.0, 0.0, 0.0, 0.0, 0.0)  # (its [0], [3:7], as last written: ``_steer_on``)
         self._qd_steered = np.zeros(nq)
         floor = p.floor_height is not None
         # the kernel's numbers (ControlParams is frozen): margin, hold, d_i, d_s, d_i - d_s, xi,
@@ -124,27 +125,27 @@ class QPEscape:
         buffers and recent active sets of ``_predicted_rows`` and of the capped solve (dummies
         until their first Python call builds them: the kernel then leaves the step to Python)."""
         numbers = self._separation
-        numbers[0] = 1.0 if self._separation_on and self._fast_escape else 0.0
-        numbers[5] = t
         stamp = self._frame_stamp
         track = getattr(self, "_damper_track", None)
         found = track is not None and track[0] == stamp
-        numbers[3] = 1.0 if found else 0.0
         cone_stamp, theta = self._cones
         cones = cone_stamp == stamp and len(theta) == len(self._damper_points)
+        numbers[0] = 1.0 if self._separation_on and self._fast_escape else 0.0
+        numbers[3] = 1.0 if found else 0.0
         numbers[4] = 1.0 if cones else 0.0
+        numbers[5] = t
         ahead = getattr(self, "_ahead", None)
         if ahead is None:
             rows, bounds, scratch_rows, scratch_bounds, codes, filled = self._no_ahead
         else:
-            rows, bounds, scratch_rows, scratch_bounds, qp = ahead[0], ahead[1], ahead[2], ahead[3], ahead[5]
+            rows, bounds, scratch_rows, scratch_bounds, _, qp = ahead
             codes, filled = qp.codes, qp.filled
-        cap = getattr(self, "_speed_cap", None)
-        if cap is None:
+        if getattr(self, "_speed_cap", None) is None:
             cap_numbers, cap_box, capped_codes, capped_filled = self._no_qp_numbers, self._box[:2], *self._no_ahead[4:]
         else:
-            cap_numbers, cap_box = cap[1], cap[2]
-            capped_codes, capped_filled = self._capped_qp.codes, self._capped_qp.filled
+            _, cap_numbers, cap_box = self._speed_cap
+            capped = self._capped_qp
+            capped_codes, capped_filled = capped.codes, capped.filled
         return (numbers, self._arm, self._arm_q, track[1] if found else self._no_speeds, self._payload_segments,
                 self._a_grown, self._b_grown, rows, bounds, scratch_rows, scratch_bounds, codes, filled,
                 theta if cones else self._no_speeds, self._monitor.numbers, cap_numbers, cap_box, capped_codes,
@@ -474,12 +475,14 @@ class QPEscape:
         returns the answer as it is), the frame's look-ahead computed, found none, its inputs
         held (``_lookahead_direction``: a pincer step that would neither steer nor note one)."""
         stamp, direction = self._lookahead
-        decided = stamp == self._frame_stamp
+        frame = self._frame_stamp
+        decided = stamp == frame
         take = self._fast_escape
         pending = self._lookahead_pending
         numbers = self._steer_numbers
-        numbers[0] = 1.0 if take and decided and direction is not None else 0.0
-        numbers[3] = 1.0 if take else 0.0
-        numbers[4] = 1.0 if decided else 0.0
-        numbers[5] = 1.0 if direction is None else 0.0
-        numbers[6] = 1.0 if pending is not None and pending[0] == self._frame_stamp else 0.0
+        flags = (1.0 if take and decided and direction is not None else 0.0, 1.0 if take else 0.0,
+                 1.0 if decided else 0.0, 1.0 if direction is None else 0.0,
+                 1.0 if pending is not None and pending[0] == frame else 0.0)
+        if flags != self._steer_flags:  # (numpy item writes cost; the flags change once a frame at most)
+            self._steer_flags = flags
+            numbers[0], numbers[3], numbers[4], numbers[5], numbers[6] = flags
