@@ -613,7 +613,9 @@ class Controller(QPEscape, ProtectiveStop):
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
             self._steer_on()
         out = np.empty(self._out_size)
-        if qp:  # the step's command, the escape and ``_within_separation`` in one compiled call
+        # the step's command, the escape and ``_within_separation`` in one compiled call; without
+        # a damper point or the floor's rows there is no escape: ``control_step``'s fewer arguments
+        if qp and (len(self._damper_segments) or n_payload or self._escape_numbers[7]):
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
              final, separated, slack_separated) = self._separation_kernels.qp_step(
                 self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
@@ -624,7 +626,7 @@ class Controller(QPEscape, ProtectiveStop):
                 self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
                 *self._qp_arrays(), *self._separation_inputs(t),
             )
-        else:
+        else:  # (the forces mode; the QP mode's steps with no row: the same answers as qp_step's)
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
              final) = self._escape_kernels.control_step(
                 self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
@@ -635,6 +637,7 @@ class Controller(QPEscape, ProtectiveStop):
                 self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
                 *self._qp_arrays(),
             )
+            separated, slack_separated = 0, 0.0
         if not ok or not math.isfinite(states.task_time):
             return None
         nq = self._nq
