@@ -53,7 +53,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 STAGES = ("rendering", "noise", "ground truth", "pipeline", "control", "writing", "waiting", "other")
-PATHS = ("fast", "serial", "reference")
+PATHS = ("fast", "thread", "serial", "reference")
 
 
 class StageClock:
@@ -174,6 +174,9 @@ def timed_simulation(scenario, out_path: Path, *, path: str) -> dict:
             kwargs["reference"] = True
         if path == "serial" and "overlap" in parameters:
             kwargs["overlap"] = False
+        if "process" in parameters and path in ("fast", "thread"):
+            kwargs["process"] = path == "fast"
+        child = _child_stats(stack, loop_module)
         t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         summary = loop_module.simulate(scenario, out_path, **kwargs)
         total, cpu, main_cpu = time.perf_counter() - t0, time.process_time() - c0, time.thread_time() - m0
@@ -181,6 +184,13 @@ def timed_simulation(scenario, out_path: Path, *, path: str) -> dict:
     seconds = dict(clock.seconds)
     seconds["other"] = loop_s - sum(v for k, v in clock.main.items() if k != "other")
     stage_cpu = dict(clock.cpu)
+    child_cpu = 0.0
+    if child:  # the frames process's own clocks (its image encoding is writing)
+        child_cpu = child["process"] - child["setup"]
+        for kind, out in (("cpu", stage_cpu), ("wall", seconds)):
+            for stage, value in child[kind].items():
+                out["writing" if stage == "encoding" else stage] += value
+        stage_cpu["child threads"] = child_cpu - sum(child["cpu"].values())
     # CPU: "other" is the main thread's outside its timed stages (set-up excluded); "threads" the
     # rest of the process: the frames' thread outside its timed stages, the writer's thread
     # (message records, compression), the noise draws' thread, Open3D's and numpy's workers
@@ -188,10 +198,32 @@ def timed_simulation(scenario, out_path: Path, *, path: str) -> dict:
     stage_cpu["other"] = main_loop - sum(v for k, v in clock.main_cpu.items() if k != "other")
     stage_cpu["threads"] = (cpu - setup[1]) - main_loop - sum(
         v - clock.main_cpu[k] for k, v in clock.cpu.items() if k != "other")
-    return {"total_s": total, "setup_s": setup[0], "loop_s": loop_s, "cpu_s": cpu - setup[1], "stages": seconds,
+    if child:  # the child's threads besides its stages: the noise draws', Open3D's
+        stage_cpu["threads"] += stage_cpu.pop("child threads")
+    return {"total_s": total, "setup_s": setup[0], "loop_s": loop_s, "cpu_s": cpu - setup[1] + child_cpu,
+            "parent_cpu_s": cpu - setup[1], "child_cpu_s": child_cpu, "child_setup_cpu_s":
+            (child["imports"] + child["setup"]) if child else 0.0, "stages": seconds,
             "stage_cpu": stage_cpu,
             "calls": clock.calls, "frames": summary.frames, "steps": summary.steps, "duration": scenario.duration,
             "min_clearance_m": summary.min_clearance_m}
+
+
+def _child_stats(stack: ExitStack, loop_module) -> dict:
+    """The frames process's ``stats`` (filled when it closes), through a wrapped ``close``;
+    stays empty where the path has none."""
+    out: dict = {}
+    frames = getattr(loop_module, "ProcessFrames", None)
+    if frames is None:
+        return out
+    close = frames.close
+
+    def closed(self):
+        close(self)
+        out.update(self.stats)
+
+    frames.close = closed
+    stack.callback(setattr, frames, "close", close)
+    return out
 
 
 def compare_recordings(fast: Path, reference: Path) -> dict:

@@ -1,6 +1,8 @@
 """The simulator's fast path against its reference (``reference=True``): the same recording.
 
-The reference is the plain code the fast path replaced: every mesh into a new Open3D scene and
+The fast path here makes its frames in a child process (``simulate(process=True)``, the
+default of a long scenario); ``test_sim_threads`` holds the thread and the serial loop to the
+same bytes. The reference is the plain code the fast path replaced: every mesh into a new Open3D scene and
 every ray cast per frame (``DepthRenderer.render``), the noise model in numpy
 (``KinectV2Noise.apply``), the clearances obstacle by obstacle in Python
 (``envelope_clearance``, ``mesh_clearance``). Held to it: the depth images to the millimetre
@@ -59,7 +61,8 @@ def both(tmp_path_factory):
     folder = tmp_path_factory.mktemp("speed")
     scenario = Scenario.from_dict(BUSY)
     fast, ref = folder / "fast.mcap", folder / "reference.mcap"
-    return scenario, (simulate(scenario, fast), fast), (simulate(scenario, ref, reference=True), ref)
+    # the fast path as it runs a long scenario: the frames in a process of their own
+    return scenario, (simulate(scenario, fast, process=True), fast), (simulate(scenario, ref, reference=True), ref)
 
 
 def test_fast_simulation_records_what_the_reference_records(both):

@@ -5,7 +5,9 @@ no thread left running."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import multiprocessing
 import sys
 import threading
 
@@ -28,6 +30,10 @@ SHORT = {**BUSY, "duration": 0.2}
 
 def _threads() -> set[str]:
     return {t.name for t in threading.enumerate() if t.name.startswith(("mjca-frames", "mjca-mcap-writer"))}
+
+
+def _children() -> set[str]:
+    return {p.name for p in multiprocessing.active_children()}
 
 
 def _messages(writer, rng, deferred_none: bool):
@@ -120,7 +126,7 @@ def test_overlapped_simulation_records_the_serial_loops_bytes(tmp_path, panda):
     scenario = Scenario.from_dict(SHORT)
     before, interval = _threads(), sys.getswitchinterval()
     a, b = tmp_path / "overlap.mcap", tmp_path / "serial.mcap"
-    sa = simulate(scenario, a, robot=panda)
+    sa = simulate(scenario, a, robot=panda, process=False)
     sb = simulate(scenario, b, robot=panda, overlap=False)
     assert (sa.frames, sa.steps) == (sb.frames, sb.steps) == (7, 101)
     assert a.read_bytes() == b.read_bytes()
@@ -139,9 +145,10 @@ def _read(path):
     return counts, metadata["mjca"]
 
 
-def test_an_interrupt_closes_the_steps_done_into_a_valid_file(tmp_path, panda):
+@pytest.mark.parametrize("process", [False, True], ids=["thread", "process"])
+def test_an_interrupt_closes_the_steps_done_into_a_valid_file(tmp_path, panda, process):
     scenario = Scenario.from_dict(SHORT)
-    before = _threads()
+    before, children = _threads(), _children()
     out = tmp_path / "cut.mcap"
 
     def progress(fraction):
@@ -149,7 +156,8 @@ def test_an_interrupt_closes_the_steps_done_into_a_valid_file(tmp_path, panda):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        simulate(scenario, out, robot=panda, progress=progress)
+        simulate(scenario, out, robot=panda, progress=progress, process=process)
+    assert _children() == children  # the frames process ended
     counts, metadata = _read(out)
     assert metadata["complete"] == "false"
     # every frame taken is in the file: its image, its camera info, its pipeline output
@@ -173,7 +181,7 @@ def test_an_error_in_the_frames_thread_reaches_the_caller(tmp_path, panda, monke
     monkeypatch.setattr(loop_module.ClosedLoop, "render", failing)
     out = tmp_path / "broken.mcap"
     with pytest.raises(ValueError, match="renderer broke"):
-        simulate(scenario, out, robot=panda)
+        simulate(scenario, out, robot=panda, process=False)
     assert calls[0].startswith("mjca-frames")  # made in the frames' thread
     counts, metadata = _read(out)
     assert metadata["complete"] == "false"
@@ -182,3 +190,18 @@ def test_an_error_in_the_frames_thread_reaches_the_caller(tmp_path, panda, monke
     assert counts["/kinect2/sd/camera_info"] == 4
     assert counts["/kinect2/sd/image_depth"] == counts["/mjca/distance"] == 3
     assert _threads() == before
+
+
+def test_an_error_in_the_frames_process_reaches_the_caller():
+    from mjca.sim._frames import ProcessFrames
+
+    children = _children()
+    broken = dataclasses.replace(Scenario.from_dict(SHORT), robot="no_such_robot")
+    with ProcessFrames(broken) as frames:
+        first, second = frames.submit(np.zeros(7), 0.0, 1.0), frames.submit(np.zeros(7), 0.1, 1.1)
+        for future in (first, second):  # the child's own error, for each frame
+            with pytest.raises(Exception, match="no_such_robot"):
+                future.result(timeout=120)
+    assert _children() == children
+    with pytest.raises(RuntimeError, match="closed"):
+        frames.submit(np.zeros(7), 0.2, 1.2)

@@ -21,10 +21,11 @@ state is the state of the first control step that uses the frame (the step at it
 ``camera.delay`` after it was taken), as in ``mjca filter``.
 
 Speed (``simulate``'s ``overlap``, the default): a frame reaches the controller ``camera.delay``
-after it is taken, so its rendering, noise, image encoding and pipeline run in a thread of
-their own (``_Frames``, with a ``Robot`` twin: Pinocchio's data are per thread) while the main
-thread runs the control steps and the ground truth up to its arrival; Open3D and the compiled
-kernels release the GIL, so the two use two cores. The frames are made one after another in
+after it is taken, so its rendering, noise, image encoding and pipeline run in a process of
+their own (``mjca.sim._frames.ProcessFrames``: its own ``ClosedLoop`` of the scenario, no GIL
+shared) while the main thread runs the control steps and the ground truth up to its arrival;
+where no child process may be started, in a thread (``ThreadFrames``, with a ``Robot`` twin:
+Pinocchio's data are per thread). The frames are made one after another in
 the order taken (the noise generator's stream stays in step), the depth image is handed to
 the writer before it is made (its message keeps its place in the file), and the writer
 compresses its chunks in a third thread (``mjca.io._writer_thread``): the recording is byte
@@ -37,7 +38,7 @@ import contextlib
 import copy
 import dataclasses
 import math
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -52,6 +53,7 @@ from ..params import dataclass_from_table
 from ..pipeline import Pipeline
 from ..robot import Robot
 from ..transforms import look_at
+from ._frames import CAMERA_FRAME, ProcessFrames, ThreadFrames, process_frames_possible
 from .noise import KinectV2Noise, NoiseDraws, NoiseTerms, to_millimetres
 from .render import DepthRenderer, MeshGroup, SceneRenderer, posed_vertices, robot_meshes_base
 from .scenario import ObstacleSpec, Scenario
@@ -59,12 +61,15 @@ from .truth import GroundTruth, envelope_clearance, mesh_clearance, payload_clea
 
 __all__ = ["SimulationSummary", "ClosedLoop", "simulate", "CLEARANCE_SCHEMA", "SIM_TOPICS"]
 
-CAMERA_FRAME = "kinect2_ir_optical_frame"
 #: The recording's clock at scenario time 0, s: ROS treats a zero stamp as unset.
 SIM_EPOCH = 1.0
 
 # Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 _MESH_CHECK_DISTANCE = 0.25
+#: ``simulate`` makes the frames in a child process (by default) where a scenario lasts this
+#: long, s: shorter, the child's start (imports, its own set-up: a few seconds of a core)
+#: outweighs what it saves.
+PROCESS_MIN_DURATION_S = 2.0
 # The thread switch interval while the frames' thread runs, s (see _switch_interval).
 _OVERLAP_SWITCH_INTERVAL = 0.0005
 
@@ -123,10 +128,12 @@ class ClosedLoop:
             hands each frame to the controller at once. The image is still rendered and
             recorded. The pipeline's occlusion, reach (``fill_margin``) and held points are
             off: nothing is hidden.
+        frames_only: only what ``render`` and ``pipeline`` need (no controller, task or
+            ground truth): the frames process's loop (``mjca.sim._frames.ProcessFrames``).
     """
 
     def __init__(self, scenario: Scenario, robot: Robot | None = None, *, reference: bool = False,
-                 oracle: bool = False):
+                 oracle: bool = False, frames_only: bool = False):
         self.scenario = scenario
         self.reference = bool(reference)
         self.oracle = None
@@ -151,6 +158,23 @@ class ClosedLoop:
             pipeline_params = dataclasses.replace(pipeline_params, occlusion="none", fill_margin=0.0,
                                                   hold_vanished=False)
         self.pipeline = Pipeline(self.frame_robot, self.intrinsics, self.T_base_camera, pipeline_params)
+        self.renderer = DepthRenderer(self.intrinsics)
+        self.noise = KinectV2Noise.heavy(scenario.camera.noise_scale) if scenario.camera.noise == "kinect_v2" else None
+        self.rng = np.random.default_rng(scenario.seed)
+        self.static_meshes = _static_meshes(scenario)
+        if not self.reference:
+            self._scene = SceneRenderer(self.intrinsics, self.T_base_camera, self.static_meshes, static_index=1)
+            self._links = list(robot.collision_meshes)
+            parts = [(link, part) for link in self._links for part in robot.collision_meshes[link]]
+            self._part_links = [link for link, _ in parts]
+            self._part_vertices = [np.asarray(part.vertices, dtype=np.float64) for _, part in parts]
+            self._part_faces = [np.asarray(part.faces) for _, part in parts]
+            self._surfaces = [o.surface() for o in scenario.obstacles]
+            self._posed_obstacles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # i: (centre, vertices)
+            self._draws = None  # the noise's draws, made a frame ahead from the first frame on
+            self._terms = None if self.noise is None else NoiseTerms(self.noise, *self._scene.static_images)
+        if frames_only:
+            return
         where = f"{source}: [control]"
         control = dict(scenario.control)
         control.setdefault("control_rate", scenario.control_rate)
@@ -162,24 +186,10 @@ class ClosedLoop:
             t = scenario.task
             self.task = PolygonTask(t.center, t.radius, t.sides, t.normal, t.period)
         self.controller = Controller(robot, self.task, self.control_params, voxel_size=scenario.pipeline.voxel_size)
-        self.renderer = DepthRenderer(self.intrinsics)
-        self.noise = KinectV2Noise.heavy(scenario.camera.noise_scale) if scenario.camera.noise == "kinect_v2" else None
-        self.rng = np.random.default_rng(scenario.seed)
-        self.static_meshes = _static_meshes(scenario)
         self.skeleton0 = robot.skeleton_points(self.q0)
         self.dt = 1.0 / self.control_rate
         if not self.reference:
-            self._scene = SceneRenderer(self.intrinsics, self.T_base_camera, self.static_meshes, static_index=1)
             self._truth = GroundTruth(robot, scenario.obstacles, self.q0, _MESH_CHECK_DISTANCE)
-            self._links = list(robot.collision_meshes)
-            parts = [(link, part) for link in self._links for part in robot.collision_meshes[link]]
-            self._part_links = [link for link, _ in parts]
-            self._part_vertices = [np.asarray(part.vertices, dtype=np.float64) for _, part in parts]
-            self._part_faces = [np.asarray(part.faces) for _, part in parts]
-            self._surfaces = [o.surface() for o in scenario.obstacles]
-            self._posed_obstacles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # i: (centre, vertices)
-            self._draws = None  # the noise's draws, made a frame ahead from the first frame on
-            self._terms = None if self.noise is None else NoiseTerms(self.noise, *self._scene.static_images)
 
     @property
     def control_rate(self) -> float:
@@ -188,19 +198,28 @@ class ClosedLoop:
     def render(self, q: np.ndarray, t: float) -> np.ndarray:
         """(H, W) uint16 mm depth of the scene at (q, t), noise applied."""
         if not self.reference:
-            depth, cosine = self._scene.render(self._mesh_groups(q, t))
-            if self.noise is not None:
-                if self._draws is None:
-                    self._draws = NoiseDraws(self.rng, depth.shape)
-                terms = self._terms.of(depth, cosine, self._scene.cast)
-                return self.noise.noisy_millimetres(depth, cosine, self._draws, terms)
-            return to_millimetres(depth)
+            return self.noisy(*self.exact_images(q, t))
         meshes = robot_meshes_base(self.robot, q) + self.static_meshes
         meshes += [o.mesh(t) for o in self.scenario.obstacles]
         depth, cosine = self.renderer.render(meshes, self.T_base_camera, with_incidence=True)
         if self.noise is not None:
             depth = self.noise.apply(depth, cosine, self.rng)
         return to_millimetres(depth)
+
+    def exact_images(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The fast path's (H, W) float32 exact z-depth (m) and |cos| of incidence at (q, t)
+        (``render`` before the noise)."""
+        return self._scene.render(self._mesh_groups(q, t))
+
+    def noisy(self, depth: np.ndarray, cosine: np.ndarray) -> np.ndarray:
+        """The fast path's (H, W) uint16 mm of ``exact_images``' images: the noise applied
+        (the generator's next frame of draws), rounded."""
+        if self.noise is None:
+            return to_millimetres(depth)
+        if self._draws is None:
+            self._draws = NoiseDraws(self.rng, depth.shape)
+        terms = self._terms.of(depth, cosine, self._scene.cast)
+        return self.noise.noisy_millimetres(depth, cosine, self._draws, terms)
 
     def _mesh_groups(self, q: np.ndarray, t: float) -> list[MeshGroup]:
         """The robot and each obstacle as the meshes ``render``'s reference poses, base frame."""
@@ -311,48 +330,6 @@ def _obstacle_scene(obstacles: tuple[ObstacleSpec, ...], t: float, stamp: float,
     return update
 
 
-class _Frames:
-    """Each frame's depth image (rendered, noise applied), its ``sensor_msgs/msg/Image`` bytes
-    and its ``FrameResult``: made in one thread of their own, in the order submitted, with
-    ``overlap``; at once in the caller's otherwise. A context manager: on the way out the
-    frames submitted are finished (an interrupt waits for at most a frame or two)."""
-
-    def __init__(self, loop: ClosedLoop, overlap: bool):
-        from ..io.ros2_write import Ros2Encoder
-
-        self._loop = loop
-        self._encoder = Ros2Encoder()  # the thread's own
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="mjca-frames") if overlap else None
-        if overlap and not loop.reference:
-            # this thread and the main thread each keep a core: casting on every core would
-            # only make them wait for each other
-            loop._scene.nthreads = 1
-
-    def __enter__(self) -> "_Frames":
-        return self
-
-    def __exit__(self, *exc) -> bool:
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
-        return False
-
-    def _frame(self, q: np.ndarray, t: float, stamp: float):
-        loop = self._loop
-        depth = loop.render(q, t)
-        image = self._encoder.depth_image(stamp, CAMERA_FRAME, depth)
-        if loop.oracle is not None:
-            return image, loop.pipeline.process_points(loop.oracle.points(t), q, stamp)
-        return image, loop.pipeline.process(depth, q, stamp)
-
-    def submit(self, q: np.ndarray, t: float, stamp: float) -> Future:
-        """The future (image bytes, ``FrameResult``) of the frame taken at (q, t), ``stamp`` s."""
-        if self._executor is not None:
-            return self._executor.submit(self._frame, q, t, stamp)
-        future: Future = Future()
-        future.set_result(self._frame(q, t, stamp))  # an error is raised here and now
-        return future
-
-
 @contextlib.contextmanager
 def _switch_interval(seconds: float | None):
     """The interpreter's thread switch interval set to ``seconds`` (None: unchanged) for the
@@ -408,6 +385,7 @@ def simulate(
     live=None,
     overlap: bool = True,
     oracle: bool = False,
+    process: bool | None = None,
 ) -> SimulationSummary:
     """Run a scenario in closed loop and record it to ``out_path`` (an MCAP file).
 
@@ -427,12 +405,27 @@ def simulate(
             perceived, each frame's result used at the step it is taken (no latency). It
             shows what the controller can reach with perfect perception (metadata
             ``oracle = true``).
+        process: with ``overlap``, the frames made in a process of their own
+            (``mjca.sim._frames.ProcessFrames``: no GIL shared with the control steps) rather
+            than a thread; None: where the scenario lasts ``PROCESS_MIN_DURATION_S`` or more
+            (the child's imports and set-up take a few seconds). A daemonic process (a ``dask``
+            worker) and an oracle run use the thread. The same recording.
     """
     from ..io.output import SessionWriter, check_output_path
     from ..io.ros2_write import ROS2_SCHEMAS, Ros2Encoder
 
     out_path = check_output_path(out_path)
-    loop = ClosedLoop(scenario, robot, reference=reference, oracle=oracle)
+    overlap = overlap and not reference
+    # started first: the child's set-up (its own ClosedLoop) runs beside this one's
+    if process is None:
+        process = scenario.duration >= PROCESS_MIN_DURATION_S
+    child = ProcessFrames(scenario) if process and overlap and not oracle and process_frames_possible() else None
+    try:
+        loop = ClosedLoop(scenario, robot, reference=reference, oracle=oracle)
+    except BaseException:
+        if child is not None:
+            child.close()
+        raise
     robot, controller, pipeline = loop.robot, loop.controller, loop.pipeline
     base = robot.urdf.base_link
     dt = loop.dt
@@ -464,8 +457,8 @@ def simulate(
         ns = int(round(t * 1e9))
         writer.write_raw(topic, type_name, "ros2msg", schemas[type_name], "cdr", data, ns, ns)
 
-    overlap = overlap and not reference
-    with _switch_interval(_OVERLAP_SWITCH_INTERVAL if overlap else None), _Frames(loop, overlap) as made, SessionWriter(
+    made = child or ThreadFrames(loop, overlap)
+    with _switch_interval(_OVERLAP_SWITCH_INTERVAL if overlap else None), made, SessionWriter(
         out_path,
         robot,
         camera_frame=CAMERA_FRAME,
