@@ -4,10 +4,14 @@
     .venv/bin/python benchmarks/simulation.py exp1 --duration 3     # the first 3 s only
     .venv/bin/python benchmarks/simulation.py exp1 --path fast --path serial
 
-Three paths: ``fast`` (the default: each frame made in a thread beside the control steps up to
-its arrival), ``serial`` (the same code, each frame made at the step it is taken:
-``simulate(..., overlap=False)``) and ``reference`` (``simulate(..., reference=True)``: the plain
-code before issue 12, today's path).
+Four paths: ``fast`` (the default of a scenario of 2 s or more: each frame made in a process of
+its own beside the control steps up to its arrival, ``simulate(..., process=True)``), ``thread``
+(the same in a thread of this process: ``process=False``), ``serial`` (the same code, each frame
+made at the step it is taken: ``simulate(..., overlap=False)``) and ``reference``
+(``simulate(..., reference=True)``: the plain code before issue 12). On the fast path the frames
+process times its own stages (``ProcessFrames.stats``: each stage's CPU and wall seconds, its
+image encoding counted as writing, the rest of its CPU as threads; its imports and set-up
+apart, as ``child_setup_cpu_s`` in ``--json``); the CPU column adds its CPU to this process's.
 
 ``mjca.sim.loop.simulate`` runs a scenario with its stages timed from outside: the methods that
 make up each stage are wrapped with ``time.perf_counter`` clocks (exclusive time: a stage called

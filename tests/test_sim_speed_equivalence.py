@@ -294,3 +294,10 @@ def test_ground_truth_step_after_step_near_a_board_is_the_references(both):
             assert abs(a[2] - b[2]) <= 1e-9, (t, a[2], b[2])
             checked += 1
     assert checked > 6 and set(fast._truth._argmin) == {0, 1}
+
+
+def test_the_frames_process_records_the_frames_threads_bytes(both, tmp_path):
+    scenario, (_, fast), _ = both
+    thread = tmp_path / "thread.mcap"
+    simulate(scenario, thread, process=False)
+    assert fast.read_bytes() == thread.read_bytes()

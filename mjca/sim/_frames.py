@@ -24,7 +24,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-__all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "make_frame"]
+__all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "free_cores", "make_frame"]
 
 CAMERA_FRAME = "kinect2_ir_optical_frame"
 
@@ -101,6 +101,33 @@ def process_frames_possible() -> bool:
     return not multiprocessing.current_process().daemon
 
 
+def free_cores(samples: int = 5, interval_s: float = 0.01) -> float:
+    """About how many of the cores this process may run on stand idle now: their count less
+    the other runnable threads (Linux: ``/proc/loadavg``'s running count, this thread's own
+    taken off, the mean of ``samples`` reads ``interval_s`` apart; elsewhere the 1-minute
+    load average). The count of now, not the load average: a run just finished by this very
+    process (``mjca demo``'s first scenario) must not count against the next."""
+    import os
+
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    try:
+        running = []
+        for k in range(samples):
+            if k:
+                time.sleep(interval_s)
+            with open("/proc/loadavg") as f:
+                running.append(int(f.read().split()[3].split("/")[0]) - 1)
+        return cores - sum(running) / len(running)
+    except (OSError, ValueError, IndexError):
+        try:
+            return cores - os.getloadavg()[0]
+        except OSError:
+            return 0.0
+
+
 def _child(conn, scenario) -> None:
     """The frames process: a ``ClosedLoop`` of ``scenario``; each (q, t, stamp) received is
     answered ("ok", (image, result)) or ("error", exception); None ends it, answered
@@ -149,6 +176,24 @@ def _send(conn, message) -> None:
         conn.send(("error", RuntimeError(f"the frames process failed: {exc!r}")))
 
 
+def _start(process) -> None:
+    """Start ``process`` with SIGINT ignored, which it inherits (an ignored signal stays
+    ignored across ``exec``, and Python then installs no handler of its own): a Ctrl-C during
+    its imports would otherwise print its traceback and kill it. The caller's handler is back
+    at once (a Ctrl-C in those milliseconds is lost); from a thread other than the main one,
+    where handlers cannot be set, the child is started as it is."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
+        process.start()  # handlers are the main thread's; None: one set outside Python, kept
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        process.start()
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 class ProcessFrames:
     """The frames made in a child process (see the module), in the order submitted.
 
@@ -168,7 +213,7 @@ class ProcessFrames:
         self._conn, child_conn = context.Pipe()
         self._process = context.Process(target=_child, args=(child_conn, scenario), name="mjca-frames",
                                         daemon=True)
-        self._process.start()
+        _start(self._process)
         child_conn.close()
         self._futures: deque[Future] = deque()
         self._lock = threading.Lock()

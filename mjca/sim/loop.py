@@ -53,7 +53,7 @@ from ..params import dataclass_from_table
 from ..pipeline import Pipeline
 from ..robot import Robot
 from ..transforms import look_at
-from ._frames import CAMERA_FRAME, ProcessFrames, ThreadFrames, process_frames_possible
+from ._frames import CAMERA_FRAME, ProcessFrames, ThreadFrames, free_cores, process_frames_possible
 from .noise import KinectV2Noise, NoiseDraws, NoiseTerms, to_millimetres
 from .render import DepthRenderer, MeshGroup, SceneRenderer, posed_vertices, robot_meshes_base
 from .scenario import ObstacleSpec, Scenario
@@ -66,9 +66,9 @@ SIM_EPOCH = 1.0
 
 # Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 _MESH_CHECK_DISTANCE = 0.25
-#: ``simulate`` makes the frames in a child process (by default) where a scenario lasts this
-#: long, s: shorter, the child's start (imports, its own set-up: a few seconds of a core)
-#: outweighs what it saves.
+#: ``simulate`` makes the frames in a child process (by default, where a core stands idle)
+#: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
+#: a few seconds of a core) outweighs what it saves.
 PROCESS_MIN_DURATION_S = 2.0
 # The thread switch interval while the frames' thread runs, s (see _switch_interval).
 _OVERLAP_SWITCH_INTERVAL = 0.0005
@@ -408,8 +408,11 @@ def simulate(
         process: with ``overlap``, the frames made in a process of their own
             (``mjca.sim._frames.ProcessFrames``: no GIL shared with the control steps) rather
             than a thread; None: where the scenario lasts ``PROCESS_MIN_DURATION_S`` or more
-            (the child's imports and set-up take a few seconds). A daemonic process (a ``dask``
-            worker) and an oracle run use the thread. The same recording.
+            (the child's imports and set-up take a few seconds) and a core stands idle for it
+            (``mjca.sim._frames.free_cores``: the cores less the other threads runnable now;
+            on a machine loaded beyond its cores the two processes wait for each other, and
+            the thread is faster). A daemonic process (a
+            ``dask`` worker) and an oracle run use the thread. The same recording.
     """
     from ..io.output import SessionWriter, check_output_path
     from ..io.ros2_write import ROS2_SCHEMAS, Ros2Encoder
@@ -418,7 +421,7 @@ def simulate(
     overlap = overlap and not reference
     # started first: the child's set-up (its own ClosedLoop) runs beside this one's
     if process is None:
-        process = scenario.duration >= PROCESS_MIN_DURATION_S
+        process = scenario.duration >= PROCESS_MIN_DURATION_S and free_cores() >= 1.0
     child = ProcessFrames(scenario) if process and overlap and not oracle and process_frames_possible() else None
     try:
         loop = ClosedLoop(scenario, robot, reference=reference, oracle=oracle)
