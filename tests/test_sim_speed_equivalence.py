@@ -1,6 +1,8 @@
 """The simulator's fast path against its reference (``reference=True``): the same recording.
 
-The reference is the plain code the fast path replaced: every mesh into a new Open3D scene and
+The fast path here makes its frames in a child process (``simulate(process=True)``, the
+default of a long scenario); ``test_sim_threads`` holds the thread and the serial loop to the
+same bytes. The reference is the plain code the fast path replaced: every mesh into a new Open3D scene and
 every ray cast per frame (``DepthRenderer.render``), the noise model in numpy
 (``KinectV2Noise.apply``), the clearances obstacle by obstacle in Python
 (``envelope_clearance``, ``mesh_clearance``). Held to it: the depth images to the millimetre
@@ -59,7 +61,8 @@ def both(tmp_path_factory):
     folder = tmp_path_factory.mktemp("speed")
     scenario = Scenario.from_dict(BUSY)
     fast, ref = folder / "fast.mcap", folder / "reference.mcap"
-    return scenario, (simulate(scenario, fast), fast), (simulate(scenario, ref, reference=True), ref)
+    # the fast path as it runs a long scenario: the frames in a process of their own
+    return scenario, (simulate(scenario, fast, process=True), fast), (simulate(scenario, ref, reference=True), ref)
 
 
 def test_fast_simulation_records_what_the_reference_records(both):
@@ -291,3 +294,10 @@ def test_ground_truth_step_after_step_near_a_board_is_the_references(both):
             assert abs(a[2] - b[2]) <= 1e-9, (t, a[2], b[2])
             checked += 1
     assert checked > 6 and set(fast._truth._argmin) == {0, 1}
+
+
+def test_the_frames_process_records_the_frames_threads_bytes(both, tmp_path):
+    scenario, (_, fast), _ = both
+    thread = tmp_path / "thread.mcap"
+    simulate(scenario, thread, process=False)
+    assert fast.read_bytes() == thread.read_bytes()
