@@ -378,8 +378,13 @@ class Controller(QPEscape, ProtectiveStop):
             if p.braking_damper and self.approach is not None:
                 speeds = self.approach.speeds[np.isfinite(self.approach.speeds)]
                 reach += max(float(speeds.max(initial=0.0)), 0.0) * self.reaction_time
+            # the pipeline's obstacle segments (shadows, reaches): the dampers' distance is its own
+            starts, offsets = points, None
+            segments = getattr(frame_result, "segments", None)
+            if segments is not None:
+                starts, offsets = segments
             self._damper_points, self._damper_segments = obstacle_damper_points(
-                points, skeleton, self.robot.radii, reach, p.damper_points, p.damper_separation
+                starts, skeleton, self.robot.radii, reach, p.damper_points, p.damper_separation, offsets
             )
             if self.robot.payloads:
                 payloads = getattr(frame_result, "payloads", None)

@@ -84,7 +84,8 @@ def _leximin_better(a: np.ndarray, b: np.ndarray, tolerance: float = 1e-9) -> bo
 
 
 def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii: np.ndarray, reach: float,
-                           per_segment: int, link: float) -> tuple[np.ndarray, np.ndarray]:
+                           per_segment: int, link: float,
+                           offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A damper for every obstacle and segment pair (SPEC 10.5): the obstacle points nearer
     than ``reach`` (envelope distance, m) to the skeleton, grouped into obstacles (connected
     chains of points less than ``link`` m apart); per segment, the nearest point of each
@@ -97,8 +98,20 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
     segment's four slots, and the small object, 1 m/s on the other side, got a damper only
     when nearer than all four): each obstacle has its own first.
 
+    The distance is the pipeline's (SPEC 10.1-10.2): with ``offsets`` point i stands for the
+    segment O_i -> O_i + offsets[i] (its shadow along its viewing ray, or its reach through the
+    self-filter's padding: ``FrameResult.segments``), the points are chosen by their segments'
+    distances, and a damper's point is the nearest point of its segment to the skeleton segment
+    (the pipeline's ``obstacle_point``): at the frame's skeleton each damper's distance is the
+    pipeline's, and its normal that distance's gradient. Why: with the seen points the
+    dampers' distances ran 50-90 mm above the pipeline's on a box coming down onto the upper
+    arm whose bottom the camera could not see (the seed-1 family's family1_06), and their
+    normals were those of the seen far face, which sent the shoulder up into the box (true
+    clearance 6 mm; 39 mm with the segments' points, the oracle's 39 mm).
+
     Args:
         points_base: (M, 3) obstacle points, base frame, m. skeleton: (n+1, 3), m; radii: (n,) m.
+        offsets: (M, 3) each point's segment as an offset, m; None: the points themselves.
 
     Returns:
         ((m, 3) points, (m,) their segments k), m <= n * per_segment.
@@ -115,7 +128,12 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
     empty = np.empty((0, 3)), np.empty(0, dtype=np.int64)
     if len(points) == 0:
         return empty
-    envelope = project_onto_segments(points, skeleton, radii).envelope_distance  # (M, n)
+    if offsets is not None:
+        offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
+        if offsets.shape != points.shape:
+            raise ValueError(f"offsets must have the points' shape {points.shape}, got {offsets.shape}")
+    projection = project_onto_segments(points, skeleton, radii, offsets=offsets)
+    envelope = projection.envelope_distance  # (M, n): the segments' distances where given
     near = np.flatnonzero(envelope.min(axis=1) < reach)
     if near.size == 0:
         return empty
@@ -133,7 +151,8 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
         # wraps round the link, one cluster, still shows its other sides)
         taken = separated_nearest(points[near], d, reach, per_segment, link, taken)
         for i in taken:
-            chosen.append(points[near[i]])
+            # the pipeline's nearest point of the point's segment (the point itself without one)
+            chosen.append(projection.obstacle[near[i], k])
             segments.append(k)
     if not chosen:
         return empty
