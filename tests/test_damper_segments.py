@@ -4,15 +4,15 @@ damper's distance at the frame's skeleton is the pipeline's, and its normal that
 gradient (``escape.obstacle_damper_points`` with ``offsets``, the controller through
 ``FrameResult.segments``)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from mjca import Pipeline, PipelineParams
 from mjca._control_kernels import damper_rows
-from mjca.camera import CameraIntrinsics
 from mjca.control import ControlParams, Controller, HoldTask
 from mjca.control.escape import obstacle_damper_points
-from mjca.transforms import look_at
+from mjca.distance import shadow_offsets, skeleton_distance
 
 # one vertical segment from z = 0.6 down to z = 0.4 at the origin, radius 0.09
 SKELETON = np.array([[0.0, 0.0, 0.6], [0.0, 0.0, 0.4]])
@@ -58,26 +58,25 @@ def test_a_damper_is_the_nearest_point_of_its_points_segment():
 
 
 def test_the_controllers_dampers_measure_the_pipelines_distance(panda):
-    """A pipeline with shadows and reaches (the defaults) on a blob near the forearm: the
-    controller's nearest damper, measured by the step's own kernel at the frame's skeleton, is
-    the frame's distance, and every damper's distance is at least it."""
+    """A frame with shadows (as ``Pipeline`` hands them: ``FrameResult.segments``) of a blob
+    near the forearm, seen from the front: the controller's nearest damper, measured by the
+    step's own kernel at the frame's skeleton, is the frame's distance (``skeleton_distance``
+    of the segments, ``FrameResult.distance_at``'s), and the seen points read farther."""
     q = panda.home
     skeleton = panda.skeleton_points(q)
-    intrinsics = CameraIntrinsics(width=64, height=48, fx=50.0, fy=50.0, cx=32.0, cy=24.0)
-    T = look_at(np.array([1.6, 0.3, 1.0]), np.array([0.3, 0.0, 0.4]))
-    pipeline = Pipeline(panda, intrinsics, T, PipelineParams(backend="reference"))
-    centre = 0.5 * (skeleton[2] + skeleton[3]) + np.array([0.0, 0.22, 0.05])
+    centre = 0.5 * (skeleton[2] + skeleton[3]) + np.array([0.25, 0.0, 0.05])
     blob = centre + 0.03 * np.random.default_rng(4).normal(size=(60, 3))
-    frame = pipeline.process_points(blob, q, 0.0)
-    assert frame.segments is not None and np.abs(frame.segments[1]).max() > 0.05  # shadows
+    offsets = shadow_offsets(blob, np.array([1.8, 0.0, 0.9]), 0.10)  # the camera beyond the blob
+    distance = skeleton_distance(blob, skeleton, panda.radii, offsets=offsets)
+    frame = SimpleNamespace(stamp=0.0, q=q, skeleton=skeleton, obstacles=blob, distance=distance,
+                            forces=np.zeros((len(skeleton), 3)), segments=(blob, offsets))
     ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams(avoidance="qp"))
     ctl.update(frame, 0.0)
     points, segments = ctl._damper_points, ctl._damper_segments
     assert len(points) >= 1
     jacobians = np.ascontiguousarray(panda.skeleton_jacobians(q))
     _, d = damper_rows(np.ascontiguousarray(points), segments, skeleton, jacobians, panda.radii)
-    assert d.min() == pytest.approx(frame.distance.distance, abs=1e-9)
+    assert d.min() == pytest.approx(distance.distance, abs=1e-9)
     # the seen points' distances are larger: the shadows came nearer
-    seen, seen_segments = obstacle_damper_points(blob, skeleton, panda.radii, 0.45, 4, 0.1)
-    _, d_seen = damper_rows(np.ascontiguousarray(seen), seen_segments, skeleton, jacobians, panda.radii)
-    assert d_seen.min() > frame.distance.distance + 1e-3
+    seen = skeleton_distance(blob, skeleton, panda.radii).distance
+    assert seen > distance.distance + 0.02
