@@ -11,7 +11,10 @@ two others, ``benchmarks/scenario_paths.py``), seen by one of four camera poses;
 As ``scenario_paths.py`` solves the bundled ones, the obstacle starts 0.70 m from the envelope
 of the arm standing still (>= 0.6) and ends 2.5 cm inside it (static clearance <= -0.02),
 stays there 0.6 s and leaves in 0.8 s; the run ends 0.4 s into the leaving (the closest
-approach is over by then). The TOMLs are written to the output folder.
+approach is over by then). A draw whose final pose comes within 5 cm (issue 16's target) of
+an immovable part of the arm (the Panda's shoulder, on the first two joints' axes) is drawn
+again: no escape can clear it (``fixed_clearance``; seed 0's family0_02 was one, 14 mm at
+best; seed 1 has none, seed 2 two, indices 11 and 15). The TOMLs are written to the output folder.
 
 Modes: ``defaults`` (mjca's defaults: the QP escape with approach speeds) and ``paper``
 (``data/params/paper.toml``, the paper's forces law), side by side. Each run is a ``mjca
@@ -46,26 +49,62 @@ CAMERAS = (  # (position, look_at), base frame, m: the bundled scenarios' three 
 SEGMENTS = ("upper arm", "forearm", "hand")
 
 
+#: m: the clearance an escape must be able to keep (issue 16's target): a draw whose final pose
+#: comes nearer than this to an immovable part of the arm is drawn again (``fixed_clearance``).
+CLEARABLE = 0.05
+
+
+def fixed_clearance(shape: str, extra: dict, centre: np.ndarray, q) -> float:
+    """m: the obstacle's (at ``centre``) clearance to the arm's immovable parts at q: the
+    skeleton points no joint moves (their Jacobian zero: the Panda's shoulder, on the first two
+    joints' axes), each a sphere of its capsules' larger radius; inf where none is immovable.
+    Whatever the escape, the arm keeps no more than this (family0_02's target was the
+    shoulder: 14 mm)."""
+    import scenario_paths as paths
+    from mjca.sim.truth import envelope_clearance
+
+    q = np.asarray(q, dtype=np.float64)
+    skeleton = paths.r.skeleton_points(q)
+    still = np.abs(paths.r.skeleton_jacobians(q)).reshape(len(skeleton), -1).max(axis=1) < 1e-9
+    radii = np.asarray(paths.r.radii, dtype=np.float64)
+    cap = np.maximum(np.r_[radii[:1], radii], np.r_[radii, radii[-1:]])  # each point's capsules' radius
+    gaps = [envelope_clearance(paths.spec(shape, extra, centre), 0.0, skeleton[[j, j]], cap[j:j + 1])[0]
+            for j in np.flatnonzero(still)]
+    return float(min(gaps, default=math.inf))
+
+
 def draw(index: int, seed: int) -> dict:
-    """The index-th scenario of the family: a dict of its draws and its TOML text."""
+    """The index-th scenario of the family: a dict of its draws and its TOML text.
+
+    Drawn from ``np.random.default_rng([seed, index])``; where the obstacle's final pose would
+    come within ``CLEARABLE`` of an immovable part of the arm (``fixed_clearance``: no escape
+    can clear it), drawn again from ``[seed, index, 1]``, ``[seed, index, 2]``, ... (so the
+    other draws of a family stay as they were). ``redrawn`` in the dict: how many were rejected.
+    """
     import scenario_paths as paths  # the bundled scenarios' path solver (its postures, bisection)
 
-    rng = np.random.default_rng([seed, index])
-    postures = {"home": paths.HOME, "A": paths.A, "B": paths.B}
-    posture = list(postures)[int(rng.integers(len(postures)))]
-    q = postures[posture]
-    skeleton = paths.r.skeleton_points(np.array(q))
-    k = int(rng.integers(len(SEGMENTS)))
-    target = skeleton[k] + rng.uniform(0.2, 0.8) * (skeleton[k + 1] - skeleton[k])
-    azimuth, elevation = rng.uniform(0.0, 2 * math.pi), math.radians(rng.uniform(0.0, 60.0))
-    u = np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
-    speed = float(rng.uniform(0.3, 1.6))
-    if rng.uniform() < 0.25:
-        shape, extra = "box", {"size": [0.2, 0.2, 0.04]}
+    for attempt in range(100):
+        rng = np.random.default_rng([seed, index] if attempt == 0 else [seed, index, attempt])
+        postures = {"home": paths.HOME, "A": paths.A, "B": paths.B}
+        posture = list(postures)[int(rng.integers(len(postures)))]
+        q = postures[posture]
+        skeleton = paths.r.skeleton_points(np.array(q))
+        k = int(rng.integers(len(SEGMENTS)))
+        target = skeleton[k] + rng.uniform(0.2, 0.8) * (skeleton[k + 1] - skeleton[k])
+        azimuth, elevation = rng.uniform(0.0, 2 * math.pi), math.radians(rng.uniform(0.0, 60.0))
+        u = np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth),
+                      math.sin(elevation)])
+        speed = float(rng.uniform(0.3, 1.6))
+        if rng.uniform() < 0.25:
+            shape, extra = "box", {"size": [0.2, 0.2, 0.04]}
+        else:
+            shape, extra = "sphere", {"radius": round(float(rng.uniform(0.04, 0.08)), 3)}
+        camera = CAMERAS[int(rng.integers(len(CAMERAS)))]
+        end = paths.along(shape, extra, target, u, skeleton, -0.025)
+        if fixed_clearance(shape, extra, end, q) >= CLEARABLE:
+            break
     else:
-        shape, extra = "sphere", {"radius": round(float(rng.uniform(0.04, 0.08)), 3)}
-    camera = CAMERAS[int(rng.integers(len(CAMERAS)))]
-    end = paths.along(shape, extra, target, u, skeleton, -0.025)
+        raise RuntimeError(f"no clearable draw for index {index}, seed {seed}")
     start = paths.along(shape, extra, target, u, skeleton, 0.70)
     c_start = float(paths.clearance(shape, extra, start, skeleton))
     c_end = float(paths.clearance(shape, extra, end, skeleton))
@@ -102,7 +141,8 @@ path = [{", ".join(fmt(row) for row in rows)}]
 """
     return {"name": name, "text": text, "speed_mps": speed, "segment": SEGMENTS[k], "posture": posture,
             "elevation_deg": math.degrees(elevation), "azimuth_deg": math.degrees(azimuth), "shape": shape,
-            "camera": CAMERAS.index(camera), "start_clearance_m": c_start, "end_clearance_m": c_end}
+            "camera": CAMERAS.index(camera), "start_clearance_m": c_start, "end_clearance_m": c_end,
+            "redrawn": attempt}
 
 
 def _mm(v) -> str:
