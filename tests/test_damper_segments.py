@@ -80,3 +80,11 @@ def test_the_controllers_dampers_measure_the_pipelines_distance(panda):
     # the seen points' distances are larger: the shadows came nearer
     seen = skeleton_distance(blob, skeleton, panda.radii).distance
     assert seen > distance.distance + 0.02
+    # damper_distance = "seen" (before session 7): the seen points themselves
+    old = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams(avoidance="qp", damper_distance="seen"))
+    old.update(frame, 0.0)
+    _, d_old = damper_rows(np.ascontiguousarray(old._damper_points), old._damper_segments, skeleton, jacobians,
+                           panda.radii)
+    assert d_old.min() == pytest.approx(seen, abs=1e-9)
+    with pytest.raises(ValueError, match="damper_distance"):
+        ControlParams(damper_distance="hidden")

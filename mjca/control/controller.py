@@ -381,7 +381,7 @@ class Controller(QPEscape, ProtectiveStop):
             # the pipeline's obstacle segments (shadows, reaches): the dampers' distance is its own
             starts, offsets = points, None
             segments = getattr(frame_result, "segments", None)
-            if segments is not None:
+            if segments is not None and p.damper_distance == "pipeline":
                 starts, offsets = segments
             self._damper_points, self._damper_segments = obstacle_damper_points(
                 starts, skeleton, self.robot.radii, reach, p.damper_points, p.damper_separation, offsets

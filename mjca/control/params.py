@@ -21,6 +21,9 @@ __all__ = ["AVOIDANCE_MODES", "ControlParams"]
 
 #: The values of ``ControlParams.avoidance``.
 AVOIDANCE_MODES = ("qp", "forces")
+#: The values of ``ControlParams.damper_distance``: the pipeline's own distance (each point's
+#: shadow and reach, ``FrameResult.segments``) or the seen points' (before session 7).
+DAMPER_DISTANCES = ("pipeline", "seen")
 
 
 def _number(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
@@ -110,6 +113,9 @@ class ControlParams(TomlParams):
             (``mjca._escape_kernels.escape_dampers``; why: ``docs/control.md``).
         damper_points: dampers per segment (one per obstacle: the nearest points at least
             ``damper_separation`` apart, m).
+        damper_distance: "pipeline" (a damper's point is the nearest point of its obstacle
+            point's shadow or reach, ``FrameResult.segments``: its distance is the pipeline's)
+            or "seen" (the seen point itself; ``escape.obstacle_damper_points``).
         no_escape_stop: stop where the dampers cannot be met even in a still world (False: keep
             the QP's least-violating command, its shortfall in ``Command.slack``).
         floor_height: z of the surface the robot stands on, base frame, m (None: none). The
@@ -188,6 +194,7 @@ class ControlParams(TomlParams):
     braking_damper: bool = True
     damper_points: int = 4
     damper_separation: float = 0.10
+    damper_distance: str = "pipeline"
     no_escape_stop: bool = True
     floor_height: float | None = 0.0
     floor_stop_distance: float = 0.05
@@ -236,6 +243,9 @@ class ControlParams(TomlParams):
         for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.damper_distance not in DAMPER_DISTANCES:
+            raise InputError(f"damper_distance must be one of {', '.join(DAMPER_DISTANCES)}, "
+                             f"got {self.damper_distance!r}")
         if self.avoidance not in AVOIDANCE_MODES:
             raise InputError(f"avoidance must be one of {', '.join(AVOIDANCE_MODES)}, got {self.avoidance!r}")
         _integer("damper_points", self.damper_points, 1)
