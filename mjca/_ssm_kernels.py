@@ -231,6 +231,23 @@ def _first_bounds(a, distance, protective, band, gain, tie, weight, rows, bounds
 
 
 @njit(cache=True, nogil=True)
+def _relative_bounds(distance, approach, protective, weight, bounds):
+    """Count in (c,) ``bounds`` (``_first_bounds``' weighted first rows of (c,) ``distance``,
+    -inf: no row) how much faster each damper's obstacle approaches than the closest's (the
+    rows' d_0): b_j = -w max(gain s_j - max(v_j - v_0, 0), 0), with (c,) ``approach`` v_j >= 0
+    (m/s) and v_0 the closest damper's, 0 where S_p (``protective``, m) is below every
+    distance (S_p does not move with the obstacles); w: ``weight``."""
+    c = distance.shape[0]
+    low, v_0 = protective, 0.0
+    for j in range(c):
+        if distance[j] < low:
+            low, v_0 = distance[j], approach[j]
+    for j in range(c):
+        if bounds[j] > -math.inf:
+            bounds[j] = min(bounds[j] + weight * max(approach[j] - v_0, 0.0), 0.0)
+
+
+@njit(cache=True, nogil=True)
 def predicted_rows_into(a, distance, active, damper_speeds, payload_segments, speeds, horizon, protective, band, gain,
                         tie, weight, qd, rows, bounds, scratch_rows, scratch_bounds):
     """The body of ``mjca.control.ssm.predicted_closing_rows`` into (k, nq) ``rows`` and (k,)
@@ -244,6 +261,7 @@ def predicted_rows_into(a, distance, active, damper_speeds, payload_segments, sp
     if c == 0:
         return 0, False
     predicted = np.empty(c)
+    approach = np.empty(c)
     moving = False
     n_points = damper_speeds.shape[0]
     for j in range(c):
@@ -256,22 +274,31 @@ def predicted_rows_into(a, distance, active, damper_speeds, payload_segments, sp
             v = math.nan
         v = max(v, 0.0) if math.isfinite(v) else 0.0
         moving = moving or v > 0.0
+        approach[j] = v
         predicted[j] = distance[j] - v * horizon
     if not moving:
         return 0, False
+    # the rows as they are and on the predicted distances, each with its obstacle's approach
+    # relative to the closest's (``_relative_bounds``): kept where tighter than the step's own
     now = scratch_bounds[:c]
     _first_bounds(a, distance, protective, band, gain, tie, weight, scratch_rows, now, scratch_bounds[c:])
     ahead = bounds[c:2 * c]
     _first_bounds(a, predicted, protective, band, gain, tie, weight, rows, ahead, bounds[2 * c:])
+    _relative_bounds(predicted, approach, protective, weight, ahead)
+    relative = bounds[2 * c:3 * c]
+    for j in range(c):
+        relative[j] = now[j]
+    _relative_bounds(distance, approach, protective, weight, relative)
     k = 0
     broken = False
     for j in range(c):
-        if ahead[j] > now[j]:  # the prediction's row is the tighter (or the only one)
+        bound = max(ahead[j], relative[j])
+        if bound > now[j]:  # tighter than the step's row as it is (or the only one)
             rate = 0.0
             for i in range(nq):
-                rows[k, i] = rows[j, i]
-                rate += rows[j, i] * qd[i]
-            bounds[k] = ahead[j]
-            broken = broken or rate < ahead[j] - 1e-9 * weight
+                rows[k, i] = rows[j, i] if ahead[j] >= relative[j] else scratch_rows[j, i]
+                rate += rows[k, i] * qd[i]
+            bounds[k] = bound
+            broken = broken or rate < bound - 1e-9 * weight
             k += 1
     return k, broken

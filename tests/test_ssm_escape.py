@@ -55,9 +55,17 @@ def test_predicted_closing_rows_by_hand():
     rows, bounds = predicted_closing_rows(a, d, np.array([0.0, 0.0, 1.0]), 0.07, 0.27, 0.07, 1.0, 0.02)
     np.testing.assert_allclose(rows, [[100.0, 100.0]])
     np.testing.assert_allclose(bounds, [0.0], atol=1e-12)
-    # the same damper moving slower: predicted 0.225, 0.025 farther than the closest: -0.1 m/s
+    # the same damper moving slower: predicted 0.225, 0.025 farther than the closest: the band
+    # allows 1 x 0.005 / 0.05 = 0.1 m/s, but its obstacle approaches 0.25 m/s faster than the
+    # closest's (still): it becomes the closest at that rate by itself, no approach
     rows, bounds = predicted_closing_rows(a, d, np.array([0.0, 0.0, 0.25]), 0.06, 0.27, 0.07, 1.0, 0.02)
-    np.testing.assert_allclose(bounds, [-100.0 * 0.005 / 0.05])
+    np.testing.assert_allclose(bounds, [0.0], atol=1e-12)
+    # the closest's obstacle approaching too (0.2 m/s): predicted 0.188 and 0.225, 0.037 apart,
+    # the band's 1 x 0.017 / 0.05 = 0.34 m/s less the 0.05 m/s the third gains on it: 0.29 m/s;
+    # as they are (0.20, 0.24) the band's 0.4 less 0.05, 0.35: the prediction's is the tighter
+    rows, bounds = predicted_closing_rows(a, d, np.array([0.0, 0.2, 0.25]), 0.06, 0.27, 0.07, 1.0, 0.02)
+    np.testing.assert_allclose(rows, [[100.0, 100.0]])
+    np.testing.assert_allclose(bounds, [-100.0 * (0.34 - 0.05)])
     # a point beyond the band predicted the closest (0.30 - 2 x 0.07 = 0.16): its only row, no
     # approach; the second, 0.04 farther than it now, keeps its own tighter row
     rows, bounds = predicted_closing_rows(a, d, np.array([2.0, 0.0, 0.0]), 0.07, 0.27, 0.07, 1.0, 0.02)
