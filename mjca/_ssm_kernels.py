@@ -3,9 +3,11 @@
 arm below S_p without opening the separation, and the capped box of its second solve
 (``QPEscape._within_separation``), in one call.
 
-``speed_cap_box`` is the composition of ``mjca.control.ssm``'s numpy functions
-(``separation_speed_cap``, ``opens_separation`` with ``cone_rows``' normal-uncertainty cones)
-and of the obstacles' stillness test; the tests hold them together. Compiled, a step's test
+``speed_cap_box`` is the composition of the laws of ``mjca.control.ssm``'s public functions
+(``separation_speed_cap``, ``opens_separation`` with ``cone_rows``' normal-uncertainty cones),
+whose one body each is here (``cap_time``, ``opens_separation``, ``cone_rows_into``: the public
+functions call them), and of the obstacles' stillness test; the tests hold them to numpy
+oracles of their own. Compiled, a step's test
 costs a few microseconds where the numpy calls cost about a millisecond (measured on
 ``benchmarks/speed_cap_cost.py``'s ``inside`` case: 0.8 ms of ``cone_rows`` and 0.55 ms of
 ``opens_separation`` a step, against 36 proxsuite calls in 3000 solves: the capped solve itself
@@ -21,7 +23,9 @@ from numba import njit
 
 from ._escape_kernels import closing_rows_into
 
-__all__ = ["speed_cap_box", "cone_speeds", "predicted_rows_into", "CAP_NUMBERS", "KEEP", "CAPPED", "CONES_NEEDED"]
+__all__ = ["speed_cap_box", "cone_speeds", "cone_rows_into", "cone_normals_into", "cone_normals_all",
+           "cone_rows_all", "at_rest", "cap_time", "tied_dampers",
+           "opens_separation", "predicted_rows_into", "CAP_NUMBERS", "KEEP", "CAPPED", "CONES_NEEDED"]
 
 # The order of ``speed_cap_box``'s ``numbers``: the held separation d (m), S_p (m), v_h (m/s),
 # T_r (s), C, Z_d, Z_r (m), the tie (m), the opening speed (m/s), the cones' row count and
@@ -34,30 +38,11 @@ KEEP, CAPPED, CONES_NEEDED = 0, 1, -1
 
 
 @njit(cache=True, nogil=True)
-def cone_speeds(point, segment, skeleton, jacobians, theta, count, max_angle, qd, out):
-    """The rates n_i^T J_P qd (m/s) of ``ssm.cone_rows``' ``count`` rows around one damper
-    (obstacle point (3,) ``point`` of ``segment``, half-angle ``theta`` rad), into (count,)
-    ``out``, NaN for a row that is zero (``opens_separation`` drops those: no constraint; all
-    of them where the point is on the segment's axis). skeleton (n+1, 3) m, jacobians
-    (n+1, 3, nq) m/rad, qd (nq,) rad/s."""
-    k = segment
-    nq = qd.shape[0]
-    axis = skeleton[k + 1] - skeleton[k]
-    length2 = axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]
-    sigma = 0.0
-    if length2 > 0.0:
-        sigma = ((point[0] - skeleton[k, 0]) * axis[0] + (point[1] - skeleton[k, 1]) * axis[1]
-                 + (point[2] - skeleton[k, 2]) * axis[2]) / length2
-        sigma = min(max(sigma, 0.0), 1.0)
-    n = skeleton[k] + sigma * axis - point
-    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-    if not norm >= 1e-12:
-        for c in range(count):
-            out[c] = math.nan
-        return
-    n /= norm
-    jac = (1.0 - sigma) * jacobians[k] + sigma * jacobians[k + 1]  # J_P, (3, nq)
-    # e_1 = n x (the axis n is least along; the first of equals, as numpy's argmin), e_2 = n x e_1
+def cone_normals_into(n, theta, count, max_angle, out):
+    """The body of ``mjca.control.ssm.cone_normals`` for one unit normal (3,) ``n`` and
+    half-angle ``theta`` (rad) into (count, 3) ``out``: n_i = cos(t) n + sin(t) (cos(phi_i) e_1
+    + sin(phi_i) e_2), phi_i = 2 pi i / count, tan(t) = tan(theta) / cos(pi / count), t capped
+    at ``max_angle``; e_1 = n x (the axis n is least along, the first of equals), e_2 = n x e_1."""
     least = 0
     for r in range(1, 3):
         if abs(n[r]) < abs(n[least]):
@@ -76,14 +61,121 @@ def cone_speeds(point, segment, skeleton, jacobians, theta, count, max_angle, qd
     tilt = min(math.atan(math.tan(min(theta, max_angle)) / math.cos(math.pi / count)), max_angle)
     for c in range(count):
         phi = 2.0 * math.pi * c / count
-        normal = math.cos(tilt) * n + math.sin(tilt) * (math.cos(phi) * e1 + math.sin(phi) * e2)
+        out[c] = math.cos(tilt) * n + math.sin(tilt) * (math.cos(phi) * e1 + math.sin(phi) * e2)
+
+
+@njit(cache=True, nogil=True)
+def cone_rows_into(point, segment, skeleton, jacobians, theta, count, max_angle, out):
+    """The body of ``mjca.control.ssm.cone_rows`` for one damper (obstacle point (3,) ``point``
+    of ``segment``, half-angle ``theta`` rad) into (count, nq) ``out``, m/rad: the rows n_i^T
+    J_P of ``cone_normals_into`` around n = (P - O) / |P - O|, P the point of the segment's axis
+    nearest O (sigma along it), J_P = (1 - sigma) J_k + sigma J_(k+1). Returns False (``out``
+    zero) where O is on the axis (|P - O| < 1e-12). skeleton (n+1, 3) m, jacobians (n+1, 3, nq)
+    m/rad."""
+    k = segment
+    nq = jacobians.shape[2]
+    axis = skeleton[k + 1] - skeleton[k]
+    length2 = axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]
+    sigma = 0.0
+    if length2 > 0.0:
+        sigma = ((point[0] - skeleton[k, 0]) * axis[0] + (point[1] - skeleton[k, 1]) * axis[1]
+                 + (point[2] - skeleton[k, 2]) * axis[2]) / length2
+        sigma = min(max(sigma, 0.0), 1.0)
+    n = skeleton[k] + sigma * axis - point
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    if not norm >= 1e-12:
+        out[:] = 0.0
+        return False
+    n /= norm
+    jac = (1.0 - sigma) * jacobians[k] + sigma * jacobians[k + 1]  # J_P, (3, nq)
+    normals = np.empty((count, 3))
+    cone_normals_into(n, theta, count, max_angle, normals)
+    for c in range(count):
+        for i in range(nq):
+            out[c, i] = normals[c, 0] * jac[0, i] + normals[c, 1] * jac[1, i] + normals[c, 2] * jac[2, i]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def cone_speeds(point, segment, skeleton, jacobians, theta, count, max_angle, qd, out):
+    """The rates (m/s) of ``cone_rows_into``'s ``count`` rows around one damper at qd (nq,)
+    rad/s into (count,) ``out``, NaN for a row that is zero (``opens_separation`` drops those:
+    no constraint; all of them where the point is on the segment's axis)."""
+    nq = qd.shape[0]
+    rows = np.empty((count, nq))
+    cone_rows_into(point, segment, skeleton, jacobians, theta, count, max_angle, rows)
+    for c in range(count):
         rate = 0.0
         size = 0.0
         for i in range(nq):
-            row = normal[0] * jac[0, i] + normal[1] * jac[1, i] + normal[2] * jac[2, i]
-            size += abs(row)
-            rate += row * qd[i]
+            size += abs(rows[c, i])
+            rate += rows[c, i] * qd[i]
         out[c] = rate if size > 0.0 else math.nan
+
+
+@njit(cache=True, nogil=True)
+def cone_normals_all(normal, theta, count, max_angle, out):
+    """``cone_normals_into`` of each of (c, 3) ``normal`` and (c,) ``theta`` into (c, count, 3)
+    ``out``."""
+    for j in range(normal.shape[0]):
+        cone_normals_into(normal[j], theta[j], count, max_angle, out[j])
+
+
+@njit(cache=True, nogil=True)
+def cone_rows_all(points, segments, skeleton, jacobians, theta, count, max_angle, out):
+    """``cone_rows_into`` of each of (c, 3) ``points``, (c,) ``segments`` and ``theta`` into
+    (c, count, nq) ``out``."""
+    for j in range(points.shape[0]):
+        cone_rows_into(points[j], segments[j], skeleton, jacobians, theta[j], count, max_angle, out[j])
+
+
+@njit(cache=True, nogil=True)
+def at_rest(human_speed, reaction, intrusion, perception, position):
+    """S_p,0 = v_h T_r + C + Z_d + Z_r, m: S_p of a robot at rest (``ssm.protective_at_rest``)."""
+    return human_speed * reaction + intrusion + perception + position
+
+
+@njit(cache=True, nogil=True)
+def cap_time(separation, human_speed, reaction, intrusion, perception, position):
+    """T_max = (d - S_p,0) / v_h, s: the largest stopping time at which S_p does not exceed the
+    separation d (m) for a robot point that does not approach (``ssm.separation_speed_cap``);
+    NaN where there is none (d not finite, v_h <= 0 or d <= S_p,0)."""
+    if not math.isfinite(separation) or not human_speed > 0.0:
+        return math.nan
+    t_max = (separation - at_rest(human_speed, reaction, intrusion, perception, position)) / human_speed
+    return t_max if t_max > 0.0 else math.nan
+
+
+@njit(cache=True, nogil=True)
+def tied_dampers(distance, protective, tie, out):
+    """The dampers within ``tie`` (m) of the closest, d_j - min(min_k d_k, S_p) <= tie
+    (``ssm.closing_rows``' tied points; ``protective`` S_p, m): their indices into (c,) int64
+    ``out``; returns how many."""
+    low = protective
+    for r in range(distance.shape[0]):
+        low = min(low, distance[r])
+    nt = 0
+    for r in range(distance.shape[0]):
+        if distance[r] - low <= tie:
+            out[nt] = r
+            nt += 1
+    return nt
+
+
+@njit(cache=True, nogil=True)
+def opens_separation(a, distance, protective, tie, opening, qd, cones, points, segments, skeleton, jacobians, theta,
+                     count, max_angle):
+    """The body of ``mjca.control.ssm.opens_separation``: whether qd opens the separation over
+    (c,) ``distance``'s tied dampers (``tied_dampers``), their rows (c, nq) ``a`` and, where
+    ``cones``, the normal cones of their own obstacle points (c, 3) ``points`` of ``segments``
+    (half-angles (c,) ``theta``; ``_opens``)."""
+    c = distance.shape[0]
+    tied = np.empty(c, dtype=np.int64)
+    nt = tied_dampers(distance, protective, tie, tied)
+    rates = np.empty(count)
+    active = np.arange(c)
+    return _opens(a, tied, nt, qd, opening, cones, active, c, theta, points, segments, skeleton, jacobians, count,
+                  max_angle, rates) != 0
 
 
 @njit(cache=True, nogil=True)
@@ -149,12 +241,10 @@ def speed_cap_box(qd, arm, has_arm, a, distance, active, points, segments, speed
     tie, opening = numbers[7], numbers[8]
     count = int(numbers[9])
     max_angle = numbers[10]
-    if not math.isfinite(separation) or not v_h > 0.0:
+    t_max = cap_time(separation, v_h, reaction, numbers[4], perception, numbers[6])
+    if not t_max > 0.0:  # (NaN: no cap)
         return KEEP
-    at_rest = v_h * reaction + numbers[4] + perception + numbers[6]
-    t_max = (separation - at_rest) / v_h
-    if not t_max > 0.0:
-        return KEEP
+    rest = at_rest(v_h, reaction, numbers[4], perception, numbers[6])
     over = False
     t_s = 0.0
     for i in range(nq):
@@ -175,17 +265,10 @@ def speed_cap_box(qd, arm, has_arm, a, distance, active, points, segments, speed
                     fastest = max(fastest, v)
         if fastest > -math.inf and not fastest * reaction <= perception:
             return KEEP
-    s_p = max(protective, at_rest + v_h * t_s)
+    s_p = max(protective, rest + v_h * t_s)
     if c > 0:
-        low = s_p
-        for r in range(c):
-            low = min(low, distance[r])
         tied = np.empty(c, dtype=np.int64)
-        nt = 0
-        for r in range(c):
-            if distance[r] - low <= tie:
-                tied[nt] = r
-                nt += 1
+        nt = tied_dampers(distance, s_p, tie, tied)
         rates = np.empty(count)
         opens = _opens(a, tied, nt, qd, opening, cones, active, n_points, theta, points, segments, skeleton,
                        jacobians, count, max_angle, rates)

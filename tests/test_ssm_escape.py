@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from mjca.control import ControlParams, Controller, HoldTask
-from mjca.control.ssm import (CONE_ROWS, SSMParams, closing_rows, cone_normals, normal_cones, opens_separation,
-                              damper_approach_speeds, predicted_closing_rows, protective_separation,
+from mjca.control.ssm import (CONE_ROWS, SSMParams, closing_rows, cone_normals, cone_rows, damper_approach_speeds,
+                              normal_cones, opens_separation, predicted_closing_rows, protective_separation,
                               separation_speed_cap, stopping)
 from mjca.distance import skeleton_distance
 
@@ -180,23 +180,27 @@ def test_opens_separation_by_hand():
 
 
 def test_opens_separation_along_the_cones():
-    """A tied damper whose own row recedes at 0.02 m/s but whose cone row (1, -1) approaches at
-    0.01 m/s does not open; a cone row of zeros (no cone) counts as met; the cones are asked
-    only for the tied dampers, and only once their own rows open."""
-    a = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    """A segment from the origin to (1, 0, 0), J_P = I (3 joints move the point along x, y, z).
+    Damper 0: obstacle point (0.5, -0.2, 0), normal (0, 1, 0), row (0, 1, 0), a cone of 45
+    degrees: tilt atan(tan 45 / cos 45) = 54.74 degrees, e_1 = n x x = (0, 0, -1), e_2 = n x e_1
+    = (-1, 0, 0), so its rows are (0, c, -s), (-s, c, 0), (0, c, s), (s, c, 0), c = 0.5774, s =
+    0.8165; damper 1: point (1.3, 0, 0) beyond the end, row (-1, 0, 0), no cone (theta 0);
+    damper 2, untied: (0.5, 0.2, 0). qd = (-0.03, 0.02, 0) recedes from both tied at >= 0.02
+    m/s (opens without cones) but along (s, c, 0) at 0.0115 - 0.0245 < 0.01; (-0.012, 0.035, 0):
+    c 0.035 - s 0.012 = 0.0104 >= 0.01 opens; (-0.012, 0.034, 0): 0.0098 does not."""
+    skeleton = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    jacobians = np.stack([np.eye(3), np.eye(3)])
+    points = np.array([[0.5, -0.2, 0.0], [1.3, 0.0, 0.0], [0.5, 0.2, 0.0]])
+    a = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     d = np.array([0.10, 0.11, 0.20])
-    asked = []
-
-    def cones(tied):
-        asked.append(list(tied))
-        rows = np.zeros((len(tied), 2, 2))
-        rows[0, 0] = [1.0, -1.0]
-        return rows
-
-    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.02, 0.03]), cones)  # 0.02 - 0.03 < 0.01
-    assert opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.05, 0.02]), cones)  # 0.03 >= 0.01
-    assert asked == [[0, 1], [0, 1]]
-    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([0.0, 0.02]), cones) and len(asked) == 2
+    cones = (points, np.zeros(3, dtype=np.int64), skeleton, jacobians, np.radians([45.0, 0.0, 30.0]))
+    assert opens_separation(a, d, 0.3, 0.02, 0.01, np.array([-0.03, 0.02, 0.0]))
+    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([-0.03, 0.02, 0.0]), cones)
+    assert opens_separation(a, d, 0.3, 0.02, 0.01, np.array([-0.012, 0.035, 0.0]), cones)
+    assert not opens_separation(a, d, 0.3, 0.02, 0.01, np.array([-0.012, 0.034, 0.0]), cones)
+    rows = cone_rows(points[:1], np.zeros(1, dtype=np.int64), skeleton, jacobians, np.radians([45.0]))[0]
+    c, s = math.cos(math.atan(math.sqrt(2.0))), math.sin(math.atan(math.sqrt(2.0)))
+    np.testing.assert_allclose(rows, [[0, c, -s], [-s, c, 0], [0, c, s], [s, c, 0]], atol=1e-12)
 
 
 def test_cone_normals_hold_every_direction_of_the_cone(rng):

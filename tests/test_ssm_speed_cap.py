@@ -1,5 +1,7 @@
-"""``ControlParams.ssm_speed_cap``'s compiled step (``mjca._ssm_kernels.speed_cap_box``) against
-the numpy functions it composes (``mjca.control.ssm``), and its capped QP (the active-set
+"""``ControlParams.ssm_speed_cap``'s compiled step (``mjca._ssm_kernels.speed_cap_box``) and the
+public functions of ``mjca.control.ssm`` that call its laws' compiled bodies
+(``separation_speed_cap``, ``opens_separation``, ``cone_rows``, ``cone_normals``) against numpy
+oracles written here from the laws' statements, and its capped QP (the active-set
 certificate, ``EscapeQP.solve``) against an independent solve of the same QP (proxsuite, set up
 here from the QP's equations, to 1e-10)."""
 
@@ -13,16 +15,80 @@ import pytest
 
 from mjca import _ssm_kernels as sk
 from mjca.control.avoidance import EscapeQP
-from mjca.control.ssm import (CONE_ROWS, MAX_CONE_ANGLE, SeparationTerms, cone_rows, opens_separation,
+from mjca.control.ssm import (CONE_ROWS, MAX_CONE_ANGLE, SeparationTerms, cone_normals, cone_rows, opens_separation,
                               protective_at_rest, separation_speed_cap)
+
+
+def _at_rest(terms):
+    """S_p,0 = v_h T_r + C + Z_d + Z_r, m."""
+    return terms.human_speed * terms.reaction_time + terms.intrusion + terms.perception + terms.position
+
+
+def _speed_cap(separation, terms, deceleration):
+    """(n,) a_i (d - S_p,0) / v_h, rad/s, or None (d not finite, v_h <= 0, d <= S_p,0)."""
+    if not math.isfinite(separation) or terms.human_speed <= 0.0:
+        return None
+    t_max = (separation - _at_rest(terms)) / terms.human_speed
+    return None if not t_max > 0.0 else np.asarray(deceleration, dtype=np.float64) * t_max
+
+
+def _cone_normals(normal, theta, count=CONE_ROWS):
+    """(c, count, 3): n_i = cos(t) n + sin(t) (cos(phi_i) e_1 + sin(phi_i) e_2), tan(t) =
+    tan(theta) / cos(pi / count), capped at MAX_CONE_ANGLE; e_1 = n x (the axis n is least
+    along), e_2 = n x e_1."""
+    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
+    axis = np.eye(3)[np.argmin(np.abs(normal), axis=1)]
+    e1 = np.cross(normal, axis)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(normal, e1)
+    tilt = np.minimum(np.arctan(np.tan(np.minimum(theta, MAX_CONE_ANGLE)) / math.cos(math.pi / count)),
+                      MAX_CONE_ANGLE)
+    phi = 2.0 * math.pi * np.arange(count) / count
+    side = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
+    return np.cos(tilt)[:, None, None] * normal[:, None] + np.sin(tilt)[:, None, None] * side
+
+
+def _cone_rows(points, segments, skeleton, jacobians, theta, count=CONE_ROWS):
+    """(c, count, n_q): the rows n_i^T J_P around n = (P - O) / |P - O| (P: the axis point
+    nearest O, J_P interpolated along the segment), zero where O is on the axis."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    segments = np.asarray(segments, dtype=np.int64)
+    start, end = skeleton[segments], skeleton[segments + 1]
+    axis = end - start
+    length2 = np.einsum("ij,ij->i", axis, axis)
+    sigma = np.clip(np.einsum("ij,ij->i", points - start, axis) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    sigma = np.where(length2 > 0, sigma, 0.0)
+    normal = start + sigma[:, None] * axis - points
+    norm = np.linalg.norm(normal, axis=1)
+    ok = norm >= 1e-12
+    normal = np.where(ok[:, None], normal / np.where(ok, norm, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
+    jac = (1.0 - sigma)[:, None, None] * jacobians[segments] + sigma[:, None, None] * jacobians[segments + 1]
+    rows = np.einsum("cki,cin->ckn", _cone_normals(normal, theta, count), jac)
+    return np.where(ok[:, None, None], rows, 0.0)
+
+
+def _opens(a, distance, protective, tie, opening, qd, cones=None):
+    """Every damper within tie of min(min d, S_p) recedes >= opening, and along each nonzero
+    row of its cone (``cones(tied)``: (t, count, n_q), asked only once the own rows open)."""
+    distance = np.asarray(distance, dtype=np.float64)
+    if len(distance) == 0:
+        return True
+    tied = np.flatnonzero(distance - min(float(distance.min()), float(protective)) <= tie)
+    if not np.all(np.asarray(a, dtype=np.float64)[tied] @ qd >= opening):
+        return False
+    if cones is None:
+        return True
+    rows = np.asarray(cones(tied), dtype=np.float64).reshape(-1, len(qd))
+    rows = rows[np.abs(rows).sum(axis=1) > 0.0]
+    return bool(np.all(rows @ qd >= opening))
 
 
 def _reference(qd, arm, a, distance, active, points, segments, speeds, skeleton, jacobians, deceleration, theta,
                numbers, lo, hi):
-    """What ``speed_cap_box`` computes, from the numpy functions: (code, box or None)."""
+    """What ``speed_cap_box`` computes, from the numpy oracles: (code, box or None)."""
     d, s_p, v_h, t_r, c, z_d, z_r, tie, opening = numbers[:9]
     terms = SeparationTerms(s_p, 0.0, 0.0, 0.0, c, z_d, z_r, t_r, 0.0, v_h)
-    cap = separation_speed_cap(d, terms, deceleration)
+    cap = _speed_cap(d, terms, deceleration)
     if cap is None or not np.any(np.abs(qd) > cap):
         return sk.KEEP, None
     own = active < len(points)
@@ -30,17 +96,17 @@ def _reference(qd, arm, a, distance, active, points, segments, speeds, skeleton,
     v = v[np.isfinite(v)]
     if len(v) and not v.max() * t_r <= z_d:  # an obstacle approaches: never slowed
         return sk.KEEP, None
-    s_p_qd = max(s_p, protective_at_rest(terms) + v_h * float(np.max(np.abs(qd) / deceleration)))
+    s_p_qd = max(s_p, _at_rest(terms) + v_h * float(np.max(np.abs(qd) / deceleration)))
 
     def cones(tied):
         rows = np.zeros((len(tied), CONE_ROWS, len(qd)))
         for r, j in enumerate(active[tied]):
             if j < len(points) and theta[j] > 0.0:
-                rows[r] = cone_rows(points[j:j + 1], segments[j:j + 1], skeleton, jacobians, theta[j:j + 1])[0]
+                rows[r] = _cone_rows(points[j:j + 1], segments[j:j + 1], skeleton, jacobians, theta[j:j + 1])[0]
         return rows
 
-    if opens_separation(a, distance, s_p_qd, tie, opening, qd, cones) and (
-            arm is None or opens_separation(a, distance, s_p_qd, tie, opening, arm, cones)):
+    if _opens(a, distance, s_p_qd, tie, opening, qd, cones) and (
+            arm is None or _opens(a, distance, s_p_qd, tie, opening, arm, cones)):
         return sk.KEEP, None
     return sk.CAPPED, (np.maximum(lo, np.minimum(-cap, hi)), np.minimum(hi, np.maximum(cap, lo)))
 
@@ -112,19 +178,60 @@ def test_speed_cap_box_is_the_numpy_functions_on_random_steps():
 
 
 def test_cone_speeds_are_cone_rows_times_qd():
-    """The kernel's cone rates are ``ssm.cone_rows`` times qd; its zero rows (a point on the
-    axis, a base that does not move) are NaN (met)."""
+    """The kernel's cone rates are the oracle's cone rows times qd; its zero rows (a point on
+    the axis, a base that does not move) are NaN (met)."""
     rng = np.random.default_rng(3)
     for _ in range(100):
         (qd, _, _, _, _, points, segments, _, skeleton, jacobians, _, theta, _, _, _) = _instance(rng)
         for j in range(len(points)):
-            rows = cone_rows(points[j:j + 1], segments[j:j + 1], skeleton, jacobians, theta[j:j + 1])[0]
+            rows = _cone_rows(points[j:j + 1], segments[j:j + 1], skeleton, jacobians, theta[j:j + 1])[0]
             out = np.empty(CONE_ROWS)
             sk.cone_speeds(points[j], int(segments[j]), skeleton, jacobians, float(theta[j]), CONE_ROWS,
                            MAX_CONE_ANGLE, qd, out)
             zero = np.abs(rows).sum(axis=1) == 0.0
             assert np.isnan(out[zero]).all()
             np.testing.assert_allclose(out[~zero], rows[~zero] @ qd, rtol=1e-12, atol=1e-14)
+
+
+def test_the_public_functions_are_the_oracles_on_random_steps():
+    """``separation_speed_cap``, ``protective_at_rest``, ``cone_normals``, ``cone_rows`` and
+    ``opens_separation`` (which call the compiled bodies) give the numpy oracles' answers on
+    random steps, the cones included (each damper's own point; a theta of 0: none); both
+    answers of ``opens_separation`` are seen."""
+    rng = np.random.default_rng(29)
+    seen = {True: 0, False: 0}
+    for _ in range(200):
+        (qd, _, a, distance, active, points, segments, _, skeleton, jacobians, deceleration, theta, numbers,
+         _, _) = _instance(rng)
+        d, s_p, v_h, t_r, c, z_d, z_r, tie, opening = numbers[:9]
+        terms = SeparationTerms(s_p, 0.0, 0.0, 0.0, c, z_d, z_r, t_r, 0.0, v_h)
+        assert protective_at_rest(terms) == pytest.approx(_at_rest(terms), rel=1e-15)
+        cap, ref = separation_speed_cap(d, terms, deceleration), _speed_cap(d, terms, deceleration)
+        assert (cap is None) == (ref is None)
+        if cap is not None:
+            np.testing.assert_allclose(cap, ref, rtol=1e-14)
+        own = active[active < len(points)]
+        np.testing.assert_allclose(cone_rows(points[own], segments[own], skeleton, jacobians, theta[own]),
+                                   _cone_rows(points[own], segments[own], skeleton, jacobians, theta[own]),
+                                   rtol=1e-12, atol=1e-14)
+        normal = rng.normal(size=(3, 3))
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        half = rng.uniform(0.0, 1.6, 3)
+        np.testing.assert_allclose(cone_normals(normal, half), _cone_normals(normal, half), rtol=1e-12, atol=1e-14)
+        a, distance = a[:len(own)], distance[:len(own)]
+        geometry = (points[own], segments[own], skeleton, jacobians, theta[own])
+
+        def cones(tied):  # (a theta of 0: no cone, zero rows)
+            rows = _cone_rows(points[own][tied], segments[own][tied], skeleton, jacobians, theta[own][tied])
+            return np.where((theta[own][tied] > 0.0)[:, None, None], rows, 0.0)
+
+        for protective in (s_p, d - 0.05):
+            answer = opens_separation(a, distance, protective, tie, opening, qd, geometry)
+            assert answer == _opens(a, distance, protective, tie, opening, qd, cones)
+            assert opens_separation(a, distance, protective, tie, opening, qd) == \
+                _opens(a, distance, protective, tie, opening, qd)
+            seen[answer] += 1
+    assert min(seen.values()) >= 20, seen
 
 
 def _independent(qd_nom, a, b, lo, hi, qp: EscapeQP):

@@ -341,6 +341,15 @@ def predicted_closing_rows(a: np.ndarray, distance: np.ndarray, approach: np.nda
     the closest T_r ahead, and approaching it is not allowed. Kept beside the rows as they are
     (the closest point now stays the closest now); each damper's bound is the larger of the two.
 
+    In both (the rows as they are and ahead), a damper's band allowance gain s_j is less the
+    speed at which its obstacle gains on the closest damper's, max(v_j - v_0, 0) (v_0 = 0 where
+    S_p is below every distance: S_p does not move with the obstacles), never below 0: the
+    bound is -max(gain s_j - max(v_j - v_0, 0), 0). Why: s_j is a velocity damper on r_j =
+    d_j - d_0, which shrinks at the arm's approach plus v_j - v_0; counting only the arm's let
+    the arm approach a point whose obstacle was itself becoming the closest (measured: on
+    ``pincer`` the arm closed at 0.02 m/s below S_p, 0.006 s, now 0 s at 189 mm against 167;
+    on ``pincer_board`` 0.044 -> 0.032 s at 110 mm against 107).
+
     Args:
         a: (c, n_q) the dampers' rows, m/rad. distance: (c,) their distances, m. approach:
             (c,) their obstacles' approach speeds, m/s (NaN: none; <= 0: not moving closer).
@@ -445,22 +454,17 @@ def cone_normals(normal: np.ndarray, theta: np.ndarray, count: int = CONE_ROWS) 
 
     Args:
         normal: (c, 3) unit normals. theta: (c,) half-angles, rad, in [0, pi/2). count: >= 3."""
-    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
-    theta = np.asarray(theta, dtype=np.float64).reshape(-1)
+    from .._ssm_kernels import cone_normals_all  # the law's one body, which the speed cap's test calls
+
+    normal = np.ascontiguousarray(normal, dtype=np.float64).reshape(-1, 3)
+    theta = np.ascontiguousarray(theta, dtype=np.float64).reshape(-1)
     if count < 3:
         raise ValueError(f"count must be >= 3 (a cone in 3-D), got {count!r}")
     if theta.shape[0] != normal.shape[0] or not (np.isfinite(theta).all() and (theta >= 0).all()):
         raise ValueError(f"theta must be ({normal.shape[0]},) finite and >= 0, got {theta!r}")
-    # e_1: normal x the axis it is least along (never parallel to it); e_2 = normal x e_1
-    axis = np.eye(3)[np.argmin(np.abs(normal), axis=1)]
-    e1 = np.cross(normal, axis)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(normal, e1)
-    tilt = np.minimum(np.arctan(np.tan(np.minimum(theta, MAX_CONE_ANGLE)) / math.cos(math.pi / count)),
-                      MAX_CONE_ANGLE)
-    phi = 2.0 * math.pi * np.arange(count) / count
-    side = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
-    return np.cos(tilt)[:, None, None] * normal[:, None] + np.sin(tilt)[:, None, None] * side
+    out = np.empty((len(normal), int(count), 3))
+    cone_normals_all(normal, theta, int(count), MAX_CONE_ANGLE, out)
+    return out
 
 
 def cone_rows(points: np.ndarray, segments: np.ndarray, skeleton: np.ndarray, jacobians: np.ndarray,
@@ -473,27 +477,28 @@ def cone_rows(points: np.ndarray, segments: np.ndarray, skeleton: np.ndarray, ja
     Args:
         points: (c, 3) m; segments: (c,); skeleton: (n+1, 3) m; jacobians: (n+1, 3, n_q) m/rad;
         theta: (c,) rad."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    segments = np.asarray(segments, dtype=np.int64)
-    start, end = skeleton[segments], skeleton[segments + 1]
-    axis = end - start
-    length2 = np.einsum("ij,ij->i", axis, axis)
-    sigma = np.clip(np.einsum("ij,ij->i", points - start, axis) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    sigma = np.where(length2 > 0, sigma, 0.0)
-    normal = start + sigma[:, None] * axis - points
-    norm = np.linalg.norm(normal, axis=1)
-    ok = norm >= 1e-12
-    normal = np.where(ok[:, None], normal / np.where(ok, norm, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
-    jac = (1.0 - sigma)[:, None, None] * jacobians[segments] + sigma[:, None, None] * jacobians[segments + 1]
-    rows = np.einsum("cki,cin->ckn", cone_normals(normal, theta, count), jac)
-    return np.where(ok[:, None, None], rows, 0.0)
+    from .._ssm_kernels import cone_rows_all  # the law's one body, which the speed cap's test calls
+
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    segments = np.ascontiguousarray(segments, dtype=np.int64).reshape(-1)
+    theta = np.ascontiguousarray(theta, dtype=np.float64).reshape(-1)
+    jacobians = np.ascontiguousarray(jacobians, dtype=np.float64)
+    if count < 3 or segments.shape != (len(points),) or theta.shape != (len(points),):
+        raise ValueError(f"count must be >= 3 and segments, theta ({len(points)},), got {count!r}, "
+                         f"{segments.shape}, {theta.shape}")
+    out = np.empty((len(points), int(count), jacobians.shape[2]))
+    cone_rows_all(points, segments, np.ascontiguousarray(skeleton, dtype=np.float64), jacobians, theta, int(count),
+                  MAX_CONE_ANGLE, out)
+    return out
 
 
 def protective_at_rest(terms: SeparationTerms) -> float:
     """S_p,0 = v_h T_r + C + Z_d + Z_r, m: S_p of a robot at rest (T_s = B = 0, v_r = 0) with the
     v_h, T_r, C, Z_d and Z_r of ``terms``. A robot point that does not approach (v_r <= 0) and
     moves at qd has S_p = S_p,0 + v_h T_s(qd)."""
-    return terms.human_speed * terms.reaction_time + terms.intrusion + terms.perception + terms.position
+    from .._ssm_kernels import at_rest  # the formula's one body, which the speed cap's test calls
+
+    return float(at_rest(terms.human_speed, terms.reaction_time, terms.intrusion, terms.perception, terms.position))
 
 
 def separation_speed_cap(separation: float, terms: SeparationTerms, deceleration: np.ndarray) -> np.ndarray | None:
@@ -513,10 +518,11 @@ def separation_speed_cap(separation: float, terms: SeparationTerms, deceleration
     Args:
         separation: d, m. terms: this step's ``protective_separation``. deceleration: (n,) a_i,
             rad/s^2, > 0."""
-    if not math.isfinite(separation) or terms.human_speed <= 0.0:
-        return None
-    t_max = (separation - protective_at_rest(terms)) / terms.human_speed
-    if not t_max > 0.0:
+    from .._ssm_kernels import cap_time  # the law's one body, which the speed cap's test calls
+
+    t_max = cap_time(float(separation), terms.human_speed, terms.reaction_time, terms.intrusion, terms.perception,
+                     terms.position)
+    if math.isnan(t_max):
         return None
     return np.asarray(deceleration, dtype=np.float64) * t_max
 
@@ -526,26 +532,37 @@ def opens_separation(a: np.ndarray, distance: np.ndarray, protective: float, tie
     """Whether qd opens the separation: every damper within ``tie`` of the closest (``closing_rows``'
     tied points, d_j - min(min_k d_k, S_p) <= tie) recedes at least ``opening`` m/s, a_j qd >=
     opening, and, where ``cones`` is given, along every normal of its normal-uncertainty cone
-    (``cone_rows``: c_ji qd >= opening for each i; a zero row, no cone, counts as met). True
-    without dampers.
+    (``cone_rows``: c_ji qd >= opening for each i; a zero row, no cone, counts as met; a damper
+    with theta 0 has none). True without dampers.
 
     Args:
         a: (m, n_q) the dampers' rows, m/rad; distance: (m,) m; protective: S_p, m; tie: m;
-            opening: m/s; qd: (n_q,) rad/s. cones: a callable taking the tied dampers' (t,)
-            indices and giving their (t, count, n_q) cone rows, m/rad (computed only when the
-            tied dampers' own rows open), or None."""
-    distance = np.asarray(distance, dtype=np.float64)
-    if len(distance) == 0:
+            opening: m/s; qd: (n_q,) rad/s. cones: None, or (points (m, 3) m, segments (m,),
+            skeleton (n+1, 3) m, jacobians (n+1, 3, n_q) m/rad, theta (m,) rad): each damper's
+            obstacle point and cone (``cone_rows``' arguments), read only where the tied
+            dampers' own rows open."""
+    from .. import _ssm_kernels  # the law's one body, which the speed cap's test calls
+
+    distance = np.ascontiguousarray(distance, dtype=np.float64).reshape(-1)
+    m = len(distance)
+    if m == 0:
         return True
-    qd = np.asarray(qd, dtype=np.float64)
-    tied = np.flatnonzero(distance - min(float(distance.min()), float(protective)) <= tie)
-    if not np.all(np.asarray(a, dtype=np.float64)[tied] @ qd >= opening):
-        return False
+    qd = np.ascontiguousarray(qd, dtype=np.float64)
+    a = np.ascontiguousarray(a, dtype=np.float64).reshape(m, len(qd))
     if cones is None:
-        return True
-    rows = np.asarray(cones(tied), dtype=np.float64).reshape(-1, len(qd))
-    rows = rows[np.abs(rows).sum(axis=1) > 0.0]
-    return bool(np.all(rows @ qd >= opening))
+        nq = len(qd)
+        points, segments, theta = np.zeros((m, 3)), np.zeros(m, dtype=np.int64), np.zeros(m)
+        skeleton, jacobians = np.zeros((2, 3)), np.zeros((2, 3, nq))
+    else:
+        points, segments, skeleton, jacobians, theta = cones
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(m, 3)
+        segments = np.ascontiguousarray(segments, dtype=np.int64).reshape(m)
+        skeleton = np.ascontiguousarray(skeleton, dtype=np.float64)
+        jacobians = np.ascontiguousarray(jacobians, dtype=np.float64)
+        theta = np.ascontiguousarray(theta, dtype=np.float64).reshape(m)
+    return bool(_ssm_kernels.opens_separation(a, distance, float(protective), float(tie), float(opening), qd,
+                                              cones is not None, points, segments, skeleton, jacobians, theta,
+                                              CONE_ROWS, MAX_CONE_ANGLE))
 
 
 @dataclass(frozen=True)
