@@ -127,9 +127,13 @@ def _sphere_and_board(panda, t):
     return np.vstack([centre + 0.04 * u[u @ up > 0.0], board])
 
 
-@pytest.mark.parametrize("scene, steps, closed, settings", [(_held_blobs, 120, False, {}),
-                                                            (_sphere_and_board, 250, True, {"human_speed": 4.0})],
-                         ids=["held", "capped"])
+@pytest.mark.parametrize("scene, steps, closed, settings", [
+    (_held_blobs, 120, False, {}),
+    # the seen points' dampers (``damper_distance = "seen"``)
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "damper_distance": "seen"}),
+    # the defaults' dampers (the pipeline's distance)
+    (_sphere_and_board, 250, True, {"human_speed": 4.0})],
+    ids=["held", "capped-seen", "capped"])
 def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypatch, scene, steps, closed, settings):
     """``_separation_kernels.qp_step`` runs ``_within_separation``'s sequence (the rows ahead's
     re-solve, the speed cap's capped solve) on the kernel's answer: its commands are the Python
@@ -183,8 +187,8 @@ def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypat
         t += 0.002
     if scene is _held_blobs:  # every step capped, the capped answer refused (more slack)
         assert seen["compiled"] > steps // 2 and seen["exact"] > steps // 2
-    else:  # the capped answer taken, and handed to Python at a frame's first such step
-        assert seen["changed"] >= 3 and seen["python"] > 0 and seen["exact"] > steps // 2
+    else:  # the capped answer taken by the compiled sequence (no hand-over to Python in this scene since the cones are compiled)
+        assert seen["changed"] >= 3 and seen["exact"] > steps // 2
 
 
 def test_numpy_sum_is_numpys_order_of_additions():
