@@ -127,6 +127,21 @@ def _sphere_and_board(panda, t):
     return np.vstack([centre + 0.04 * u[u @ up > 0.0], board])
 
 
+def _count_proxsuite(monkeypatch):
+    """A one-element list counting ``EscapeQP._solve_proxsuite``'s calls from now on."""
+    from mjca.control.avoidance import EscapeQP
+
+    calls = [0]
+    proxsuite = EscapeQP._solve_proxsuite
+
+    def counted(self, *args):
+        calls[0] += 1
+        return proxsuite(self, *args)
+
+    monkeypatch.setattr(EscapeQP, "_solve_proxsuite", counted)
+    return calls
+
+
 @pytest.mark.parametrize("scene, steps, closed, settings", [
     (_held_blobs, 120, False, {}),
     # the seen points' dampers (``damper_distance = "seen"``)
@@ -138,18 +153,9 @@ def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypat
     """``_separation_kernels.qp_step`` runs ``_within_separation``'s sequence (the rows ahead's
     re-solve, the speed cap's capped solve) on the kernel's answer: its commands are the Python
     sequence's (``_fast_escape = False``) bit for bit at every step where no proxsuite solve ran
-    (in either controller), and to 1e-12 at the others; both its own answers and its hand-overs
-    to Python (a frame's first damper speeds or cones, proxsuite) occur."""
-    from mjca.control.avoidance import EscapeQP
-
-    calls = [0]
-    proxsuite = EscapeQP._solve_proxsuite
-
-    def counted(self, *args):
-        calls[0] += 1
-        return proxsuite(self, *args)
-
-    monkeypatch.setattr(EscapeQP, "_solve_proxsuite", counted)
+    (in either controller), and to 1e-12 at the others; its own answers change the kernel's
+    first answer (the rows ahead, the cap) at some steps."""
+    calls = _count_proxsuite(monkeypatch)
     params = ControlParams(avoidance="qp", **settings)
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
@@ -210,16 +216,7 @@ def test_compiled_separation_against_each_python_call(panda, monkeypatch):
     hand-over to Python (none here: the Python call found the frame's damper speeds and cones).
     The closing rows ahead are built and re-solved, and the cap caps."""
     from mjca import _separation_kernels as kernels
-    from mjca.control.avoidance import EscapeQP
-
-    calls = [0]
-    proxsuite = EscapeQP._solve_proxsuite
-
-    def counted(self, *args):
-        calls[0] += 1
-        return proxsuite(self, *args)
-
-    monkeypatch.setattr(EscapeQP, "_solve_proxsuite", counted)
+    calls = _count_proxsuite(monkeypatch)
     ctl = Controller(panda, HoldTask(panda.end_effector(HOME)), ControlParams(avoidance="qp", human_speed=4.0))
     ctl._fast_escape = False
     python = ctl._within_separation

@@ -618,30 +618,25 @@ class Controller(QPEscape, ProtectiveStop):
             self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
             self._steer_on()
         out = np.empty(self._out_size)
+        # ``control_step``'s arguments, which ``qp_step`` takes first
+        step_args = (
+            self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
+            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row,
+            sg_buffer, sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector,
+            self._damper_points, self._damper_segments, self._radii, extra[0], extra[1], extra[2],
+            self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
+            self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
+            *self._qp_arrays(),
+        )
         # the step's command, the escape and ``_within_separation`` in one compiled call; without
         # a damper point or the floor's rows there is no escape: ``control_step``'s fewer arguments
         if qp and (len(self._damper_segments) or n_payload or self._escape_numbers[7]):
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
              final, separated, slack_separated) = self._separation_kernels.qp_step(
-                self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
-                self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row,
-                sg_buffer, sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector,
-                self._damper_points, self._damper_segments, self._radii, extra[0], extra[1], extra[2],
-                self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
-                self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
-                *self._qp_arrays(), *self._separation_inputs(t),
-            )
+                *step_args, *self._separation_inputs(t))
         else:  # (the forces mode; the QP mode's steps with no row: the same answers as qp_step's)
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
-             final) = self._escape_kernels.control_step(
-                self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
-                self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row,
-                sg_buffer, sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector,
-                self._damper_points, self._damper_segments, self._radii, extra[0], extra[1], extra[2],
-                self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
-                self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
-                *self._qp_arrays(),
-            )
+             final) = self._escape_kernels.control_step(*step_args)
             separated, slack_separated = 0, 0.0
         if not ok or not math.isfinite(states.task_time):
             return None
