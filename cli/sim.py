@@ -14,10 +14,11 @@ from ._live import live_address, live_options, live_server
 from ._progress import Progress, quiet_option
 from .recordings import load_payloads, parameter_options, payload_option
 
+from mjca.sim._bundled import bundled_scenarios
+
 _SIMULATE_HELP = """Simulate SCENARIO in closed loop and record it to an MCAP file.
 
-SCENARIO is a bundled name (exp1, exp2, squeeze, elbow, fast, noisy, walk, pincer, above,
-intruder, elbow_behind, pincer_board, ssm_walk) or the path of a scenario TOML file. The robot (with
+SCENARIO is a bundled name ({names}) or the path of a scenario TOML file. The robot (with
 any --payload it carries), a depth camera (Kinect V2 by default, the scenario's [camera] sensor
 otherwise; rendered with noise), the pipeline and the controller run
 together: control at 500 Hz, camera at 30 Hz, each frame seen one camera period after it was
@@ -43,22 +44,28 @@ the same.
 
 With --oracle the controller is given the obstacles' true surfaces at once instead of the
 camera's view (the image is still rendered and recorded): what perfect perception reaches.
+
+With --duration only the scenario's first SECONDS are simulated (a quick look at a long
+scenario); the recording is the full run's up to there.
 """
 
 
-@click.command("simulate", help=_SIMULATE_HELP)
+@click.command("simulate", help=_SIMULATE_HELP.format(names=", ".join(bundled_scenarios())))
 @click.argument("scenario")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, show_default=False,
               help="Output MCAP.  [default: <scenario name>.mcap in the current folder]")
 @payload_option
+@click.option("--duration", type=float, default=None, metavar="SECONDS", show_default=False,
+              help="Simulate only the scenario's first SECONDS (> 0, at most its duration).  "
+                   "[default: the scenario's own]")
 @click.option("--oracle", is_flag=True, default=False, show_default=True,
               help="Perceive the obstacles' true surfaces (every side, no occlusion, noise or self-filter), "
                    "each frame used at once (no latency): whether the scenario is fair.")
 @parameter_options
 @live_options(speed=1.0)
 @quiet_option
-def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Path, ...], oracle: bool,
-                     config: Path | None, control_rate: float | None, live: str | None, speed: float,
+def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Path, ...], duration: float | None,
+                     oracle: bool, config: Path | None, control_rate: float | None, live: str | None, speed: float,
                      live_wait: float, quiet: bool, **pipeline) -> None:
     from mjca.sim.loop import simulate
     from mjca.sim.scenario import load_scenario, with_parameters
@@ -67,6 +74,11 @@ def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Pa
     spec = with_parameters(load_scenario(scenario), config, pipeline, {"control_rate": control_rate})
     if payload_files:
         spec = dataclasses.replace(spec, payloads=tuple(spec.payloads) + load_payloads(payload_files))
+    if duration is not None:
+        if not (math.isfinite(duration) and 0 < duration <= spec.duration):
+            raise click.BadParameter(f"{duration!r}: must be > 0 and at most {spec.name}'s own {spec.duration:g} s",
+                                     param_hint="--duration")
+        spec = dataclasses.replace(spec, duration=duration)
     robot = spec.load_robot() if spec.payloads else None
     address = live_address(live, live_wait)
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"

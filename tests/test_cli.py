@@ -67,6 +67,38 @@ def test_simulate_takes_a_config_and_the_filter_options_over_the_scenarios_table
     assert result.exit_code == 2 and "no_such_gain" in result.output and "params.toml" in result.output
 
 
+def test_simulate_duration_shortens_the_scenario_and_rejects_bad_values(tmp_path):
+    from mjca.evaluate import read_json_topic
+
+    scenario = tmp_path / "tiny.toml"
+    scenario.write_text(TINY)  # 0.3 s: 151 control steps at 500 Hz
+    out = tmp_path / "short.mcap"
+    result = CliRunner().invoke(main, ["simulate", str(scenario), "-o", str(out), "--duration", "0.1", "-q"])
+    assert result.exit_code == 0, result.output
+    assert "51 control steps" in result.output  # 0.1 s at 500 Hz, both ends
+    stamps, _ = read_json_topic(out, "/sim/clearance")
+    assert len(stamps) == 51 and max(stamps) - min(stamps) <= 0.1 + 1e-9
+    for bad in ("0", "-1", "nan", "0.5"):  # 0.5: longer than the scenario's own 0.3 s
+        result = CliRunner().invoke(main, ["simulate", str(scenario), "-o", str(tmp_path / "x.mcap"),
+                                           "--duration", bad])
+        assert result.exit_code == 2 and "--duration" in result.output, (bad, result.output)
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_simulate_help_names_every_bundled_scenario():
+    from pathlib import Path
+
+    import mjca
+
+    folder = Path(mjca.__file__).resolve().parent.parent / "data" / "scenarios"
+    names = sorted(p.stem for p in folder.glob("*.toml"))
+    assert "carry_box" in names and len(names) >= 14
+    result = CliRunner().invoke(main, ["simulate", "--help"])
+    assert result.exit_code == 0
+    text = " ".join(result.output.split())  # help is re-wrapped
+    assert "bundled name (" + ", ".join(names) + ")" in text
+
+
 def test_simulate_bad_scenario_exits_2(tmp_path):
     result = CliRunner().invoke(main, ["simulate", "no_such_scenario"])
     assert result.exit_code == 2

@@ -151,6 +151,29 @@ def test_fused_noise_gives_the_reference_image_from_the_same_draws(both):
         noise.noisy_millimetres(depth, cosine[:10], np.random.default_rng(0))
 
 
+def test_noise_draws_in_their_own_arrays_are_numpys_own_stream():
+    """NoiseDraws fills two sets of arrays in turn (uniform as a scaled random): frame after
+    frame the numbers Generator.standard_normal / random / uniform(0.1, 0.9) / random give,
+    the arrays of a frame untouched while the next one is drawn."""
+    shape = (7, 9)
+    for ahead in (True, False):
+        draws = NoiseDraws(np.random.default_rng(3), shape, ahead=ahead)
+        expected_rng = np.random.default_rng(3)
+        for _ in range(4):
+            got = draws.next(shape)
+            copy = [a.copy() for a in got]
+            expected = (expected_rng.standard_normal(shape), expected_rng.random(shape),
+                        expected_rng.uniform(0.1, 0.9, shape), expected_rng.random(shape))
+            for a, b in zip(got, expected):
+                np.testing.assert_array_equal(a, b)
+            if ahead:  # the next frame drawn meanwhile, into the other set: this one untouched
+                draws._thread.join()
+                for a, b in zip(got, copy):
+                    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="shape"):
+        draws.next((3, 3))
+
+
 def test_ground_truth_matches_the_reference_on_every_shape(both):
     scenario = _with_box(both[0])
     fast = ClosedLoop(scenario)

@@ -75,6 +75,9 @@ def check_output_path(path: str | os.PathLike) -> Path:
     return path
 
 
+#: ``SessionWriter``'s chunk compressions (mcap's ``CompressionType`` of the same name)
+COMPRESSIONS = ("zstd", "lz4")
+
 # the stamps' and messages' names as the writer had them
 _stamp_ns = stamp_ns
 _time_json = time_json
@@ -118,6 +121,9 @@ class SessionWriter:
         danger_distance, warning_distance: the nearest-distance line's colour thresholds, m.
         live: a ``LiveServer`` (``mjca.io.live``) that serves everything written, as it is
             written; None: the file only.
+        compression: the chunks' compression, ``"zstd"`` (the smaller file) or ``"lz4"``
+            (about 2.4x less CPU for a file about 1.6x larger: ``mjca simulate``'s scratch
+            recordings); every MCAP reader, mjca's included, reads both.
     """
 
     base_frame = _scenes_setting("base_frame", "The base frame's name (geometry is in it).")
@@ -144,7 +150,10 @@ class SessionWriter:
         danger_distance: float = DANGER_DISTANCE,
         warning_distance: float = WARNING_DISTANCE,
         live=None,
+        compression: str = "zstd",
     ):
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
         self.path = check_output_path(path)
         for name, value in (("force_scale", force_scale), ("danger_distance", danger_distance),
                             ("warning_distance", warning_distance)):
@@ -211,7 +220,7 @@ class SessionWriter:
         self._writer = None
         try:
             # the chunks' compression in a thread of its own, beside the caller (same bytes)
-            self._writer = BackgroundWriter(Writer(self._file, compression=CompressionType.ZSTD))
+            self._writer = BackgroundWriter(Writer(self._file, compression=CompressionType[compression.upper()]))
             self._writer.start(profile="", library=f"mjca {__version__}")
             if live is not None:
                 self._serve_live(live)

@@ -70,6 +70,9 @@ _MESH_CHECK_DISTANCE = 0.25
 #: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
 #: a few seconds of a core) outweighs what it saves.
 PROCESS_MIN_DURATION_S = 2.0
+#: The recording's chunk compression: LZ4 takes about 2.4x less CPU than zstd for a file
+#: about 1.6x larger (benchmarks/RESULTS.md, session 8); a simulation is a scratch artefact.
+RECORDING_COMPRESSION = "lz4"
 # The thread switch interval while the frames' thread runs, s (see _switch_interval).
 _OVERLAP_SWITCH_INTERVAL = 0.0005
 
@@ -471,6 +474,7 @@ def simulate(
         input_file=str(scenario.source or scenario.name),
         metadata=metadata,
         live=live,
+        compression=RECORDING_COMPRESSION,
     ) as writer, _unarrived_frames(writer, pending):
         raw(writer, SIM_TOPICS["tf_static"], "tf2_msgs/msg/TFMessage",
             encoder.tf_message(SIM_EPOCH, [(base, CAMERA_FRAME, loop.T_base_camera)]), SIM_EPOCH)

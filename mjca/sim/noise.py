@@ -140,9 +140,18 @@ class NoiseDraws:
     fill arrays), so the stream is the very one ``apply`` would take; the generator then runs
     one frame ahead of what was consumed.
 
+    The draws are made into arrays of this object's own, two sets taken in turn with ``ahead``
+    (one filled while the caller reads the other): a fresh 1.7 MB array a draw is mostly the
+    kernel's page faults, half the drawing's time. So the arrays ``next`` returns hold their
+    numbers until its next call. The uniform
+    draw is ``random`` scaled as numpy's ``uniform`` scales it (low + (high - low) u, one
+    double each): the same numbers.
+
     Args:
         rng: the generator, used by nothing else meanwhile. shape: (H, W) of the frames.
     """
+
+    _LOW, _HIGH = 0.1, 0.9  # KinectV2Noise.apply's uniform(0.1, 0.9) of the mixed pixels
 
     def __init__(self, rng: np.random.Generator, shape: tuple[int, int], *, ahead: bool = True):
         self.rng = rng
@@ -150,29 +159,37 @@ class NoiseDraws:
         self.ahead = bool(ahead)
         self._thread = None
         self._result: list = []
+        self._sets = [tuple(np.empty(self.shape) for _ in range(4)) for _ in range(2 if self.ahead else 1)]
+        self._turn = 0
         if self.ahead:
             self._start()
 
-    def _draw(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _draw(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         rng = self.rng
-        normal = rng.standard_normal(shape)
-        fly = rng.random(shape)
-        mix = rng.uniform(0.1, 0.9, shape)
-        return normal, fly, mix, rng.random(shape)
+        normal, fly, mix, drop = self._sets[self._turn]
+        self._turn = (self._turn + 1) % len(self._sets)
+        rng.standard_normal(out=normal)
+        rng.random(out=fly)
+        rng.random(out=mix)  # Generator.uniform's one double each, scaled as it scales them
+        mix *= self._HIGH - self._LOW
+        mix += self._LOW
+        rng.random(out=drop)
+        return normal, fly, mix, drop
 
     def _start(self) -> None:
         import threading
 
         result = self._result = []
-        self._thread = threading.Thread(target=lambda: result.append(self._draw(self.shape)), daemon=True)
+        self._thread = threading.Thread(target=lambda: result.append(self._draw()), daemon=True)
         self._thread.start()
 
     def next(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(normal, flying, mix, dropout) draws of the next frame, each (H, W) float64."""
+        """(normal, flying, mix, dropout) draws of the next frame, each (H, W) float64 (see the
+        class for how long they hold)."""
         if tuple(shape) != self.shape:
             raise ValueError(f"these draws are for frames of shape {self.shape}, got {tuple(shape)}")
         if not self.ahead:
-            return self._draw(self.shape)
+            return self._draw()
         self._thread.join()
         if not self._result:
             raise RuntimeError("drawing the noise failed")

@@ -203,17 +203,36 @@ class SceneRenderer:
 
     def _pixel_box(self, vertices: np.ndarray) -> tuple[int, int, int, int] | None:
         """(v0, v1, u0, u1): the pixels whose rays can hit these vertices' triangles (None: all)."""
-        p = (vertices - self._t_base_camera) @ self._R_camera_base.T
+        return self._pixel_boxes([vertices])[0]
+
+    def _pixel_boxes(self, meshes: list) -> list:
+        """``_pixel_box`` of each (V_i, 3) vertex array, all projected in one pass."""
+        if not meshes:
+            return []
+        sizes = np.array([len(v) for v in meshes])
+        p = (np.concatenate([np.asarray(v, dtype=np.float64) for v in meshes]) - self._t_base_camera) @ self._R_camera_base.T
         z = p[:, 2]
-        if not z.min() > 1e-6:  # a vertex behind the camera: no projection bounds the hull
-            return None
-        x, y = p[:, 0] / z, p[:, 1] / z
-        cols = np.flatnonzero((self._col_x[1] >= x.min()) & (self._col_x[0] <= x.max()))
-        rows = np.flatnonzero((self._row_y[1] >= y.min()) & (self._row_y[0] <= y.max()))
-        if cols.size == 0 or rows.size == 0:
-            return (0, 0, 0, 0)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        empty = sizes == 0
+        starts = np.minimum(starts, max(len(z) - 1, 0))
+        in_front = ~empty & (np.minimum.reduceat(z, starts) > 1e-6) if len(z) else np.zeros(len(meshes), bool)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = p[:, 0] / z, p[:, 1] / z
+        out: list = [None] * len(meshes)
+        if not in_front.any():
+            return out
+        x_lo, x_hi = np.minimum.reduceat(x, starts)[in_front], np.maximum.reduceat(x, starts)[in_front]
+        y_lo, y_hi = np.minimum.reduceat(y, starts)[in_front], np.maximum.reduceat(y, starts)[in_front]
+        cols = (self._col_x[1] >= x_lo[:, None]) & (self._col_x[0] <= x_hi[:, None])  # (M, W)
+        rows = (self._row_y[1] >= y_lo[:, None]) & (self._row_y[0] <= y_hi[:, None])  # (M, H)
         m, h, w = self.margin_px, self.intrinsics.height, self.intrinsics.width
-        return (max(0, rows[0] - m), min(h, rows[-1] + 1 + m), max(0, cols[0] - m), min(w, cols[-1] + 1 + m))
+        seen = cols.any(axis=1) & rows.any(axis=1)
+        c0, c1 = cols.argmax(axis=1), w - cols[:, ::-1].argmax(axis=1)
+        r0, r1 = rows.argmax(axis=1), h - rows[:, ::-1].argmax(axis=1)
+        for j, i in enumerate(np.flatnonzero(in_front)):
+            out[i] = ((max(0, int(r0[j]) - m), min(h, int(r1[j]) + m), max(0, int(c0[j]) - m), min(w, int(c1[j]) + m))
+                      if seen[j] else (0, 0, 0, 0))
+        return out
 
     def _known(self, i: int, k: int, vertices) -> list | None:
         """[vertices, pixel box, float32 tensor or None] of mesh k of group i where that very
@@ -227,10 +246,6 @@ class SceneRenderer:
         self._vertex_cache.pop((i, k), None)
         return None
 
-    def _box_of(self, i: int, k: int, vertices):
-        known = self._known(i, k, vertices)
-        return self._pixel_box(np.asarray(vertices, dtype=np.float64)) if known is None else known[1]
-
     def _vertex_tensor(self, i: int, k: int, vertices) -> o3d.core.Tensor:
         known = self._known(i, k, vertices)
         if known is None:
@@ -241,14 +256,21 @@ class SceneRenderer:
 
     def reachable_rays(self, groups: list[MeshGroup]) -> np.ndarray:
         """Flat indices (ascending) of the pixels whose rays can hit a group's triangles."""
-        mask = np.zeros((self.intrinsics.height, self.intrinsics.width), dtype=bool)
+        boxes, fresh = [], []  # fresh: (index in boxes, vertices) of the meshes not known from the last frame
         for i, group in enumerate(groups):
             for k, vertices in enumerate(group.vertices):
-                box = self._box_of(i, k, vertices)
-                if box is None:
-                    return np.arange(self._rays.shape[0])
-                v0, v1, u0, u1 = box
-                mask[v0:v1, u0:u1] = True
+                known = self._known(i, k, vertices)
+                boxes.append(None if known is None else known[1])
+                if known is None:
+                    fresh.append((len(boxes) - 1, vertices))
+        for (j, _), box in zip(fresh, self._pixel_boxes([v for _, v in fresh])):
+            boxes[j] = box
+        mask = np.zeros((self.intrinsics.height, self.intrinsics.width), dtype=bool)
+        for box in boxes:
+            if box is None:
+                return np.arange(self._rays.shape[0])
+            v0, v1, u0, u1 = box
+            mask[v0:v1, u0:u1] = True
         return np.flatnonzero(mask)
 
     def _face_tensor(self, i: int, k: int, faces) -> o3d.core.Tensor:

@@ -47,6 +47,7 @@ import trimesh
 from ..camera import CameraIntrinsics
 from ..errors import InputError
 from ..params import PipelineParams, check_known_keys, dataclass_from_table, load_toml_table
+from ._bundled import bundled_scenarios
 
 __all__ = [
     "ObstacleSpec",
@@ -71,12 +72,6 @@ SCENARIO_TABLE_KEYS = {
     "scene": ("floor", "walls"),
     "sim": ("control_rate", "velocity_lag"),
 }
-
-
-def bundled_scenarios() -> list[str]:
-    """Names of the scenarios shipped in ``data/scenarios/``."""
-    folder = resources.files("mjca.data") / "scenarios"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
 def _vector(value: Any, n: int, where: str) -> np.ndarray:
