@@ -24,6 +24,8 @@ inside another counts for itself only), so the library is timed exactly as it ru
 - pipeline: ``Pipeline.process``; control: ``Controller.step`` and ``update``;
 - writing: the ``SessionWriter`` and ``Ros2Encoder`` calls, the obstacles' scene and the close;
 - waiting: the main thread waiting for a frame made in the frames' thread (fast path);
+  on the process path the frames process's own wait for the next submission is printed
+  beside it (``ProcessFrames.stats['idle']``, ``child_idle_s`` in ``--json``): which side waits;
 - other: the rest of the main thread's loop (the arm's integration, the clearance message's
   dict, Python).
 
@@ -207,7 +209,7 @@ def timed_simulation(scenario, out_path: Path, *, path: str) -> dict:
     return {"total_s": total, "setup_s": setup[0], "loop_s": loop_s, "cpu_s": cpu - setup[1] + child_cpu,
             "parent_cpu_s": cpu - setup[1], "child_cpu_s": child_cpu, "child_setup_cpu_s":
             (child["imports"] + child["setup"]) if child else 0.0, "stages": seconds,
-            "stage_cpu": stage_cpu,
+            "stage_cpu": stage_cpu, "child_idle_s": child.get("idle", 0.0) if child else 0.0,
             "calls": clock.calls, "frames": summary.frames, "steps": summary.steps, "duration": scenario.duration,
             "min_clearance_m": summary.min_clearance_m}
 
@@ -403,6 +405,10 @@ def main(argv=None) -> int:
     print("\n".join(table(rows)))
     print()
     print("\n".join(cpu_table(rows)))
+    for r in rows:
+        if r.get("child_idle_s"):
+            print(f"{r['scenario']} ({r['path']}): the parent waited {r['stages']['waiting']:.2f} s for frames, the frames "
+                  f"process {r['child_idle_s']:.2f} s for submissions, of a {r['loop_s']:.1f} s loop")
     for r in rows:
         if "difference" in r:
             print(f"{r['scenario']}: fast vs reference: depth {r['difference']['depth_mm']} mm, "

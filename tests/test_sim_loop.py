@@ -81,6 +81,14 @@ def test_filter_on_the_recording_reproduces_the_loops_forces(short_run, tmp_path
     _, truth_in = read_json_topic(out, SIM_TOPICS["clearance"])
     _, truth_out = read_json_topic(filtered, SIM_TOPICS["clearance"])
     assert truth_in == truth_out
+    # the simulation's chunks are LZ4 (less CPU in the loop), the filter's output zstd; both read
+    from mcap.reader import make_reader
+
+    def compressions(path):
+        with open(path, "rb") as f:
+            return {c.compression for c in make_reader(f).get_summary().chunk_indexes}
+
+    assert compressions(out) == {"lz4"} and compressions(filtered) == {"zstd"}
 
 
 def test_bundled_scenarios_parse():

@@ -148,12 +148,17 @@ def _child(conn, scenario) -> None:
         failed = exc
     else:
         failed = None
-    clock = {"imports": imports, "setup": time.process_time() - c0}
+    clock = {"imports": imports, "setup": time.process_time() - c0, "idle": 0.0}
+    first = True
     while True:
+        w0 = time.perf_counter()
         try:
             message = conn.recv()
         except EOFError:  # the parent is gone
             return
+        if not first:  # waiting for the next frame's submission (the first: the parent's set-up)
+            clock["idle"] += time.perf_counter() - w0
+        first = False
         if message is None:
             clock["process"] = time.process_time() - c0
             _send(conn, ("stats", clock))
@@ -202,8 +207,9 @@ class ProcessFrames:
 
     The child starts at once, so that its set-up runs beside the caller's. ``stats`` holds,
     once closed, the child's CPU seconds: ``imports`` (before its set-up), ``setup`` (its
-    ``ClosedLoop``), ``process`` (all after the imports), and per stage its CPU and wall
-    seconds (``cpu``, ``wall``: rendering, noise, encoding, pipeline): ``benchmarks/simulation.py``.
+    ``ClosedLoop``), ``process`` (all after the imports), per stage its CPU and wall seconds
+    (``cpu``, ``wall``: rendering, noise, encoding, pipeline), and ``idle``: the wall seconds
+    it waited for a frame to be submitted (after the first): ``benchmarks/simulation.py``.
     """
 
     def __init__(self, scenario):
