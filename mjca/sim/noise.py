@@ -212,14 +212,24 @@ class NoiseTerms:
     def __init__(self, noise: KinectV2Noise, depth_static: np.ndarray, cos_static: np.ndarray):
         self.noise = noise
         self._theta, self._z15 = noise.transcendentals(depth_static, cos_static)
+        # the frames' terms, in arrays of this object's own: each call puts back the static
+        # terms at the last frame's pixels only (two full-image copies a frame otherwise)
+        self._out = (self._theta.copy(), self._z15.copy())
+        self._last = np.zeros(0, dtype=np.intp)
 
     def of(self, depth_m: np.ndarray, cos_incidence: np.ndarray, changed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(theta, z^1.5) of a frame that equals the static image except at the flat pixel
-        indices ``changed`` (ascending)."""
-        theta, z15 = self._theta.copy(), self._z15.copy()
+        indices ``changed`` (ascending); arrays of this object's own, valid until its next call."""
+        theta, z15 = self._out
+        flat_theta, flat_z15 = theta.reshape(-1), z15.reshape(-1)
+        last = self._last
+        flat_theta[last] = self._theta.reshape(-1)[last]
+        flat_z15[last] = self._z15.reshape(-1)[last]
+        changed = np.array(changed, dtype=np.intp)
+        self._last = changed
         if len(changed):
             t, z = self.noise.transcendentals(np.ascontiguousarray(np.asarray(depth_m).reshape(-1)[changed]),
                                               np.ascontiguousarray(np.asarray(cos_incidence).reshape(-1)[changed]))
-            theta.reshape(-1)[changed] = t
-            z15.reshape(-1)[changed] = z
+            flat_theta[changed] = t
+            flat_z15[changed] = z
         return theta, z15
