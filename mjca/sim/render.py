@@ -210,7 +210,8 @@ class SceneRenderer:
         if not meshes:
             return []
         sizes = np.array([len(v) for v in meshes])
-        p = (np.concatenate([np.asarray(v, dtype=np.float64) for v in meshes]) - self._t_base_camera) @ self._R_camera_base.T
+        vertices = np.concatenate([np.asarray(v, dtype=np.float64) for v in meshes])
+        p = (vertices - self._t_base_camera) @ self._R_camera_base.T
         z = p[:, 2]
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         empty = sizes == 0
