@@ -15,6 +15,8 @@ __all__ = ["voxel_downsample_fast", "statistical_outlier_mask_fast"]
 
 # The kNN grid never has more cells than this (it grows its cells instead).
 _KNN_MAX_CELLS = 1 << 22
+# Fewer points than this are searched in one thread (a hand-over costs about 50 us).
+_KNN_SPLIT_POINTS = 2048
 
 
 def _pow2_at_least(n: int) -> int:
@@ -44,6 +46,8 @@ class _Scratch:
         self.sorted_points = np.empty((3, n))
         self.buf = np.empty(n)
         self.near = np.empty(n)
+        self.buf1 = np.empty(n)  # the second thread's (``_mean_knn`` with a pool)
+        self.near1 = np.empty(n)
         self.inside = np.empty(n, dtype=np.bool_)
         self.amb_part = np.empty(n, dtype=np.int64)
         self.amb_index = np.empty(n, dtype=np.int64)
@@ -136,37 +140,55 @@ def _voxelize_numpy(points: np.ndarray, voxel_size: float, anchor: np.ndarray) -
 
 
 class _KnnGrid:
-    """The kNN search grid: origin, cell edge, dims and its per-cell starts (CSR, rebuilt by
-    each call), allocated once for a box (the crop box) or per call for a cloud's bounding box."""
+    """The kNN search grid: origin, cell edges (``cell`` across, ``zcell`` along z, the columns'
+    axis), dims and its per-cell starts (CSR, rebuilt by each call), allocated once for a box
+    (the crop box) or per call for a cloud's bounding box."""
 
-    def __init__(self, lower: np.ndarray, upper: np.ndarray, cell: float):
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, cell: float, zcell: float | None = None):
         extent = np.maximum(np.asarray(upper, dtype=np.float64) - lower, 0.0)
         cell = float(cell)
-        while float(np.prod(np.floor(extent / cell) + 3)) > _KNN_MAX_CELLS:
+        zcell = cell if zcell is None else float(zcell)
+        while float(np.prod(np.floor(extent / [cell, cell, zcell]) + 3)) > _KNN_MAX_CELLS:
             cell *= 1.26
-        self.cell = cell
-        self.origin = np.asarray(lower, dtype=np.float64) - cell
-        self.dims = (np.floor(extent / cell) + 3).astype(np.int64)
+            zcell *= 1.26
+        self.cell, self.zcell = cell, zcell
+        edges = np.array([cell, cell, zcell])
+        self.origin = np.asarray(lower, dtype=np.float64) - edges
+        self.dims = (np.floor(extent / edges) + 3).astype(np.int64)
         self.start = np.zeros(int(np.prod(self.dims)) + 1, dtype=np.int32)
 
 
-def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch) -> np.ndarray:
-    """(N,) d_i (a view into scratch.d), Open3D's definition (see ``mjca.cloud``)."""
+def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch, pool=None,
+              split_from: int = _KNN_SPLIT_POINTS) -> np.ndarray:
+    """(N,) d_i (a view into scratch.d), Open3D's definition (see ``mjca.cloud``).
+
+    ``pool``: an executor with a thread to spare (``concurrent.futures``), which searches the
+    second half of the sorted points while this thread searches the first (the kernel releases
+    the GIL), from ``split_from`` points on; the same d_i bit for bit (each point's result does
+    not depend on its range).
+    """
     n = points.shape[0]
     k = min(int(neighbors), n)
     out = scratch.d[:n]
-    work = np.empty(max(k, 16))
     sorted_points = scratch.sorted_points  # (3, capacity): its rows contiguous
-    if not knn_kernels.mean_knn_distances(
-        points, k, grid.origin, grid.cell, grid.dims, grid.start, scratch.cells, scratch.order, sorted_points,
-        scratch.buf, scratch.near, work, out,
-    ):
+    if not knn_kernels.knn_sort(points, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells,
+                                scratch.order, sorted_points):
         # a point outside the grid: a grid for this cloud's own bounding box
-        grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell)
-        knn_kernels.mean_knn_distances(
-            points, k, grid.origin, grid.cell, grid.dims, grid.start, scratch.cells, scratch.order, sorted_points,
-            scratch.buf, scratch.near, work, out,
-        )
+        grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell, grid.zcell)
+        knn_kernels.knn_sort(points, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells,
+                             scratch.order, sorted_points)
+    args = (n, k, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells, scratch.order,
+            sorted_points)
+    half = n if pool is None or n < max(split_from, 2) else n // 2
+    later = None
+    if half < n:
+        later = pool.submit(knn_kernels.knn_search, *args, half, n, scratch.buf1, scratch.near1,
+                            np.empty(max(k, 16)), out)
+    try:
+        knn_kernels.knn_search(*args, 0, half, scratch.buf, scratch.near, np.empty(max(k, 16)), out)
+    finally:
+        if later is not None:
+            later.result()
     return out
 
 

@@ -57,6 +57,9 @@ two threads. The arrays a ``FrameResult`` holds are its own.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import open3d as o3d
 
@@ -67,6 +70,7 @@ from ._kernels.neighbours import capped_neighbour_counts
 from .camera import CameraIntrinsics, depth_to_metres
 from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
+    _KNN_SPLIT_POINTS,
     _KnnGrid,
     _mean_knn,
     _outlier_keep,
@@ -88,9 +92,15 @@ __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"
 _BOX_MARGIN = 1e-5
 # kNN grid edge, in voxel sizes (measured on furnished-room frames: 3 beats 2 and 4 by 10-20 %).
 _KNN_CELL_VOXELS = 3.0
+# ... and along z (the columns' axis, contiguous in the sorted order): one voxel, so that a
+# column's run is cut to the ball's chord through it.
+_KNN_ZCELL_VOXELS = 1.0
 # The image pass hands its points to the voxel grid in chunks of at most this many (a fixed
-# 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame).
+# 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame); with two threads in
+# two chunks of a quarter of that (the grid takes one while the pass fills the other: smaller
+# chunks overlap more, for about 50 us a hand-over).
 _CHUNK_POINTS = 1 << 16
+_CHUNK_POINTS_THREADED = 1 << 14
 
 
 def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
@@ -200,6 +210,8 @@ class FastFrame:
     Args:
         robot, intrinsics, T_base_camera, params: as for ``Pipeline``.
         padding: the self-filter's padding, m (``SelfFilter.padding``).
+        threads: threads a frame may use (default: 2 where this process may run on 2 cores or
+            more, else 1); the results do not depend on it.
     """
 
     def __init__(
@@ -209,6 +221,7 @@ class FastFrame:
         T_base_camera: np.ndarray,
         params: PipelineParams,
         padding: float,
+        threads: int | None = None,
     ):
         import pinocchio as pin
 
@@ -236,12 +249,23 @@ class FastFrame:
             (self._ray_x, self._ray_y) if self._separable else self._rays, self._rotation, self._translation,
             self._lower, self._upper,
         )
-        # the image pass's output, a chunk of rows at a time (voxelised before the next one)
-        self._chunk = np.empty((max(_CHUNK_POINTS, w), 3))
-        self._cloud = self._chunk  # image_to_cloud's whole cloud, grown to the largest seen
+        if threads is None:
+            threads = min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads!r}")
+        self.threads = min(int(threads), 2)
+        # a second thread for the stages that split their work (their kernels release the GIL)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="mjca-fastpath") if self.threads > 1 else None
+        self._knn_split_from = _KNN_SPLIT_POINTS  # the kNN search in two threads from this many points
+        # the image pass's output, a chunk of rows at a time, voxelised before the next one, or
+        # with two threads while the pass fills the other chunk
+        chunk = _CHUNK_POINTS if self.threads == 1 else _CHUNK_POINTS_THREADED
+        self._chunks = [np.empty((max(chunk, w), 3)) for _ in range(self.threads)]
+        self._cloud = self._chunks[0]  # image_to_cloud's whole cloud, grown to the largest seen
         self._grid = _VoxelGrid(params.voxel_size, 16384)
         self._scratch = _Scratch(16384)
-        self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size)
+        self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size,
+                             _KNN_ZCELL_VOXELS * params.voxel_size)
         _check_parameters(params.v_max, params.rho, params.alpha)
         # kinematics: one Pinocchio call per frame for the skeleton and the envelope links
         self._pin = pin
@@ -306,15 +330,29 @@ class FastFrame:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         arr, scale = self._depth_scale(depth)
-        grid, chunk = self._grid, self._chunk
+        grid = self._grid
         grid.begin(self._anchor)
         valid = kept = n = v = 0
         ok = True
         h = self.intrinsics.height
-        while v < h:
-            dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
-            valid, kept, n = valid + dv, kept + dk, n + dn
-            ok = ok and grid.add(chunk, dn)
+        pending = None  # the voxel grid taking the previous chunk in the other thread
+        turn = 0
+        try:
+            while v < h:
+                chunk = self._chunks[turn % len(self._chunks)]
+                turn += 1
+                dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
+                valid, kept, n = valid + dv, kept + dk, n + dn
+                if self._pool is None:
+                    ok = ok and grid.add(chunk, dn)
+                    continue
+                if pending is not None:
+                    ok = pending.result() and ok
+                # in order: a chunk goes to the grid only after the one before it is added
+                pending = self._pool.submit(grid.add, chunk, dn) if ok else None
+        finally:
+            if pending is not None:
+                ok = pending.result() and ok
         if not ok:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
@@ -353,7 +391,8 @@ class FastFrame:
         if n < 2:
             return np.zeros(n, dtype=bool)
         self._scratch.ensure(n)
-        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch)
+        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch, self._pool,
+                      self._knn_split_from)
         return _outlier_keep(d, p.outlier_std_ratio, p.outlier_two_sided)
 
     def isolated_mask(self, points: np.ndarray, radius: float, min_neighbors: int) -> np.ndarray:

@@ -109,6 +109,32 @@ def test_rendered_frames_give_the_reference_result(loop, frames):
     assert seen_forces >= 2  # the hands come within rho of the arm in some frames
 
 
+def test_one_thread_and_two_give_the_same_result(loop, frames):
+    """The fast path on one thread and on two (the voxel grid beside the image pass, the kNN
+    search split): the same numbers bit for bit, and the same as the reference's."""
+    ref, fast = pipelines(loop)
+    p = fast.params
+    frame = {th: fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, p, fast._fast.padding, threads=th)
+             for th in (1, 2)}
+    assert frame[1]._pool is None and frame[2]._pool is not None
+    frame[2]._knn_split_from = 2  # the bare room's few hundred voxels split too
+    with pytest.raises(ValueError, match="threads"):
+        fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, p, fast._fast.padding, threads=0)
+    for depth, q, t in frames[:3]:
+        one, two = (frame[th].image_to_voxels(depth) for th in (1, 2))
+        assert one[:3] == two[:3]
+        voxels = one[3].copy()
+        np.testing.assert_array_equal(two[3], voxels)
+        keep, d = {}, {}
+        for th in (1, 2):
+            keep[th] = frame[th].outlier_mask(voxels)
+            d[th] = frame[th]._scratch.d[: len(voxels)].copy()
+        np.testing.assert_array_equal(d[2], d[1])
+        np.testing.assert_array_equal(keep[2], keep[1])
+        np.testing.assert_array_equal(keep[1], statistical_outlier_mask(voxels, p.outlier_neighbors,
+                                                                         p.outlier_std_ratio))
+
+
 def test_stage_by_stage(loop, frames):
     """Every stage's output, fed the reference's input, against the reference function."""
     ref, fast = pipelines(loop)
@@ -133,14 +159,18 @@ def test_stage_by_stage(loop, frames):
         np.testing.assert_array_equal(f.robot_mask(points, skeleton, poses), ref.self_filter.robot_mask(points, q))
 
 
-def test_image_pass_in_chunks_and_a_growing_voxel_grid(loop, frames):
-    """The image pass handing its points to the voxel grid a few rows at a time, into a table
-    that must grow many times: Open3D's voxel grid of the reference's cloud, bit for bit the
-    same as in one piece."""
+@pytest.mark.parametrize("threads", [1, 2])
+def test_image_pass_in_chunks_and_a_growing_voxel_grid(loop, frames, threads):
+    """The image pass handing its points to the voxel grid a few rows at a time (with two
+    threads: the grid taking each chunk in the other thread while the pass fills the next),
+    into a table that must grow many times: Open3D's voxel grid of the reference's cloud, bit
+    for bit the same as in one piece."""
     ref, fast = pipelines(loop)
     f = fast._fast
-    small = fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, f.padding)
-    small._chunk = np.empty((loop.intrinsics.width + 7, 3))  # one row a call
+    small = fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, f.padding,
+                               threads=threads)
+    assert small.threads == threads and len(small._chunks) == threads
+    small._chunks = [np.empty((loop.intrinsics.width + 7, 3)) for _ in range(threads)]  # one row a call
     small._grid = fastpath._VoxelGrid(fast.params.voxel_size, 2)
     for depth, _, _ in frames[:2]:
         keep = mjca.flying_pixel_mask(depth, loop.intrinsics)
@@ -265,6 +295,19 @@ def test_outlier_removal_is_open3d(rng, n):
             )
     d = fastpath._mean_knn(pts, 20, fastpath._KnnGrid(pts.min(0), pts.max(0), 0.1), fastpath._Scratch(n))
     np.testing.assert_allclose(d, mjca.mean_neighbor_distances(pts, 20), atol=1e-15, rtol=1e-13)
+    # flat cells along z, and the search split over two threads: on one grid the same d_i bit
+    # for bit (a point's sum depends neither on its search radius nor on its range)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:
+        grid = fastpath._KnnGrid(pts.min(0), pts.max(0), 0.1, 0.02)
+        one = fastpath._mean_knn(pts, 20, grid, fastpath._Scratch(n)).copy()
+        np.testing.assert_allclose(one, d, atol=1e-15, rtol=1e-13)
+        two = fastpath._mean_knn(pts, 20, grid, fastpath._Scratch(n), pool, split_from=2)
+        np.testing.assert_array_equal(two, one)
+        two = fastpath._mean_knn(pts, 20, fastpath._KnnGrid(pts.min(0), pts.max(0), 0.1), fastpath._Scratch(n),
+                                 pool, split_from=2)
+        np.testing.assert_array_equal(two, d)
     assert not fastpath.statistical_outlier_mask_fast(pts[:1]).any()
 
 

@@ -13,9 +13,10 @@ from . import JIT as _JIT
 
 @njit(**_JIT)
 def _sum_below(buf, m, k, threshold):
-    """Sum of the square roots of the k smallest of buf[:m], given a ``threshold`` with at
-    most k of them below it and every one of the k smallest at or below it (the k-th or the
-    (k+1)-th smallest, ties and all): those below it, then its root for each of the rest."""
+    """Sum of the square roots of the k smallest of buf[:m], given their largest, the k-th
+    smallest ``threshold``: those below it in buffer order, then its root once for each of the
+    rest (ties and all). The one form every search path ends in, so that d_i does not depend
+    on the path (nor on the radius a predecessor suggested)."""
     total = 0.0
     below = 0
     for a in range(m):
@@ -28,29 +29,25 @@ def _sum_below(buf, m, k, threshold):
 
 @njit(**_JIT)
 def _sum_k_smallest(buf, m, k, work):
-    """Sum of the square roots of the k smallest of buf[:m] (m >= k), branch-free where it counts.
+    """(the sum of the square roots of the k smallest of buf[:m] (m >= k), the k-th smallest),
+    branch-free where it counts; ``work``: at least max(k, 13) floats.
 
-    Few more than k (the usual case, the search radius being a good guess): track the m - k
-    largest with a min/max chain and sum the rest. Many more: keep the k smallest sorted with
-    a min/max chain. Ties are handled: the k smallest values are the same multiset either way.
+    Few more than k (the usual case, the search radius being a good guess): track the m - k + 1
+    largest with a min/max chain (the smallest of them is the k-th smallest). Many more: keep
+    the k smallest sorted with a min/max chain. Then ``_sum_below``.
     """
     drop = m - k
     if drop <= 12:
-        for j in range(drop):
+        for j in range(drop + 1):
             work[j] = -1.0
         for a in range(m):
             x = buf[a]
-            for j in range(drop):
+            for j in range(drop + 1):
                 hi = max(work[j], x)
                 x = min(work[j], x)
                 work[j] = hi
-        if drop == 0:
-            total = 0.0
-            for a in range(m):
-                total += math.sqrt(buf[a])
-            return total
-        threshold = work[drop - 1]  # the smallest of the drop largest
-        return _sum_below(buf, m, k, threshold)
+        threshold = work[drop]
+        return _sum_below(buf, m, k, threshold), threshold
     for j in range(k):
         work[j] = np.inf
     for a in range(m):
@@ -60,42 +57,38 @@ def _sum_k_smallest(buf, m, k, work):
                 lo = min(work[j], x)
                 x = max(work[j], x)
                 work[j] = lo
-    total = 0.0
-    for j in range(k):
-        total += math.sqrt(work[j])
-    return total
+    threshold = work[k - 1]
+    return _sum_below(buf, m, k, threshold), threshold
 
 
 @njit(**_JIT)
 def _sum_k_smallest_near(buf, m, k, tau, work):
     """``_sum_k_smallest`` where about k of buf[:m] are <= ``tau`` (the predecessor's k-th
-    squared distance): (the sum, a bound of the k-th smallest from above). One pass counts
-    the c values <= tau; a min/max chain over them finds the (k+1)-th smallest (c > k), or
-    over the others the k-th (c < k); a last pass sums the roots below it, and that value's
-    root for the rest (ties included). Far from k (more than 8 off), ``_sum_k_smallest``."""
+    squared distance): one pass counts the c values <= tau (and their largest); c = k: that
+    largest is the k-th smallest; c > k: a min/max chain over them finds it (the smallest of
+    their c - k + 1 largest), c < k: over the others (the (k - c)-th smallest of them). Then
+    ``_sum_below``. Far from k (more than 8 off), ``_sum_k_smallest``. The same (sum, k-th)
+    whatever tau is."""
     c = 0
+    top = 0.0
     for a in range(m):
-        c += buf[a] <= tau
+        x = buf[a]
+        take = x <= tau
+        c += take
+        top = max(top, x if take else 0.0)
     if c == k:
-        total = 0.0
-        hi = 0.0
-        for a in range(m):
-            x = buf[a]
-            take = x <= tau
-            total += math.sqrt(x) if take else 0.0
-            hi = max(hi, x if take else 0.0)
-        return total, hi
-    if c > k and c - k <= 8:
-        drop = c - k
-        for j in range(drop):
+        threshold = top
+    elif c > k and c - k <= 8:
+        keep = c - k + 1
+        for j in range(keep):
             work[j] = -1.0
         for a in range(m):
             x = buf[a] if buf[a] <= tau else -1.0
-            for j in range(drop):
+            for j in range(keep):
                 hi = max(work[j], x)
                 x = min(work[j], x)
                 work[j] = hi
-        threshold = work[drop - 1]  # the (k+1)-th smallest
+        threshold = work[keep - 1]
     elif c < k and k - c <= 8:
         need = k - c
         for j in range(need):
@@ -106,15 +99,15 @@ def _sum_k_smallest_near(buf, m, k, tau, work):
                 lo = min(work[j], x)
                 x = max(work[j], x)
                 work[j] = lo
-        threshold = work[need - 1]  # the k-th smallest
+        threshold = work[need - 1]
     else:
-        total = _sum_k_smallest(buf, m, k, work)
-        return total, _kth_bound(buf, m, k, work)
+        return _sum_k_smallest(buf, m, k, work)
     return _sum_below(buf, m, k, threshold), threshold
 
 
 @njit(**_JIT)
-def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorted_points, buf, near, work, out):
+def mean_knn_distances(points, k, origin, cell, zcell, dims, start, cells, order, sorted_points, buf, near, work,
+                       out):
     """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
 
     The points are counting-sorted into a uniform grid of edge ``cell`` from ``origin``
@@ -140,6 +133,17 @@ def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorte
 
     Returns False (and does nothing else) where a point lies outside the grid.
     """
+    if not knn_sort(points, origin, cell, zcell, dims, start, cells, order, sorted_points):
+        return False
+    knn_search(points.shape[0], k, origin, cell, zcell, dims, start, cells, order, sorted_points, 0, points.shape[0],
+               buf, near, work, out)
+    return True
+
+
+@njit(**_JIT)
+def knn_sort(points, origin, cell, zcell, dims, start, cells, order, sorted_points):
+    """The counting sort of ``mean_knn_distances``: cells, the CSR starts, the order and the
+    sorted coordinates. Returns False (and does nothing else) where a point lies outside the grid."""
     n = points.shape[0]
     o0, o1, o2 = origin[0], origin[1], origin[2]
     nx, ny, nz = dims[0], dims[1], dims[2]
@@ -147,7 +151,7 @@ def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorte
     for i in range(n):
         fx = (points[i, 0] - o0) / cell
         fy = (points[i, 1] - o1) / cell
-        fz = (points[i, 2] - o2) / cell
+        fz = (points[i, 2] - o2) * (1.0 / zcell)  # as knn_search computes it (rounding is monotone)
         if not (0.0 <= fx < nx and 0.0 <= fy < ny and 0.0 <= fz < nz):
             return False
         cells[i] = (int(fx) * ny + int(fy)) * nz + int(fz)
@@ -172,15 +176,31 @@ def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorte
     for c in range(n_cells, 0, -1):
         start[c] = start[c - 1]
     start[0] = 0
+    return True
+
+
+@njit(**_JIT)
+def knn_search(n, k, origin, cell, zcell, dims, start, cells, order, sorted_points, q_begin, q_end, buf, near, work,
+               out):
+    """The search of ``mean_knn_distances`` for the points at sorted positions q_begin to
+    q_end (of n, sorted by ``knn_sort``): out[order[q]] = d_i. The result of a point does not
+    depend on where its range starts (nor on the radius its predecessor suggests), so that
+    ranges may be searched apart (in threads, each with its own buf, near and work) and give
+    what one call over all gives."""
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    xs = sorted_points[0]
+    ys = sorted_points[1]
+    zs = sorted_points[2]
     # a point's cell spans origin + [c, c + 1) * cell up to rounding, which `slack` covers
-    slack = 1e-9 * (1.0 + abs(o0) + abs(o1) + abs(o2) + (nx + ny + nz) * cell)
+    slack = 1e-9 * (1.0 + abs(o0) + abs(o1) + abs(o2) + (nx + ny) * cell + nz * zcell)
+    inv_z = 1.0 / zcell
     r = 1.5 * cell
     tau = np.inf
-    for q in range(n):
+    for q in range(q_begin, q_end):
         i = order[q]
         px, py, pz = xs[q], ys[q], zs[q]
         c = cells[i]
-        cz = c % nz
         cy = (c // nz) % ny
         cx = c // (ny * nz)
         # distances from p to its cell's faces (less the slack): the gaps to the columns around it
@@ -204,8 +224,6 @@ def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorte
             x1 = min(cx + s, nx - 1)
             y0 = max(cy - s, 0)
             y1 = min(cy + s, ny - 1)
-            za = max(cz - s, 0)
-            zb = min(cz + s, nz - 1)
             for x in range(x0, x1 + 1):
                 dx = x - cx
                 gx = 0.0
@@ -226,9 +244,16 @@ def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorte
                     gxy2 = gx2 + (gy * gy if gy > 0.0 else 0.0)
                     if gxy2 > r2:
                         continue
+                    # the column's cells that the ball's chord through it reaches (rounding
+                    # being monotone, a point within it lies in those cells)
+                    zr = math.sqrt(r2 - gxy2) + slack
+                    za = max(int((pz - zr - o2) * inv_z), 0)
+                    zb = min(int((pz + zr - o2) * inv_z), nz - 1)
                     base = (x * ny + y) * nz
                     a = start[base + za]
                     b = start[base + zb + 1]
+                    if b <= a:
+                        continue
                     for j in range(a, b):  # one run: vectorised
                         ex = px - xs[j]
                         ey = py - ys[j]
@@ -248,21 +273,6 @@ def mean_knn_distances(points, k, origin, cell, dims, start, cells, order, sorte
         out[i] = total / k
         # the next point is usually a neighbour: its k-th distance is about this one's
         r = math.sqrt(tau) * 1.1 + slack
-    return True
-
-
-@njit(**_JIT)
-def _kth_bound(buf, m, k, work):
-    """An upper bound of the k-th smallest of buf[:m] (for the next search radius)."""
-    drop = m - k
-    if drop <= 12:
-        if drop == 0:
-            hi = 0.0
-            for a in range(m):
-                hi = max(hi, buf[a])
-            return hi
-        return work[drop - 1]
-    return work[k - 1]
 
 
 @njit(**_JIT)
