@@ -118,6 +118,8 @@ class FastStages:
     """The fast path's stages (``backend = "fast"``, ``mjca.fastpath``): one compiled pass over
     the image for the flying-pixel test, deprojection, crop and voxel grid (timed as
     ``flying_pixels``), then the compiled outlier removal, self-filter and isolated-point count.
+    With two threads (``FastFrame.threads``) the self-filter decides every voxel beside the
+    outlier removal (timed under ``outliers``) and its stage keeps the survivors' answers.
 
     Args:
         fast: the ``mjca.fastpath.FastFrame`` (its buffers: one frame at a time).
@@ -134,12 +136,20 @@ class FastStages:
         return {"valid": valid, "flying_pixels": kept, "crop": cropped, "voxel": len(frame.points)}
 
     def outliers(self, frame: FrameState) -> dict[str, int]:
-        frame.points = frame.points[self.fast.outlier_mask(frame.points)]
+        if self.fast.threads > 1:  # the self-filter's answers too, in the other thread
+            keep, robot, frame.skeleton, _ = self.fast.outlier_and_robot_masks(frame.points, frame.q)
+            frame.scratch["robot"] = robot[keep]
+        else:
+            keep = self.fast.outlier_mask(frame.points)
+        frame.points = frame.points[keep]
         return {"outliers": len(frame.points)}
 
     def self_filter(self, frame: FrameState) -> dict[str, int]:
-        frame.skeleton, poses = self.fast.kinematics(frame.q)
-        frame.points = frame.points[~self.fast.robot_mask(frame.points, frame.skeleton, poses)]
+        robot = frame.scratch.pop("robot", None)
+        if robot is None:
+            frame.skeleton, poses = self.fast.kinematics(frame.q)
+            robot = self.fast.robot_mask(frame.points, frame.skeleton, poses)
+        frame.points = frame.points[~robot]
         return {"self_filter": len(frame.points)}
 
     def isolated(self, frame: FrameState) -> dict[str, int]:

@@ -158,6 +158,21 @@ class _KnnGrid:
         self.start = np.zeros(int(np.prod(self.dims)) + 1, dtype=np.int32)
 
 
+def _knn_sorted(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch) -> tuple:
+    """The points counting-sorted into the grid (``knn_sort``; a grid of their own bounding box
+    where one lies outside it): the arguments ``knn_search`` starts with."""
+    n = points.shape[0]
+    k = min(int(neighbors), n)
+    sorted_points = scratch.sorted_points  # (3, capacity): its rows contiguous
+    if not knn_kernels.knn_sort(points, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells,
+                                scratch.order, sorted_points):
+        grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell, grid.zcell)
+        knn_kernels.knn_sort(points, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells,
+                             scratch.order, sorted_points)
+    return (n, k, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells, scratch.order,
+            sorted_points)
+
+
 def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scratch, pool=None,
               split_from: int = _KNN_SPLIT_POINTS) -> np.ndarray:
     """(N,) d_i (a view into scratch.d), Open3D's definition (see ``mjca.cloud``).
@@ -168,17 +183,9 @@ def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scra
     not depend on its range).
     """
     n = points.shape[0]
-    k = min(int(neighbors), n)
     out = scratch.d[:n]
-    sorted_points = scratch.sorted_points  # (3, capacity): its rows contiguous
-    if not knn_kernels.knn_sort(points, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells,
-                                scratch.order, sorted_points):
-        # a point outside the grid: a grid for this cloud's own bounding box
-        grid = _KnnGrid(points.min(axis=0), points.max(axis=0), grid.cell, grid.zcell)
-        knn_kernels.knn_sort(points, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells,
-                             scratch.order, sorted_points)
-    args = (n, k, grid.origin, grid.cell, grid.zcell, grid.dims, grid.start, scratch.cells, scratch.order,
-            sorted_points)
+    args = _knn_sorted(points, neighbors, grid, scratch)
+    k = args[1]
     half = n if pool is None or n < max(split_from, 2) else n // 2
     later = None
     if half < n:

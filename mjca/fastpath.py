@@ -58,12 +58,14 @@ two threads. The arrays a ``FrameResult`` holds are its own.
 from __future__ import annotations
 
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import open3d as o3d
 
 from ._kernels import image as image_kernels
+from ._kernels import knn as knn_kernels
 from ._kernels import selffilter as selffilter_kernels
 from ._kernels import skeleton as skeleton_kernels
 from ._kernels.neighbours import capped_neighbour_counts
@@ -72,6 +74,7 @@ from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
     _KNN_SPLIT_POINTS,
     _KnnGrid,
+    _knn_sorted,
     _mean_knn,
     _outlier_keep,
     _Scratch,
@@ -195,6 +198,10 @@ class _Parts:
         self.triangle_start = np.cumsum([0] + [len(t) for t in triangles]).astype(np.int64)
         self.plane_start = np.cumsum([0] + [len(f) for f in planes]).astype(np.int64)
         self.triangles = np.ascontiguousarray(np.concatenate(triangles)) if triangles else np.zeros((0, 3, 3))
+        # each triangle's bounding sphere (its centroid, its farthest vertex), a pre-test
+        self.triangle_centers = np.ascontiguousarray(self.triangles.mean(axis=1))
+        self.triangle_radii = np.linalg.norm(self.triangles - self.triangle_centers[:, None, :], axis=2).max(axis=1) \
+            if len(self.triangles) else np.zeros(0)
         self.planes = np.ascontiguousarray(np.concatenate(planes)) if planes else np.zeros((0, 4))
         self.convex = np.array(convex, dtype=np.bool_)
         self.box_lo = np.array(box_lo, dtype=np.float64).reshape(-1, 3)
@@ -257,6 +264,7 @@ class FastFrame:
         # a second thread for the stages that split their work (their kernels release the GIL)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mjca-fastpath") if self.threads > 1 else None
         self._knn_split_from = _KNN_SPLIT_POINTS  # the kNN search in two threads from this many points
+        self._knn_share = 0.5  # the kNN's share this thread searches beside the self-filter
         # the image pass's output, a chunk of rows at a time, voxelised before the next one, or
         # with two threads while the pass fills the other chunk
         chunk = _CHUNK_POINTS if self.threads == 1 else _CHUNK_POINTS_THREADED
@@ -395,6 +403,46 @@ class FastFrame:
                       self._knn_split_from)
         return _outlier_keep(d, p.outlier_std_ratio, p.outlier_two_sided)
 
+    def outlier_and_robot_masks(self, points: np.ndarray, q: np.ndarray):
+        """(keep, robot, skeleton, poses): ``outlier_mask(points)``, ``robot_mask(points, ...)``
+        (a copy) and ``kinematics(q)`` at once, with two threads: the other thread decides the
+        self-filter for every voxel (each point's answer is its own, so those of the outliers'
+        survivors are what the self-filter after the outliers gives) and then searches the
+        kNN of the sorted points from position x on while this thread searches those before x.
+        x balances the two from the last frame's timings (the results do not depend on it)."""
+        p = self.params
+        n = points.shape[0]
+        skeleton, poses = self.kinematics(q)
+        pts = np.ascontiguousarray(points)
+        if self._pool is None or n < max(self._knn_split_from, 2):
+            keep = self.outlier_mask(pts)
+            return keep, self.robot_mask(pts, skeleton, poses).copy(), skeleton, poses
+        sc = self._scratch
+        sc.ensure(n)
+        out = sc.d[:n]
+        args = _knn_sorted(pts, p.outlier_neighbors, self._knn, sc)
+        work = max(args[1], 16)
+        x = int(np.clip(round(n * self._knn_share), n // 2, n - 1))
+
+        def other() -> float:
+            tick = time.perf_counter()
+            robot = self.robot_mask(pts, skeleton, poses).copy()
+            robot_s = time.perf_counter() - tick
+            knn_kernels.knn_search(*args, x, n, sc.buf1, sc.near1, np.empty(work), out)
+            return robot, robot_s
+
+        later = self._pool.submit(other)
+        try:
+            tick = time.perf_counter()
+            knn_kernels.knn_search(*args, 0, x, sc.buf, sc.near, np.empty(work), out)
+            per_point = (time.perf_counter() - tick) / x
+        finally:
+            robot, robot_s = later.result()
+        # next frame: this thread's x points as long as the self-filter and the n - x others
+        self._knn_share = float(np.clip(0.5 + 0.5 * robot_s / max(per_point * n, 1e-9), 0.5, 0.9))
+        keep = _outlier_keep(out, p.outlier_std_ratio, p.outlier_two_sided)
+        return keep, robot, skeleton, poses
+
     def isolated_mask(self, points: np.ndarray, radius: float, min_neighbors: int) -> np.ndarray:
         """``mjca.isolated_point_mask``'s result: True for the points with at least
         ``min_neighbors`` others within ``radius``, counted on a grid and only up to
@@ -446,7 +494,8 @@ class FastFrame:
         sc = self._scratch
         na = selffilter_kernels.mesh_parts(
             points, inside, poses, parts.link, parts.centers, parts.reaches, parts.box_lo, parts.box_hi,
-            parts.triangles, parts.triangle_start, parts.planes, parts.plane_start, parts.convex, self.padding,
+            parts.triangles, parts.triangle_start, parts.triangle_centers, parts.triangle_radii, parts.planes,
+            parts.plane_start, parts.convex, self.padding,
             _BOX_MARGIN,
             sc.amb_part, sc.amb_index, sc.amb_link,
         )

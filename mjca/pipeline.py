@@ -127,6 +127,8 @@ class Pipeline:
         intrinsics: the depth camera's ``CameraIntrinsics``.
         T_base_camera: (4, 4) pose of the camera's optical frame in the robot's base frame.
         params: ``PipelineParams`` (default: the paper's numbers).
+        threads: threads the fast path's frame may use, 1 or 2 (``mjca.fastpath.FastFrame``;
+            default: 2 where the process may run on two cores); the results do not depend on it.
     """
 
     def __init__(
@@ -135,6 +137,8 @@ class Pipeline:
         intrinsics: CameraIntrinsics,
         T_base_camera: np.ndarray,
         params: PipelineParams | None = None,
+        *,
+        threads: int | None = None,
     ):
         self.robot = robot
         self.intrinsics = intrinsics
@@ -156,7 +160,8 @@ class Pipeline:
         if self.params.backend == "fast":
             from .fastpath import FastFrame  # imports numba: only when it is used
 
-            self._fast = FastFrame(robot, intrinsics, self.T_base_camera, self.params, self.self_filter.padding)
+            self._fast = FastFrame(robot, intrinsics, self.T_base_camera, self.params, self.self_filter.padding,
+                                   threads=threads)
             self._fast.warm_up()
             self._backend = FastStages(self._fast)
         else:

@@ -14,7 +14,7 @@ from . import JIT as _JIT
 @njit(**_JIT)
 def mesh_parts(
     points, inside, poses, part_link, centers, reaches, box_lo, box_hi, triangles, triangle_start,
-    planes, plane_start, convex, padding, margin, amb_part, amb_index, amb_link,
+    triangle_centers, triangle_radii, planes, plane_start, convex, padding, margin, amb_part, amb_index, amb_link,
 ):
     """The collision-part half of the self-filter (SPEC 3) without Open3D where it is certain.
 
@@ -28,7 +28,9 @@ def mesh_parts(
       is outside the part and farther than the padding: not the robot's (for this part);
     - a convex part (the mesh is its hull) and every plane nearer than -margin: inside it;
     - a triangle within padding - margin: the surface is that near, so Open3D's signed
-      distance is <= padding whatever its sign: the robot's;
+      distance is <= padding whatever its sign: the robot's (a triangle whose bounding sphere,
+      ``triangle_centers`` and ``triangle_radii``, lies farther than that is not tested: it
+      cannot be, and the test decides the rest);
     - else the point is ambiguous: it is listed (part, point, link-frame coordinates as float32,
       computed as the reference computes them) for the reference's Open3D query.
 
@@ -39,6 +41,9 @@ def mesh_parts(
     na = 0
     capacity = amb_part.shape[0]
     pin2 = (padding - margin) * (padding - margin) if padding > margin else -1.0
+    # the bounding-sphere pre-test's reach beyond a triangle's sphere: padding - margin, and a
+    # micrometre for rounding (the exact test decides every triangle it lets through)
+    pin = padding - margin + 1e-6
     pout = padding + margin
     for part in range(part_link.shape[0]):
         link = part_link[part]
@@ -82,7 +87,13 @@ def mesh_parts(
                 inside[i] = True
                 continue
             near = False
-            for tri in range(t_a, t_b):
+            for tri in range(t_a, t_b if pin2 >= 0.0 else t_a):
+                e0 = x - triangle_centers[tri, 0]
+                e1 = y - triangle_centers[tri, 1]
+                e2 = z - triangle_centers[tri, 2]
+                reach = triangle_radii[tri] + pin
+                if e0 * e0 + e1 * e1 + e2 * e2 > reach * reach:
+                    continue
                 if _triangle_distance_sq(x, y, z, triangles[tri]) <= pin2:
                     near = True
                     break
