@@ -68,12 +68,13 @@ def scene(sensor: str, cluttered: bool) -> Scenario:
     return scenario
 
 
-def time_sensor(sensor: str, cluttered: bool, n_frames: int, reps: int) -> dict:
+def time_sensor(sensor: str, cluttered: bool, n_frames: int, reps: int, threads: int | None = None) -> dict:
     loop = ClosedLoop(scene(sensor, cluttered))
     times = np.linspace(0.0, 19.8, n_frames)
     qs = frame_configurations(loop.q0, loop.robot.lower, loop.robot.upper, times)
     frames = [(loop.render(q, t), q) for q, t in zip(qs, times)]
-    fast = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, mjca.PipelineParams())
+    extra = {} if threads is None else {"threads": threads}  # an older mjca's Pipeline has no threads
+    fast = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, mjca.PipelineParams(), **extra)
     ref = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, mjca.PipelineParams(backend="reference"))
     paper = PaperLiteral(ref)
     for d, q in frames:  # warm-up
@@ -97,7 +98,7 @@ def time_sensor(sensor: str, cluttered: bool, n_frames: int, reps: int) -> dict:
     return {"sensor": sensor, "cluttered": cluttered, "size": f"{loop.intrinsics.width}x{loop.intrinsics.height}",
             "pixels": pixels, "fast": stats(fast_t), "paper": stats(paper_t),
             "stages": {k: float(np.median(v)) for k, v in stages.items()},
-            "obstacle_points": float(np.median(obstacles))}
+            "obstacle_points": float(np.median(obstacles)), "threads": getattr(fast._fast, "threads", 1)}
 
 
 _MEMORY_CHILD = """
@@ -138,14 +139,16 @@ def memory() -> list[dict]:
 def report(rows: list[dict], mem: list[dict], load: tuple, command: str = "") -> str:
     info = machine()
     kinect = {r["cluttered"]: r["fast"]["median"] / r["pixels"] for r in rows if r["sensor"] == "kinect_v2"}
+    if not kinect:  # --sensors without Kinect V2: relative to the first size
+        kinect = {r["cluttered"]: r["fast"]["median"] / r["pixels"] for r in rows if r["sensor"] == rows[0]["sensor"]}
     lines = [
         "## Every sensor's size (issue 15)",
         "",
         f"`.venv/bin/python benchmarks/sensors.py{command}` ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC) on "
         f"{info.get('cpu', platform.processor())}, "
         f"{info.get('cores', '?')} cores; load average {load[0]:.1f} before, {load[1]:.1f} after. Fast path "
-        "(default parameters) and the paper-literal Open3D pipeline in alternating blocks on the same "
-        "rendered frames; medians.",
+        f"(default parameters, {rows[0].get('threads', 1)} thread(s) a frame) and the paper-literal Open3D "
+        "pipeline in alternating blocks on the same rendered frames; medians.",
         "",
         "| sensor | size | scene | obstacle points | fast, ms | ns/pixel | per pixel vs Kinect V2 | paper-literal, ms | ratio |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -196,6 +199,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="4 frames, 2 repetitions")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory part")
     parser.add_argument("--memory-only", action="store_true", help="the memory part alone")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="the fast path's threads (Pipeline(threads=...)); default: the Pipeline's own")
+    parser.add_argument("--sensors", default=",".join(SIZES), help="comma-separated sensor presets to time")
     args = parser.parse_args(argv)
     import os
 
@@ -211,9 +217,9 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()[0]
     n_frames, reps = (4, 2) if args.quick else (8, 4)
     rows = []
-    for sensor in SIZES:
+    for sensor in args.sensors.split(","):
         for cluttered in (False, True):
-            rows.append(time_sensor(sensor, cluttered, n_frames, reps))
+            rows.append(time_sensor(sensor, cluttered, n_frames, reps, args.threads))
             print(f"{sensor} {'furnished' if cluttered else 'room'}: fast {rows[-1]['fast']['median'] * 1e3:.2f} ms, "
                   f"paper-literal {rows[-1]['paper']['median'] * 1e3:.1f} ms", file=sys.stderr, flush=True)
     mem = [] if args.no_memory else memory()

@@ -28,13 +28,15 @@ on disk):
   their count (bit for bit the same centroids); voxels found through an open-addressing hash
   that grows with the voxels (not the points).
 - **Statistical outliers**: exact k nearest neighbours from a uniform grid (cells of three
-  voxels over the crop box, allocated once; the points counting-sorted into it each frame, so
-  that a column of cells is one contiguous run, searched in that order): each point gathers the
-  candidates within a radius guessed from its predecessor's k-th distance (grown and searched
-  again while fewer than k are inside it, brute force where the search would cover more
-  cells than points), then the k smallest, found from the predecessor's k-th distance as a
-  first threshold; d_i, mu and sigma as Open3D forms them, Open3D's
-  one-sided rule (or the paper's two-sided one).
+  voxels across and one along z over the crop box, allocated once; the points counting-sorted
+  into it each frame, so that a column of cells is one contiguous run, searched in that order):
+  each point gathers the candidates within a radius guessed from its predecessor's k-th
+  distance from the columns the ball touches, each cut to the ball's chord through it (grown
+  and searched again while fewer than k are inside it, brute force where the search would
+  cover more cells than points), then the k smallest, found from the predecessor's k-th
+  distance as a first threshold, summed in one form (those below the k-th in order, then the
+  k-th's root for the rest) whatever the radius; d_i, mu and sigma as Open3D forms them,
+  Open3D's one-sided rule (or the paper's two-sided one).
 - **Self-filter**: the capsules first (``self_filter = "capsules"`` only); then each collision part decides its points without
   Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
   padding; a hull plane beyond the padding; a triangle within it; inside a convex part) and
@@ -53,6 +55,17 @@ Every per-frame buffer is allocated once (the per-voxel ones grow to the largest
 what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with distortion)
 and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
 two threads. The arrays a ``FrameResult`` holds are its own.
+
+**Two threads** (``threads``, default 2 where the process may run on two cores): a thread of
+the ``FastFrame``'s own takes each chunk of the image pass's points into the voxel grid while
+the pass fills the next chunk (two chunks of 16384 points, in order, so the sums are the
+same), and decides the self-filter for every voxel, then searches the kNN of the sorted points
+from some position on, while the calling thread searches those before it (the share balanced
+from the last frame's timings). The results are the one thread's bit for bit: a point's d_i
+is summed in one form whatever its search radius or range (``mjca._kernels.knn``), and each
+point's self-filter answer is its own. On a quiet two-core machine a furnished room's frame
+takes about two thirds of the one-thread wall time; where the other core is busy the
+hand-overs wait, and one thread is as fast.
 """
 
 from __future__ import annotations

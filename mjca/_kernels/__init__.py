@@ -14,8 +14,10 @@ decides the result (a voxel's centroid sums its points in input order, as Open3D
 that the two paths agree to rounding; where a formula is used by both paths, both call the
 one kernel (``mjca.forces.merge_forces`` and ``repulsion_magnitude``, the reference
 self-filter's capsule test). None of them allocates what the caller can hand in: buffers come
-from ``mjca.fastpath.FastFrame``, built once. No parallel kernels: on a small, shared machine
-threads cost more than they save on a few thousand points.
+from ``mjca.fastpath.FastFrame``, built once. No parallel kernels (numba's thread pools are
+not safe beside the callers' own threads): ``FastFrame`` runs two kernels at once in a thread
+of its own where it has two threads (the voxel grid beside the image pass, the self-filter and
+half of the kNN search beside the other half), each kernel releasing the GIL.
 
 A kernel calls compiled helpers of its own module only: numba's cache checks the source
 file of the kernel it loads, not that of the functions it calls, so a helper shared across

@@ -110,26 +110,30 @@ def mean_knn_distances(points, k, origin, cell, zcell, dims, start, cells, order
                        out):
     """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
 
-    The points are counting-sorted into a uniform grid of edge ``cell`` from ``origin``
-    (``dims`` cells per axis, z the fastest; every point must lie inside it): ``start`` holds
-    each cell's first position in the sorted order (CSR, one int32 per cell and one more,
-    rebuilt by each call), ``sorted_points`` their coordinates (3, N), axis by axis, so that the
-    cells of a column from z = a to z = b are one contiguous run. The points are searched in
-    that order (a point's predecessor is then a neighbour): every candidate within a radius r
-    (the previous point's k-th distance, grown by 10 %) is gathered from the columns of the
-    (2s+1)^3 block around its cell (s = floor(r / cell) + 1) that the ball of radius r touches,
-    their squared distances computed run by run (no branch, no list to follow) and those within
-    r kept; with at least k of them, the k nearest of all points are the k nearest of those
-    (picked with the predecessor's k-th distance as a first threshold, ``_sum_k_smallest_near``).
-    Otherwise r grows and the point is searched again; where the ball would cover more cells
-    than four times the points, the search is brute force. d_i is the sum of the k smallest
-    distances over k (k = min(m, N)), as Open3D computes it (its sum runs in ascending order,
-    this one need not: the two differ by rounding, about 1e-17 m).
+    The points are counting-sorted into a uniform grid of cells ``cell`` x ``cell`` x ``zcell``
+    from ``origin`` (``dims`` cells per axis, z the fastest; every point must lie inside it;
+    ``knn_sort``): ``start`` holds each cell's first position in the sorted order (CSR, one
+    int32 per cell and one more, rebuilt by each call), ``sorted_points`` their coordinates
+    (3, N), axis by axis, so that the cells of a column from z = a to z = b are one contiguous
+    run. The points are searched in that order (``knn_search``; a point's predecessor is then a
+    neighbour): every candidate within a radius r (the previous point's k-th distance, grown by
+    10 %) is gathered from the columns of the (2s+1)^2 columns around its cell (s = floor(r /
+    cell) + 1) that the ball of radius r touches, each from the cell to the cell its chord
+    through the column reaches, their squared distances computed run by run (no branch, no
+    list to follow) and those within r kept; with at least k of them, the k nearest of all
+    points are the k nearest of those (picked with the predecessor's k-th distance as a first
+    threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is searched again;
+    where the ball would cover more cells than four times the points, the search is brute
+    force. d_i is the sum of the k smallest distances over k (k = min(m, N)): those below the
+    k-th in the sorted order, then the k-th's once for each of the rest, the same whatever r
+    was (so that ranges of points may be searched apart); Open3D sums them in ascending order:
+    the two differ by rounding, about 1e-17 m.
 
     Args:
-        points: (N, 3). k: neighbours (1 <= k <= N). origin: (3,). cell: m. dims: (3,) int64.
-        start: int32 (prod(dims) + 1,). cells, order: int64 (N,). sorted_points: float64 (3, >= N).
-        buf, near: float64 (N,). work: float64 (k,). out: float64 (N,) receives d_i.
+        points: (N, 3). k: neighbours (1 <= k <= N). origin: (3,). cell, zcell: m. dims: (3,)
+        int64. start: int32 (prod(dims) + 1,). cells, order: int64 (N,). sorted_points: float64
+        (3, >= N). buf, near: float64 (N,). work: float64 (max(k, 13),). out: float64 (N,)
+        receives d_i.
 
     Returns False (and does nothing else) where a point lies outside the grid.
     """
