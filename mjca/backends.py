@@ -118,7 +118,7 @@ class FastStages:
     """The fast path's stages (``backend = "fast"``, ``mjca.fastpath``): one compiled pass over
     the image for the flying-pixel test, deprojection, crop and voxel grid (timed as
     ``flying_pixels``), then the compiled outlier removal, self-filter and isolated-point count.
-    With two threads (``FastFrame.threads``) the self-filter decides every voxel beside the
+    With two threads (``FastFrame.pool_now``) the self-filter decides every voxel beside the
     outlier removal (timed under ``outliers``) and its stage keeps the survivors' answers.
 
     Args:
@@ -136,7 +136,7 @@ class FastStages:
         return {"valid": valid, "flying_pixels": kept, "crop": cropped, "voxel": len(frame.points)}
 
     def outliers(self, frame: FrameState) -> dict[str, int]:
-        if self.fast.threads > 1:  # the self-filter's answers too, in the other thread
+        if self.fast.pool_now is not None:  # the self-filter's answers too, in the other thread
             keep, robot, frame.skeleton, _ = self.fast.outlier_and_robot_masks(frame.points, frame.q)
             frame.scratch["robot"] = robot[keep]
         else:

@@ -56,16 +56,15 @@ what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with di
 and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
 two threads. The arrays a ``FrameResult`` holds are its own.
 
-**Two threads** (``threads``, default 2 where the process may run on two cores): a thread of
-the ``FastFrame``'s own takes each chunk of the image pass's points into the voxel grid while
-the pass fills the next chunk (two chunks of 16384 points, in order, so the sums are the
-same), and decides the self-filter for every voxel, then searches the kNN of the sorted points
-from some position on, while the calling thread searches those before it (the share balanced
-from the last frame's timings). The results are the one thread's bit for bit: a point's d_i
-is summed in one form whatever its search radius or range (``mjca._kernels.knn``), and each
-point's self-filter answer is its own. On a quiet two-core machine a furnished room's frame
-takes about two thirds of the one-thread wall time; where the other core is busy the
-hand-overs wait, and one thread is as fast.
+**Two threads** (``threads``; by default on the frames that start with a core idle beside
+the caller's thread, ``/proc/loadavg``'s running count, since a hand-over to a thread that
+must wait for a core costs more than it saves): a thread of the ``FastFrame``'s own takes
+each chunk of the image pass's points into the voxel grid while the pass fills the next chunk
+(two chunks of 16384 points, in order, so the sums are the same), and decides the self-filter
+for every voxel, then searches the kNN of the sorted points from some position on, while the
+calling thread searches those before it (the share balanced from the last frame's timings).
+The results are the one thread's bit for bit: a point's d_i is summed in one form whatever its
+search radius or range (``mjca._kernels.knn``), and each point's self-filter answer is its own.
 """
 
 from __future__ import annotations
@@ -117,6 +116,46 @@ _KNN_ZCELL_VOXELS = 1.0
 # chunks overlap more, for about 50 us a hand-over).
 _CHUNK_POINTS = 1 << 16
 _CHUNK_POINTS_THREADED = 1 << 14
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class _CoreWatch:
+    """Whether a core this process may run on stands idle now, beside the calling thread:
+    fewer threads runnable than cores (Linux: ``/proc/loadavg``'s running count, the caller
+    included, read through a descriptor held open: about 10 us; elsewhere the 1-minute load
+    average). A frame's hand-overs to a thread that must wait for a core cost more than they
+    save."""
+
+    def __init__(self):
+        self.cores = _cores()
+        try:
+            self._fd = os.open("/proc/loadavg", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def idle(self) -> bool:
+        try:
+            if self._fd is None:
+                raise OSError
+            running = float(os.pread(self._fd, 128, 0).split()[3].split(b"/")[0])
+        except (OSError, ValueError, IndexError):
+            try:
+                running = os.getloadavg()[0] + 1.0
+            except OSError:
+                return False
+        return running < self.cores
+
+    def __del__(self):
+        if getattr(self, "_fd", None) is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
@@ -230,8 +269,9 @@ class FastFrame:
     Args:
         robot, intrinsics, T_base_camera, params: as for ``Pipeline``.
         padding: the self-filter's padding, m (``SelfFilter.padding``).
-        threads: threads a frame may use (default: 2 where this process may run on 2 cores or
-            more, else 1); the results do not depend on it.
+        threads: threads a frame may use, 1 or 2 (None, the default: 2 where this process may
+            run on two cores, on the frames that find one of them idle when they start, else 1);
+            the results do not depend on it.
     """
 
     def __init__(
@@ -269,14 +309,17 @@ class FastFrame:
             (self._ray_x, self._ray_y) if self._separable else self._rays, self._rotation, self._translation,
             self._lower, self._upper,
         )
-        if threads is None:
-            threads = min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-        if threads < 1:
+        if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads!r}")
-        self.threads = min(int(threads), 2)
+        #: None: two threads on the frames that find a core idle when they start (``_core_idle``)
+        self._adaptive = threads is None
+        self._cores_watch = _CoreWatch() if self._adaptive else None
+        self.threads = min(_cores(), 2) if threads is None else min(int(threads), 2)
         # a second thread for the stages that split their work (their kernels release the GIL)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mjca-fastpath") if self.threads > 1 else None
         self._knn_split_from = _KNN_SPLIT_POINTS  # the kNN search in two threads from this many points
+        #: the other thread's executor for this frame (None: this frame runs in one thread)
+        self.pool_now = self._pool
         self._knn_share = 0.5  # the kNN's share this thread searches beside the self-filter
         # the image pass's output, a chunk of rows at a time, voxelised before the next one, or
         # with two threads while the pass fills the other chunk
@@ -351,6 +394,8 @@ class FastFrame:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         arr, scale = self._depth_scale(depth)
+        if self._adaptive and self._pool is not None:  # a new frame: is the other core idle now?
+            self.pool_now = self._pool if self._cores_watch.idle() else None
         grid = self._grid
         grid.begin(self._anchor)
         valid = kept = n = v = 0
@@ -364,13 +409,13 @@ class FastFrame:
                 turn += 1
                 dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
                 valid, kept, n = valid + dv, kept + dk, n + dn
-                if self._pool is None:
+                if self.pool_now is None:
                     ok = ok and grid.add(chunk, dn)
                     continue
                 if pending is not None:
                     ok = pending.result() and ok
                 # in order: a chunk goes to the grid only after the one before it is added
-                pending = self._pool.submit(grid.add, chunk, dn) if ok else None
+                pending = self.pool_now.submit(grid.add, chunk, dn) if ok else None
         finally:
             if pending is not None:
                 ok = pending.result() and ok
@@ -412,7 +457,7 @@ class FastFrame:
         if n < 2:
             return np.zeros(n, dtype=bool)
         self._scratch.ensure(n)
-        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch, self._pool,
+        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch, self.pool_now,
                       self._knn_split_from)
         return _outlier_keep(d, p.outlier_std_ratio, p.outlier_two_sided)
 
@@ -427,7 +472,7 @@ class FastFrame:
         n = points.shape[0]
         skeleton, poses = self.kinematics(q)
         pts = np.ascontiguousarray(points)
-        if self._pool is None or n < max(self._knn_split_from, 2):
+        if self.pool_now is None or n < max(self._knn_split_from, 2):
             keep = self.outlier_mask(pts)
             return keep, self.robot_mask(pts, skeleton, poses).copy(), skeleton, poses
         sc = self._scratch
@@ -444,7 +489,7 @@ class FastFrame:
             knn_kernels.knn_search(*args, x, n, sc.buf1, sc.near1, np.empty(work), out)
             return robot, robot_s
 
-        later = self._pool.submit(other)
+        later = self.pool_now.submit(other)
         try:
             tick = time.perf_counter()
             knn_kernels.knn_search(*args, 0, x, sc.buf, sc.near, np.empty(work), out)

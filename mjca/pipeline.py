@@ -128,7 +128,8 @@ class Pipeline:
         T_base_camera: (4, 4) pose of the camera's optical frame in the robot's base frame.
         params: ``PipelineParams`` (default: the paper's numbers).
         threads: threads the fast path's frame may use, 1 or 2 (``mjca.fastpath.FastFrame``;
-            default: 2 where the process may run on two cores); the results do not depend on it.
+            default: two on the frames that find a second core idle); the results do not
+            depend on it.
     """
 
     def __init__(

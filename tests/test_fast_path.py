@@ -133,15 +133,19 @@ def test_one_thread_and_two_give_the_same_result(loop, frames):
         np.testing.assert_array_equal(keep[2], keep[1])
         np.testing.assert_array_equal(keep[1], statistical_outlier_mask(voxels, p.outlier_neighbors,
                                                                          p.outlier_std_ratio))
-    # the whole frame: the self-filter beside the outliers (every voxel's answer, the survivors' kept)
-    one, two = (mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, p, threads=th) for th in (1, 2))
+    # the whole frame: the self-filter beside the outliers (every voxel's answer, the survivors'
+    # kept); by default (None) two threads on the frames that find a core idle, else one
+    one, two, auto = (mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, p, threads=th)
+                      for th in (1, 2, None))
     two._fast._knn_split_from = 2
+    assert isinstance(auto._fast._cores_watch.idle(), bool) and two._fast._cores_watch is None
     for depth, q, t in frames:
-        a, b = one.process(depth, q, t), two.process(depth, q, t)
-        assert a.counts == b.counts
-        np.testing.assert_array_equal(b.obstacles, a.obstacles)
-        np.testing.assert_array_equal(b.distance.distances, a.distance.distances)
-        np.testing.assert_array_equal(b.forces.forces, a.forces.forces)
+        a, b, c = one.process(depth, q, t), two.process(depth, q, t), auto.process(depth, q, t)
+        for other in (b, c):
+            assert a.counts == other.counts
+            np.testing.assert_array_equal(other.obstacles, a.obstacles)
+            np.testing.assert_array_equal(other.distance.distances, a.distance.distances)
+            np.testing.assert_array_equal(other.forces.forces, a.forces.forces)
         assert_same_result(ref.process(depth, q, t), b)
 
 
