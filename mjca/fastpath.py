@@ -311,7 +311,7 @@ class FastFrame:
         )
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads!r}")
-        #: None: two threads on the frames that find a core idle when they start (``_core_idle``)
+        #: None: two threads on the frames that find a core idle when they start (``_CoreWatch``)
         self._adaptive = threads is None
         self._cores_watch = _CoreWatch() if self._adaptive else None
         self.threads = min(_cores(), 2) if threads is None else min(int(threads), 2)
@@ -482,7 +482,7 @@ class FastFrame:
         work = max(args[1], 16)
         x = int(np.clip(round(n * self._knn_share), n // 2, n - 1))
 
-        def other() -> float:
+        def other() -> tuple[np.ndarray, float]:
             tick = time.perf_counter()
             robot = self.robot_mask(pts, skeleton, poses).copy()
             robot_s = time.perf_counter() - tick
