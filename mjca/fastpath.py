@@ -69,7 +69,6 @@ search radius or range (``mjca._kernels.knn``), and each point's self-filter ans
 
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -85,6 +84,8 @@ from .camera import CameraIntrinsics, depth_to_metres
 from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
     _KNN_SPLIT_POINTS,
+    _CoreWatch,
+    _cores,
     _KnnGrid,
     _knn_sorted,
     _mean_knn,
@@ -116,46 +117,6 @@ _KNN_ZCELL_VOXELS = 1.0
 # chunks overlap more, for about 50 us a hand-over).
 _CHUNK_POINTS = 1 << 16
 _CHUNK_POINTS_THREADED = 1 << 14
-
-
-def _cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
-class _CoreWatch:
-    """Whether a core this process may run on stands idle now, beside the calling thread:
-    fewer threads runnable than cores (Linux: ``/proc/loadavg``'s running count, the caller
-    included, read through a descriptor held open: about 10 us; elsewhere the 1-minute load
-    average). A frame's hand-overs to a thread that must wait for a core cost more than they
-    save."""
-
-    def __init__(self):
-        self.cores = _cores()
-        try:
-            self._fd = os.open("/proc/loadavg", os.O_RDONLY)
-        except OSError:
-            self._fd = None
-
-    def idle(self) -> bool:
-        try:
-            if self._fd is None:
-                raise OSError
-            running = float(os.pread(self._fd, 128, 0).split()[3].split(b"/")[0])
-        except (OSError, ValueError, IndexError):
-            try:
-                running = os.getloadavg()[0] + 1.0
-            except OSError:
-                return False
-        return running < self.cores
-
-    def __del__(self):
-        if getattr(self, "_fd", None) is not None:
-            os.close(self._fd)
-            self._fd = None
 
 
 def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
