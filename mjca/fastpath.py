@@ -28,13 +28,15 @@ on disk):
   their count (bit for bit the same centroids); voxels found through an open-addressing hash
   that grows with the voxels (not the points).
 - **Statistical outliers**: exact k nearest neighbours from a uniform grid (cells of three
-  voxels over the crop box, allocated once; the points counting-sorted into it each frame, so
-  that a column of cells is one contiguous run, searched in that order): each point gathers the
-  candidates within a radius guessed from its predecessor's k-th distance (grown and searched
-  again while fewer than k are inside it, brute force where the search would cover more
-  cells than points), then the k smallest, found from the predecessor's k-th distance as a
-  first threshold; d_i, mu and sigma as Open3D forms them, Open3D's
-  one-sided rule (or the paper's two-sided one).
+  voxels across and one along z over the crop box, allocated once; the points counting-sorted
+  into it each frame, so that a column of cells is one contiguous run, searched in that order):
+  each point gathers the candidates within a radius guessed from its predecessor's k-th
+  distance from the columns the ball touches, each cut to the ball's chord through it (grown
+  and searched again while fewer than k are inside it, brute force where the search would
+  cover more cells than points), then the k smallest, found from the predecessor's k-th
+  distance as a first threshold, summed in one form (those below the k-th in order, then the
+  k-th's root for the rest) whatever the radius; d_i, mu and sigma as Open3D forms them,
+  Open3D's one-sided rule (or the paper's two-sided one).
 - **Self-filter**: the capsules first (``self_filter = "capsules"`` only); then each collision part decides its points without
   Open3D where that is certain (outside its bounding sphere or link-frame box grown by the
   padding; a hull plane beyond the padding; a triangle within it; inside a convex part) and
@@ -53,21 +55,39 @@ Every per-frame buffer is allocated once (the per-voxel ones grow to the largest
 what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with distortion)
 and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
 two threads. The arrays a ``FrameResult`` holds are its own.
+
+**Two threads** (``threads``; by default on the frames that start with a core idle beside
+the caller's thread, ``/proc/loadavg``'s running count, since a hand-over to a thread that
+must wait for a core costs more than it saves): a thread of the ``FastFrame``'s own takes
+each chunk of the image pass's points into the voxel grid while the pass fills the next chunk
+(two chunks of 16384 points, in order, so the sums are the same), and decides the self-filter
+for every voxel, then searches the kNN of the sorted points from some position on, while the
+calling thread searches those before it (the share balanced from the last frame's timings).
+The results are the one thread's bit for bit: a point's d_i is summed in one form whatever its
+search radius or range (``mjca._kernels.knn``), and each point's self-filter answer is its own.
 """
 
 from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import open3d as o3d
 
 from ._kernels import image as image_kernels
+from ._kernels import knn as knn_kernels
 from ._kernels import selffilter as selffilter_kernels
 from ._kernels import skeleton as skeleton_kernels
 from ._kernels.neighbours import capped_neighbour_counts
 from .camera import CameraIntrinsics, depth_to_metres
 from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
+    _KNN_SPLIT_POINTS,
+    _CoreWatch,
+    _cores,
     _KnnGrid,
+    _knn_sorted,
     _mean_knn,
     _outlier_keep,
     _Scratch,
@@ -88,9 +108,15 @@ __all__ = ["FastFrame", "voxel_downsample_fast", "statistical_outlier_mask_fast"
 _BOX_MARGIN = 1e-5
 # kNN grid edge, in voxel sizes (measured on furnished-room frames: 3 beats 2 and 4 by 10-20 %).
 _KNN_CELL_VOXELS = 3.0
+# ... and along z (the columns' axis, contiguous in the sorted order): one voxel, so that a
+# column's run is cut to the ball's chord through it.
+_KNN_ZCELL_VOXELS = 1.0
 # The image pass hands its points to the voxel grid in chunks of at most this many (a fixed
-# 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame).
+# 1.5 MB buffer instead of 24 bytes a pixel; a few kernel calls a frame); with two threads in
+# two chunks of a quarter of that (the grid takes one while the pass fills the other: smaller
+# chunks overlap more, for about 50 us a hand-over).
 _CHUNK_POINTS = 1 << 16
+_CHUNK_POINTS_THREADED = 1 << 14
 
 
 def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
@@ -185,6 +211,10 @@ class _Parts:
         self.triangle_start = np.cumsum([0] + [len(t) for t in triangles]).astype(np.int64)
         self.plane_start = np.cumsum([0] + [len(f) for f in planes]).astype(np.int64)
         self.triangles = np.ascontiguousarray(np.concatenate(triangles)) if triangles else np.zeros((0, 3, 3))
+        # each triangle's bounding sphere (its centroid, its farthest vertex), a pre-test
+        self.triangle_centers = np.ascontiguousarray(self.triangles.mean(axis=1))
+        self.triangle_radii = np.linalg.norm(self.triangles - self.triangle_centers[:, None, :], axis=2).max(axis=1) \
+            if len(self.triangles) else np.zeros(0)
         self.planes = np.ascontiguousarray(np.concatenate(planes)) if planes else np.zeros((0, 4))
         self.convex = np.array(convex, dtype=np.bool_)
         self.box_lo = np.array(box_lo, dtype=np.float64).reshape(-1, 3)
@@ -200,6 +230,9 @@ class FastFrame:
     Args:
         robot, intrinsics, T_base_camera, params: as for ``Pipeline``.
         padding: the self-filter's padding, m (``SelfFilter.padding``).
+        threads: threads a frame may use, 1 or 2 (None, the default: 2 where this process may
+            run on two cores, on the frames that find one of them idle when they start, else 1);
+            the results do not depend on it.
     """
 
     def __init__(
@@ -209,6 +242,7 @@ class FastFrame:
         T_base_camera: np.ndarray,
         params: PipelineParams,
         padding: float,
+        threads: int | None = None,
     ):
         import pinocchio as pin
 
@@ -236,12 +270,27 @@ class FastFrame:
             (self._ray_x, self._ray_y) if self._separable else self._rays, self._rotation, self._translation,
             self._lower, self._upper,
         )
-        # the image pass's output, a chunk of rows at a time (voxelised before the next one)
-        self._chunk = np.empty((max(_CHUNK_POINTS, w), 3))
-        self._cloud = self._chunk  # image_to_cloud's whole cloud, grown to the largest seen
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads!r}")
+        #: None: two threads on the frames that find a core idle when they start (``_CoreWatch``)
+        self._adaptive = threads is None
+        self._cores_watch = _CoreWatch() if self._adaptive else None
+        self.threads = min(_cores(), 2) if threads is None else min(int(threads), 2)
+        # a second thread for the stages that split their work (their kernels release the GIL)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="mjca-fastpath") if self.threads > 1 else None
+        self._knn_split_from = _KNN_SPLIT_POINTS  # the kNN search in two threads from this many points
+        #: the other thread's executor for this frame (None: this frame runs in one thread)
+        self.pool_now = self._pool
+        self._knn_share = 0.5  # the kNN's share this thread searches beside the self-filter
+        # the image pass's output, a chunk of rows at a time, voxelised before the next one, or
+        # with two threads while the pass fills the other chunk
+        chunk = _CHUNK_POINTS if self.threads == 1 else _CHUNK_POINTS_THREADED
+        self._chunks = [np.empty((max(chunk, w), 3)) for _ in range(self.threads)]
+        self._cloud = self._chunks[0]  # image_to_cloud's whole cloud, grown to the largest seen
         self._grid = _VoxelGrid(params.voxel_size, 16384)
         self._scratch = _Scratch(16384)
-        self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size)
+        self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size,
+                             _KNN_ZCELL_VOXELS * params.voxel_size)
         _check_parameters(params.v_max, params.rho, params.alpha)
         # kinematics: one Pinocchio call per frame for the skeleton and the envelope links
         self._pin = pin
@@ -306,15 +355,31 @@ class FastFrame:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         arr, scale = self._depth_scale(depth)
-        grid, chunk = self._grid, self._chunk
+        if self._adaptive and self._pool is not None:  # a new frame: is the other core idle now?
+            self.pool_now = self._pool if self._cores_watch.idle() else None
+        grid = self._grid
         grid.begin(self._anchor)
         valid = kept = n = v = 0
         ok = True
         h = self.intrinsics.height
-        while v < h:
-            dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
-            valid, kept, n = valid + dv, kept + dk, n + dn
-            ok = ok and grid.add(chunk, dn)
+        pending = None  # the voxel grid taking the previous chunk in the other thread
+        turn = 0
+        try:
+            while v < h:
+                chunk = self._chunks[turn % len(self._chunks)]
+                turn += 1
+                dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
+                valid, kept, n = valid + dv, kept + dk, n + dn
+                if self.pool_now is None:
+                    ok = ok and grid.add(chunk, dn)
+                    continue
+                if pending is not None:
+                    ok = pending.result() and ok
+                # in order: a chunk goes to the grid only after the one before it is added
+                pending = self.pool_now.submit(grid.add, chunk, dn) if ok else None
+        finally:
+            if pending is not None:
+                ok = pending.result() and ok
         if not ok:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
@@ -353,8 +418,49 @@ class FastFrame:
         if n < 2:
             return np.zeros(n, dtype=bool)
         self._scratch.ensure(n)
-        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch)
+        d = _mean_knn(np.ascontiguousarray(points), p.outlier_neighbors, self._knn, self._scratch, self.pool_now,
+                      self._knn_split_from)
         return _outlier_keep(d, p.outlier_std_ratio, p.outlier_two_sided)
+
+    def outlier_and_robot_masks(self, points: np.ndarray, q: np.ndarray):
+        """(keep, robot, skeleton, poses): ``outlier_mask(points)``, ``robot_mask(points, ...)``
+        (a copy) and ``kinematics(q)`` at once, with two threads: the other thread decides the
+        self-filter for every voxel (each point's answer is its own, so those of the outliers'
+        survivors are what the self-filter after the outliers gives) and then searches the
+        kNN of the sorted points from position x on while this thread searches those before x.
+        x balances the two from the last frame's timings (the results do not depend on it)."""
+        p = self.params
+        n = points.shape[0]
+        skeleton, poses = self.kinematics(q)
+        pts = np.ascontiguousarray(points)
+        if self.pool_now is None or n < max(self._knn_split_from, 2):
+            keep = self.outlier_mask(pts)
+            return keep, self.robot_mask(pts, skeleton, poses).copy(), skeleton, poses
+        sc = self._scratch
+        sc.ensure(n)
+        out = sc.d[:n]
+        args = _knn_sorted(pts, p.outlier_neighbors, self._knn, sc)
+        work = max(args[1], 16)
+        x = int(np.clip(round(n * self._knn_share), n // 2, n - 1))
+
+        def other() -> tuple[np.ndarray, float]:
+            tick = time.perf_counter()
+            robot = self.robot_mask(pts, skeleton, poses).copy()
+            robot_s = time.perf_counter() - tick
+            knn_kernels.knn_search(*args, x, n, sc.buf1, sc.near1, np.empty(work), out)
+            return robot, robot_s
+
+        later = self.pool_now.submit(other)
+        try:
+            tick = time.perf_counter()
+            knn_kernels.knn_search(*args, 0, x, sc.buf, sc.near, np.empty(work), out)
+            per_point = (time.perf_counter() - tick) / x
+        finally:
+            robot, robot_s = later.result()
+        # next frame: this thread's x points as long as the self-filter and the n - x others
+        self._knn_share = float(np.clip(0.5 + 0.5 * robot_s / max(per_point * n, 1e-9), 0.5, 0.9))
+        keep = _outlier_keep(out, p.outlier_std_ratio, p.outlier_two_sided)
+        return keep, robot, skeleton, poses
 
     def isolated_mask(self, points: np.ndarray, radius: float, min_neighbors: int) -> np.ndarray:
         """``mjca.isolated_point_mask``'s result: True for the points with at least
@@ -407,7 +513,8 @@ class FastFrame:
         sc = self._scratch
         na = selffilter_kernels.mesh_parts(
             points, inside, poses, parts.link, parts.centers, parts.reaches, parts.box_lo, parts.box_hi,
-            parts.triangles, parts.triangle_start, parts.planes, parts.plane_start, parts.convex, self.padding,
+            parts.triangles, parts.triangle_start, parts.triangle_centers, parts.triangle_radii, parts.planes,
+            parts.plane_start, parts.convex, self.padding,
             _BOX_MARGIN,
             sc.amb_part, sc.amb_index, sc.amb_link,
         )
