@@ -1,12 +1,9 @@
 """The fast path's cloud stages (``mjca.fastpath``): the voxel grid fed in chunks, and exact
 k-nearest-neighbour outlier removal on a grid, with their reusable buffers; and the two as
 plain functions (``voxel_downsample_fast``, ``statistical_outlier_mask_fast``), each Open3D's
-result (``mjca.cloud``) without Open3D. Beside them, whether a second core is idle now
-(``_CoreWatch``: the fast path's second thread on such frames only)."""
+result (``mjca.cloud``) without Open3D."""
 
 from __future__ import annotations
-
-import os
 
 import numpy as np
 
@@ -247,41 +244,3 @@ def statistical_outlier_mask_fast(
     return _outlier_keep(d, std_ratio, two_sided)
 
 
-def _cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
-class _CoreWatch:
-    """Whether a core this process may run on stands idle now, beside the calling thread:
-    fewer threads runnable than cores (Linux: ``/proc/loadavg``'s running count, the caller
-    included, read through a descriptor held open: about 10 us; elsewhere the 1-minute load
-    average). A frame's hand-overs to a thread that must wait for a core cost more than they
-    save."""
-
-    def __init__(self):
-        self.cores = _cores()
-        try:
-            self._fd = os.open("/proc/loadavg", os.O_RDONLY)
-        except OSError:
-            self._fd = None
-
-    def idle(self) -> bool:
-        try:
-            if self._fd is None:
-                raise OSError
-            running = float(os.pread(self._fd, 128, 0).split()[3].split(b"/")[0])
-        except (OSError, ValueError, IndexError):
-            try:
-                running = os.getloadavg()[0] + 1.0
-            except OSError:
-                return False
-        return running < self.cores
-
-    def __del__(self):
-        if getattr(self, "_fd", None) is not None:
-            os.close(self._fd)
-            self._fd = None

@@ -75,6 +75,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import open3d as o3d
 
+from ._cores import CoreWatch, usable_cores
 from ._kernels import image as image_kernels
 from ._kernels import knn as knn_kernels
 from ._kernels import selffilter as selffilter_kernels
@@ -84,8 +85,6 @@ from .camera import CameraIntrinsics, depth_to_metres
 from .distance import DistanceResult, project_near, shadow_offsets
 from .fastcloud import (  # noqa: F401 -- the cloud stages' names, here as before
     _KNN_SPLIT_POINTS,
-    _CoreWatch,
-    _cores,
     _KnnGrid,
     _knn_sorted,
     _mean_knn,
@@ -272,10 +271,10 @@ class FastFrame:
         )
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads!r}")
-        #: None: two threads on the frames that find a core idle when they start (``_CoreWatch``)
+        #: None: two threads on the frames that find a core idle when they start (``mjca._cores.CoreWatch``)
         self._adaptive = threads is None
-        self._cores_watch = _CoreWatch() if self._adaptive else None
-        self.threads = min(_cores(), 2) if threads is None else min(int(threads), 2)
+        self._cores_watch = CoreWatch() if self._adaptive else None
+        self.threads = min(usable_cores(), 2) if threads is None else min(int(threads), 2)
         # a second thread for the stages that split their work (their kernels release the GIL)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mjca-fastpath") if self.threads > 1 else None
         self._knn_split_from = _KNN_SPLIT_POINTS  # the kNN search in two threads from this many points

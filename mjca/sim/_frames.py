@@ -103,29 +103,21 @@ def process_frames_possible() -> bool:
 
 def free_cores(samples: int = 5, interval_s: float = 0.01) -> float:
     """About how many of the cores this process may run on stand idle now: their count less
-    the other runnable threads (Linux: ``/proc/loadavg``'s running count, this thread's own
-    taken off, the mean of ``samples`` reads ``interval_s`` apart; elsewhere the 1-minute
-    load average). The count of now, not the load average: a run just finished by this very
-    process (``mjca demo``'s first scenario) must not count against the next."""
-    import os
+    the other runnable threads (``mjca._cores.runnable_threads``, this thread's own taken off,
+    the mean of ``samples`` reads ``interval_s`` apart). The count of now, not the load
+    average: a run just finished by this very process (``mjca demo``'s first scenario) must
+    not count against the next."""
+    from .._cores import runnable_threads, usable_cores
 
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    try:
-        running = []
-        for k in range(samples):
-            if k:
-                time.sleep(interval_s)
-            with open("/proc/loadavg") as f:
-                running.append(int(f.read().split()[3].split("/")[0]) - 1)
-        return cores - sum(running) / len(running)
-    except (OSError, ValueError, IndexError):
-        try:
-            return cores - os.getloadavg()[0]
-        except OSError:
+    running = []
+    for k in range(samples):
+        if k:
+            time.sleep(interval_s)
+        r = runnable_threads()
+        if r is None:
             return 0.0
+        running.append(r - 1.0)
+    return usable_cores() - sum(running) / len(running)
 
 
 def _child(conn, scenario) -> None:
