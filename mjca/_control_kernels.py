@@ -14,10 +14,11 @@ import numpy as np
 from numba import njit
 
 from ._kernels import _payload_closest, _payload_sd
+from ._kernels.skeleton import _segment_segment
 
 __all__ = [
     "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
-    "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
+    "damper_points_at", "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
     "GAINS", "BOUNDS", "SSM_NUMBERS", "SSM_OUT",
 ]
 
@@ -230,17 +231,21 @@ def monitor_numbers(point, segment, skeleton, jacobians, radii, qd, deceleration
 
 @njit(cache=True, nogil=True)
 def step_geometry(q, jac_world, mass_upper, skeleton_in, chain, support, perm, skeleton, jacobians, mass,
-                  ssm_on, point, segment, qd, deceleration, radii, speeds, numbers, ssm_out, row):
+                  ssm_on, point, segment, qd, deceleration, radii, speeds, numbers, ssm_out, row, dampers,
+                  damper_segments, damper_points):
     """A control step's geometry in one call: the skeleton points (``chain_points`` with
     ``chain``, ``Robot.kinematic_chain``' tables; else copied from (n+1, 3) ``skeleton_in``),
     the Jacobians and M(q) (``skeleton_dynamics``) into ``skeleton``, ``jacobians`` and
-    ``mass``, and, where ``ssm_on``, S_p's numbers (``monitor_numbers``, its arguments).
-    Returns False where ``monitor_numbers`` does."""
+    ``mass``, the QP dampers' points of this step (``damper_points_at`` of ``dampers`` = (the
+    held obstacle segments' starts (m, 3), their offsets (m, 3)) and (m,) ``damper_segments``,
+    into (m, 3) ``damper_points``), and, where ``ssm_on``, S_p's numbers (``monitor_numbers``,
+    its arguments). Returns False where ``monitor_numbers`` does."""
     joint_q, parents, placements, frame_parents, frame_points = chain
     if joint_q.shape[0] > 0:
         chain_points(q, joint_q, parents, placements, frame_parents, frame_points, skeleton)
     else:
         skeleton[:] = skeleton_in
+    damper_points_at(dampers[0], dampers[1], damper_segments, skeleton, damper_points)
     jac, m = skeleton_dynamics(jac_world, skeleton, support, perm, mass_upper)
     jacobians[:] = jac
     mass[:] = m
@@ -367,6 +372,45 @@ def damper_rows(points, segments, skeleton, jacobians, radii):
             jb = nx * jacobians[k + 1, 0, i] + ny * jacobians[k + 1, 1, i] + nz * jacobians[k + 1, 2, i]
             a[j, i] = (1.0 - sigma) * ja + sigma * jb
     return a, distance
+
+
+@njit(cache=True, nogil=True)
+def damper_points_at(starts, offsets, segments, skeleton, points):
+    """Each damper's point at this step, into (m, 3) ``points``: the nearest point of its
+    obstacle segment O_j -> O_j + offsets[j] (its shadow or its reach through the padding,
+    ``FrameResult.segments``) to the current skeleton segment k_j, the closest pair of the two
+    segments (``mjca._kernels.skeleton._segment_segment``, the pipeline's own formula:
+    parallel segments, a zero-length skeleton segment). A zero offset is O_j itself, copied
+    (the seen point: bit for bit ``damper_distance = "seen"``).
+
+    Args:
+        starts: (m, 3) O_j, base frame, m. offsets: (m, 3), m. segments: (m,) k_j.
+        skeleton: (n+1, 3) this step's skeleton, m.
+
+    At that pair the skeleton point is the one nearest the obstacle point, so ``damper_rows``
+    of these points gives the pair's distance and its normal (the distance's gradient)."""
+    for j in range(starts.shape[0]):
+        e0, e1, e2 = offsets[j, 0], offsets[j, 1], offsets[j, 2]
+        e = e0 * e0 + e1 * e1 + e2 * e2
+        if e == 0.0:
+            points[j, 0], points[j, 1], points[j, 2] = starts[j, 0], starts[j, 1], starts[j, 2]
+            continue
+        k = segments[j]
+        a0, a1, a2 = skeleton[k, 0], skeleton[k, 1], skeleton[k, 2]
+        out = _segment_segment(starts[j, 0], starts[j, 1], starts[j, 2], e0, e1, e2, e, a0, a1, a2,
+                               skeleton[k + 1, 0] - a0, skeleton[k + 1, 1] - a1, skeleton[k + 1, 2] - a2)
+        points[j, 0], points[j, 1], points[j, 2] = out[4], out[5], out[6]
+
+
+@njit(cache=True, nogil=True)
+def segment_damper_rows(starts, offsets, segments, skeleton, jacobians, radii):
+    """``damper_rows`` of obstacle segments (``damper_points_at``'s points): (a (m, nq),
+    distance (m,), the points (m, 3)), the rows and distances of each segment's closest pair
+    with its skeleton segment at this step."""
+    points = np.empty((starts.shape[0], 3))
+    damper_points_at(starts, offsets, segments, skeleton, points)
+    a, distance = damper_rows(points, segments, skeleton, jacobians, radii)
+    return a, distance, points
 
 
 @njit(cache=True, nogil=True)

@@ -136,6 +136,10 @@ class Controller(QPEscape, ProtectiveStop):
         self._frame_interval: float | None = None
         self._frame_age: float | None = None  # the held frame's age at its first step
         self._aged = True
+        # the QP dampers' obstacle segments (starts O_j, offsets), held from the frame, and their
+        # points at this step (the nearest of each segment: ``_control_kernels.damper_points_at``)
+        self._dampers = (np.empty((0, 3)), np.empty((0, 3)))
+        self._damper_frame = None  # (the frame's segment starts, offsets or None, each damper's index)
         self._damper_points = np.empty((0, 3))
         self._damper_segments = np.empty(0, dtype=np.int64)
         self._payload_points = np.empty((0, 3))  # the dampers of carried payloads (SPEC 10.3)
@@ -217,7 +221,8 @@ class Controller(QPEscape, ProtectiveStop):
             q, jac_view, mass_view, self._no_skeleton if skeleton_in is None else skeleton_in, self._chain,
             robot.skeleton_support, robot.pinocchio_order, self._skeleton, self._jacobians, self._mass, True,
             skeleton[:1].copy(), np.zeros(1, dtype=np.int64), np.zeros(nq), monitor._deceleration, self._radii,
-            np.zeros(len(self._radii)), monitor.numbers, monitor.out, monitor.row,
+            np.zeros(len(self._radii)), monitor.numbers, monitor.out, monitor.row, (skeleton[:1].copy(), np.ones((1, 3))),
+            np.zeros(1, dtype=np.int64), np.empty((1, 3)),
         )
         w = self._filter.window
         kernels.damper_rows(
@@ -377,6 +382,8 @@ class Controller(QPEscape, ProtectiveStop):
             self.approach = None
             self._frame_speeds()
             self._approach_filter.reset()
+            self._dampers = (np.empty((0, 3)), np.empty((0, 3)))
+            self._damper_frame = None
             self._damper_points = np.empty((0, 3))
             self._damper_segments = np.empty(0, dtype=np.int64)
             self._payload_points = np.empty((0, 3))
@@ -401,9 +408,18 @@ class Controller(QPEscape, ProtectiveStop):
             segments = getattr(frame_result, "segments", None)
             if segments is not None and p.damper_distance == "pipeline":
                 starts, offsets = segments
-            self._damper_points, self._damper_segments = obstacle_damper_points(
-                starts, skeleton, self.robot.radii, reach, p.damper_points, p.damper_separation, offsets
+            # each damper stands for its point's segment: its point, the segment's nearest to the
+            # skeleton segment, is found again at every step (``step_geometry``) as the arm moves
+            self._damper_points, self._damper_segments, index = obstacle_damper_points(
+                starts, skeleton, self.robot.radii, reach, p.damper_points, p.damper_separation, offsets,
+                return_index=True,
             )
+            starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+            # the frame's segments and each damper's among them, for its normal cone (ssm.normal_cones)
+            self._damper_frame = (starts, offsets, index)
+            self._dampers = (np.ascontiguousarray(starts[index]),
+                             np.zeros((len(index), 3)) if offsets is None
+                             else np.ascontiguousarray(np.asarray(offsets, dtype=np.float64).reshape(-1, 3)[index]))
             if self.robot.payloads:
                 payloads = getattr(frame_result, "payloads", None)
                 q_frame = getattr(frame_result, "q", None)
@@ -564,7 +580,7 @@ class Controller(QPEscape, ProtectiveStop):
             q, jac_world, mass_upper, self._no_skeleton if skeleton_in is None else skeleton_in, self._chain,
             robot.skeleton_support, robot.pinocchio_order, skeleton, jacobians, self._mass, p.ssm, monitor._point,
             monitor._segment, self._qd, monitor._deceleration, self._radii, self._ssm_speeds, numbers, monitor.out,
-            monitor.row,
+            monitor.row, self._dampers, self._damper_segments, self._damper_points,
         )
         ee = skeleton[-1]
 

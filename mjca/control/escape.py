@@ -85,7 +85,7 @@ def _leximin_better(a: np.ndarray, b: np.ndarray, tolerance: float = 1e-9) -> bo
 
 def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii: np.ndarray, reach: float,
                            per_segment: int, link: float,
-                           offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                           offsets: np.ndarray | None = None, return_index: bool = False) -> tuple:
     """A damper for every obstacle and segment pair (SPEC 10.5): the obstacle points nearer
     than ``reach`` (envelope distance, m) to the skeleton, grouped into obstacles (connected
     chains of points less than ``link`` m apart); per segment, the nearest point of each
@@ -109,12 +109,18 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
     normals were those of the seen far face, which sent the shoulder up into the box (true
     clearance 6 mm; 39 mm with the segments' points, the oracle's 39 mm).
 
+    These points are the frame's: the controller moves each along its segment at every
+    control step, to its nearest point to the skeleton segment of that step
+    (``mjca._control_kernels.damper_points_at``; ``return_index`` gives the chosen segments).
+
     Args:
         points_base: (M, 3) obstacle points, base frame, m. skeleton: (n+1, 3), m; radii: (n,) m.
         offsets: (M, 3) each point's segment as an offset, m; None: the points themselves.
+        return_index: also return each damper's index into ``points_base``.
 
     Returns:
-        ((m, 3) points, (m,) their segments k), m <= n * per_segment.
+        ((m, 3) points, (m,) their segments k), m <= n * per_segment; with ``return_index``
+        ((m, 3), (m,), (m,) int64 the index i of each damper's O_i).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -125,7 +131,7 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
 
     points = np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii, dtype=np.float64)
-    empty = np.empty((0, 3)), np.empty(0, dtype=np.int64)
+    empty = (np.empty((0, 3)), np.empty(0, dtype=np.int64)) + ((np.empty(0, dtype=np.int64),) if return_index else ())
     if len(points) == 0:
         return empty
     if offsets is not None:
@@ -140,7 +146,7 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
     pairs = cKDTree(points[near]).query_pairs(link, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(near.size, near.size))
     _, label = connected_components(graph, directed=False)
-    chosen, segments = [], []
+    chosen, segments, index = [], [], []
     for k in range(len(radii)):
         d = envelope[near, k]
         order = np.lexsort((d, label))  # by obstacle, nearest first within each
@@ -154,6 +160,8 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
             # the pipeline's nearest point of the point's segment (the point itself without one)
             chosen.append(projection.obstacle[near[i], k])
             segments.append(k)
+            index.append(near[i])
     if not chosen:
         return empty
-    return np.array(chosen), np.array(segments, dtype=np.int64)
+    out = np.array(chosen), np.array(segments, dtype=np.int64)
+    return out + (np.array(index, dtype=np.int64),) if return_index else out

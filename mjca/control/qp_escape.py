@@ -352,7 +352,7 @@ class QPEscape:
         points, segments = self._damper_points, self._damper_segments
         speeds, distances = damper_approach_speeds(points, segments, skeleton, self._radii, previous, dt,
                                                    self.params.damper_separation, self.params.approach_time_constant)
-        self._damper_track = (stamp, speeds, (points, segments, skeleton.copy(), distances, speeds))
+        self._damper_track = (stamp, speeds, (points.copy(), segments, skeleton.copy(), distances, speeds))
         return speeds
 
     def warm_up_ssm(self) -> None:
@@ -401,7 +401,14 @@ class QPEscape:
         stamp, theta = self._cones
         if stamp != self._frame_stamp or len(theta) != len(points):
             theta = np.zeros(len(points))
-            if self._obstacles is not None and len(points):
+            frame = self._damper_frame
+            if frame is not None and frame[1] is not None and len(points):
+                # the dampers' segments (shadows, reaches): each cone of its obstacle's segments
+                starts, offsets, index = frame
+                theta = normal_cones(starts, points, segments, skeleton, self._radii,
+                                     2.0 * self.params.perception_uncertainty, self.params.damper_separation,
+                                     offsets, index)
+            elif self._obstacles is not None and len(points):
                 theta = normal_cones(self._obstacles, points, segments, skeleton, self._radii,
                                      2.0 * self.params.perception_uncertainty, self.params.damper_separation)
             self._cones = (self._frame_stamp, theta)

@@ -378,7 +378,8 @@ def predicted_closing_rows(a: np.ndarray, distance: np.ndarray, approach: np.nda
 
 
 def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments: np.ndarray, skeleton: np.ndarray,
-                 radii: np.ndarray, window: float, link: float) -> np.ndarray:
+                 radii: np.ndarray, window: float, link: float, offsets: np.ndarray | None = None,
+                 damper_index: np.ndarray | None = None) -> np.ndarray:
     """(m,) rad: each damper's normal-direction uncertainty, the half-angle theta_j of the cone
     of normals of its obstacle's points that may be the obstacle's true nearest point.
 
@@ -395,10 +396,19 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
     them), chained among the points whose envelope distance is at most the largest d_j +
     ``window``.
 
+    With ``offsets`` each point stands for its segment (shadow, reach: ``FrameResult.segments``,
+    the dampers' own distance, ``ControlParams.damper_distance = "pipeline"``): a point's
+    distance and normal are those of its segment's closest pair with the skeleton segment, and
+    each damper names its segment by ``damper_index`` (its point, the segment's nearest at this
+    skeleton, ``_control_kernels.damper_points_at``, is in general none of the seen points).
+
     Args:
         points: (M, 3) the frame's obstacle points, base frame, m (the damper points among them).
         damper_points: (m, 3) the dampers' obstacle points O_j, m; damper_segments: (m,) k_j.
         skeleton: (n+1, 3) m; radii: (n,) m. window: m, >= 0. link: m, > 0.
+        offsets: (M, 3) each point's segment, m; None: the points themselves.
+        damper_index: (m,) int, the index into ``points`` of each damper's point (or segment);
+            None: found by position.
 
     Returns (m,) theta_j in [0, pi] (0 where O_j is not among ``points`` or has no neighbour in
     the window)."""
@@ -419,7 +429,7 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
     radii = np.asarray(radii, dtype=np.float64)
     own = project_onto_segments(damper_points, skeleton, radii)
     d_own = own.envelope_distance[np.arange(len(damper_points)), damper_segments]
-    proj = project_onto_segments(points, skeleton, radii)
+    proj = project_onto_segments(points, skeleton, radii, offsets=offsets)
     near = np.flatnonzero(proj.envelope_distance.min(axis=1) <= d_own.max() + window)
     if near.size == 0:
         return theta
@@ -427,12 +437,18 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
     pairs = tree.query_pairs(link, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(near.size, near.size))
     _, label = connected_components(graph, directed=False)
-    gap, where = tree.query(damper_points)
+    if damper_index is None:
+        gap, where = tree.query(damper_points)
+    else:  # each damper's own segment among the near ones (-1: not near)
+        position = np.full(len(points), -1, dtype=np.int64)
+        position[near] = np.arange(near.size)
+        where = position[np.asarray(damper_index, dtype=np.int64)]
+        gap = np.where(where >= 0, 0.0, np.inf)
     for j, k in enumerate(damper_segments):
         if gap[j] > 1e-9:  # not a point of this frame
             continue
         chosen = near[(label == label[where[j]]) & (proj.envelope_distance[near, k] <= d_own[j] + window)]
-        normals = proj.closest[chosen, k] - points[chosen]
+        normals = proj.closest[chosen, k] - proj.obstacle[chosen, k]
         length = np.linalg.norm(normals, axis=1)
         normals, n_j = normals[length > 1e-12] / length[length > 1e-12, None], own.closest[j, k] - damper_points[j]
         if len(normals) == 0 or np.linalg.norm(n_j) < 1e-12:
