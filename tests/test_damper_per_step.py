@@ -176,30 +176,3 @@ def test_kernel_and_python_escape_agree_with_moving_dampers(panda):
         dampers += a.dampers
         q = q + b.qd * 0.002
     assert dampers > 0 and np.abs(fast._damper_points - first).max() > 1e-4  # the points followed the arm
-
-
-def test_damper_approach_speeds_of_segments():
-    """``ssm.damper_approach_speeds`` with ``offsets``: a shadow that stays where it is while the
-    arm moves past it reads 0 (its distance is the segment's, whose nearest point slid along it), and
-    one carried 3 cm towards the segment between frames 1/30 s apart reads 0.9 m/s (the first
-    frame's raw speed, unfiltered)."""
-    from mjca.control.ssm import damper_approach_speeds
-    from mjca.distance import project_onto_segments
-
-    radii = np.array([0.05])
-    zero = np.zeros(1, dtype=np.int64)
-    s0 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
-    s1 = s0 + np.array([0.0, 0.1, 0.0])  # the arm moved 10 cm along y
-    start, offset = np.array([[0.3, -0.2, 0.3]]), np.array([[0.0, 0.4, 0.0]])  # a shadow along y
-    _, d0 = damper_approach_speeds(start, zero, s0, radii, None, 0.0, 0.1, 0.1, offsets=offset)
-    previous = (start, zero, s0, d0, np.full(1, np.nan), offset)
-    dt = 1.0 / 30.0
-    still, _ = damper_approach_speeds(start, zero, s1, radii, previous, dt, 0.1, 0.1, offsets=offset)
-    assert still[0] == pytest.approx(0.0, abs=1e-12)
-    # the segments' nearest points at the two skeletons differ: as points they would read a speed
-    near0 = project_onto_segments(start, s0, radii, offsets=offset).obstacle[0, 0]
-    near1 = project_onto_segments(start, s1, radii, offsets=offset).obstacle[0, 0]
-    assert np.linalg.norm(near1 - near0) > 0.05
-    moved = start - np.array([0.03, 0.0, 0.0])
-    closing, _ = damper_approach_speeds(moved, zero, s1, radii, previous, dt, 0.1, 0.1, offsets=offset)
-    assert closing[0] == pytest.approx(0.03 / dt, rel=1e-9)

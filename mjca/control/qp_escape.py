@@ -349,17 +349,10 @@ class QPEscape:
         previous, dt = None, 0.0
         if track is not None and stamp is not None and track[0] is not None and stamp > track[0]:
             previous, dt = track[2], stamp - track[0]
-        points, segments, offsets = self._damper_points, self._damper_segments, None
-        frame = self._damper_frame
-        if frame is not None and frame[1] is not None:  # the dampers' obstacle segments (shadows, reaches)
-            points, offsets = self._dampers
-        if previous is not None and (len(previous) > 5) != (offsets is not None):
-            previous = None  # (a frame of the other kind: its distances are not of the same thing)
+        points, segments = self._damper_points, self._damper_segments
         speeds, distances = damper_approach_speeds(points, segments, skeleton, self._radii, previous, dt,
-                                                   self.params.damper_separation, self.params.approach_time_constant,
-                                                   offsets=offsets)
-        track = (points.copy(), segments, skeleton.copy(), distances, speeds) + (() if offsets is None else (offsets,))
-        self._damper_track = (stamp, speeds, track)
+                                                   self.params.damper_separation, self.params.approach_time_constant)
+        self._damper_track = (stamp, speeds, (points.copy(), segments, skeleton.copy(), distances, speeds))
         return speeds
 
     def warm_up_ssm(self) -> None:

@@ -270,7 +270,7 @@ def closing_rows(a: np.ndarray, distance: np.ndarray, protective: float | None, 
 
 def damper_approach_speeds(points: np.ndarray, segments: np.ndarray, skeleton: np.ndarray, radii: np.ndarray,
                            previous, dt: float, link: float, time_constant: float,
-                           max_speed: float = 3.0, offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                           max_speed: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Each damper's obstacle's own approach speed (SPEC 10.4, per obstacle where
     ``mjca.control.approach`` is per segment): ((P,) m/s, positive approaching, NaN: none;
     (P,) the dampers' distances at ``skeleton``, m, for the next frame's ``previous``).
@@ -289,18 +289,11 @@ def damper_approach_speeds(points: np.ndarray, segments: np.ndarray, skeleton: n
     falling at 1 m/s beside the board, the segment's speed about 0 until the sphere was the
     nearest).
 
-    With ``offsets`` each damper stands for its obstacle segment O_j -> O_j + offsets[j] (its
-    shadow or reach; ``points`` then the segments' starts O_j): its distance d_k is the
-    segment's (the closest pair's, as the dampers' rows), so that the arm's motion, which moves
-    the segment's nearest point along it, is not read as the obstacle's; the dampers match
-    by their starts (the seen points, which move with the obstacle).
-
     Args:
-        points: (P, 3) this frame's damper points (or their segments' starts), m; segments: (P,)
-            theirs. skeleton: (n+1, 3) the arm's skeleton at this frame, m; radii: (n,) m.
-            previous: the last frame's (points (Q, 3), segments (Q,), skeleton (n+1, 3),
-            distances (Q,), speeds (Q,)[, offsets (Q, 3)]), or None. dt: s since it (> 0).
-            link, time_constant, max_speed: m, s, m/s (> 0). offsets: (P, 3) m, or None.
+        points: (P, 3) this frame's damper points, m; segments: (P,) theirs. skeleton: (n+1, 3)
+            the arm's skeleton at this frame, m; radii: (n,) m. previous: the last frame's
+            (points (Q, 3), segments (Q,), skeleton (n+1, 3), distances (Q,), speeds (Q,)), or
+            None. dt: s since it (> 0). link, time_constant, max_speed: m, s, m/s (> 0).
     """
     from ..distance import project_onto_segments
 
@@ -308,14 +301,12 @@ def damper_approach_speeds(points: np.ndarray, segments: np.ndarray, skeleton: n
     segments = np.asarray(segments, dtype=np.int64)
     radii = np.asarray(radii, dtype=np.float64)
     rows = np.arange(len(points))
-    if offsets is not None:
-        offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
-    distances = project_onto_segments(points, skeleton, radii, offsets=offsets).envelope_distance[rows, segments] \
-        if len(points) else np.empty(0)
+    distances = project_onto_segments(points, skeleton, radii).envelope_distance[rows, segments] if len(points) \
+        else np.empty(0)
     speeds = np.full(len(points), np.nan)
     if previous is None or not len(points) or not (math.isfinite(dt) and dt > 0):
         return speeds, distances
-    old_points, old_segments, old_skeleton, old_distances, old_speeds = previous[:5]
+    old_points, old_segments, old_skeleton, old_distances, old_speeds = previous
     if not len(old_points):
         return speeds, distances
     gap = np.linalg.norm(points[:, None] - old_points[None], axis=2)
@@ -324,8 +315,7 @@ def damper_approach_speeds(points: np.ndarray, segments: np.ndarray, skeleton: n
     seen = gap[rows, match] < link
     if not seen.any():
         return speeds, distances
-    against = project_onto_segments(points[seen], old_skeleton, radii,
-                                    offsets=None if offsets is None else offsets[seen]).envelope_distance[
+    against = project_onto_segments(points[seen], old_skeleton, radii).envelope_distance[
         np.arange(int(seen.sum())), segments[seen]]
     raw = np.clip(-(against - old_distances[match[seen]]) / dt, -max_speed, max_speed)
     old = old_speeds[match[seen]]
