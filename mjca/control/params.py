@@ -113,9 +113,11 @@ class ControlParams(TomlParams):
             (``mjca._escape_kernels.escape_dampers``; why: ``docs/control.md``).
         damper_points: dampers per segment (one per obstacle: the nearest points at least
             ``damper_separation`` apart, m).
-        damper_distance: "pipeline" (a damper's point is the nearest point of its obstacle
-            point's shadow or reach, ``FrameResult.segments``: its distance is the pipeline's)
-            or "seen" (the seen point itself; ``escape.obstacle_damper_points``).
+        damper_distance: "pipeline" (a damper stands for its obstacle point's shadow or reach,
+            ``FrameResult.segments``: its point is that segment's nearest point to the skeleton
+            segment, found again at every control step, so its distance is the pipeline's as
+            the arm moves; ``_control_kernels.damper_points_at``) or "seen" (the seen point
+            itself; ``escape.obstacle_damper_points``).
         no_escape_stop: stop where the dampers cannot be met even in a still world (False: keep
             the QP's least-violating command, its shortfall in ``Command.slack``).
         floor_height: z of the surface the robot stands on, base frame, m (None: none). The
