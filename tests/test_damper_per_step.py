@@ -130,7 +130,7 @@ def test_the_controller_moves_each_damper_point_along_its_segment(panda):
 
     q0 = panda.home
     frame, blob, offsets = _shadow_frame(panda, q0)
-    ctl = Controller(panda, HoldTask(panda.end_effector(q0)), ControlParams(avoidance="qp"))
+    ctl = Controller(panda, HoldTask(panda.end_effector(q0)), ControlParams(avoidance="qp", damper_distance="step"))
     ctl.update(frame, 0.0)
     starts, held = ctl._dampers
     assert len(starts) >= 2 and np.abs(held).sum() > 0.0
@@ -145,6 +145,12 @@ def test_the_controller_moves_each_damper_point_along_its_segment(panda):
     _, d = damper_rows(np.ascontiguousarray(ctl._damper_points), ctl._damper_segments, skeleton, jacobians,
                        panda.radii)
     assert np.allclose(d, projection.envelope_distance[index, ctl._damper_segments], atol=1e-12)
+    # "pipeline": the frame's nearest points of the segments, held through the step
+    held = Controller(panda, HoldTask(panda.end_effector(q0)), ControlParams(avoidance="qp"))
+    held.update(frame, 0.0)
+    at_frame = project_onto_segments(blob, frame.skeleton, panda.radii, offsets=offsets)
+    held.step(0.002, q1)
+    assert np.array_equal(held._damper_points, at_frame.obstacle[index, held._damper_segments])
     # "seen": the seen points, unchanged by the step
     seen = Controller(panda, HoldTask(panda.end_effector(q0)), ControlParams(avoidance="qp", damper_distance="seen"))
     seen.update(frame, 0.0)
@@ -162,7 +168,8 @@ def test_kernel_and_python_escape_agree_with_moving_dampers(panda):
     q0 = panda.home
     frame, _, _ = _shadow_frame(panda, q0)
     target = panda.end_effector(q0) + np.array([0.25, 0.0, 0.0])
-    fast, slow = (Controller(panda, HoldTask(target), ControlParams(avoidance="qp")) for _ in range(2))
+    params = ControlParams(avoidance="qp", damper_distance="step")
+    fast, slow = (Controller(panda, HoldTask(target), params) for _ in range(2))
     slow._fast_escape = False
     q, first, dampers = q0.copy(), None, 0
     for ctl in (fast, slow):
@@ -176,3 +183,36 @@ def test_kernel_and_python_escape_agree_with_moving_dampers(panda):
         dampers += a.dampers
         q = q + b.qd * 0.002
     assert dampers > 0 and np.abs(fast._damper_points - first).max() > 1e-4  # the points followed the arm
+
+
+def test_normal_cones_of_segments():
+    """``ssm.normal_cones`` with the dampers' segments: a damper whose point lies on a shadow
+    (none of the seen points) gets the cone of its obstacle's segments within the window (the
+    largest angle between its normal and theirs, brute force), where the seen points alone
+    gave it none."""
+    from mjca.control.ssm import normal_cones
+    from mjca.distance import project_onto_segments
+
+    skeleton = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.6]])
+    radii = np.array([0.05])
+    # a small blob 0.2 m beside the segment, its shadows 0.1 m long towards it and down
+    rng = np.random.default_rng(3)
+    blob = np.array([0.25, 0.0, 0.3]) + 0.02 * rng.normal(size=(30, 3))
+    offsets = np.tile([-0.08, 0.0, -0.06], (30, 1))
+    proj = project_onto_segments(blob, skeleton, radii, offsets=offsets)
+    i = int(np.argmin(proj.envelope_distance[:, 0]))
+    point = proj.obstacle[i, 0][None]
+    window = 0.02
+    theta = normal_cones(blob, point, np.zeros(1, dtype=np.int64), skeleton, radii, window, 0.05, offsets,
+                         np.array([i]))
+    # brute force: the normals of every segment within the window of the damper's distance
+    d = proj.envelope_distance[:, 0]
+    near = d <= d[i] + window
+    normals = proj.closest[near, 0] - proj.obstacle[near, 0]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    own = proj.closest[i, 0] - proj.obstacle[i, 0]
+    own /= np.linalg.norm(own)
+    expect = float(np.arccos(np.clip(normals @ own, -1.0, 1.0)).max())
+    assert expect > 0.01 and theta[0] == pytest.approx(expect, abs=1e-9)
+    # without the segments the damper's point is none of the seen points: no cone
+    assert normal_cones(blob, point, np.zeros(1, dtype=np.int64), skeleton, radii, window, 0.05)[0] == 0.0

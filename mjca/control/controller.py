@@ -406,7 +406,7 @@ class Controller(QPEscape, ProtectiveStop):
             # the pipeline's obstacle segments (shadows, reaches): the dampers' distance is its own
             starts, offsets = points, None
             segments = getattr(frame_result, "segments", None)
-            if segments is not None and p.damper_distance == "pipeline":
+            if segments is not None and p.damper_distance != "seen":
                 starts, offsets = segments
             # each damper stands for its point's segment: its point, the segment's nearest to the
             # skeleton segment, is found again at every step (``step_geometry``) as the arm moves
@@ -417,9 +417,11 @@ class Controller(QPEscape, ProtectiveStop):
             starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
             # the frame's segments and each damper's among them, for its normal cone (ssm.normal_cones)
             self._damper_frame = (starts, offsets, index)
-            self._dampers = (np.ascontiguousarray(starts[index]),
-                             np.zeros((len(index), 3)) if offsets is None
-                             else np.ascontiguousarray(np.asarray(offsets, dtype=np.float64).reshape(-1, 3)[index]))
+            if offsets is not None and p.damper_distance == "step":  # each point moves along its segment
+                self._dampers = (np.ascontiguousarray(starts[index]),
+                                 np.ascontiguousarray(np.asarray(offsets, dtype=np.float64).reshape(-1, 3)[index]))
+            else:  # the frame's points, held (a zero offset: ``damper_points_at`` copies them)
+                self._dampers = (self._damper_points.copy(), np.zeros((len(index), 3)))
             if self.robot.payloads:
                 payloads = getattr(frame_result, "payloads", None)
                 q_frame = getattr(frame_result, "q", None)

@@ -22,8 +22,9 @@ __all__ = ["AVOIDANCE_MODES", "ControlParams"]
 #: The values of ``ControlParams.avoidance``.
 AVOIDANCE_MODES = ("qp", "forces")
 #: The values of ``ControlParams.damper_distance``: the pipeline's own distance (each point's
-#: shadow and reach, ``FrameResult.segments``) or the seen points' (before session 7).
-DAMPER_DISTANCES = ("pipeline", "seen")
+#: shadow and reach, ``FrameResult.segments``) at the frame's skeleton, or found again at every
+#: control step on each damper's segment, or the seen points' (before session 7).
+DAMPER_DISTANCES = ("pipeline", "step", "seen")
 
 
 def _number(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
@@ -113,11 +114,12 @@ class ControlParams(TomlParams):
             (``mjca._escape_kernels.escape_dampers``; why: ``docs/control.md``).
         damper_points: dampers per segment (one per obstacle: the nearest points at least
             ``damper_separation`` apart, m).
-        damper_distance: "pipeline" (a damper stands for its obstacle point's shadow or reach,
-            ``FrameResult.segments``: its point is that segment's nearest point to the skeleton
-            segment, found again at every control step, so its distance is the pipeline's as
-            the arm moves; ``_control_kernels.damper_points_at``) or "seen" (the seen point
-            itself; ``escape.obstacle_damper_points``).
+        damper_distance: "pipeline" (a damper's point is the nearest point of its obstacle
+            point's shadow or reach, ``FrameResult.segments``, at the frame's skeleton, held for
+            the frame: its distance is the pipeline's at the frame), "step" (that segment's
+            nearest point to the skeleton segment found again at every control step, so its
+            distance is the pipeline's as the arm moves; ``_control_kernels.damper_points_at``)
+            or "seen" (the seen point itself; ``escape.obstacle_damper_points``).
         no_escape_stop: stop where the dampers cannot be met even in a still world (False: keep
             the QP's least-violating command, its shortfall in ``Command.slack``).
         floor_height: z of the surface the robot stands on, base frame, m (None: none). The
