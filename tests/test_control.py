@@ -648,9 +648,9 @@ def test_way_back_must_be_clear_before_returning(panda):
     assert states[-1] == "avoid" and ctl.avoid_entries == 2
 
 
-def test_stop_in_task_resumes_through_return(panda):
+def _stopped_then_resumed(panda, params=None):
     q = panda.home.copy()
-    ctl = Controller(panda, PolygonTask(panda.end_effector(q) + [0.0, 0.05, 0.0], 0.05, 6, [1, 0, 0], 6.0))
+    ctl = Controller(panda, PolygonTask(panda.end_effector(q) + [0.0, 0.05, 0.0], 0.05, 6, [1, 0, 0], 6.0), params)
     ctl.update(zero_frame(panda), 0.0)
     assert ctl.step(0.0, q).state == "task"  # vertex 0 is where the end-effector is
     t = 0.0
@@ -666,7 +666,19 @@ def test_stop_in_task_resumes_through_return(panda):
     ctl.update(zero_frame(panda), t)
     cmd = ctl.step(t, q)  # the arm is ~ 5 mm behind the desired point: go back first
     assert cmd.state == "return" and cmd.task_time == frozen
-    np.testing.assert_allclose(cmd.target, ctl.task.desired(frozen))
+    return ctl, cmd, frozen, q
+
+
+def test_stop_in_task_resumes_through_return(panda):
+    ctl, cmd, frozen, q = _stopped_then_resumed(panda)
+    # the return's reference (mjca.control.return_path) sets off from the end-effector along the
+    # straight line to the paused point: one step of acceleration a, a h^2 along it
+    goal, start = ctl.task.desired(frozen), panda.end_effector(q)
+    along = (goal - start) / np.linalg.norm(goal - start)
+    np.testing.assert_allclose(cmd.target, start + ctl.params.return_acceleration * DT * DT * along, atol=1e-12)
+    # the paper's return: the target is the paused point itself
+    paper, cmd, frozen, _ = _stopped_then_resumed(panda, ControlParams(return_speed=0.0))
+    np.testing.assert_allclose(cmd.target, paper.task.desired(frozen))
 
 
 # --------------------------------------------------------------------------- closed loop

@@ -54,7 +54,9 @@ class Command:
         task_time: the task's time, s (frozen outside the task state).
         min_distance: the held minimum obstacle distance d_e, m; None when no obstacle point
             (or no frame) was seen.
-        target: (3,) the attractive target (task or return state), base frame, m; else None.
+        target: (3,) the attractive target (task or return state), base frame, m; else None. In
+            return it is the return's reference (``mjca.control.return_path``) on its straight
+            line to the paused point (the paused point itself with ``return_speed = 0``).
         end_effector: (3,) the measured end-effector point, base frame, m.
         error: |target - end_effector|, m (0 without a target).
         qdd: (n_q,) the smoothed, limited joint acceleration integrated this step, rad/s^2.

@@ -48,6 +48,7 @@ from .params import ControlParams, _number
 from .payload_dampers import payload_damper_points, payload_damper_rows
 from .protective import ProtectiveStop
 from .qp_escape import ESCAPE_RATE, QPEscape
+from .return_path import ReturnPath
 from .ssm import Monitoring, SeparationMonitor
 from .states import StateMachine, watchdog_reason
 from .tasks import _task_vector
@@ -125,6 +126,7 @@ class Controller(QPEscape, ProtectiveStop):
         self._distance_at = None  # a FrameResult's distance_at: the pipeline's distance function
         self.states = StateMachine(params)
         self._q_posture: np.ndarray | None = None
+        self._return_path: ReturnPath | None = None  # the return state's reference
         self._t_prev: float | None = None
         self._qd = np.zeros(nq)
         self._qdd = np.zeros(nq)
@@ -506,6 +508,7 @@ class Controller(QPEscape, ProtectiveStop):
 
     def _stop(self, t: float, q: np.ndarray, reason: str) -> Command:
         self._reset_motion()
+        self._return_path = None
         self.states.stop()
         nq = self.robot.nq
         try:
@@ -609,6 +612,8 @@ class Controller(QPEscape, ProtectiveStop):
                 self.monitoring  # noqa: B018 -- raises, naming the value (speed_scale)
             rate, below, clear, robot_speed = values[8], values[9] > 0.0, values[10] > 0.0, values[0]
         mode = states.step(t, h, distance, q, self._pause_clear, at_target, rate, clear)
+        if mode != "return":
+            self._return_path = None  # a return broken off starts afresh from where the arm is
         if mode == "protective_stop":
             return self._stop_protective(t, q, h, skeleton, jacobians)
 
@@ -619,6 +624,11 @@ class Controller(QPEscape, ProtectiveStop):
         target = _task_vector("desired", self.task.desired(states.task_time)) if attract else None
         # the task's time runs at ``rate``: its desired velocity is d desired / dt = rate v(task_time)
         v_des = rate * _task_vector("velocity", self.task.velocity(states.task_time)) if feedforward else self._zero3
+        if mode == "return" and p.return_speed > 0.0:
+            # the way back as a tracked reference (mjca.control.return_path): its point is the
+            # attraction's target and its velocity the feed-forward, as a task's
+            target, v_des = self._return_reference(ee, target, h, rate)
+            feedforward = True
         sg_row, sg_buffer, sg_slot = self._filter.advance()
         qd_previous = self._qd_previous
         qp = self._qp is not None
@@ -706,6 +716,15 @@ class Controller(QPEscape, ProtectiveStop):
                        out[2 * nq:2 * nq + 3], out[2 * nq + 3:3 * nq + 3], out[3 * nq + 3:4 * nq + 3],
                        states.avoid_entries, "", dampers, slack,
                        *((self._ssm_values[4], rate, robot_speed) if p.ssm else ()))
+
+    def _return_reference(self, ee: np.ndarray, goal: np.ndarray, h: float, rate: float):
+        """This step's point (3,) m and velocity (3,) m/s of the return's reference, the path
+        begun at the return's first step from the end-effector's point ee towards goal."""
+        path = self._return_path
+        if path is None or not np.array_equal(path.goal, goal):
+            p = self.params
+            path = self._return_path = ReturnPath(ee, goal, p.return_speed, p.return_acceleration)
+        return path.advance(h, rate)
 
     def _stop_protective(self, *args) -> Command:
         """``_protective_stop`` (its numpy arithmetic's warnings off, as the escape's)."""

@@ -76,6 +76,12 @@ class ControlParams(TomlParams):
         return_tolerance: the task resumes when the end-effector is this near the pause
             point, m (1 mm).
         return_speed_tolerance: ... and slower than this, m/s.
+        return_speed: the return's cruise speed, m/s: the attraction tracks a reference that
+            moves along the straight line to the paused point at this speed (times the SSM
+            speed scale), its velocity fed forward (``mjca.control.return_path``); 0: the
+            paper's return, the attraction towards the paused point alone (why 0.5 m/s:
+            ``docs/control.md``, "The way back").
+        return_acceleration: the return reference's acceleration and braking, m/s^2.
     Admittance (why these values: ``docs/control.md``):
         inertia_scale: k, the virtual inertia is M(q) / k (dimensionless).
         joint_damping: d, 1/s; D = d M(q) / k (mass-proportional damping).
@@ -177,6 +183,8 @@ class ControlParams(TomlParams):
     clear_time: float = 0.1
     return_tolerance: float = 0.001
     return_speed_tolerance: float = 0.01
+    return_speed: float = 0.5
+    return_acceleration: float = 1.0
     inertia_scale: float = 8.0
     joint_damping: float = 30.0
     v_att: float = 30.0
@@ -221,12 +229,12 @@ class ControlParams(TomlParams):
             "control_rate", "watchdog_timeout", "rho", "return_tolerance", "return_speed_tolerance",
             "inertia_scale", "rho_att", "velocity_scale", "position_margin", "influence_distance",
             "damper_gain", "damper_separation", "approach_time_constant", "slowdown_margin",
-            "floor_influence_distance",
+            "floor_influence_distance", "return_acceleration",
         )  # fmt: skip
         nonnegative = (
             "hysteresis", "clear_time", "joint_damping", "v_att", "cartesian_damping", "posture_gain",
             "pinv_damping", "stop_distance", "human_speed", "command_latency", "perception_uncertainty",
-            "position_uncertainty", "opening_speed", "floor_stop_distance",
+            "position_uncertainty", "opening_speed", "floor_stop_distance", "return_speed",
         )  # fmt: skip
         for name in positive:
             object.__setattr__(self, name, _number(name, getattr(self, name), positive=True))
