@@ -117,3 +117,18 @@ def test_closed_loop_return_follows_the_reference(panda):
     times0, states0, ee0, _ = way_back(panda, ControlParams(return_speed=0.0, ssm=False), 3.5)
     resumed0 = states0.index("task") if "task" in states0 else len(states0)
     assert resumed0 > resumed
+
+
+def test_settled_waits_for_the_reference_and_the_hold():
+    path = ReturnPath(np.zeros(3), np.array([0.0, 0.0, 0.01]), speed=0.5, acceleration=1.0)
+    assert not path.settled(0.0, True, 0.1)  # the reference is still on its way
+    while not path.done:
+        path.advance(H)
+    assert not path.settled(1.0, True, 0.1)  # arrived: the hold starts now
+    assert not path.settled(1.05, True, 0.1)
+    assert not path.settled(1.08, False, 0.1)  # a break (the overshoot's swing) starts it again
+    assert not path.settled(1.10, True, 0.1)
+    assert not path.settled(1.19, True, 0.1)
+    assert path.settled(1.2 + 1e-9, True, 0.1)
+    at_goal = ReturnPath(np.ones(3), np.ones(3), speed=0.5, acceleration=1.0)
+    assert at_goal.settled(0.0, True, 0.1) and not at_goal.settled(0.0, False, 0.1)

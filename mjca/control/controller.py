@@ -595,10 +595,12 @@ class Controller(QPEscape, ProtectiveStop):
         def at_target() -> bool:
             offset = _task_vector("desired", self.task.desired(states.task_time)) - ee
             v_ee = jacobians[-1] @ self._qd
-            return (
+            there = (
                 math.sqrt(float(offset @ offset)) <= p.return_tolerance
                 and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
             )
+            path = self._return_path  # the return's reference: arrived, and the hand settled there
+            return there if path is None else path.settled(t, there, p.clear_time)
 
         distance = self._distance
         if p.approach_prediction and self.approach is not None:

@@ -51,6 +51,7 @@ class ReturnPath:
     velocity: float = 0.0
     length: float = field(init=False)
     _direction: np.ndarray = field(init=False, repr=False)
+    _at_target_since: float | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.start = np.array(self.start, dtype=np.float64).reshape(3)
@@ -69,6 +70,23 @@ class ReturnPath:
     def done(self) -> bool:
         """The reference stands at the goal."""
         return self.travelled >= self.length
+
+    def settled(self, t: float, at_target: bool, hold: float) -> bool:
+        """Whether the task may resume at time t (s): the reference stands at the goal and the
+        end-effector has been there (``at_target``: within the return's tolerances) for ``hold``
+        s without a break. The hand arrives after the reference, and the braking's lag leaves a
+        few millimetres of overshoot whose turning point is slow and near the goal for an
+        instant: resuming there would start the task with the rest of the swing (2.4 mm of
+        tracking error at a polygon's start where ``hold`` is 0); a path of zero length (the
+        end-effector already at the goal) resumes at once."""
+        if self.length == 0.0:
+            return at_target
+        if not (self.done and at_target):
+            self._at_target_since = None
+            return False
+        if self._at_target_since is None:
+            self._at_target_since = t
+        return t - self._at_target_since >= hold
 
     def advance(self, h: float, rate: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Move the reference on by one step of h s; returns its (point (3,) m, velocity (3,) m/s).

@@ -11,9 +11,11 @@ States (``Command.state``):
   configuration where the task paused (the caller's ``pause_clear`` judges that, once per
   frame). Returning into an obstacle that is still there would cost a second entry; holding
   still instead costs none.
-- ``return``: the target is the task's desired point at the frozen task time. The task resumes
-  once the end-effector is there (the caller's ``at_target``: within ``return_tolerance`` and
-  slower than ``return_speed_tolerance``), after at least one step in return. The controller
+- ``return``: the target is the task's desired point at the frozen task time (the controller
+  tracks a reference on its way there, ``mjca.control.return_path``). The task resumes once the
+  end-effector is there (the caller's ``at_target``: within ``return_tolerance`` and slower than
+  ``return_speed_tolerance``; the controller's also waits for its reference to arrive and the
+  hand to stay there ``clear_time``), after at least one step in return. The controller
   also starts in ``return``: where the task's first point is not where the end-effector is, it
   goes there first and task time starts when it arrives.
 - ``protective_stop`` (SPEC 10.6, ISO/TS 15066's speed and separation monitoring): entered
