@@ -34,6 +34,7 @@ holds their methods as base classes.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping
 
 import numpy as np
@@ -168,13 +169,19 @@ class Controller(QPEscape, ProtectiveStop):
         self._mass = np.zeros((nq, nq))
         self._qd_previous = np.zeros(nq)
         self._out_size = 4 * nq + 6  # qd, qdd, f_att, tau_att, tau_rep, end effector
+        # a step's out -> its views (qd, qdd, f_att, tau_att, tau_rep, end effector), in one call
+        self._out_fields = operator.itemgetter(slice(0, nq), slice(nq, 2 * nq), slice(2 * nq, 2 * nq + 3),
+                                               slice(2 * nq + 3, 3 * nq + 3), slice(3 * nq + 3, 4 * nq + 3),
+                                               slice(4 * nq + 3, None))
         chain = robot.kinematic_chain
         if chain is None:  # the skeleton from Pinocchio (``Robot.control_pass``)
             chain = (np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64), np.empty((0, 3, 4)),
                      np.empty(0, dtype=np.int64), np.empty((0, 3)))
-            for table in chain:
-                table.setflags(write=False)
-        self._chain = chain
+        # the robot's tables as the step's kernel reads them: writeable copies (numba types a
+        # read-only array by a slower path than a writeable one, at every call), never written
+        self._chain = tuple(np.array(table) for table in chain)
+        self._support = np.array(robot.skeleton_support)
+        self._perm = np.array(robot.pinocchio_order)
         self._no_skeleton = np.zeros((n, 3))  # unread where the chain computes the skeleton
         self._ssm_speeds = np.empty(0)  # the frame's approach speeds for S_p ((0,): not measured)
         self._escape_speeds = np.empty(0)  # the QP dampers' ((0,): not counted)
@@ -219,7 +226,7 @@ class Controller(QPEscape, ProtectiveStop):
         monitor = self._monitor
         kernels.step_geometry(
             q, jac_view, mass_view, self._no_skeleton if skeleton_in is None else skeleton_in, self._chain,
-            robot.skeleton_support, robot.pinocchio_order, self._skeleton, self._jacobians, self._mass, True,
+            self._support, self._perm, self._skeleton, self._jacobians, self._mass, True,
             skeleton[:1].copy(), np.zeros(1, dtype=np.int64), np.zeros(nq), monitor._deceleration, self._radii,
             np.zeros(len(self._radii)), monitor.numbers, monitor.out, monitor.row, (skeleton[:1].copy(), np.ones((1, 3))),
             np.zeros(1, dtype=np.int64), np.empty((1, 3)),
@@ -464,8 +471,10 @@ class Controller(QPEscape, ProtectiveStop):
                 increasing.
         """
         # the checks of ``Robot.check_q`` and ``_number``, at a float64 vector's and a float's cost
+        # (a finite sum of the elements means that each is finite: a NaN or an inf makes it NaN or
+        # inf; a sum overflowing finite elements goes to check_q, which passes them)
         if type(q) is not np.ndarray or q.dtype is not _FLOAT64 or q.shape != self._q_shape \
-                or not self._kernels.all_finite(q):
+                or not math.isfinite(sum(q.tolist())):
             q = self.robot.check_q(q, "q")  # raises, or (another float64 dtype object) passes q
         if type(t) is not float or not math.isfinite(t):
             t = _number("t", t)
@@ -580,27 +589,18 @@ class Controller(QPEscape, ProtectiveStop):
         numbers[1] = self._reaction[1]
         self._kernels.step_geometry(
             q, jac_world, mass_upper, self._no_skeleton if skeleton_in is None else skeleton_in, self._chain,
-            robot.skeleton_support, robot.pinocchio_order, skeleton, jacobians, self._mass, p.ssm, monitor._point,
+            self._support, self._perm, skeleton, jacobians, self._mass, p.ssm, monitor._point,
             monitor._segment, self._qd, monitor._deceleration, self._radii, self._ssm_speeds, numbers, monitor.out,
             monitor.row, self._dampers, self._damper_segments, self._damper_points,
         )
-        ee = skeleton[-1]
-
         # -- state machine
         states = self.states
-
-        def at_target() -> bool:
-            offset = _task_vector("desired", self.task.desired(states.task_time)) - ee
-            v_ee = jacobians[-1] @ self._qd
-            return (
-                math.sqrt(float(offset @ offset)) <= p.return_tolerance
-                and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
-            )
-
         distance = self._distance
         if p.approach_prediction and self.approach is not None:
             # the prediction over the reaction time; never above the pipeline's own distance
-            distance = min(distance, self.approach.predicted_distance)
+            predicted = self.approach.predicted_distance
+            if predicted < distance:  # (min(distance, predicted), without the builtin's call)
+                distance = predicted
         rate, below, clear, robot_speed = 1.0, False, True, 0.0
         if p.ssm:
             values = monitor.out.tolist()
@@ -608,7 +608,7 @@ class Controller(QPEscape, ProtectiveStop):
             if not math.isfinite(values[4]):
                 self.monitoring  # noqa: B018 -- raises, naming the value (speed_scale)
             rate, below, clear, robot_speed = values[8], values[9] > 0.0, values[10] > 0.0, values[0]
-        mode = states.step(t, h, distance, q, self._pause_clear, at_target, rate, clear)
+        mode = states.step(t, h, distance, q, self._pause_clear, self._at_target, rate, clear)
         if mode == "protective_stop":
             return self._stop_protective(t, q, h, skeleton, jacobians)
 
@@ -633,7 +633,8 @@ class Controller(QPEscape, ProtectiveStop):
             need = 3 * (len(self._damper_segments) + n_payload) + len(skeleton)
             if len(self._b_rows) < need:
                 self._rows_capacity(need)
-            self._escape_vector[12] = max(t - self._frame_stamp, 0.0)
+            age = t - self._frame_stamp
+            self._escape_vector[12] = 0.0 if 0.0 > age else age  # (max(age, 0.0), without the call)
             self._steer_on()
         out = np.empty(self._out_size)
         # ``control_step``'s arguments, which ``qp_step`` takes first
@@ -658,8 +659,7 @@ class Controller(QPEscape, ProtectiveStop):
             separated, slack_separated = 0, 0.0
         if not ok or not math.isfinite(states.task_time):
             return None
-        nq = self._nq
-        qd, qdd = out[:nq], out[nq:2 * nq]
+        qd, qdd, f_att, tau_att, tau_rep, end_effector = self._out_fields(out)
         dampers = 0
         if qp:
             fast = self._fast_escape  # (the kernel noted the escape step, ``_escape_step``, where fast)
@@ -702,10 +702,22 @@ class Controller(QPEscape, ProtectiveStop):
             # protective stop (from the last command; this one is dropped)
             states.protective_stop(q)
             return self._stop_protective(t, q, h, skeleton, jacobians, qd_previous.copy())
-        return Command(qd, mode, t, states.task_time, self._min_distance(), target, out[4 * nq + 3:], error, qdd,
-                       out[2 * nq:2 * nq + 3], out[2 * nq + 3:3 * nq + 3], out[3 * nq + 3:4 * nq + 3],
-                       states.avoid_entries, "", dampers, slack,
-                       *((self._ssm_values[4], rate, robot_speed) if p.ssm else ()))
+        # (with ssm off, rate and robot_speed are still 1.0 and 0.0: ``Command``'s defaults)
+        return Command(qd, mode, t, states.task_time, self._min_distance(), target, end_effector, error, qdd, f_att,
+                       tau_att, tau_rep, states.avoid_entries, "", dampers, slack,
+                       self._ssm_values[4] if p.ssm else None, rate, robot_speed)
+
+    def _at_target(self) -> bool:
+        """The state machine's return test at this step (``StateMachine.step``'s ``at_target``):
+        the end effector within ``return_tolerance`` of the task's point and slower than
+        ``return_speed_tolerance``."""
+        p = self.params
+        offset = _task_vector("desired", self.task.desired(self.states.task_time)) - self._skeleton[-1]
+        v_ee = self._jacobians[-1] @ self._qd
+        return (
+            math.sqrt(float(offset @ offset)) <= p.return_tolerance
+            and math.sqrt(float(v_ee @ v_ee)) <= p.return_speed_tolerance
+        )
 
     def _stop_protective(self, *args) -> Command:
         """``_protective_stop`` (its numpy arithmetic's warnings off, as the escape's)."""

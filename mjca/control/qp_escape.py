@@ -90,6 +90,7 @@ class QPEscape:
         self._closing_on = bool(on)
         # ``_separation_kernels.qp_step``'s flags and t (``SEPARATION_NUMBERS``; ``_separation_inputs``)
         self._separation = np.zeros(6)
+        self._separation_flags = (0.0, 0.0, 0.0)  # (its [0], [3], [4], as last written: ``_separation_inputs``)
         self._separation[1] = float(self._closing_on and p.approach_prediction)
         self._separation[2] = float(bool(p.ssm and p.ssm_speed_cap))
         self._no_ahead = (np.zeros((0, nq)), np.zeros(0), np.zeros((0, nq)), np.zeros(0),
@@ -130,9 +131,11 @@ class QPEscape:
         found = track is not None and track[0] == stamp
         cone_stamp, theta = self._cones
         cones = cone_stamp == stamp and len(theta) == len(self._damper_points)
-        numbers[0] = 1.0 if self._separation_on and self._fast_escape else 0.0
-        numbers[3] = 1.0 if found else 0.0
-        numbers[4] = 1.0 if cones else 0.0
+        flags = (1.0 if self._separation_on and self._fast_escape else 0.0, 1.0 if found else 0.0,
+                 1.0 if cones else 0.0)
+        if flags != self._separation_flags:  # (numpy item writes cost; the flags change once a frame at most)
+            self._separation_flags = flags
+            numbers[0], numbers[3], numbers[4] = flags
         numbers[5] = t
         ahead = getattr(self, "_ahead", None)
         if ahead is None:
