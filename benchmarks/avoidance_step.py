@@ -21,8 +21,10 @@ the ratio of the medians, the minima (the least loaded steps), and how many QP s
 box projection meets every damper, or a recent active set is certified, ``EscapeQP.solve``).
 
 ``--baseline DIR`` times an older mjca beside this one in the same run (``git archive COMMIT
-mjca | tar -x -C DIR``): a child process imports it, and its blocks alternate with this
-code's (this code's forces and qp blocks, then the baseline's), one process stepping at a time.
+mjca | tar -x -C DIR``): a child process imports it, another child this code, and their blocks
+alternate (this code's forces and qp blocks, then the baseline's), one process stepping at a
+time. Both codes step in children alike: a parent stepping its own blocks beside a child ran
+2-6 % slower than the child with the same code on both sides (an A/A run, session 9).
 """
 
 from __future__ import annotations
@@ -121,19 +123,28 @@ class CaseRun:
 
 
 def run_case(robot, case: str, steps: int, block: int = 100, baseline=None,
-             settings: dict | None = None) -> tuple[dict, dict | None]:
+             settings: dict | None = None, current=None) -> tuple[dict, dict | None]:
     """The case's result and, with a ``baseline`` worker (``Worker``), the baseline code's,
     the two stepped in alternating blocks (this code's forces, qp, then the baseline's; the
-    ``settings``, ControlParams fields, are this code's only: the baseline runs its defaults)."""
-    run = CaseRun(robot, case, block, settings)
+    ``settings``, ControlParams fields, are this code's only: the baseline runs its defaults).
+    With a ``current`` worker, this code steps there (else in this process)."""
+    run = None
+    if current is None:
+        run = CaseRun(robot, case, block, settings)
+    else:
+        current.send(f"case {case} {block} {json.dumps(settings or {})}")
     if baseline is not None:
         baseline.send(f"case {case} {block}")
     for b in range(steps // block + 1):  # the first block of each is the warm-up
-        for mode in run.controllers:
-            run.run_block(mode, timed=b > 0)
+        if run is not None:
+            for mode in run.controllers:
+                run.run_block(mode, timed=b > 0)
+        else:
+            current.send(f"block {int(b > 0)}")
         if baseline is not None:
             baseline.send(f"block {int(b > 0)}")
-    return run.result(), (json.loads(baseline.send("result")) if baseline is not None else None)
+    result = run.result() if run is not None else json.loads(current.send("result"))
+    return result, (json.loads(baseline.send("result")) if baseline is not None else None)
 
 
 class Worker:
@@ -166,11 +177,12 @@ def worker() -> int:
     robot = mjca.Robot.load("panda")
     run = None
     for line in sys.stdin:
-        words = line.split()
+        words = line.split(maxsplit=3)
         if words[0] == "where":
             answer = mjca.__file__
-        elif words[0] == "case":
-            run, answer = CaseRun(robot, words[1], int(words[2])), "ok"
+        elif words[0] == "case":  # case NAME BLOCK [SETTINGS as JSON]
+            settings = json.loads(words[3]) if len(words) > 3 else None
+            run, answer = CaseRun(robot, words[1], int(words[2]), settings), "ok"
         elif words[0] == "block":
             for mode in run.controllers:
                 run.run_block(mode, timed=words[1] == "1")
@@ -217,12 +229,14 @@ def main(argv=None) -> int:
 
     robot = mjca.Robot.load("panda")
     baseline = Worker(args.baseline) if args.baseline else None
+    # beside a baseline, this code steps in a child too (the module docstring)
+    current = Worker(str(Path(mjca.__file__).resolve().parent.parent)) if baseline is not None else None
     print("| case | forces median us | forces p95 | qp median us | qp p95 | qp / forces | qp steps with proxsuite | "
           "active dampers (median, max) | qp states | forces min | qp min |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
     try:
         for case in args.cases.split(","):
-            r, before = run_case(robot, case, args.steps, baseline=baseline, settings=settings)
+            r, before = run_case(robot, case, args.steps, baseline=baseline, settings=settings, current=current)
             if before is not None:
                 print(row(f"{case} (baseline)", before), flush=True)
             print(row(case, r), flush=True)
@@ -230,8 +244,9 @@ def main(argv=None) -> int:
                 ratio = np.median(before["times"]["qp"]) / np.median(r["times"]["qp"])
                 print(f"| {case}: qp median, baseline / this code | | | {ratio:.2f}x | | | | | | | |", flush=True)
     finally:
-        if baseline is not None:
-            baseline.close()
+        for child in (baseline, current):
+            if child is not None:
+                child.close()
     return 0
 
 
