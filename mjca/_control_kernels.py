@@ -18,7 +18,7 @@ from ._kernels.skeleton import _segment_segment
 
 __all__ = [
     "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
-    "damper_points_at", "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
+    "damper_points_at", "monitor_rows_at", "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
     "GAINS", "BOUNDS", "SSM_NUMBERS", "SSM_OUT",
 ]
 
@@ -400,6 +400,56 @@ def damper_points_at(starts, offsets, segments, skeleton, points):
         out = _segment_segment(starts[j, 0], starts[j, 1], starts[j, 2], e0, e1, e2, e, a0, a1, a2,
                                skeleton[k + 1, 0] - a0, skeleton[k + 1, 1] - a1, skeleton[k + 1, 2] - a2)
         points[j, 0], points[j, 1], points[j, 2] = out[4], out[5], out[6]
+
+
+@njit(cache=True, nogil=True)
+def _point_row(point, k, skeleton, jacobians, radii, row):
+    """``damper_rows`` of one obstacle point (3,) of segment k, its operations in their order:
+    the row n^T J_P into (nq,) ``row`` (zero on the axis); returns |P - O| - R_k."""
+    ax, ay, az = skeleton[k, 0], skeleton[k, 1], skeleton[k, 2]
+    ex, ey, ez = skeleton[k + 1, 0] - ax, skeleton[k + 1, 1] - ay, skeleton[k + 1, 2] - az
+    ox, oy, oz = point[0] - ax, point[1] - ay, point[2] - az
+    length2 = ex * ex + ey * ey + ez * ez
+    sigma = 0.0
+    if length2 > 0.0:
+        sigma = min(max((ox * ex + oy * ey + oz * ez) / length2, 0.0), 1.0)
+    rx, ry, rz = sigma * ex - ox, sigma * ey - oy, sigma * ez - oz  # P - O
+    norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+    row[:] = 0.0
+    if norm >= 1e-12:
+        nx, ny, nz = rx / norm, ry / norm, rz / norm
+        for i in range(row.shape[0]):
+            ja = nx * jacobians[k, 0, i] + ny * jacobians[k, 1, i] + nz * jacobians[k, 2, i]
+            jb = nx * jacobians[k + 1, 0, i] + ny * jacobians[k + 1, 1, i] + nz * jacobians[k + 1, 2, i]
+            row[i] = (1.0 - sigma) * ja + sigma * jb
+    return norm - radii[k]
+
+
+@njit(cache=True, nogil=True)
+def monitor_rows_at(starts, offsets, segments, held, active, a, distance, skeleton, jacobians, radii, points, a_out,
+                    d_out):
+    """``ControlParams.ssm_points = "step"``: the monitoring's rows of this step's active dampers.
+
+    Each damper's point re-found on its obstacle segment at this step's skeleton
+    (``damper_points_at`` of (m, 3) ``starts``, ``offsets``, (m,) ``segments``, into (m, 3)
+    ``points``); for each of the c active dampers (``active`` (c,), indices into the m points,
+    the payloads' from m on), into (c, nq) ``a_out`` and (c,) ``d_out``: its row at its
+    re-found point (``damper_rows``' law) and its distance, the QP's (c,) ``distance`` (aged by
+    the segment's approach speed) less its held point's (m, 3) ``held`` gap plus the re-found
+    point's; a payload's damper keeps its row of (c, nq) ``a`` and its distance."""
+    damper_points_at(starts, offsets, segments, skeleton, points)
+    m = held.shape[0]
+    scratch = np.empty(a.shape[1])
+    for r in range(active.shape[0]):
+        j = active[r]
+        if j >= m:
+            a_out[r] = a[r]
+            d_out[r] = distance[r]
+            continue
+        k = segments[j]
+        gap_held = _point_row(held[j], k, skeleton, jacobians, radii, scratch)
+        gap = _point_row(points[j], k, skeleton, jacobians, radii, a_out[r])
+        d_out[r] = distance[r] - gap_held + gap
 
 
 @njit(cache=True, nogil=True)

@@ -25,6 +25,10 @@ AVOIDANCE_MODES = ("qp", "forces")
 #: shadow and reach, ``FrameResult.segments``) at the frame's skeleton, or found again at every
 #: control step on each damper's segment, or the seen points' (before session 7).
 DAMPER_DISTANCES = ("pipeline", "step", "seen")
+#: The values of ``ControlParams.ssm_points``: the speed and separation monitoring's damper
+#: points are the QP dampers' own (``damper_distance``), or re-found on their obstacle
+#: segments at every control step (``_control_kernels.damper_points_at``).
+SSM_POINTS = ("dampers", "step")
 
 
 def _number(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
@@ -120,6 +124,13 @@ class ControlParams(TomlParams):
             nearest point to the skeleton segment found again at every control step, so its
             distance is the pipeline's as the arm moves; ``_control_kernels.damper_points_at``)
             or "seen" (the seen point itself; ``escape.obstacle_damper_points``).
+        ssm_points: the damper points the QP escape's speed and separation monitoring reads
+            (the speed cap's test and its normal-uncertainty cones, the closing rows ahead):
+            "dampers" (the QP dampers' own, ``damper_distance``) or "step" (each damper's
+            point re-found on its obstacle segment at every control step, as
+            ``damper_distance = "step"`` finds it, while the QP's damper rows keep
+            ``damper_distance``'s points; the same as "dampers" where that is "step" or
+            "seen"). Why: ``docs/control.md``.
         no_escape_stop: stop where the dampers cannot be met even in a still world (False: keep
             the QP's least-violating command, its shortfall in ``Command.slack``).
         floor_height: z of the surface the robot stands on, base frame, m (None: none). The
@@ -215,6 +226,7 @@ class ControlParams(TomlParams):
     slowdown_margin: float = 0.5
     opening_speed: float = 0.01
     ssm_speed_cap: bool = True
+    ssm_points: str = "dampers"
 
     def __post_init__(self) -> None:
         positive = (
@@ -250,6 +262,8 @@ class ControlParams(TomlParams):
         if self.damper_distance not in DAMPER_DISTANCES:
             raise InputError(f"damper_distance must be one of {', '.join(DAMPER_DISTANCES)}, "
                              f"got {self.damper_distance!r}")
+        if self.ssm_points not in SSM_POINTS:
+            raise InputError(f"ssm_points must be one of {', '.join(SSM_POINTS)}, got {self.ssm_points!r}")
         if self.avoidance not in AVOIDANCE_MODES:
             raise InputError(f"avoidance must be one of {', '.join(AVOIDANCE_MODES)}, got {self.avoidance!r}")
         _integer("damper_points", self.damper_points, 1)

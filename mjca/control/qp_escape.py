@@ -53,9 +53,12 @@ class QPEscape:
         # (``_fast_separation``), else the step takes them as they are
         self._separation_on = bool(p.ssm and p.ssm_speed_cap) or bool(
             p.ssm and p.avoidance == "qp" and p.approach_prediction)
+        # the monitoring on the dampers' points re-found at every step (``ControlParams.ssm_points``),
+        # where the QP's dampers hold theirs for the frame
+        self._ssm_step_points = p.ssm_points == "step" and p.damper_distance == "pipeline"
         # the step takes the kernel's answers where ``_escape`` would return them (False: every
         # escape step solved here, ``_escape``'s own sequence: the tests' reference)
-        self._fast_escape = True
+        self._fast_escape = not (p.ssm_points == "step" and p.damper_distance == "pipeline")
         self._qd_first = np.zeros(nq)  # the step kernel's first solve (``_escape_kernels.control_step``)
         self._qd_nominal = np.zeros(nq)  # its objective, where the kernel's answer is final
         self._slack_first = np.zeros(0)
@@ -130,7 +133,8 @@ class QPEscape:
         found = track is not None and track[0] == stamp
         cone_stamp, theta = self._cones
         cones = cone_stamp == stamp and len(theta) == len(self._damper_points)
-        numbers[0] = 1.0 if self._separation_on and self._fast_escape else 0.0
+        # (``ssm_points = "step"``: the monitoring's step points are found in ``_within_separation``)
+        numbers[0] = 1.0 if self._separation_on and self._fast_escape and not self._ssm_step_points else 0.0
         numbers[3] = 1.0 if found else 0.0
         numbers[4] = 1.0 if cones else 0.0
         numbers[5] = t
@@ -189,6 +193,12 @@ class QPEscape:
         # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
         # the dampers, in the escape's solves only (slack and the still-world test: dampers')
         m = len(b)
+        if self._closing_on and self._ssm_step_points:  # written again from the step's points
+            a_step, d_step, _ = self._step_monitor_rows(a[:n_obstacle], n_obstacle, skeleton, jacobians)
+            closing = self._closing_vector
+            n_closing = self._escape_kernels.closing_rows_into(
+                a_step, d_step, self._ssm_values[4], closing[1], closing[2], closing[3], closing[4], closing[5],
+                closing[6], self._a_rows[m:], self._b_rows[m:])
         if self._closing_on:  # the step's kernel wrote them after the dampers
             a_all, b_all = self._a_rows[:m + n_closing], self._b_rows[:m + n_closing]
             b_close = b_all[m:]
@@ -276,8 +286,15 @@ class QPEscape:
         the first (the active-set certificate, proxsuite where none holds), with its own
         recent active sets."""
         p = self.params
+        # the monitoring's rows, distances and points: the QP dampers' own, or (``ssm_points =
+        # "step"``) those of each damper's point re-found on its segment at this step
+        if self._ssm_step_points:
+            a_monitor, d_monitor, points = self._step_monitor_rows(a_dampers, n_obstacle, skeleton, jacobians)
+        else:
+            a_monitor, d_monitor, points = a_dampers, self._distance_rows[:n_obstacle], self._damper_points
         if self._closing_on and p.approach_prediction:  # the rows ahead (ssm.predicted_closing_rows)
-            solution, a, b = self._predicted_rows(solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton)
+            solution, a, b = self._predicted_rows(solution, objective, a, b, lo, hi, a_monitor, n_obstacle, skeleton,
+                                                  d_monitor)
         qd = solution.qd
         if not (p.ssm and p.ssm_speed_cap):
             return qd, n_obstacle, float(solution.slack[:m].sum())
@@ -287,15 +304,15 @@ class QPEscape:
         numbers[0], numbers[1], numbers[2], numbers[3], numbers[4] = (
             self._ssm_separation, values[4], values[1], values[11], values[7])
         arm = self._arm_velocity
-        points, stamp_theta = self._damper_points, self._cones
+        stamp_theta = self._cones
         theta = stamp_theta[1] if stamp_theta[0] == self._frame_stamp and len(stamp_theta[1]) == len(points) \
             else self._no_theta
-        args = (qd, self._no_arm if arm is None else arm, arm is not None, a_dampers, self._distance_rows[:n_obstacle],
+        args = (qd, self._no_arm if arm is None else arm, arm is not None, a_monitor, d_monitor,
                 self._active_rows[:n_obstacle], points, self._damper_segments, self._escape_speeds, skeleton,
                 jacobians, self._acceleration)
         code = kernel(*args, theta, theta is not self._no_theta, numbers, lo, hi, box)
         if code == kernels.CONES_NEEDED:  # the frame's cones, once (ssm.normal_cones)
-            code = kernel(*args, self._frame_cones(skeleton), True, numbers, lo, hi, box)
+            code = kernel(*args, self._frame_cones(skeleton, points), True, numbers, lo, hi, box)
         if code == kernels.CAPPED:
             capped = self._capped_qp._solve(objective, a, b, box[0], box[1])
             # only where the speed does not keep the dampers: an escape from an approaching
@@ -305,7 +322,36 @@ class QPEscape:
                 solution = capped
         return solution.qd, n_obstacle, float(solution.slack[:m].sum())
 
-    def _predicted_rows(self, solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton):
+    def _step_monitor_rows(self, a_dampers, n_obstacle, skeleton, jacobians):
+        """(a (c, nq), distance (c,), points (P, 3)) of ``ssm_points = "step"``: the rows and
+        distances of this step's c active dampers with each obstacle damper's point re-found on
+        its obstacle segment at this step's skeleton (``_control_kernels.damper_points_at``, as
+        ``damper_distance = "step"`` finds it; a distance aged as the QP's, by its segment's
+        approach speed over the frame's age: the QP's distance less its held point's geometric
+        one plus the step point's), and all P damper points so re-found; a payload's damper
+        keeps its row. One compiled call (``_control_kernels.monitor_rows_at``)."""
+        held = self._damper_points
+        stamp = self._frame_stamp
+        cached = getattr(self, "_step_segments", None)
+        if cached is None or cached[0] != stamp or len(cached[1]) != len(held):
+            frame = self._damper_frame
+            if frame is not None and frame[1] is not None and len(held):
+                starts, offsets, index = frame
+                starts = np.ascontiguousarray(np.asarray(starts, dtype=np.float64)[index])
+                offsets = np.ascontiguousarray(np.asarray(offsets, dtype=np.float64).reshape(-1, 3)[index])
+            else:  # no segments (the seen points): the held points themselves, a zero offset
+                starts, offsets = np.ascontiguousarray(held, dtype=np.float64), np.zeros((len(held), 3))
+            cached = (stamp, starts, offsets, np.zeros((len(held), 3)))
+            self._step_segments = cached
+        _, starts, offsets, points = cached
+        c = n_obstacle
+        a_out, d_out = np.empty((c, a_dampers.shape[1])), np.empty(c)
+        self._kernels.monitor_rows_at(starts, offsets, self._damper_segments, held, self._active_rows[:c],
+                                      a_dampers, self._distance_rows[:c], skeleton, jacobians, self._radii, points,
+                                      a_out, d_out)
+        return a_out, d_out, points
+
+    def _predicted_rows(self, solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton, distance=None):
         """(solution, a, b): ``ssm.predicted_closing_rows`` of this step's active dampers over
         the reaction time T_r of S_p (each obstacle damper at its own obstacle's approach speed,
         ``_damper_speeds``; a payload's at its segment's), with the QP's rows and bounds (a, b) grown by them where
@@ -326,7 +372,8 @@ class QPEscape:
             self._ahead = buffers
         rows, bounds, scratch_rows, scratch_bounds, kernel, qp = buffers
         values, closing = self._ssm_values, self._closing_vector  # (on, band, gain, opening, tie, weight, ...)
-        k, broken = kernel(a_dampers, self._distance_rows[:c], self._active_rows[:c], self._damper_speeds(skeleton),
+        distance = self._distance_rows[:c] if distance is None else distance
+        k, broken = kernel(a_dampers, distance, self._active_rows[:c], self._damper_speeds(skeleton),
                            self._payload_segments, self._escape_speeds, values[11], values[4], closing[1], closing[2],
                            closing[4], closing[5], solution.qd, rows, bounds, scratch_rows, scratch_bounds)
         if k == 0:
@@ -393,11 +440,13 @@ class QPEscape:
             self._capped_qp = EscapeQP(q.nq, q.regularisation, q.slack_linear, q.slack_quadratic, q.eps_abs)
         return arrays
 
-    def _frame_cones(self, skeleton):
+    def _frame_cones(self, skeleton, points=None):
         """(P,) rad: the held frame's normal-uncertainty cone of each obstacle damper
         (``ssm.normal_cones``: the obstacle's points within the tie of each damper's distance),
-        found at its first step that needs them and kept for its other steps."""
-        points, segments = self._damper_points, self._damper_segments
+        found at its first step that needs them and kept for its other steps; ``points``: the
+        dampers' points that step (default the QP dampers' own)."""
+        points = self._damper_points if points is None else points
+        segments = self._damper_segments
         stamp, theta = self._cones
         if stamp != self._frame_stamp or len(theta) != len(points):
             theta = np.zeros(len(points))
