@@ -57,8 +57,9 @@ class QPEscape:
         # where the QP's dampers hold theirs for the frame
         self._ssm_step_points = p.ssm_points == "step" and p.damper_distance == "pipeline"
         # the step takes the kernel's answers where ``_escape`` would return them (False: every
-        # escape step solved here, ``_escape``'s own sequence: the tests' reference)
-        self._fast_escape = not (p.ssm_points == "step" and p.damper_distance == "pipeline")
+        # escape step solved here, ``_escape``'s own sequence: the tests' reference; and with
+        # ``ssm_points = "step"``, whose closing rows the step kernel does not write)
+        self._fast_escape = not self._ssm_step_points
         self._qd_first = np.zeros(nq)  # the step kernel's first solve (``_escape_kernels.control_step``)
         self._qd_nominal = np.zeros(nq)  # its objective, where the kernel's answer is final
         self._slack_first = np.zeros(0)
