@@ -18,7 +18,8 @@ from ._kernels.skeleton import _segment_segment
 
 __all__ = [
     "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
-    "damper_points_at", "monitor_rows_at", "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
+    "damper_points_at", "monitor_rows_at",
+    "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
     "GAINS", "BOUNDS", "SSM_NUMBERS", "SSM_OUT",
 ]
 
