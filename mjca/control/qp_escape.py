@@ -55,7 +55,7 @@ class QPEscape:
             p.ssm and p.avoidance == "qp" and p.approach_prediction)
         # the monitoring on the dampers' points re-found at every step (``ControlParams.ssm_points``),
         # where the QP's dampers hold theirs for the frame
-        self._ssm_step_points = p.ssm_points == "step" and p.damper_distance == "pipeline"
+        self._ssm_step_points = p.ssm_points == "step" and p.damper_distance == "pipeline" and p.avoidance == "qp"
         # the step takes the kernel's answers where ``_escape`` would return them (False: every
         # escape step solved here, ``_escape``'s own sequence: the tests' reference; and with
         # ``ssm_points = "step"``, whose closing rows the step kernel does not write)
