@@ -353,25 +353,8 @@ def damper_rows(points, segments, skeleton, jacobians, radii):
     nq = jacobians.shape[2]
     a = np.zeros((m, nq))
     distance = np.empty(m)
-    for j in range(m):
-        k = segments[j]
-        ax, ay, az = skeleton[k, 0], skeleton[k, 1], skeleton[k, 2]
-        ex, ey, ez = skeleton[k + 1, 0] - ax, skeleton[k + 1, 1] - ay, skeleton[k + 1, 2] - az
-        ox, oy, oz = points[j, 0] - ax, points[j, 1] - ay, points[j, 2] - az
-        length2 = ex * ex + ey * ey + ez * ez
-        sigma = 0.0
-        if length2 > 0.0:
-            sigma = min(max((ox * ex + oy * ey + oz * ez) / length2, 0.0), 1.0)
-        rx, ry, rz = sigma * ex - ox, sigma * ey - oy, sigma * ez - oz  # P - O
-        norm = math.sqrt(rx * rx + ry * ry + rz * rz)
-        distance[j] = norm - radii[k]
-        if norm < 1e-12:
-            continue
-        nx, ny, nz = rx / norm, ry / norm, rz / norm
-        for i in range(nq):
-            ja = nx * jacobians[k, 0, i] + ny * jacobians[k, 1, i] + nz * jacobians[k, 2, i]
-            jb = nx * jacobians[k + 1, 0, i] + ny * jacobians[k + 1, 1, i] + nz * jacobians[k + 1, 2, i]
-            a[j, i] = (1.0 - sigma) * ja + sigma * jb
+    for j in range(m):  # (one point's row and distance: ``_point_row``, the one formula)
+        distance[j] = _point_row(points[j], segments[j], skeleton, jacobians, radii, a[j])
     return a, distance
 
 
