@@ -52,3 +52,15 @@ def numpy_closing_rows(a, distance, protective, band, gain, opening, tie, weight
     rows = np.vstack([weight * a[within], opening_weight * a[tied]])
     bounds = np.concatenate([-weight * gain * share, np.full(int(tied.sum()), opening_weight * opening)])
     return rows, bounds
+
+
+def segment_frame(panda, q):
+    """The middle of skeleton segment 1 (joints 1-2) at q, its axis and two normals (one
+    horizontal, ``side``; ``up`` the third), unit vectors, base frame: where the pincers' sides
+    are put."""
+    skeleton = panda.skeleton_points(q)
+    mid = 0.5 * (skeleton[1] + skeleton[2])
+    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    return mid, axis, side, np.cross(side, axis)

@@ -14,18 +14,7 @@ from mjca.control.ssm import (CONE_ROWS, SSMParams, closing_rows, cone_normals, 
                               separation_speed_cap, stopping)
 from mjca.distance import skeleton_distance
 
-from control_fixtures import HOME, scripted_frame as _frame
-
-
-def _segment_frame(panda, q):
-    """The middle of skeleton segment 1 (joints 1-2) at q, its axis and two normals (one
-    horizontal, ``side``; ``up`` the third), unit vectors: where the pincers' sides are put."""
-    skeleton = panda.skeleton_points(q)
-    mid = 0.5 * (skeleton[1] + skeleton[2])
-    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
-    side = np.cross(axis, [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
-    return mid, axis, side, np.cross(side, axis)
+from control_fixtures import HOME, scripted_frame as _frame, segment_frame
 
 
 def test_closing_rows_by_hand():
@@ -116,7 +105,7 @@ def test_a_pincer_below_s_p_is_never_closed_on(panda):
     closed on one side at 0.5 m/s."""
     q = HOME.copy()
     ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams())
-    mid, axis, side, up = _segment_frame(panda, q)
+    mid, axis, side, up = segment_frame(panda, q)
     r = panda.radii[1]
     grid = np.array([(u, v) for u in np.linspace(-0.15, 0.15, 7) for v in np.linspace(-0.15, 0.15, 7)])
     board = mid - (r + 0.06) * side + grid[:, :1] * axis + grid[:, 1:] * up
@@ -264,7 +253,7 @@ def test_a_pincer_seen_from_one_side_is_not_closed_on_below_s_p(panda):
     (``ssm_speed_cap``)."""
     q = HOME.copy()
     ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams(ssm_speed_cap=True))
-    mid, axis, side, up = _segment_frame(panda, q)
+    mid, axis, side, up = segment_frame(panda, q)
     r, radius = panda.radii[1], 0.04
     grid = np.array([(u, v) for u in np.linspace(-0.15, 0.15, 7) for v in np.linspace(-0.15, 0.15, 7)])
     board = mid - (r + 0.185) * side + grid[:, :1] * axis + grid[:, 1:] * up

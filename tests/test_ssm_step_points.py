@@ -204,27 +204,17 @@ def test_the_closing_rows_read_the_step_points(panda):
     assert checked > 0 and differ > 1e-2
 
 
-def _pincer_sides(panda, q):
-    """The middle of skeleton segment 1 at q, its axis, a horizontal normal and the third."""
-    skeleton = panda.skeleton_points(q)
-    mid = 0.5 * (skeleton[1] + skeleton[2])
-    axis = (skeleton[2] - skeleton[1]) / np.linalg.norm(skeleton[2] - skeleton[1])
-    side = np.cross(axis, [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
-    return mid, axis, side, np.cross(side, axis)
-
-
 def test_a_pincer_below_s_p_is_never_closed_on_with_the_step_points(panda):
     """``tests/test_ssm_escape.py``'s pincer (a small object 4 cm from the forearm's envelope, a
     board 6 cm on the other side, still; frames at 30 Hz, q integrated exactly) with the
     monitoring on the step's points: below S_p no command moves the closest robot point toward
     the obstacles faster than 0.01 m/s (the brute-force clearance's rate along the command, by
     finite differences)."""
-    from control_fixtures import HOME, scripted_frame
+    from control_fixtures import HOME, scripted_frame, segment_frame
 
     q = HOME.copy()
     ctl = Controller(panda, HoldTask(panda.end_effector(q)), ControlParams(ssm_points="step"))
-    mid, axis, side, up = _pincer_sides(panda, q)
+    mid, axis, side, up = segment_frame(panda, q)
     r = panda.radii[1]
     grid = np.array([(u, v) for u in np.linspace(-0.15, 0.15, 7) for v in np.linspace(-0.15, 0.15, 7)])
     points = np.vstack([mid + (r + 0.04) * side, mid - (r + 0.06) * side + grid[:, :1] * axis + grid[:, 1:] * up])

@@ -128,7 +128,6 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
         self.states = StateMachine(params)
         self._q_posture: np.ndarray | None = None
         self._return_path: ReturnPath | None = None  # the return state's reference
-        self._return_goal: list | None = None  # its goal, as a list
         self._t_step = 0.0  # the time of the step in progress
         self._t_prev: float | None = None
         self._qd = np.zeros(nq)
@@ -587,11 +586,10 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
         """This step's point (3,) m and velocity (3,) m/s of the return's reference, the path
         begun at the return's first step from the end-effector's point ee towards goal."""
         path = self._return_path
-        key = goal.tolist()  # (a list's == is 15x faster than np.array_equal on three floats)
-        if path is None or key != self._return_goal:
+        # (lists' == is 15x faster than np.array_equal on three floats)
+        if path is None or goal.tolist() != path.goal.tolist():
             p = self.params
             path = self._return_path = ReturnPath(ee, goal, p.return_speed, p.return_acceleration)
-            self._return_goal = key
         return path.advance(h, rate)
 
     def _stop_protective(self, *args) -> Command:
