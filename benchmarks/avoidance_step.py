@@ -211,8 +211,8 @@ def main(argv=None) -> int:
                     help="also time the mjca package in DIR (e.g. git archive COMMIT mjca | tar -x -C DIR), "
                          "its blocks alternating with this code's")
     ap.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
-                    help="a ControlParams field for this code's controllers (true/false or a number; "
-                         "repeatable), e.g. --set ssm_speed_cap=false")
+                    help="a ControlParams field for this code's controllers (true/false, a number or a "
+                         "word; repeatable), e.g. --set ssm_speed_cap=false, --set ssm_points=step")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     settings = {}
@@ -222,7 +222,10 @@ def main(argv=None) -> int:
             ap.error(f"--set {item!r}: expected NAME=VALUE")
         settings[name] = {"true": True, "false": False}.get(value.lower(), None)
         if settings[name] is None:
-            settings[name] = float(value)
+            try:
+                settings[name] = float(value)
+            except ValueError:  # a word: ssm_points=step
+                settings[name] = value
     if args.worker:
         return worker()
     import mjca

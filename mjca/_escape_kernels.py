@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._control_kernels import box_projection, control_core, damper_rows, velocity_box
+from ._control_kernels import box_projection, control_core, damper_rows, monitor_rows_at, velocity_box
 
 __all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut",
            "closing_rows_into", "control_step", "ESCAPE_NUMBERS", "CLOSING_NUMBERS"]
@@ -23,8 +23,9 @@ __all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer
 ESCAPE_NUMBERS = ("margin", "hold_time", "influence", "stop", "band", "gain", "escape_rate", "floor_on",
                   "floor_height", "floor_influence", "floor_stop", "floor_band", "age", "brake_time")
 # The order of ``control_step``'s ``closing`` (``closing_rows_into``'s numbers; on: 1.0 where
-# the compiled rows are used, S_p is the step's ``monitor_numbers``' out[4]).
-CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight")
+# the compiled rows are used, S_p is the step's ``monitor_numbers``' out[4]; step_points: 1.0
+# where they are the rows of each damper's point re-found at the step, ``ssm_points = "step"``).
+CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight", "step_points")
 
 
 @njit(cache=True, nogil=True)
@@ -457,7 +458,8 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
                  attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers,
                  points, segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius,
                  acceleration, box, a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers,
-                 codes, filled, qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal):
+                 codes, filled, qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, step_segments,
+                 a_step, d_step):
     """A control step's command in one call (``Controller._control``): ``control_core`` and,
     where ``qp``, the escape's geometry (``escape_rows``) for its command.
 
@@ -481,6 +483,11 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         qd_nominal (nq,): where final > 0, this step's qd before the escape (the objective of
             the first solve: ``QPEscape._fast_separation`` solves again from it where SSM may
             cap the escape's speed).
+        step_segments (3, m, 3), a_step (r_max, nq), d_step (r_max,): where closing[7] > 0
+            (``ssm_points = "step"``), the m damper points' obstacle segments (starts, offsets)
+            and the points re-found on them at this step (written), and the monitoring's rows
+            and distances of the c active dampers at those points (``monitor_rows_at``,
+            written): the closing rows are theirs.
 
     Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
     closing rows k, how, slack, need, how_steered, slack_steered, final): ``control_core``'s ok and error; the escape's rows are the
@@ -548,8 +555,14 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             qdd_state[i] = a_i
     k = 0
     if closing[0] > 0.0 and c > 0:
-        k = closing_rows_into(a[:c], distance, ssm_out[4], closing[1], closing[2], closing[3], closing[4],
-                              closing[5], closing[6], a_out[r:], b_out[r:])
+        if closing[7] > 0.0:  # the monitoring's rows at each damper's point re-found at this step
+            monitor_rows_at(step_segments[0], step_segments[1], segments, points, active, a[:c], distance, skeleton,
+                            jacobians, radii, step_segments[2], a_step[:c], d_step[:c])
+            k = closing_rows_into(a_step[:c], d_step[:c], ssm_out[4], closing[1], closing[2], closing[3],
+                                  closing[4], closing[5], closing[6], a_out[r:], b_out[r:])
+        else:
+            k = closing_rows_into(a[:c], distance, ssm_out[4], closing[1], closing[2], closing[3], closing[4],
+                                  closing[5], closing[6], a_out[r:], b_out[r:])
     how, slack, need = -3, 0.0, -np.inf
     for j in range(r):
         need = max(need, b_out[j])

@@ -108,10 +108,13 @@ def _separation(final, r, c, k, need, qd_nominal, qd_first, slack_first, qd_stee
                 payload_segments, speeds, ssm_out, closing, grown_a, grown_b, ahead_rows, ahead_bounds,
                 ahead_scratch_rows, ahead_scratch_bounds, ahead_codes, ahead_filled, qp_numbers, points, segments,
                 skeleton, jacobians, acceleration, theta, monitor_numbers, cap_numbers, cap_box, capped_codes,
-                capped_filled, qd_out):
+                capped_filled, step_segments, a_step, d_step, qd_out):
     """``QPEscape._fast_separation`` (so ``_within_separation``) on control_step's answer
     (final 1: its first solve, 2: its steered one): (status, slack total over the r dampers'
-    and floor's rows); DONE: the command in qd_out."""
+    and floor's rows); DONE: the command in qd_out. The monitoring reads the c active
+    dampers' rows and distances (a_out, distance) and the damper points, or where closing[7] > 0
+    (``ssm_points = "step"``) control_step's rows at the points re-found at this step (a_step,
+    d_step, step_segments[2])."""
     nq = qd_out.shape[0]
     lo, hi = box[0], box[1]
     m = r + k
@@ -130,10 +133,14 @@ def _separation(final, r, c, k, need, qd_nominal, qd_first, slack_first, qd_stee
         qd = qd_steered
         total = slack_steered  # (the Python sequence's slack: this total at its first row)
     a, b = a_out[:m], b_out[:m]
+    if closing[7] > 0.0:  # ``QPEscape._step_monitor_rows``' (control_step wrote them)
+        a_monitor, d_monitor, monitor_points = a_step[:c], d_step[:c], step_segments[2]
+    else:
+        a_monitor, d_monitor, monitor_points = a_out[:c], distance[:c], points
     if separation[1] > 0.0:  # the rows ahead (``QPEscape._predicted_rows``)
         if separation[3] <= 0.0 or ahead_bounds.shape[0] < 4 * c:
             return PYTHON, 0.0  # the frame's damper speeds, or the buffers for this many dampers
-        kk, broken = predicted_rows_into(a_out[:c], distance[:c], active[:c], damper_speeds, payload_segments,
+        kk, broken = predicted_rows_into(a_monitor, d_monitor, active[:c], damper_speeds, payload_segments,
                                          speeds, ssm_out[11], ssm_out[4], closing[1], closing[2], closing[4],
                                          closing[5], qd, ahead_rows, ahead_bounds, ahead_scratch_rows,
                                          ahead_scratch_bounds)
@@ -167,7 +174,7 @@ def _separation(final, r, c, k, need, qd_nominal, qd_first, slack_first, qd_stee
         if valid:
             for i in range(nq):
                 velocity[i] = (arm_q[0, i] - arm_q[1, i]) / arm[2]
-        code = speed_cap_box(qd, velocity, valid, a_out[:c], distance[:c], active[:c], points, segments, speeds,
+        code = speed_cap_box(qd, velocity, valid, a_monitor, d_monitor, active[:c], monitor_points, segments, speeds,
                              skeleton, jacobians, acceleration, theta, separation[4] > 0.0, cap_numbers, lo, hi,
                              cap_box)
         if code == CONES_NEEDED:
@@ -192,11 +199,12 @@ def qp_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previo
             attract, feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers, points,
             segments, radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius, acceleration, box,
             a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled,
-            qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, separation, arm, arm_q,
+            qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, step_segments, a_step, d_step,
+            separation, arm, arm_q,
             damper_speeds, payload_segments, grown_a, grown_b, ahead_rows, ahead_bounds, ahead_scratch_rows,
             ahead_scratch_bounds, ahead_codes, ahead_filled, theta, monitor_numbers, cap_numbers, cap_box,
             capped_codes, capped_filled):
-    """``_escape_kernels.control_step`` (its arguments up to qd_nominal, its 12 answers first),
+    """``_escape_kernels.control_step`` (its arguments up to d_step, its 12 answers first),
     then where the step may take its answers (steer_numbers[3] > 0) and there are rows,
     ``QPEscape._escape_step`` (arm, arm_q: ``ARM_NUMBERS``, (2, nq)); and where its answer is
     final with obstacle dampers and ``separation`` (``SEPARATION_NUMBERS``) is on,
@@ -218,7 +226,7 @@ def qp_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previo
         feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h, out, qp, unbounded, numbers, points, segments,
         radii, extra_a, extra_distance, extra_segments, speeds, bottom_radius, acceleration, box, a_out, b_out,
         b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled, qd_first, slack_first,
-        steer, steer_numbers, qd_steered, qd_nominal,
+        steer, steer_numbers, qd_steered, qd_nominal, step_segments, a_step, d_step,
     )
     status, total = NOT_RUN, 0.0
     if ok and qp and steer_numbers[3] > 0.0 and (c > 0 or n_floor > 0):
@@ -232,7 +240,7 @@ def qp_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previo
             payload_segments, speeds, ssm_out, closing, grown_a, grown_b, ahead_rows, ahead_bounds,
             ahead_scratch_rows, ahead_scratch_bounds, ahead_codes, ahead_filled, qp_numbers, points, segments,
             skeleton, jacobians, acceleration, theta, monitor_numbers, cap_numbers, cap_box, capped_codes,
-            capped_filled, qd_out,
+            capped_filled, step_segments, a_step, d_step, qd_out,
         )
         if status == DONE:
             for i in range(nq):

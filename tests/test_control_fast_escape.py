@@ -31,8 +31,9 @@ def _blobs(panda, t):
     return np.vstack([c + 0.02 * rng.normal(size=(25, 3)) for c in centres])
 
 
-@pytest.mark.parametrize("settings", [{}, {"ssm_speed_cap": False, "approach_prediction": False}],
-                         ids=["defaults", "no-cap-no-prediction"])
+@pytest.mark.parametrize("settings", [{}, {"ssm_speed_cap": False, "approach_prediction": False},
+                                      {"ssm_points": "step"}, {"ssm_points": "dampers"}],
+                         ids=["defaults", "no-cap-no-prediction", "ssm-step-points", "ssm-held-points"])
 def test_compiled_escape_gives_the_python_sequences_commands(panda, settings):
     """The defaults (SSM on: the closing rows join the dampers; the speed cap and the closing
     rows ahead: the kernel's answers go through ``_within_separation``'s sequence, compiled in
@@ -81,7 +82,7 @@ def test_compiled_escape_gives_the_python_sequences_commands(panda, settings):
             q = q + 0.002 * b.qd
         t += 0.002
     assert seen["first"] > 100 and seen["steered"] > 0  # both compiled answers were taken
-    if settings:  # the kernel's answers are the commands
+    if "ssm_speed_cap" in settings:  # the kernel's answers are the commands
         assert seen["separation"] == 0 and seen["compiled"] == 0
     else:  # they went through _within_separation's sequence, compiled (``qp_step``)
         assert seen["compiled"] > 50
@@ -147,8 +148,11 @@ def _count_proxsuite(monkeypatch):
     # the seen points' dampers (``damper_distance = "seen"``)
     (_sphere_and_board, 250, True, {"human_speed": 4.0, "damper_distance": "seen"}),
     # the defaults' dampers (the pipeline's distance)
-    (_sphere_and_board, 250, True, {"human_speed": 4.0})],
-    ids=["held", "capped-seen", "capped"])
+    (_sphere_and_board, 250, True, {"human_speed": 4.0}),
+    # the monitoring at each damper's point re-found at the step (``ssm_points``), and at the held ones
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "ssm_points": "step"}),
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "ssm_points": "dampers"})],
+    ids=["held", "capped-seen", "capped", "capped-step-points", "capped-held-points"])
 def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypatch, scene, steps, closed, settings):
     """``_separation_kernels.qp_step`` runs ``_within_separation``'s sequence (the rows ahead's
     re-solve, the speed cap's capped solve) on the kernel's answer: its commands are the Python
@@ -246,7 +250,8 @@ def test_compiled_separation_against_each_python_call(panda, monkeypatch):
             ctl._escape_speeds, ctl._monitor.out, ctl._closing_vector, ctl._a_grown, ctl._b_grown, ahead[0].copy(),
             ahead[1].copy(), ahead[2].copy(), ahead[3].copy(), copies[0], copies[1], ctl._qp.numbers,
             ctl._damper_points, ctl._damper_segments, skeleton, jacobians, ctl._acceleration, theta,
-            ctl._monitor.numbers, cap[1].copy(), np.zeros((2, nq)), copies[2], copies[3], qd_out)
+            ctl._monitor.numbers, cap[1].copy(), np.zeros((2, nq)), copies[2], copies[3],
+            *ctl._step_monitor_arrays(), qd_out)
         if status == kernels.DONE:
             seen["done"] += 1
             seen["changed"] += not np.array_equal(qd, solution.qd)

@@ -67,7 +67,7 @@ def _frame(panda, q):
 
 
 def test_the_parameter():
-    assert ControlParams().ssm_points == "dampers"
+    assert ControlParams().ssm_points == "step"
     assert ControlParams(ssm_points="step").ssm_points == "step"
     with pytest.raises(InputError, match="ssm_points"):
         ControlParams(ssm_points="seen")
@@ -161,7 +161,9 @@ def test_the_closing_rows_read_the_step_points(panda):
     frame, blob, offsets = _frame(panda, q0)
     target = panda.end_effector(q0) + np.array([0.3, 0.0, 0.0])
     ctl = Controller(panda, HoldTask(target), ControlParams(avoidance="qp", ssm_points="step"))
-    assert ctl._fast_escape is False  # the escape is solved in Python, where the rows are written
+    # every escape step through ``_escape`` (the Python sequence), whose buffers hold the rows
+    # the step's kernel wrote (``_escape_kernels.control_step``)
+    ctl._fast_escape = False
     calls = []
     escape = ctl._escape
 

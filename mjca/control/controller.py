@@ -274,14 +274,14 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
 
     def _qp_arrays(self) -> tuple:
         """``control_step``'s arguments for the escape's first solve: the QP's numbers, its
-        recent active sets (``EscapeQP.codes``, ``filled``: they grow, so read at each step)
-        and the answer's buffers."""
+        recent active sets (``EscapeQP.codes``, ``filled``: they grow, so read at each step),
+        the answer's buffers and the monitoring's step points (``_step_monitor_arrays``)."""
         qp = self._qp
         if qp is None:
             return (self._no_qp_numbers, self._no_codes, self._no_filled, self._qd_first, self._slack_first,
-                    self._steer, self._steer_numbers, self._qd_steered, self._qd_nominal)
+                    self._steer, self._steer_numbers, self._qd_steered, self._qd_nominal, *self._no_step_monitor)
         return (qp.numbers, qp.codes, qp.filled, self._qd_first, self._slack_first, self._steer, self._steer_numbers,
-                self._qd_steered, self._qd_nominal)
+                self._qd_steered, self._qd_nominal, *self._step_monitor_arrays())
 
     # -- read-only views ------------------------------------------------------------------
 

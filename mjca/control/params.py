@@ -234,7 +234,7 @@ class ControlParams(TomlParams):
     slowdown_margin: float = 0.5
     opening_speed: float = 0.01
     ssm_speed_cap: bool = True
-    ssm_points: str = "dampers"
+    ssm_points: str = "step"
 
     def __post_init__(self) -> None:
         positive = (

@@ -57,9 +57,9 @@ class QPEscape:
         # where the QP's dampers hold theirs for the frame
         self._ssm_step_points = p.ssm_points == "step" and p.damper_distance == "pipeline" and p.avoidance == "qp"
         # the step takes the kernel's answers where ``_escape`` would return them (False: every
-        # escape step solved here, ``_escape``'s own sequence: the tests' reference; and with
-        # ``ssm_points = "step"``, whose closing rows the step kernel does not write)
-        self._fast_escape = not self._ssm_step_points
+        # escape step solved here, ``_escape``'s own sequence: the tests' reference)
+        self._fast_escape = True
+        self._no_step_monitor = (np.zeros((3, 0, 3)), np.zeros((0, nq)), np.zeros(0))
         self._qd_first = np.zeros(nq)  # the step kernel's first solve (``_escape_kernels.control_step``)
         self._qd_nominal = np.zeros(nq)  # its objective, where the kernel's answer is final
         self._slack_first = np.zeros(0)
@@ -90,7 +90,7 @@ class QPEscape:
         tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
         closing = (tie + p.hysteresis, p.damper_gain, p.opening_speed, tie, CLOSING_WEIGHT, OPENING_WEIGHT)
         on = p.ssm and p.avoidance == "qp"
-        self._closing_vector = np.array([float(on), *map(float, closing)])
+        self._closing_vector = np.array([float(on), *map(float, closing), float(self._ssm_step_points)])
         self._closing_on = bool(on)
         # ``_separation_kernels.qp_step``'s flags and t (``SEPARATION_NUMBERS``; ``_separation_inputs``)
         self._separation = np.zeros(6)
@@ -135,8 +135,7 @@ class QPEscape:
         found = track is not None and track[0] == stamp
         cone_stamp, theta = self._cones
         cones = cone_stamp == stamp and len(theta) == len(self._damper_points)
-        # (``ssm_points = "step"``: the monitoring's step points are found in ``_within_separation``)
-        flags = (1.0 if self._separation_on and self._fast_escape and not self._ssm_step_points else 0.0,
+        flags = (1.0 if self._separation_on and self._fast_escape else 0.0,
                  1.0 if found else 0.0, 1.0 if cones else 0.0)
         if flags != self._separation_flags:  # (numpy item writes cost; the flags change once a frame at most)
             self._separation_flags = flags
@@ -197,13 +196,8 @@ class QPEscape:
         # below S_p no obstacle point is closed on (SPEC 10.6; ssm.closing_rows): rows after all
         # the dampers, in the escape's solves only (slack and the still-world test: dampers')
         m = len(b)
-        if self._closing_on and self._ssm_step_points:  # written again from the step's points
-            a_step, d_step, _ = self._step_monitor_rows(a[:n_obstacle], n_obstacle, skeleton, jacobians)
-            closing = self._closing_vector
-            n_closing = self._escape_kernels.closing_rows_into(
-                a_step, d_step, self._ssm_values[4], closing[1], closing[2], closing[3], closing[4], closing[5],
-                closing[6], self._a_rows[m:], self._b_rows[m:])
-        if self._closing_on:  # the step's kernel wrote them after the dampers
+        if self._closing_on:  # the step's kernel wrote them after the dampers (``ssm_points =
+            # "step"``: from each damper's point re-found at this step, ``_step_monitor_rows``)
             a_all, b_all = self._a_rows[:m + n_closing], self._b_rows[:m + n_closing]
             b_close = b_all[m:]
         else:  # SSM off: no S_p, no closing rows
@@ -334,26 +328,41 @@ class QPEscape:
         approach speed over the frame's age: the QP's distance less its held point's geometric
         one plus the step point's), and all P damper points so re-found; a payload's damper
         keeps its row. One compiled call (``_control_kernels.monitor_rows_at``)."""
+        segments = self._step_monitor_arrays()[0]
+        c = n_obstacle
+        a_out, d_out = np.empty((c, a_dampers.shape[1])), np.empty(c)
+        self._kernels.monitor_rows_at(segments[0], segments[1], self._damper_segments, self._damper_points,
+                                      self._active_rows[:c], a_dampers, self._distance_rows[:c], skeleton, jacobians,
+                                      self._radii, segments[2], a_out, d_out)
+        return a_out, d_out, segments[2]
+
+    def _step_monitor_arrays(self) -> tuple:
+        """``control_step``'s step_segments (3, m, 3), a_step (r_max, nq) and d_step (r_max,)
+        (``ssm_points = "step"``; otherwise empty ones, unread): the held frame's m damper
+        points' obstacle segments (starts, offsets: the frame's, or where it has none, the seen
+        points themselves with a zero offset), built once a frame, with room for the points
+        re-found on them at each step, and the buffers of the monitoring's rows."""
+        if not self._ssm_step_points:
+            return self._no_step_monitor
         held = self._damper_points
         stamp = self._frame_stamp
         cached = getattr(self, "_step_segments", None)
-        if cached is None or cached[0] != stamp or len(cached[1]) != len(held):
+        if cached is None or cached[0] != stamp or cached[1].shape[1] != len(held):
+            segments = np.zeros((3, len(held), 3))
             frame = self._damper_frame
             if frame is not None and frame[1] is not None and len(held):
                 starts, offsets, index = frame
-                starts = np.ascontiguousarray(np.asarray(starts, dtype=np.float64)[index])
-                offsets = np.ascontiguousarray(np.asarray(offsets, dtype=np.float64).reshape(-1, 3)[index])
+                segments[0] = np.asarray(starts, dtype=np.float64)[index]
+                segments[1] = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)[index]
             else:  # no segments (the seen points): the held points themselves, a zero offset
-                starts, offsets = np.ascontiguousarray(held, dtype=np.float64), np.zeros((len(held), 3))
-            cached = (stamp, starts, offsets, np.zeros((len(held), 3)))
+                segments[0] = held
+            cached = (stamp, segments)
             self._step_segments = cached
-        _, starts, offsets, points = cached
-        c = n_obstacle
-        a_out, d_out = np.empty((c, a_dampers.shape[1])), np.empty(c)
-        self._kernels.monitor_rows_at(starts, offsets, self._damper_segments, held, self._active_rows[:c],
-                                      a_dampers, self._distance_rows[:c], skeleton, jacobians, self._radii, points,
-                                      a_out, d_out)
-        return a_out, d_out, points
+        rows = getattr(self, "_step_rows", None)
+        if rows is None or len(rows[1]) < len(self._b_rows):
+            rows = (np.zeros((len(self._b_rows), self.robot.nq)), np.zeros(len(self._b_rows)))
+            self._step_rows = rows
+        return cached[1], rows[0], rows[1]
 
     def _predicted_rows(self, solution, objective, a, b, lo, hi, a_dampers, n_obstacle, skeleton, distance=None):
         """(solution, a, b): ``ssm.predicted_closing_rows`` of this step's active dampers over
