@@ -132,11 +132,11 @@ class ControlParams(TomlParams):
             or "seen" (the seen point itself; ``escape.obstacle_damper_points``).
         ssm_points: the damper points the QP escape's speed and separation monitoring reads
             (the speed cap's test and its normal-uncertainty cones, the closing rows ahead):
-            "dampers" (the QP dampers' own, ``damper_distance``) or "step" (each damper's
-            point re-found on its obstacle segment at every control step, as
-            ``damper_distance = "step"`` finds it, while the QP's damper rows keep
+            "step" (each damper's point re-found on its obstacle segment at every control
+            step, as ``damper_distance = "step"`` finds it, while the QP's damper rows keep
             ``damper_distance``'s points; the same as "dampers" where that is "step" or
-            "seen"). Why: ``docs/control.md``.
+            "seen") or "dampers" (the QP dampers' own, ``damper_distance``; the default before
+            session 10). Why: ``docs/control.md``.
         no_escape_stop: stop where the dampers cannot be met even in a still world (False: keep
             the QP's least-violating command, its shortfall in ``Command.slack``).
         floor_height: z of the surface the robot stands on, base frame, m (None: none). The
