@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numba.core import types
+from numba.experimental import structref
 
 from ._escape_kernels import _certified_first, control_step, qp_shortcut
 from ._ssm_kernels import CAPPED, CONES_NEEDED, predicted_rows_into, speed_cap_box
 
-__all__ = ["qp_step", "numpy_sum", "PAIRWISE_BLOCK", "SEPARATION_NUMBERS", "ARM_NUMBERS", "DONE", "PYTHON", "NOT_RUN"]
+__all__ = ["qp_step", "numpy_sum", "PAIRWISE_BLOCK", "SEPARATION_NUMBERS", "ARM_NUMBERS", "DONE", "PYTHON", "NOT_RUN",
+           "StepState", "STATE_FIELDS", "make_step_state", "qp_step_state", "control_step_state"]
 
 # The order of ``qp_step``'s ``separation`` numbers (flags 1.0 / 0.0; the Controller fills them
 # per step): the sequence on (``QPEscape._separation_on`` and the step may take the kernel's
@@ -251,3 +254,87 @@ def qp_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previo
                 qd_state[i] = v
                 qdd_state[i] = a_i
     return (ok, error, c, n_floor, squeezed, k, how, slack, need, how_steered, slack_steered, final, status, total)
+
+
+# -- the step's arguments that live from step to step, in one object -------------------------
+#
+# A call from Python costs numba a type check and an unboxing per argument: qp_step's 71 took
+# 8.7-9.8 us of a step in the benchmark's loop (a one-argument call 1.8 us). ``StepState`` holds
+# the 57 that are the controller's own buffers and the held frame's arrays (a numba StructRef:
+# one argument, its fields read natively); ``qp_step_state`` and ``control_step_state`` take it
+# and the 14 that change at every step. The controller builds it again wherever one of its
+# arrays is replaced (a new frame, a larger buffer: ``Controller._step_state_now``).
+
+#: ``StepState``'s fields: qp_step's arguments of these names, in its order.
+STATE_FIELDS = (
+    "mass", "jacobians", "forces", "skeleton", "qd_state", "qdd_state", "qd_previous", "q_posture", "gains",
+    "sg_buffer", "bounds", "qp", "unbounded", "numbers", "points", "segments", "radii", "speeds", "bottom_radius",
+    "acceleration", "box", "a_out", "b_out", "b_still_out", "active_out", "distance_out", "closing", "ssm_out",
+    "qp_numbers", "codes", "filled", "qd_first", "slack_first", "steer", "steer_numbers", "qd_steered", "qd_nominal",
+    "step_segments", "a_step", "d_step", "separation", "arm", "arm_q", "payload_segments", "grown_a", "grown_b",
+    "ahead_rows", "ahead_bounds", "ahead_scratch_rows", "ahead_scratch_bounds", "ahead_codes", "ahead_filled",
+    "monitor_numbers", "cap_numbers", "cap_box", "capped_codes", "capped_filled",
+)
+
+
+@structref.register
+class StepStateType(types.StructRef):
+    """numba's type of ``StepState``."""
+
+
+class StepState(structref.StructRefProxy):
+    """qp_step's arguments that live from step to step (``STATE_FIELDS``), held by reference:
+    the kernels write into its arrays, which are the controller's own."""
+
+
+structref.define_proxy(StepState, StepStateType, list(STATE_FIELDS))
+
+
+@njit(cache=True, nogil=True)
+def make_step_state(mass, jacobians, forces, skeleton, qd_state, qdd_state, qd_previous, q_posture, gains, sg_buffer,
+                    bounds, qp, unbounded, numbers, points, segments, radii, speeds, bottom_radius, acceleration, box,
+                    a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled,
+                    qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, step_segments, a_step, d_step,
+                    separation, arm, arm_q, payload_segments, grown_a, grown_b, ahead_rows, ahead_bounds,
+                    ahead_scratch_rows, ahead_scratch_bounds, ahead_codes, ahead_filled, monitor_numbers, cap_numbers,
+                    cap_box, capped_codes, capped_filled):
+    """A ``StepState`` of these arrays (``STATE_FIELDS``' order; compiled and cached, so that
+    building one costs no compilation)."""
+    return StepState(mass, jacobians, forces, skeleton, qd_state, qdd_state, qd_previous, q_posture, gains, sg_buffer,
+                     bounds, qp, unbounded, numbers, points, segments, radii, speeds, bottom_radius, acceleration, box,
+                     a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled,
+                     qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, step_segments, a_step,
+                     d_step, separation, arm, arm_q, payload_segments, grown_a, grown_b, ahead_rows, ahead_bounds,
+                     ahead_scratch_rows, ahead_scratch_bounds, ahead_codes, ahead_filled, monitor_numbers,
+                     cap_numbers, cap_box, capped_codes, capped_filled)
+
+
+@njit(cache=True, nogil=True)
+def qp_step_state(s, q, target, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra_a, extra_distance,
+                  extra_segments, damper_speeds, theta):
+    """``qp_step`` with its lasting arguments from ``StepState`` s and these, this step's."""
+    return qp_step(s.mass, s.jacobians, s.forces, s.skeleton, q, s.qd_state, s.qdd_state, s.qd_previous, s.q_posture,
+                   target, v_des, attract, feedforward, s.gains, sg_row, s.sg_buffer, sg_slot, s.bounds, h, out, s.qp,
+                   s.unbounded, s.numbers, s.points, s.segments, s.radii, extra_a, extra_distance, extra_segments,
+                   s.speeds, s.bottom_radius, s.acceleration, s.box, s.a_out, s.b_out, s.b_still_out, s.active_out,
+                   s.distance_out, s.closing, s.ssm_out, s.qp_numbers, s.codes, s.filled, s.qd_first, s.slack_first,
+                   s.steer, s.steer_numbers, s.qd_steered, s.qd_nominal, s.step_segments, s.a_step, s.d_step,
+                   s.separation, s.arm, s.arm_q, damper_speeds, s.payload_segments, s.grown_a, s.grown_b,
+                   s.ahead_rows, s.ahead_bounds, s.ahead_scratch_rows, s.ahead_scratch_bounds, s.ahead_codes,
+                   s.ahead_filled, theta, s.monitor_numbers, s.cap_numbers, s.cap_box, s.capped_codes,
+                   s.capped_filled)
+
+
+@njit(cache=True, nogil=True)
+def control_step_state(s, q, target, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra_a, extra_distance,
+                       extra_segments):
+    """``_escape_kernels.control_step`` with its lasting arguments from ``StepState`` s and
+    these, this step's (the forces mode's step, and the QP mode's with no damper point and no
+    floor: ``qp_step``'s answers without its last two)."""
+    return control_step(s.mass, s.jacobians, s.forces, s.skeleton, q, s.qd_state, s.qdd_state, s.qd_previous,
+                        s.q_posture, target, v_des, attract, feedforward, s.gains, sg_row, s.sg_buffer, sg_slot,
+                        s.bounds, h, out, s.qp, s.unbounded, s.numbers, s.points, s.segments, s.radii, extra_a,
+                        extra_distance, extra_segments, s.speeds, s.bottom_radius, s.acceleration, s.box, s.a_out,
+                        s.b_out, s.b_still_out, s.active_out, s.distance_out, s.closing, s.ssm_out, s.qp_numbers,
+                        s.codes, s.filled, s.qd_first, s.slack_first, s.steer, s.steer_numbers, s.qd_steered,
+                        s.qd_nominal, s.step_segments, s.a_step, s.d_step)

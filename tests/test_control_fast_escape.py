@@ -16,6 +16,13 @@ from mjca.control import ControlParams, Controller, HoldTask
 from control_fixtures import HOME, scripted_frame
 
 
+def _spy_module(kernels, spy):
+    """``mjca._separation_kernels`` with ``spy`` standing in for the step's one call
+    (``qp_step_state``: its arguments are the ``StepState``, then this step's, out the 10th)."""
+    return type("Spy", (), {"qp_step_state": staticmethod(spy), "control_step_state": kernels.control_step_state,
+                            "make_step_state": kernels.make_step_state})
+
+
 def _blobs(panda, t):
     """Until 0.25 s, blobs beside the forearm and in front of the hand, inside the dampers' stop
     distance (the arm held: a pincer to steer out of); then two blobs closing on the forearm
@@ -43,7 +50,7 @@ def test_compiled_escape_gives_the_python_sequences_commands(panda, settings):
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow._fast_escape = False
-    kernel = fast._separation_kernels.qp_step
+    kernel = fast._separation_kernels.qp_step_state
     seen = {"first": 0, "steered": 0, "separation": 0, "compiled": 0, "changed": 0}
     separation = fast._fast_separation
 
@@ -60,10 +67,10 @@ def test_compiled_escape_gives_the_python_sequences_commands(panda, settings):
         if out[12] == 1:  # _within_separation's sequence ran in the kernel
             seen["compiled"] += 1
             answer = fast._qd_first if out[11] == 1 else fast._qd_steered
-            seen["changed"] += not np.array_equal(args[19][:len(answer)], answer)  # the rows ahead or the cap
+            seen["changed"] += not np.array_equal(args[9][:len(answer)], answer)  # the rows ahead or the cap
         return out
 
-    fast._separation_kernels = type("Spy", (), {"qp_step": staticmethod(spy)})
+    fast._separation_kernels = _spy_module(fast._separation_kernels, spy)
     q, t, stamp = HOME.copy(), 0.0, None
     states = set()
     for _ in range(250):
@@ -164,7 +171,7 @@ def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypat
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow._fast_escape = False
-    kernel = fast._separation_kernels.qp_step
+    kernel = fast._separation_kernels.qp_step_state
     seen = {"compiled": 0, "changed": 0, "python": 0, "exact": 0}
 
     def spy(*args):
@@ -173,10 +180,10 @@ def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypat
         seen["python"] += out[12] == -1
         if out[12] == 1:  # did the rows ahead or the cap change the kernel's answer?
             answer = fast._qd_first if out[11] == 1 else fast._qd_steered
-            seen["changed"] += not np.array_equal(args[19][:len(answer)], answer)
+            seen["changed"] += not np.array_equal(args[9][:len(answer)], answer)
         return out
 
-    fast._separation_kernels = type("Spy", (), {"qp_step": staticmethod(spy)})
+    fast._separation_kernels = _spy_module(fast._separation_kernels, spy)
     q, t, stamp = HOME.copy(), 0.0, None
     for _ in range(steps):
         if stamp is None or t - stamp >= 1.0 / 30.0 - 1e-9:

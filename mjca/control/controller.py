@@ -99,6 +99,12 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
 
         self._kernels = _control_kernels
         self._escape_kernels = _escape_kernels
+        # the step's one compiled call and its lasting arguments (``_step_state_now``)
+        from .. import _separation_kernels  # numba
+
+        self._separation_kernels = _separation_kernels
+        self._step_state = None
+        self._step_state_key: tuple = ()
         self.limits = joint_limits(robot, params)
         self._filter = SavitzkyGolay(params.savgol_window, params.savgol_order, nq)
         limits = self.limits
@@ -197,6 +203,7 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
         if getattr(self, "_a_rows", None) is not None and len(self._b_rows) >= rows:
             return
         nq = self.robot.nq
+        self._step_state = None  # (it holds the buffers replaced here)
         self._a_rows = np.zeros((rows, nq))
         self._b_rows = np.zeros(rows)
         self._b_still_rows = np.zeros(rows)
@@ -240,30 +247,23 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
             np.ascontiguousarray(robot.radii, dtype=np.float64),
         )
         qp = self._qp is not None
-        self._escape_kernels.control_step(
-            self._mass, self._jacobians, np.zeros((self._n_joints, 3)), self._skeleton, q, np.zeros(nq), np.zeros(nq),
-            self._qd_previous, q.copy(), self._skeleton[-1].copy(), np.zeros(3), True, True, self._gains, np.zeros(w),
-            np.zeros((w, nq)), 0, self._bounds, self.params.dt, np.empty(self._out_size), qp, self._unbounded,
-            self._escape_vector, np.empty((0, 3)), np.empty(0, dtype=np.int64), self._radii, *self._no_payload_rows,
-            self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
-            self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
-            *self._qp_arrays(),
+        sk = self._separation_kernels
+        # the scratch state: the real one's argument types (so its kernels are the ones loaded)
+        separation = self._separation_inputs(0.0)
+        warm = sk.make_step_state(
+            self._mass, self._jacobians, np.zeros((self._n_joints, 3)), self._skeleton, np.zeros(nq), np.zeros(nq),
+            self._qd_previous, q.copy(), self._gains, np.zeros((w, nq)), self._bounds, qp, self._unbounded,
+            self._escape_vector, np.empty((0, 3)), np.empty(0, dtype=np.int64), self._radii, self._escape_speeds,
+            self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
+            self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays(),
+            np.zeros(6), np.zeros(4), np.zeros((2, nq)), *separation[4:13], *separation[14:],
         )
+        step = (q, self._skeleton[-1].copy(), np.zeros(3), True, True, np.zeros(w), 0, self.params.dt,
+                np.empty(self._out_size), *self._no_payload_rows)
+        sk.control_step_state(warm, *step)
         self._qd_previous[:] = 0.0
         if qp:
-            from .. import _separation_kernels  # numba: the QP step's one call
-
-            self._separation_kernels = _separation_kernels
-            _separation_kernels.qp_step(
-                self._mass, self._jacobians, np.zeros((self._n_joints, 3)), self._skeleton, q, np.zeros(nq),
-                np.zeros(nq), self._qd_previous, q.copy(), self._skeleton[-1].copy(), np.zeros(3), True, True,
-                self._gains, np.zeros(w), np.zeros((w, nq)), 0, self._bounds, self.params.dt,
-                np.empty(self._out_size), qp, self._unbounded, self._escape_vector, np.empty((0, 3)),
-                np.empty(0, dtype=np.int64), self._radii, *self._no_payload_rows, self._escape_speeds,
-                self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
-                self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays(),
-                np.zeros(6), np.zeros(4), np.zeros((2, nq)), *self._separation_inputs(0.0)[3:],
-            )
+            sk.qp_step_state(warm, *step, separation[3], separation[13])
             self._qd_previous[:] = 0.0
             kernels.velocity_box(q, np.zeros(nq), self._bounds[0], self._bounds[1], self._bounds[2], self._bounds[3],
                                  0.1, 0.1, self.params.dt)
@@ -282,6 +282,35 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
                     self._steer, self._steer_numbers, self._qd_steered, self._qd_nominal, *self._no_step_monitor)
         return (qp.numbers, qp.codes, qp.filled, self._qd_first, self._slack_first, self._steer, self._steer_numbers,
                 self._qd_steered, self._qd_nominal, *self._step_monitor_arrays())
+
+    def _step_state_now(self, sg_buffer: np.ndarray):
+        """The step's lasting arguments (``_separation_kernels.StepState``): the one built
+        before, or a new one where an array it holds was replaced since (a new frame,
+        ``update``; larger row buffers, ``_rows_capacity``; a QP's larger active-set store,
+        ``EscapeQP.reserve``; the closing rows ahead's or the speed cap's buffers built)."""
+        qp = self._qp
+        ahead = getattr(self, "_ahead", None)
+        cap = getattr(self, "_speed_cap", None)
+        key = self._step_state_key
+        state = self._step_state
+        if (state is not None and key[0] is ahead and key[1] is cap
+                and (qp is None or (key[2] is qp.codes and (ahead is None or key[3] is ahead[5].codes)
+                                    and (cap is None or key[4] is self._capped_qp.codes)))):
+            return state
+        separation = self._separation_inputs(self._t_prev or 0.0)
+        state = self._separation_kernels.make_step_state(
+            self._mass, self._jacobians, self._no_forces if qp is not None else self._forces, self._skeleton,
+            self._qd, self._qdd, self._qd_previous, self._q_posture, self._gains, sg_buffer, self._bounds,
+            qp is not None, self._unbounded, self._escape_vector, self._damper_points, self._damper_segments,
+            self._radii, self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows,
+            self._b_rows, self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector,
+            self._monitor.out, *self._qp_arrays(), *separation[:3], *separation[4:13], *separation[14:],
+        )
+        self._step_state = state
+        self._step_state_key = (ahead, cap, None if qp is None else qp.codes,
+                                None if ahead is None else ahead[5].codes,
+                                None if cap is None else self._capped_qp.codes)
+        return state
 
     # -- read-only views ------------------------------------------------------------------
 
@@ -497,25 +526,21 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
             self._escape_vector[12] = 0.0 if 0.0 > age else age  # (max(age, 0.0), without the call)
             self._steer_on()
         out = np.empty(self._out_size)
-        # ``control_step``'s arguments, which ``qp_step`` takes first
-        step_args = (
-            self._mass, jacobians, forces, skeleton, q, self._qd, self._qdd, qd_previous, self._q_posture,
-            self._zero3 if target is None else target, v_des, attract, feedforward, self._gains, sg_row,
-            sg_buffer, sg_slot, self._bounds, h, out, qp, self._unbounded, self._escape_vector,
-            self._damper_points, self._damper_segments, self._radii, extra[0], extra[1], extra[2],
-            self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows,
-            self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector, monitor.out,
-            *self._qp_arrays(),
-        )
+        state = self._step_state_now(sg_buffer)
+        target_in = self._zero3 if target is None else target
         # the step's command, the escape and ``_within_separation`` in one compiled call; without
-        # a damper point or the floor's rows there is no escape: ``control_step``'s fewer arguments
+        # a damper point or the floor's rows there is no escape: ``control_step``'s fewer answers
         if qp and (len(self._damper_segments) or n_payload or self._escape_numbers[7]):
+            damper_speeds, theta = self._separation_now(t)
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
-             final, separated, slack_separated) = self._separation_kernels.qp_step(
-                *step_args, *self._separation_inputs(t))
+             final, separated, slack_separated) = self._separation_kernels.qp_step_state(
+                state, q, target_in, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra[0], extra[1],
+                extra[2], damper_speeds, theta)
         else:  # (the forces mode; the QP mode's steps with no row: the same answers as qp_step's)
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
-             final) = self._escape_kernels.control_step(*step_args)
+             final) = self._separation_kernels.control_step_state(
+                state, q, target_in, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra[0], extra[1],
+                extra[2])
             separated, slack_separated = 0, 0.0
         if not ok or not math.isfinite(states.task_time):
             return None

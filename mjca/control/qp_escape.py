@@ -123,12 +123,11 @@ class QPEscape:
             return None
         return (self._arm_q[0] - self._arm_q[1]) / self._arm[2]
 
-    def _separation_inputs(self, t: float) -> tuple:
-        """``_separation_kernels.qp_step``'s arguments after ``control_step``'s: its flags
-        (``_separation``: on where the step takes the kernel's answers and ``_within_separation``
-        may change them; the frame's damper speeds and cones found), the arm's state, and the
-        buffers and recent active sets of ``_predicted_rows`` and of the capped solve (dummies
-        until their first Python call builds them: the kernel then leaves the step to Python)."""
+    def _separation_now(self, t: float) -> tuple:
+        """(the frame's damper approach speeds (P,) or (0,), its normal cones (P,) or (0,)):
+        ``_separation_kernels.qp_step``'s per-step inputs of the sequence, with its flags and t
+        written into ``_separation`` (on where the step takes the kernel's answers and
+        ``_within_separation`` may change them; the frame's damper speeds and cones found)."""
         numbers = self._separation
         stamp = self._frame_stamp
         track = getattr(self, "_damper_track", None)
@@ -141,6 +140,15 @@ class QPEscape:
             self._separation_flags = flags
             numbers[0], numbers[3], numbers[4] = flags
         numbers[5] = t
+        return track[1] if found else self._no_speeds, theta if cones else self._no_speeds
+
+    def _separation_inputs(self, t: float) -> tuple:
+        """``_separation_kernels.qp_step``'s arguments after ``control_step``'s: its flags and
+        per-step inputs (``_separation_now``), the arm's state, and the buffers and recent
+        active sets of ``_predicted_rows`` and of the capped solve (dummies until their first
+        Python call builds them: the kernel then leaves the step to Python)."""
+        numbers = self._separation
+        speeds, theta = self._separation_now(t)
         ahead = getattr(self, "_ahead", None)
         if ahead is None:
             rows, bounds, scratch_rows, scratch_bounds, codes, filled = self._no_ahead
@@ -153,10 +161,9 @@ class QPEscape:
             _, cap_numbers, cap_box = self._speed_cap
             capped = self._capped_qp
             capped_codes, capped_filled = capped.codes, capped.filled
-        return (numbers, self._arm, self._arm_q, track[1] if found else self._no_speeds, self._payload_segments,
-                self._a_grown, self._b_grown, rows, bounds, scratch_rows, scratch_bounds, codes, filled,
-                theta if cones else self._no_speeds, self._monitor.numbers, cap_numbers, cap_box, capped_codes,
-                capped_filled)
+        return (numbers, self._arm, self._arm_q, speeds, self._payload_segments, self._a_grown, self._b_grown, rows,
+                bounds, scratch_rows, scratch_bounds, codes, filled, theta, self._monitor.numbers, cap_numbers,
+                cap_box, capped_codes, capped_filled)
 
     def _first_solution(self, how: int, qd_nom, a, b, lo, hi):
         """The escape's first QP (qd_nom, rows a and b, the box lo, hi): the step kernel's answer
