@@ -16,6 +16,12 @@ an immovable part of the arm (the Panda's shoulder, on the first two joints' axe
 again: no escape can clear it (``fixed_clearance``; seed 0's family0_02 was one, 14 mm at
 best; seed 1 has none, seed 2 two, indices 11 and 15). The TOMLs are written to the output folder.
 
+``--bystander D``: the obstacle does not leave; it backs off along its approach to D m from the
+envelope of the arm standing still and stands there ``BYSTANDER_STAY`` s (a person who stays
+beside the arm), so that the way back to the paused point passes beside it (issue 16: the
+return's reference at ``return_speed``, slowed only by speed and separation monitoring). The
+rows then also give each run's return error (none: not back in its task at the end).
+
 Modes: ``defaults`` (mjca's defaults: the QP escape with approach speeds) and ``paper``
 (``data/params/paper.toml``, the paper's forces law), side by side. Each run is a ``mjca
 sweep`` task (``mjca.batch``: simulated, filtered and evaluated in a worker of a dask
@@ -49,6 +55,10 @@ CAMERAS = (  # (position, look_at), base frame, m: the bundled scenarios' three 
 SEGMENTS = ("upper arm", "forearm", "hand")
 
 
+#: s: how long a bystander (``--bystander``) stands beside the arm after backing off; the run
+#: ends then (pincer's way back, 1 m at 0.5 m/s and 1 m/s^2, takes 2.5 s).
+BYSTANDER_STAY = 4.0
+
 #: m: the clearance an escape must be able to keep (issue 16's target): a draw whose final pose
 #: comes nearer than this to an immovable part of the arm is drawn again (``fixed_clearance``).
 CLEARABLE = 0.05
@@ -73,13 +83,15 @@ def fixed_clearance(shape: str, extra: dict, centre: np.ndarray, q) -> float:
     return float(min(gaps, default=math.inf))
 
 
-def draw(index: int, seed: int) -> dict:
+def draw(index: int, seed: int, bystander: float | None = None) -> dict:
     """The index-th scenario of the family: a dict of its draws and its TOML text.
 
     Drawn from ``np.random.default_rng([seed, index])``; where the obstacle's final pose would
     come within ``CLEARABLE`` of an immovable part of the arm (``fixed_clearance``: no escape
     can clear it), drawn again from ``[seed, index, 1]``, ``[seed, index, 2]``, ... (so the
     other draws of a family stay as they were). ``redrawn`` in the dict: how many were rejected.
+    ``bystander``: the obstacle backs off only to that clearance (m) and stays (the module's
+    docstring); the draws are the same.
     """
     import scenario_paths as paths  # the bundled scenarios' path solver (its postures, bisection)
 
@@ -111,14 +123,24 @@ def draw(index: int, seed: int) -> dict:
     t0, hold, leave = 0.5, 0.6, 0.8  # a duration cut (--duration) keeps the approach
     t1 = t0 + float(np.linalg.norm(start - end)) / speed
     rows = [[0.0, *start], [t0, *start], [t1, *end], [t1 + hold, *end], [t1 + hold + leave, *start]]
+    duration = t1 + hold + 0.4
     name = f"family{seed}_{index:02d}"
+    stand_clearance = None
+    if bystander is not None:
+        stand = paths.along(shape, extra, target, u, skeleton, bystander)
+        stand_clearance = float(paths.clearance(shape, extra, stand, skeleton))
+        back = t1 + hold + leave * float(np.linalg.norm(stand - end) / np.linalg.norm(start - end))
+        rows = [[0.0, *start], [t0, *start], [t1, *end], [t1 + hold, *end], [back, *stand]]
+        duration = back + BYSTANDER_STAY
+        name = f"bystander{seed}_{index:02d}"
     fmt = lambda v: "[" + ", ".join(f"{x:.4f}" for x in v) + "]"  # noqa: E731
     shape_line = f"radius = {extra['radius']}" if shape == "sphere" else f"size = {extra['size']}"
     text = f"""# benchmarks/scenario_family.py, seed {seed}, index {index}: a {shape} at {speed:.2f} m/s onto the
 # {SEGMENTS[k]} at posture {posture}, {math.degrees(elevation):.0f} deg above the horizontal;
-# clearance at the start {c_start:.3f} m, at the end {c_end:.3f} m (the arm standing still).
+# clearance at the start {c_start:.3f} m, at the end {c_end:.3f} m (the arm standing still){
+"" if stand_clearance is None else f"; it then stands at {stand_clearance:.3f} m"}.
 name = "{name}"
-duration = {t1 + hold + 0.4:.3f}
+duration = {duration:.3f}
 seed = {index}
 
 [robot]
@@ -142,7 +164,7 @@ path = [{", ".join(fmt(row) for row in rows)}]
     return {"name": name, "text": text, "speed_mps": speed, "segment": SEGMENTS[k], "posture": posture,
             "elevation_deg": math.degrees(elevation), "azimuth_deg": math.degrees(azimuth), "shape": shape,
             "camera": CAMERAS.index(camera), "start_clearance_m": c_start, "end_clearance_m": c_end,
-            "redrawn": attempt}
+            "redrawn": attempt, "stand_clearance_m": stand_clearance}
 
 
 def _mm(v) -> str:
@@ -160,9 +182,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out-dir", type=Path, default=Path("/tmp/mjca_family"), help="where the TOMLs and runs go")
     ap.add_argument("--duration", type=float, default=None, help="cut each scenario to this many seconds")
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
+    ap.add_argument("--bystander", type=float, default=None, metavar="D",
+                    help="the obstacle backs off only to D m from the still arm's envelope and stays there "
+                         f"{BYSTANDER_STAY:g} s, beside the way back")
     args = ap.parse_args(argv)
+    if args.bystander is not None and not 0.0 < args.bystander < 0.6:
+        ap.error(f"--bystander must be in (0, 0.6) m, got {args.bystander}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    drawn = [draw(i, args.seed) for i in range(args.count)]
+    drawn = [draw(i, args.seed, args.bystander) for i in range(args.count)]
     files = []
     for d in drawn:
         path = args.out_dir / f"{d['name']}.toml"
@@ -191,18 +218,23 @@ def main(argv=None) -> int:
     rows = {(r["scenario"], r["mode"]): r for r in result.rows}
     print(f"{args.count} scenarios (seed {args.seed}), {len(result.rows)} runs on {result.workers} workers in "
           f"{time.perf_counter() - start:.0f} s\n")
+    stays = args.bystander is not None  # each run's return error too
     head = "| scenario | speed m/s | segment | posture | elevation deg | camera | " + " | ".join(
-        f"{m} clearance mm | {m} collision | {m} entries" for m in modes) + " |"
+        f"{m} clearance mm | {m} collision | {m} entries" + (f" | {m} return error mm" if stays else "")
+        for m in modes) + " |"
     print(head)
-    print("|" + "---|" * (6 + 3 * len(modes)))
+    print("|" + "---|" * (6 + (4 if stays else 3) * len(modes)))
     for d in drawn:
         cells = []
         for m in modes:
             r = rows.get((d["name"], m), {})
             if r.get("error"):
-                cells += ["error", "-", "-"]
+                cells += ["error", "-", "-"] + (["-"] if stays else [])
             else:
                 cells += [_mm(r.get("min_clearance_m")), "yes" if r.get("collision") else "no", str(r.get("avoid_entries"))]
+                if stays:  # (none: not back in its task at the end)
+                    error = r.get("return_error_m")
+                    cells.append("not back" if error is None else f"{1000 * error:.2f}")
         print(f"| {d['name']} | {d['speed_mps']:.2f} | {d['segment']} | {d['posture']} | {d['elevation_deg']:.0f} | "
               f"{d['camera']} | " + " | ".join(cells) + " |")
     print()
@@ -219,7 +251,8 @@ def main(argv=None) -> int:
               f"of {len(ok)}; below 50 mm {sum(c < 0.05 for c in clearances)}; avoid entries max "
               f"{max(r['avoid_entries'] or 0 for r in ok)}, > 3 in {sum((r['avoid_entries'] or 0) > 3 for r in ok)}; "
               f"stopped (no escape or watchdog) in {sum((r.get('time_in_state_s.stopped') or 0) > 0 for r in ok)}; "
-              f"failed runs {len(errors)}")
+              f"failed runs {len(errors)}"
+              + (f"; back in task {sum(r.get('return_error_m') is not None for r in ok)} of {len(ok)}" if stays else ""))
     if args.json:
         args.json.write_text(json.dumps({"drawn": [{k: v for k, v in d.items() if k != 'text'} for d in drawn],
                                          "rows": result.rows}, indent=1, default=str))

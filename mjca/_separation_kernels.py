@@ -260,20 +260,22 @@ def qp_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_previo
 #
 # A call from Python costs numba a type check and an unboxing per argument: qp_step's 71 took
 # 8.7-9.8 us of a step in the benchmark's loop (a one-argument call 1.8 us). ``StepState`` holds
-# the 57 that are the controller's own buffers and the held frame's arrays (a numba StructRef:
-# one argument, its fields read natively); ``qp_step_state`` and ``control_step_state`` take it
-# and the 14 that change at every step. The controller builds it again wherever one of its
-# arrays is replaced (a new frame, a larger buffer: ``Controller._step_state_now``).
+# the 51 that are the controller's own buffers (a numba StructRef: one argument, its fields read
+# natively); ``qp_step_state`` and ``control_step_state`` take it and the 20 that change at every
+# step or with each frame (the held frame's damper points, their segments and speeds, its
+# forces). The controller builds it again only where one of its buffers is replaced (larger row
+# buffers or active-set stores, the closing rows ahead's or the cap's buffers built:
+# ``Controller._step_state_now``); a build costs 35-55 us in the benchmark's loop, so not once a
+# frame.
 
 #: ``StepState``'s fields: qp_step's arguments of these names, in its order.
 STATE_FIELDS = (
-    "mass", "jacobians", "forces", "skeleton", "qd_state", "qdd_state", "qd_previous", "q_posture", "gains",
-    "sg_buffer", "bounds", "qp", "unbounded", "numbers", "points", "segments", "radii", "speeds", "bottom_radius",
-    "acceleration", "box", "a_out", "b_out", "b_still_out", "active_out", "distance_out", "closing", "ssm_out",
-    "qp_numbers", "codes", "filled", "qd_first", "slack_first", "steer", "steer_numbers", "qd_steered", "qd_nominal",
-    "step_segments", "a_step", "d_step", "separation", "arm", "arm_q", "payload_segments", "grown_a", "grown_b",
-    "ahead_rows", "ahead_bounds", "ahead_scratch_rows", "ahead_scratch_bounds", "ahead_codes", "ahead_filled",
-    "monitor_numbers", "cap_numbers", "cap_box", "capped_codes", "capped_filled",
+    "mass", "jacobians", "skeleton", "qd_state", "qdd_state", "qd_previous", "q_posture", "gains", "sg_buffer",
+    "bounds", "qp", "unbounded", "numbers", "radii", "bottom_radius", "acceleration", "box", "a_out", "b_out",
+    "b_still_out", "active_out", "distance_out", "closing", "ssm_out", "qp_numbers", "codes", "filled", "qd_first",
+    "slack_first", "steer", "steer_numbers", "qd_steered", "qd_nominal", "a_step", "d_step", "separation", "arm",
+    "arm_q", "grown_a", "grown_b", "ahead_rows", "ahead_bounds", "ahead_scratch_rows", "ahead_scratch_bounds",
+    "ahead_codes", "ahead_filled", "monitor_numbers", "cap_numbers", "cap_box", "capped_codes", "capped_filled",
 )
 
 
@@ -291,50 +293,50 @@ structref.define_proxy(StepState, StepStateType, list(STATE_FIELDS))
 
 
 @njit(cache=True, nogil=True)
-def make_step_state(mass, jacobians, forces, skeleton, qd_state, qdd_state, qd_previous, q_posture, gains, sg_buffer,
-                    bounds, qp, unbounded, numbers, points, segments, radii, speeds, bottom_radius, acceleration, box,
-                    a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled,
-                    qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, step_segments, a_step, d_step,
-                    separation, arm, arm_q, payload_segments, grown_a, grown_b, ahead_rows, ahead_bounds,
-                    ahead_scratch_rows, ahead_scratch_bounds, ahead_codes, ahead_filled, monitor_numbers, cap_numbers,
-                    cap_box, capped_codes, capped_filled):
+def make_step_state(mass, jacobians, skeleton, qd_state, qdd_state, qd_previous, q_posture, gains, sg_buffer, bounds,
+                    qp, unbounded, numbers, radii, bottom_radius, acceleration, box, a_out, b_out, b_still_out,
+                    active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled, qd_first, slack_first,
+                    steer, steer_numbers, qd_steered, qd_nominal, a_step, d_step, separation, arm, arm_q, grown_a,
+                    grown_b, ahead_rows, ahead_bounds, ahead_scratch_rows, ahead_scratch_bounds, ahead_codes,
+                    ahead_filled, monitor_numbers, cap_numbers, cap_box, capped_codes, capped_filled):
     """A ``StepState`` of these arrays (``STATE_FIELDS``' order; compiled and cached, so that
     building one costs no compilation)."""
-    return StepState(mass, jacobians, forces, skeleton, qd_state, qdd_state, qd_previous, q_posture, gains, sg_buffer,
-                     bounds, qp, unbounded, numbers, points, segments, radii, speeds, bottom_radius, acceleration, box,
-                     a_out, b_out, b_still_out, active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled,
-                     qd_first, slack_first, steer, steer_numbers, qd_steered, qd_nominal, step_segments, a_step,
-                     d_step, separation, arm, arm_q, payload_segments, grown_a, grown_b, ahead_rows, ahead_bounds,
-                     ahead_scratch_rows, ahead_scratch_bounds, ahead_codes, ahead_filled, monitor_numbers,
-                     cap_numbers, cap_box, capped_codes, capped_filled)
+    return StepState(mass, jacobians, skeleton, qd_state, qdd_state, qd_previous, q_posture, gains, sg_buffer, bounds,
+                     qp, unbounded, numbers, radii, bottom_radius, acceleration, box, a_out, b_out, b_still_out,
+                     active_out, distance_out, closing, ssm_out, qp_numbers, codes, filled, qd_first, slack_first,
+                     steer, steer_numbers, qd_steered, qd_nominal, a_step, d_step, separation, arm, arm_q, grown_a,
+                     grown_b, ahead_rows, ahead_bounds, ahead_scratch_rows, ahead_scratch_bounds, ahead_codes,
+                     ahead_filled, monitor_numbers, cap_numbers, cap_box, capped_codes, capped_filled)
 
 
 @njit(cache=True, nogil=True)
-def qp_step_state(s, q, target, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra_a, extra_distance,
-                  extra_segments, damper_speeds, theta):
-    """``qp_step`` with its lasting arguments from ``StepState`` s and these, this step's."""
-    return qp_step(s.mass, s.jacobians, s.forces, s.skeleton, q, s.qd_state, s.qdd_state, s.qd_previous, s.q_posture,
+def qp_step_state(s, q, target, v_des, attract, feedforward, sg_row, sg_slot, h, out, forces, points, segments,
+                  extra_a, extra_distance, extra_segments, speeds, step_segments, damper_speeds, payload_segments,
+                  theta):
+    """``qp_step`` with its lasting arguments from ``StepState`` s and these, this step's and
+    the held frame's."""
+    return qp_step(s.mass, s.jacobians, forces, s.skeleton, q, s.qd_state, s.qdd_state, s.qd_previous, s.q_posture,
                    target, v_des, attract, feedforward, s.gains, sg_row, s.sg_buffer, sg_slot, s.bounds, h, out, s.qp,
-                   s.unbounded, s.numbers, s.points, s.segments, s.radii, extra_a, extra_distance, extra_segments,
-                   s.speeds, s.bottom_radius, s.acceleration, s.box, s.a_out, s.b_out, s.b_still_out, s.active_out,
+                   s.unbounded, s.numbers, points, segments, s.radii, extra_a, extra_distance, extra_segments, speeds,
+                   s.bottom_radius, s.acceleration, s.box, s.a_out, s.b_out, s.b_still_out, s.active_out,
                    s.distance_out, s.closing, s.ssm_out, s.qp_numbers, s.codes, s.filled, s.qd_first, s.slack_first,
-                   s.steer, s.steer_numbers, s.qd_steered, s.qd_nominal, s.step_segments, s.a_step, s.d_step,
-                   s.separation, s.arm, s.arm_q, damper_speeds, s.payload_segments, s.grown_a, s.grown_b,
+                   s.steer, s.steer_numbers, s.qd_steered, s.qd_nominal, step_segments, s.a_step, s.d_step,
+                   s.separation, s.arm, s.arm_q, damper_speeds, payload_segments, s.grown_a, s.grown_b,
                    s.ahead_rows, s.ahead_bounds, s.ahead_scratch_rows, s.ahead_scratch_bounds, s.ahead_codes,
                    s.ahead_filled, theta, s.monitor_numbers, s.cap_numbers, s.cap_box, s.capped_codes,
                    s.capped_filled)
 
 
 @njit(cache=True, nogil=True)
-def control_step_state(s, q, target, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra_a, extra_distance,
-                       extra_segments):
+def control_step_state(s, q, target, v_des, attract, feedforward, sg_row, sg_slot, h, out, forces, points, segments,
+                       extra_a, extra_distance, extra_segments, speeds, step_segments):
     """``_escape_kernels.control_step`` with its lasting arguments from ``StepState`` s and
-    these, this step's (the forces mode's step, and the QP mode's with no damper point and no
-    floor: ``qp_step``'s answers without its last two)."""
-    return control_step(s.mass, s.jacobians, s.forces, s.skeleton, q, s.qd_state, s.qdd_state, s.qd_previous,
+    these, this step's and the held frame's (the forces mode's step, and the QP mode's with no
+    damper point and no floor: ``qp_step``'s answers without its last two)."""
+    return control_step(s.mass, s.jacobians, forces, s.skeleton, q, s.qd_state, s.qdd_state, s.qd_previous,
                         s.q_posture, target, v_des, attract, feedforward, s.gains, sg_row, s.sg_buffer, sg_slot,
-                        s.bounds, h, out, s.qp, s.unbounded, s.numbers, s.points, s.segments, s.radii, extra_a,
-                        extra_distance, extra_segments, s.speeds, s.bottom_radius, s.acceleration, s.box, s.a_out,
+                        s.bounds, h, out, s.qp, s.unbounded, s.numbers, points, segments, s.radii, extra_a,
+                        extra_distance, extra_segments, speeds, s.bottom_radius, s.acceleration, s.box, s.a_out,
                         s.b_out, s.b_still_out, s.active_out, s.distance_out, s.closing, s.ssm_out, s.qp_numbers,
                         s.codes, s.filled, s.qd_first, s.slack_first, s.steer, s.steer_numbers, s.qd_steered,
-                        s.qd_nominal, s.step_segments, s.a_step, s.d_step)
+                        s.qd_nominal, step_segments, s.a_step, s.d_step)

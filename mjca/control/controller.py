@@ -250,20 +250,21 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
         sk = self._separation_kernels
         # the scratch state: the real one's argument types (so its kernels are the ones loaded)
         separation = self._separation_inputs(0.0)
+        segments, a_step, d_step = self._step_monitor_arrays()
         warm = sk.make_step_state(
-            self._mass, self._jacobians, np.zeros((self._n_joints, 3)), self._skeleton, np.zeros(nq), np.zeros(nq),
-            self._qd_previous, q.copy(), self._gains, np.zeros((w, nq)), self._bounds, qp, self._unbounded,
-            self._escape_vector, np.empty((0, 3)), np.empty(0, dtype=np.int64), self._radii, self._escape_speeds,
+            self._mass, self._jacobians, self._skeleton, np.zeros(nq), np.zeros(nq), self._qd_previous, q.copy(),
+            self._gains, np.zeros((w, nq)), self._bounds, qp, self._unbounded, self._escape_vector, self._radii,
             self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
-            self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays(),
-            np.zeros(6), np.zeros(4), np.zeros((2, nq)), *separation[4:13], *separation[14:],
+            self._active_rows, self._distance_rows, self._closing_vector, monitor.out, *self._qp_arrays()[:9],
+            a_step, d_step, np.zeros(6), np.zeros(4), np.zeros((2, nq)), *separation[5:13], *separation[14:],
         )
         step = (q, self._skeleton[-1].copy(), np.zeros(3), True, True, np.zeros(w), 0, self.params.dt,
-                np.empty(self._out_size), *self._no_payload_rows)
+                np.empty(self._out_size), np.zeros((self._n_joints, 3)), np.empty((0, 3)),
+                np.empty(0, dtype=np.int64), *self._no_payload_rows, self._escape_speeds, segments)
         sk.control_step_state(warm, *step)
         self._qd_previous[:] = 0.0
         if qp:
-            sk.qp_step_state(warm, *step, separation[3], separation[13])
+            sk.qp_step_state(warm, *step, separation[3], separation[4], separation[13])
             self._qd_previous[:] = 0.0
             kernels.velocity_box(q, np.zeros(nq), self._bounds[0], self._bounds[1], self._bounds[2], self._bounds[3],
                                  0.1, 0.1, self.params.dt)
@@ -285,9 +286,10 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
 
     def _step_state_now(self, sg_buffer: np.ndarray):
         """The step's lasting arguments (``_separation_kernels.StepState``): the one built
-        before, or a new one where an array it holds was replaced since (a new frame,
-        ``update``; larger row buffers, ``_rows_capacity``; a QP's larger active-set store,
-        ``EscapeQP.reserve``; the closing rows ahead's or the speed cap's buffers built)."""
+        before, or a new one where a buffer it holds was replaced since (larger row buffers,
+        ``_rows_capacity``; a QP's larger active-set store, ``EscapeQP.reserve``; the closing
+        rows ahead's or the speed cap's buffers built). The held frame's arrays are the step
+        call's own arguments: a build costs 35-55 us in the benchmark's loop."""
         qp = self._qp
         ahead = getattr(self, "_ahead", None)
         cap = getattr(self, "_speed_cap", None)
@@ -298,13 +300,13 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
                                     and (cap is None or key[4] is self._capped_qp.codes)))):
             return state
         separation = self._separation_inputs(self._t_prev or 0.0)
+        _, a_step, d_step = self._step_monitor_arrays()
         state = self._separation_kernels.make_step_state(
-            self._mass, self._jacobians, self._no_forces if qp is not None else self._forces, self._skeleton,
-            self._qd, self._qdd, self._qd_previous, self._q_posture, self._gains, sg_buffer, self._bounds,
-            qp is not None, self._unbounded, self._escape_vector, self._damper_points, self._damper_segments,
-            self._radii, self._escape_speeds, self._floor_radius, self._acceleration, self._box, self._a_rows,
-            self._b_rows, self._b_still_rows, self._active_rows, self._distance_rows, self._closing_vector,
-            self._monitor.out, *self._qp_arrays(), *separation[:3], *separation[4:13], *separation[14:],
+            self._mass, self._jacobians, self._skeleton, self._qd, self._qdd, self._qd_previous, self._q_posture,
+            self._gains, sg_buffer, self._bounds, qp is not None, self._unbounded, self._escape_vector, self._radii,
+            self._floor_radius, self._acceleration, self._box, self._a_rows, self._b_rows, self._b_still_rows,
+            self._active_rows, self._distance_rows, self._closing_vector, self._monitor.out, *self._qp_arrays()[:9],
+            a_step, d_step, *separation[:3], *separation[5:13], *separation[14:],
         )
         self._step_state = state
         self._step_state_key = (ahead, cap, None if qp is None else qp.codes,
@@ -530,17 +532,17 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
         target_in = self._zero3 if target is None else target
         # the step's command, the escape and ``_within_separation`` in one compiled call; without
         # a damper point or the floor's rows there is no escape: ``control_step``'s fewer answers
+        step_args = (state, q, target_in, v_des, attract, feedforward, sg_row, sg_slot, h, out, forces,
+                     self._damper_points, self._damper_segments, extra[0], extra[1], extra[2], self._escape_speeds,
+                     self._step_monitor_arrays()[0])
         if qp and (len(self._damper_segments) or n_payload or self._escape_numbers[7]):
             damper_speeds, theta = self._separation_now(t)
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
              final, separated, slack_separated) = self._separation_kernels.qp_step_state(
-                state, q, target_in, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra[0], extra[1],
-                extra[2], damper_speeds, theta)
+                *step_args, damper_speeds, self._payload_segments, theta)
         else:  # (the forces mode; the QP mode's steps with no row: the same answers as qp_step's)
             (ok, error, n_obstacle, n_floor, squeezed, n_closing, how, slack, need, how_steered, slack_steered,
-             final) = self._separation_kernels.control_step_state(
-                state, q, target_in, v_des, attract, feedforward, sg_row, sg_slot, h, out, extra[0], extra[1],
-                extra[2])
+             final) = self._separation_kernels.control_step_state(*step_args)
             separated, slack_separated = 0, 0.0
         if not ok or not math.isfinite(states.task_time):
             return None

@@ -49,7 +49,6 @@ class FrameIntake:
             self._blind_frames += 1
             return
         self._frame_stamp = None  # until this frame is known good
-        self._step_state = None  # (it holds the held frame's arrays, replaced below)
         self.states.new_frame()
         if not hasattr(frame_result, "forces") or not hasattr(frame_result, "distance"):
             raise ValueError(f"frame_result must have 'forces' and 'distance', got {type(frame_result).__name__}")
