@@ -584,6 +584,19 @@ class Controller(FrameIntake, QPEscape, ProtectiveStop):
                 qdd = (qd - qd_previous) / h
                 self._qd[:] = qd
                 self._qdd[:] = qdd
+            if below and n_obstacle == 0 and not (monitor.held and float(monitor.row @ qd) >= -p.opening_speed):
+                # below S_p with no obstacle damper active (the obstacle beyond d_i, so no
+                # closing row and no speed cap: only the speed scale, which slows the task's or
+                # the return's reference but not the attraction's catch-up to it) and the
+                # command closes on the held nearest point faster than ``opening_speed`` (the
+                # closing rows' "no approach", ssm.closing_rows, to the pace that counts as
+                # motion: a hand settling on its stopped reference dithers at 1e-4 m/s): the
+                # protective stop (measured on
+                # benchmarks/scenario_family.py --seed 1 --bystander 0.4's bystander1_08: the
+                # return closed on a person 0.46-0.48 m away at up to 0.19 m/s while below S_p,
+                # 0.102 s; with this stop 0.014 s, the braking ramp's)
+                states.protective_stop(q)
+                return self._stop_protective(t, q, h, skeleton, jacobians, qd_previous.copy())
         elif below and not (monitor.held and self._opens(qd, robot_speed)):
             # the forces law, below S_p, and its command does not open the separation: the
             # protective stop (from the last command; this one is dropped)
