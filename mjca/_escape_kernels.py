@@ -16,7 +16,7 @@ from numba import njit
 from ._control_kernels import box_projection, control_core, damper_rows, monitor_rows_at, velocity_box
 
 __all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut",
-           "closing_rows_into", "control_step", "ESCAPE_NUMBERS", "CLOSING_NUMBERS"]
+           "closing_rows_into", "control_step", "axis_tie_rows", "ESCAPE_NUMBERS", "CLOSING_NUMBERS"]
 
 # The order of ``control_step``'s ``numbers`` (``Controller`` fills the constants once, the
 # frame's age and the braking damper's T_r per step).
@@ -24,8 +24,10 @@ ESCAPE_NUMBERS = ("margin", "hold_time", "influence", "stop", "band", "gain", "e
                   "floor_height", "floor_influence", "floor_stop", "floor_band", "age", "brake_time")
 # The order of ``control_step``'s ``closing`` (``closing_rows_into``'s numbers; on: 1.0 where
 # the compiled rows are used, S_p is the step's ``monitor_numbers``' out[4]; step_points: 1.0
-# where they are the rows of each damper's point re-found at the step, ``ssm_points = "step"``).
-CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight", "step_points")
+# where they are the rows of each damper's point re-found at the step, ``ssm_points = "step"``;
+# axis_tie: 1.0 where the opening rows are also written at the axis points tied with each tied
+# damper's nearest one, ``ssm_axis_tie``: ``axis_tie_rows``).
+CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight", "step_points", "axis_tie")
 
 
 @njit(cache=True, nogil=True)
@@ -444,6 +446,107 @@ def closing_rows_into(a, distance, protective, band, gain, opening, tie, weight,
 
 
 @njit(cache=True, nogil=True)
+def axis_tie_rows(points, segments, active, distance, skeleton, jacobians, radii, protective, tie, opening,
+                  opening_weight, qd_last, at_rest, speeds, reaction, rows, bounds, room):
+    """``ControlParams.ssm_axis_tie``: the opening rows of ``closing_rows_into`` at the robot's
+    axis points tied with each tied damper's nearest one.
+
+    A damper's obstacle point O (``points`` (m, 3), of segment ``segments`` (m,)) is nearest
+    the capsule of its skeleton segment at the axis point A(s0); its distance d = ``distance``
+    (of the c ``active`` dampers, indices into points; the payloads' from m on are skipped) is
+    a perceived one, within the tie of the truth, so where d - low <= tie (low = min(min d, S_p),
+    ``closing_rows_into``'s) the true nearest axis point may be any A(s) whose distance to O is
+    within low + tie: |A(s) - O| <= g0 + (tie - (d - low)), g0 = |A(s0) - O|. At each end of
+    that stretch of the axis 5 mm or more from A(s0) where the link, turning, closes on O
+    faster under the last command ``qd_last`` (nq,) than the nearest point does (n(s)^T J(s)
+    qd_last below n(s0)^T J(s0) qd_last; n(s) the unit vector from O to A(s), J(s) the axis
+    point's Jacobian), the row ``opening_weight`` n(s)^T J(s) with the bound
+    ``opening_weight`` ``opening``: the nearest point may recede while the link closes on the
+    obstacle at another point of the stretch (measured on ``squeeze``: the forearm's true
+    nearest point to the sphere 0.19 of its length from the damper's, closing at 0.04 m/s
+    while the damper's receded at 0.07).
+
+    Only where no speed cap may act instead (``_ssm_kernels.speed_cap_box``): the smallest d
+    below ``at_rest`` (S_p of a still arm, m), or the active dampers' obstacles still (their
+    segments' largest finite approach speed of (n,) ``speeds`` times ``reaction`` T_r, s, at
+    most half the tie; (0,) speeds: still): an escape from an approaching obstacle is the
+    dampers' (measured on ``pincer_board`` with the rows there too: 164 -> 80 mm, the board's
+    rows pressing the forearm onto the falling sphere). Into (room, nq) ``rows``, (room,)
+    ``bounds``: returns the count."""
+    c = active.shape[0]
+    m = points.shape[0]
+    nq = jacobians.shape[2]
+    if c == 0 or room <= 0:
+        return 0
+    low = distance[0]
+    for r in range(1, c):
+        low = min(low, distance[r])
+    if not low < at_rest and speeds.shape[0] > 0:  # a cap may exist: only where the obstacles are still
+        fastest = -math.inf
+        for r in range(c):
+            j = active[r]
+            if j < m:
+                v = speeds[segments[j]]
+                if math.isfinite(v):
+                    fastest = max(fastest, v)
+        if fastest > -math.inf and not fastest * reaction <= 0.5 * tie:
+            return 0
+    low = min(low, protective)
+    n = 0
+    for r in range(c):
+        j = active[r]
+        if j >= m:
+            continue
+        spare = tie - (distance[r] - low)
+        if spare < 0.0:
+            continue
+        k = segments[j]
+        ax, ay, az = skeleton[k, 0], skeleton[k, 1], skeleton[k, 2]
+        ex, ey, ez = skeleton[k + 1, 0] - ax, skeleton[k + 1, 1] - ay, skeleton[k + 1, 2] - az
+        length2 = ex * ex + ey * ey + ez * ez
+        if not length2 > 0.0:
+            continue
+        length = math.sqrt(length2)
+        ox, oy, oz = points[j, 0] - ax, points[j, 1] - ay, points[j, 2] - az
+        s0 = min(max((ox * ex + oy * ey + oz * ez) / length2, 0.0), 1.0)
+        gx, gy, gz = s0 * ex - ox, s0 * ey - oy, s0 * ez - oz
+        g0 = math.sqrt(gx * gx + gy * gy + gz * gz)
+        # the stretch: |s e - o|^2 = L^2 s^2 - 2 s (o . e) + |o|^2 <= (g0 + spare)^2 (its roots; s0 an
+        # end where the foot is clipped, the stretch then on one side of it)
+        along = ox * ex + oy * ey + oz * ez
+        disc = along * along - length2 * (ox * ox + oy * oy + oz * oz - (g0 + spare) ** 2)
+        root = math.sqrt(max(disc, 0.0))
+        # the nearest point's rate under the last command
+        base = 0.0
+        if g0 >= 1e-12:
+            for i in range(nq):
+                ja = (gx * jacobians[k, 0, i] + gy * jacobians[k, 1, i] + gz * jacobians[k, 2, i]) / g0
+                jb = (gx * jacobians[k + 1, 0, i] + gy * jacobians[k + 1, 1, i] + gz * jacobians[k + 1, 2, i]) / g0
+                base += ((1.0 - s0) * ja + s0 * jb) * qd_last[i]
+        for side in range(2):
+            s = (along - root) / length2 if side == 0 else (along + root) / length2
+            s = min(max(s, 0.0), 1.0)
+            if abs(s - s0) * length < 0.005 or n >= room:
+                continue
+            rx, ry, rz = s * ex - ox, s * ey - oy, s * ez - oz
+            norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+            if not norm >= 1e-12:
+                continue
+            nx, ny, nz = rx / norm, ry / norm, rz / norm
+            rate = 0.0
+            for i in range(nq):
+                ja = nx * jacobians[k, 0, i] + ny * jacobians[k, 1, i] + nz * jacobians[k, 2, i]
+                jb = nx * jacobians[k + 1, 0, i] + ny * jacobians[k + 1, 1, i] + nz * jacobians[k + 1, 2, i]
+                rows[n, i] = opening_weight * ((1.0 - s) * ja + s * jb)
+                rate += ((1.0 - s) * ja + s * jb) * qd_last[i]
+            if rate >= base:  # the link's turning under the last command opens this end no slower
+                continue
+            bounds[n] = opening_weight * opening
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
 def _certified_first(guesses, how):
     """Swap recent active set ``how`` of (S, n_q) int64 ``guesses`` into row 0, as
     ``EscapeQP._solve`` reorders its guesses after a certified one."""
@@ -492,7 +595,8 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     Returns (ok, error m, the active obstacle dampers c, the floor's rows, the pincer test, the
     closing rows k, how, slack, need, how_steered, slack_steered, final): ``control_core``'s ok and error; the escape's rows are the
     first c + floor rows of the buffers, then (where closing[0] > 0) k rows of
-    ``closing_rows_into`` of the c obstacle dampers (b_still_out not set for them); its active
+    ``closing_rows_into`` of the c obstacle dampers and, where closing[8] > 0
+    (``ssm_axis_tie``), ``axis_tie_rows``' after them (b_still_out not set for them); its active
     dampers' indices and distances the first c. Where ``qp``, there are no rows at all and
     ``ok``, out's qd is clip(qd, lo, hi) and its qdd (qd - qd_previous) / h. Where there are
     rows, the escape's first QP (``QPEscape._escape``: this step's qd as the objective, every
@@ -555,14 +659,24 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
             qdd_state[i] = a_i
     k = 0
     if closing[0] > 0.0 and c > 0:
+        # S_p of a still arm (T_s = 0): S_p less the person's travel in T_s, the arm's and B
+        at_rest = ssm_out[4] - ssm_out[1] * ssm_out[2] - ssm_out[6] - ssm_out[3]
         if closing[7] > 0.0:  # the monitoring's rows at each damper's point re-found at this step
             monitor_rows_at(step_segments[0], step_segments[1], segments, points, active, a[:c], distance, skeleton,
                             jacobians, radii, step_segments[2], a_step[:c], d_step[:c])
             k = closing_rows_into(a_step[:c], d_step[:c], ssm_out[4], closing[1], closing[2], closing[3],
                                   closing[4], closing[5], closing[6], a_out[r:], b_out[r:])
+            if closing[8] > 0.0:  # ``ssm_axis_tie``: the tied axis points' opening rows after them
+                k += axis_tie_rows(step_segments[2], segments, active, d_step[:c], skeleton, jacobians, radii,
+                                   ssm_out[4], closing[4], closing[3], closing[6], qd_previous, at_rest, speeds,
+                                   ssm_out[11], a_out[r + k:], b_out[r + k:], a_out.shape[0] - r - k)
         else:
             k = closing_rows_into(a[:c], distance, ssm_out[4], closing[1], closing[2], closing[3], closing[4],
                                   closing[5], closing[6], a_out[r:], b_out[r:])
+            if closing[8] > 0.0:
+                k += axis_tie_rows(points, segments, active, distance, skeleton, jacobians, radii, ssm_out[4],
+                                   closing[4], closing[3], closing[6], qd_previous, at_rest, speeds, ssm_out[11],
+                                   a_out[r + k:], b_out[r + k:], a_out.shape[0] - r - k)
     how, slack, need = -3, 0.0, -np.inf
     for j in range(r):
         need = max(need, b_out[j])

@@ -183,6 +183,14 @@ class ControlParams(TomlParams):
             the capped QP is certified on its own recent active sets, so that where every step
             is capped the step's median is 1.17 times the uncapped one's (1.07-1.08 elsewhere)
             (``benchmarks/speed_cap_cost.py``, the ``inside`` case; ``docs/control.md``).
+        ssm_axis_tie: with the QP escape, the closing rows' opening rows (a damper within the
+            tie of the closest must open at ``opening_speed``) also at the ends of the stretch
+            of its segment's axis whose distance to the damper's point is within that tie,
+            where the link's turning under the last command closes on the point there faster
+            than at the nearest axis point; only where no speed cap may act (the separation
+            below S_p of a still arm, or the obstacles near still; ``_escape_kernels.
+            axis_tie_rows``). Off by default (issue 17: ``squeeze``'s last 0.020 s of SSM
+            violation to 0; ``benchmarks/RESULTS.md``).
     """
 
     TOML_TABLE = "control"
@@ -235,6 +243,7 @@ class ControlParams(TomlParams):
     opening_speed: float = 0.01
     ssm_speed_cap: bool = True
     ssm_points: str = "step"
+    ssm_axis_tie: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -264,7 +273,7 @@ class ControlParams(TomlParams):
             object.__setattr__(self, name, _number(name, getattr(self, name), nonnegative=True))
         if self.velocity_scale > 1.0:
             raise InputError(f"velocity_scale must be in (0, 1], got {self.velocity_scale!r}")
-        for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap"):
+        for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap", "ssm_axis_tie"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.damper_distance not in DAMPER_DISTANCES:

@@ -90,7 +90,10 @@ class QPEscape:
         tie = 2.0 * p.perception_uncertainty  # two perceived distances, each Z_d off the truth
         closing = (tie + p.hysteresis, p.damper_gain, p.opening_speed, tie, CLOSING_WEIGHT, OPENING_WEIGHT)
         on = p.ssm and p.avoidance == "qp"
-        self._closing_vector = np.array([float(on), *map(float, closing), float(self._ssm_step_points)])
+        # (``ssm_axis_tie``: the opening rows also at the axis points tied with each tied damper's
+        # nearest one, ``_escape_kernels.axis_tie_rows``)
+        self._closing_vector = np.array([float(on), *map(float, closing), float(self._ssm_step_points),
+                                         float(p.ssm_axis_tie)])
         self._closing_on = bool(on)
         # ``_separation_kernels.qp_step``'s flags and t (``SEPARATION_NUMBERS``; ``_separation_inputs``)
         self._separation = np.zeros(6)
