@@ -205,7 +205,9 @@ def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypat
     if scene is _held_blobs:  # every step capped, the capped answer refused (more slack)
         assert seen["compiled"] > steps // 2 and seen["exact"] > steps // 2
     else:  # the capped answer taken by the compiled sequence (no hand-over to Python in this scene since the cones are compiled)
-        assert seen["changed"] >= 3 and seen["exact"] > steps // 2
+        # (with ``ssm_axis_tie``, the default, its rows bind at most steps here and fewer active
+        # sets certify: more steps go to proxsuite, compared to 1e-12)
+        assert seen["changed"] >= 3 and seen["exact"] > steps // 3
 
 
 def test_numpy_sum_is_numpys_order_of_additions():

@@ -63,7 +63,7 @@ def _sampled_axis_rows(points, segments, active, distance, skeleton, jacobians, 
 
 
 def test_the_parameter():
-    assert ControlParams().ssm_axis_tie is False
+    assert ControlParams().ssm_axis_tie is True  # the default since session 10
     assert ControlParams(ssm_axis_tie=True).ssm_axis_tie is True
     with pytest.raises(InputError, match="ssm_axis_tie"):
         ControlParams(ssm_axis_tie=1)
@@ -182,18 +182,18 @@ def test_the_closing_rows_end_with_the_tied_axis_rows(panda):
 def test_compiled_escape_with_the_axis_rows_is_the_python_sequence(panda, monkeypatch):
     """``tests/test_control_fast_escape.py``'s closed loop of a sphere and a board closing on
     the forearm (S_p grown by a fast person) with ``ssm_axis_tie``: the compiled step's
-    commands (``_separation_kernels.qp_step``) are the Python sequence's (``_fast_escape =
+    commands (``_separation_kernels.qp_step_state``) are the Python sequence's (``_fast_escape =
     False``) bit for bit at every step where no proxsuite solve ran, to 1e-12 at the others;
     the axis rows are written at most steps and the compiled sequence answers at some."""
     from control_fixtures import HOME, scripted_frame
-    from test_control_fast_escape import _count_proxsuite, _sphere_and_board
+    from test_control_fast_escape import _count_proxsuite, _sphere_and_board, _spy_module
 
     calls = _count_proxsuite(monkeypatch)
     params = ControlParams(avoidance="qp", human_speed=4.0, ssm_axis_tie=True)
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow._fast_escape = False
-    kernel = fast._separation_kernels.qp_step
+    kernel = fast._separation_kernels.qp_step_state
     seen = {"compiled": 0, "exact": 0, "axis_rows": 0}
 
     def spy(*args):
@@ -201,7 +201,7 @@ def test_compiled_escape_with_the_axis_rows_is_the_python_sequence(panda, monkey
         seen["compiled"] += out[12] == 1
         return out
 
-    fast._separation_kernels = type("Spy", (), {"qp_step": staticmethod(spy)})
+    fast._separation_kernels = _spy_module(fast._separation_kernels, spy)
     escape = slow._escape
 
     def counted(*args, **kw):  # the Python sequence's rows after the closing law's: the axis rows

@@ -189,8 +189,9 @@ class ControlParams(TomlParams):
             where the link's turning under the last command closes on the point there faster
             than at the nearest axis point; only where no speed cap may act (the separation
             below S_p of a still arm, or the obstacles near still; ``_escape_kernels.
-            axis_tie_rows``). Off by default (issue 17: ``squeeze``'s last 0.020 s of SSM
-            violation to 0; ``benchmarks/RESULTS.md``).
+            axis_tie_rows``). On by default since session 10 (issue 17: ``squeeze``'s last
+            0.020 s of SSM violation to 0, every other bundled scenario and seeds 1 and 2's
+            families as without it; ``benchmarks/RESULTS.md``).
     """
 
     TOML_TABLE = "control"
@@ -243,7 +244,7 @@ class ControlParams(TomlParams):
     opening_speed: float = 0.01
     ssm_speed_cap: bool = True
     ssm_points: str = "step"
-    ssm_axis_tie: bool = False
+    ssm_axis_tie: bool = True
 
     def __post_init__(self) -> None:
         positive = (
