@@ -18,7 +18,7 @@ from ._kernels.skeleton import _segment_segment
 
 __all__ = [
     "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
-    "damper_points_at", "monitor_rows_at",
+    "damper_points_at", "monitor_rows_at", "fastest_approach",
     "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
     "GAINS", "BOUNDS", "SSM_NUMBERS", "SSM_OUT",
 ]
@@ -434,6 +434,23 @@ def monitor_rows_at(starts, offsets, segments, held, active, a, distance, skelet
         gap_held = _point_row(held[j], k, skeleton, jacobians, radii, scratch)
         gap = _point_row(points[j], k, skeleton, jacobians, radii, a_out[r])
         d_out[r] = distance[r] - gap_held + gap
+
+
+@njit(cache=True, nogil=True)
+def fastest_approach(active, segments, speeds, n_points):
+    """m/s: the largest finite approach speed of the segments of the c active dampers
+    (``active`` (c,), indices into the n_points obstacle damper points, whose ``segments``
+    index (n,) ``speeds``; payloads' dampers, from n_points on, not counted), or -inf (none):
+    the test "the active dampers' obstacles are still" of the speed cap
+    (``_ssm_kernels.speed_cap_box``) and of the axis rows (``_escape_kernels.axis_tie_rows``)."""
+    fastest = -math.inf
+    for r in range(active.shape[0]):
+        j = active[r]
+        if j < n_points:
+            v = speeds[segments[j]]
+            if math.isfinite(v):
+                fastest = max(fastest, v)
+    return fastest
 
 
 @njit(cache=True, nogil=True)

@@ -13,7 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ._control_kernels import box_projection, control_core, damper_rows, monitor_rows_at, velocity_box
+from ._control_kernels import (box_projection, control_core, damper_rows, fastest_approach, monitor_rows_at,
+                               velocity_box)
 
 __all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut",
            "closing_rows_into", "control_step", "axis_tie_rows", "ESCAPE_NUMBERS", "CLOSING_NUMBERS"]
@@ -482,13 +483,7 @@ def axis_tie_rows(points, segments, active, distance, skeleton, jacobians, radii
     for r in range(1, c):
         low = min(low, distance[r])
     if not low < at_rest and speeds.shape[0] > 0:  # a cap may exist: only where the obstacles are still
-        fastest = -math.inf
-        for r in range(c):
-            j = active[r]
-            if j < m:
-                v = speeds[segments[j]]
-                if math.isfinite(v):
-                    fastest = max(fastest, v)
+        fastest = fastest_approach(active[:c], segments, speeds, m)
         if fastest > -math.inf and not fastest * reaction <= 0.5 * tie:
             return 0
     low = min(low, protective)

@@ -21,6 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ._control_kernels import fastest_approach
 from ._escape_kernels import closing_rows_into
 
 __all__ = ["speed_cap_box", "cone_speeds", "cone_rows_into", "cone_normals_into", "cone_normals_all",
@@ -256,13 +257,7 @@ def speed_cap_box(qd, arm, has_arm, a, distance, active, points, segments, speed
     c = distance.shape[0]
     n_points = points.shape[0]
     if speeds.shape[0] > 0:  # the obstacles still over one reaction time
-        fastest = -math.inf
-        for r in range(c):
-            j = active[r]
-            if j < n_points:
-                v = speeds[segments[j]]
-                if math.isfinite(v):
-                    fastest = max(fastest, v)
+        fastest = fastest_approach(active[:c], segments, speeds, n_points)
         if fastest > -math.inf and not fastest * reaction <= perception:
             return KEEP
     s_p = max(protective, rest + v_h * t_s)

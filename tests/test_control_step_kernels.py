@@ -120,3 +120,23 @@ def test_a_controllers_monitoring_is_the_ssm_functions_at_its_step(panda):
         assert command.protective_separation == got.terms.protective_separation
         assert got.separation == ctl._distance and got.below == (ctl._distance < want.protective_separation)
         q = q + command.qd * 0.002
+
+
+def test_fastest_approach_against_numpy():
+    """``_control_kernels.fastest_approach``: the largest finite speed of the active obstacle
+    dampers' segments (payloads' dampers, indices from n_points on, not counted), -inf where
+    none, against numpy's masked max."""
+    from mjca._control_kernels import fastest_approach
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        n_points, n = int(rng.integers(0, 6)), 4
+        segments = rng.integers(0, n, size=n_points).astype(np.int64)
+        speeds = rng.normal(size=n)
+        speeds[rng.uniform(size=n) < 0.3] = np.nan
+        active = rng.integers(0, n_points + 3, size=int(rng.integers(0, 5))).astype(np.int64)
+        obstacle = active[active < n_points]
+        values = speeds[segments[obstacle]] if len(obstacle) else np.empty(0)
+        values = values[np.isfinite(values)]
+        expected = float(values.max()) if len(values) else -np.inf
+        assert fastest_approach(active, segments, speeds, n_points) == expected
