@@ -64,3 +64,33 @@ def segment_frame(panda, q):
     side = np.cross(axis, [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)
     return mid, axis, side, np.cross(side, axis)
+
+
+def lockstep(panda, fast, slow, scene, steps, calls, closed=True):
+    """Step two controllers of the same parameters side by side (``fast`` on the compiled
+    escape, ``slow`` with ``_fast_escape = False``, the Python sequence) on frames of
+    ``scene(panda, t)`` at 30 Hz, 2 ms steps from HOME, q integrated with the slow one's command
+    where ``closed``. At every step: the same state, reason and dampers; where no proxsuite
+    solve ran (``calls``, a one-element counter of ``EscapeQP._solve_proxsuite``) the same qd
+    and slack bit for bit, else qd to 1e-12 (the ulp proxsuite's answer moved with memory
+    layout then goes into the command's state: the slow one's is kept in both). Returns the
+    count of steps compared bit for bit."""
+    q, t, stamp, exact = HOME.copy(), 0.0, None, 0
+    for _ in range(steps):
+        if stamp is None or t - stamp >= 1.0 / 30.0 - 1e-9:
+            stamp = t
+            for ctl in (fast, slow):
+                ctl.update(scripted_frame(panda, q, scene(panda, t), t), t)
+        before = calls[0]
+        a, b = fast.step(t, q), slow.step(t, q)
+        assert a.state == b.state and a.reason == b.reason and a.dampers == b.dampers
+        if calls[0] == before:
+            assert np.array_equal(a.qd, b.qd) and a.slack == b.slack
+            exact += 1
+        else:
+            np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-12)
+            fast._qd[:], fast._qdd[:], fast._filter._buffer[:] = slow._qd, slow._qdd, slow._filter._buffer
+        if closed:
+            q = q + 0.002 * b.qd
+        t += 0.002
+    return exact

@@ -13,7 +13,7 @@ import pytest
 
 from mjca.control import ControlParams, Controller, HoldTask
 
-from control_fixtures import HOME, scripted_frame
+from control_fixtures import HOME, lockstep, scripted_frame
 
 
 def _spy_module(kernels, spy):
@@ -184,24 +184,7 @@ def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypat
         return out
 
     fast._separation_kernels = _spy_module(fast._separation_kernels, spy)
-    q, t, stamp = HOME.copy(), 0.0, None
-    for _ in range(steps):
-        if stamp is None or t - stamp >= 1.0 / 30.0 - 1e-9:
-            stamp = t
-            for ctl in (fast, slow):
-                ctl.update(scripted_frame(panda, q, scene(panda, t), t), t)
-        before = calls[0]
-        a, b = fast.step(t, q), slow.step(t, q)
-        assert a.state == b.state and a.reason == b.reason and a.dampers == b.dampers
-        if calls[0] == before:
-            assert np.array_equal(a.qd, b.qd) and a.slack == b.slack
-            seen["exact"] += 1
-        else:  # the ulp proxsuite's answer moved goes into the command's state: the Python one's kept
-            np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-12)
-            fast._qd[:], fast._qdd[:], fast._filter._buffer[:] = slow._qd, slow._qdd, slow._filter._buffer
-        if closed:
-            q = q + 0.002 * b.qd
-        t += 0.002
+    seen["exact"] = lockstep(panda, fast, slow, scene, steps, calls, closed)
     if scene is _held_blobs:  # every step capped, the capped answer refused (more slack)
         assert seen["compiled"] > steps // 2 and seen["exact"] > steps // 2
     else:  # the capped answer taken by the compiled sequence (no hand-over to Python in this scene since the cones are compiled)

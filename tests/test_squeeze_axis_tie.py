@@ -185,7 +185,7 @@ def test_compiled_escape_with_the_axis_rows_is_the_python_sequence(panda, monkey
     commands (``_separation_kernels.qp_step_state``) are the Python sequence's (``_fast_escape =
     False``) bit for bit at every step where no proxsuite solve ran, to 1e-12 at the others;
     the axis rows are written at most steps and the compiled sequence answers at some."""
-    from control_fixtures import HOME, scripted_frame
+    from control_fixtures import HOME, lockstep
     from test_control_fast_escape import _count_proxsuite, _sphere_and_board, _spy_module
 
     calls = _count_proxsuite(monkeypatch)
@@ -215,23 +215,8 @@ def test_compiled_escape_with_the_axis_rows_is_the_python_sequence(panda, monkey
         return escape(*args, **kw)
 
     slow._escape = counted
-    q, t, stamp, steps = HOME.copy(), 0.0, None, 250
-    for _ in range(steps):
-        if stamp is None or t - stamp >= 1.0 / 30.0 - 1e-9:
-            stamp = t
-            for ctl in (fast, slow):
-                ctl.update(scripted_frame(panda, q, _sphere_and_board(panda, t), t), t)
-        before = calls[0]
-        a, b = fast.step(t, q), slow.step(t, q)
-        assert a.state == b.state and a.reason == b.reason and a.dampers == b.dampers
-        if calls[0] == before:
-            assert np.array_equal(a.qd, b.qd) and a.slack == b.slack
-            seen["exact"] += 1
-        else:
-            np.testing.assert_allclose(a.qd, b.qd, rtol=0, atol=1e-12)
-            fast._qd[:], fast._qdd[:], fast._filter._buffer[:] = slow._qd, slow._qdd, slow._filter._buffer
-        q = q + 0.002 * b.qd
-        t += 0.002
+    steps = 250
+    seen["exact"] = lockstep(panda, fast, slow, _sphere_and_board, steps, calls)
     # (the axis rows at most steps; the certificate holds less often with them: more proxsuite
     # solves, so fewer steps answered by the compiled sequence than with the defaults)
     assert seen["compiled"] >= 5 and seen["exact"] > steps // 3 and seen["axis_rows"] > steps // 2
