@@ -18,7 +18,9 @@ three cases:
 In each case the modes are stepped in alternating blocks of 100 so that both see the same
 machine load; medians and 95th percentiles of the per-step wall time (``time.perf_counter``),
 the ratio of the medians, the minima (the least loaded steps), and how many QP steps called proxsuite (the rest: no damper, or the
-box projection meets every damper, or a recent active set is certified, ``EscapeQP.solve``).
+box projection meets every damper, or a recent active set is certified, ``EscapeQP.solve``),
+and the median and largest time of the steps just after a frame, where a frame's own work lands
+(its damper points, the cones of its normals, the look-ahead's escape): at 500 Hz a step has 2 ms.
 
 ``--baseline DIR`` times an older mjca beside this one in the same run (``git archive COMMIT
 mjca | tar -x -C DIR``): a child process imports it, another child this code, and their blocks
@@ -90,6 +92,7 @@ class CaseRun:
 
         qp._qp = counted
         self.times = {m: [] for m in self.controllers}
+        self.arrived = {m: [] for m in self.controllers}  # whether a frame came just before the step
         self.states = {m: {} for m in self.controllers}
         self.dampers, self.proxsuite_steps = [], 0
         self.q = {m: HOME.copy() for m in self.controllers}
@@ -101,7 +104,8 @@ class CaseRun:
         ctl, dt = self.controllers[mode], 0.002
         for _ in range(self.block):
             now = self.t[mode]
-            if now - ctl._frame_stamp >= 1.0 / 30.0 - 1e-9:
+            arrived = now - ctl._frame_stamp >= 1.0 / 30.0 - 1e-9
+            if arrived:
                 ctl.update(frame(self.robot, self.q[mode], now, offset_at(self.case, now)), now)
             before = self.solves[0]
             start = time.perf_counter()
@@ -111,6 +115,7 @@ class CaseRun:
                 self.q[mode] = self.q[mode] + cmd.qd * dt
             if timed:
                 self.times[mode].append(elapsed)
+                self.arrived[mode].append(arrived)
                 self.states[mode][cmd.state] = self.states[mode].get(cmd.state, 0) + 1
                 if mode == "qp":
                     self.dampers.append(int(cmd.dampers))
@@ -118,7 +123,7 @@ class CaseRun:
             self.t[mode] += dt
 
     def result(self) -> dict:
-        return {"times": self.times, "states": self.states, "dampers": self.dampers,
+        return {"times": self.times, "arrived": self.arrived, "states": self.states, "dampers": self.dampers,
                 "proxsuite_steps": int(self.proxsuite_steps), "solves": self.solves[0]}
 
 
@@ -200,7 +205,14 @@ def row(label: str, r: dict) -> str:
     return (f"| {label} | {np.median(f):.1f} | {np.percentile(f, 95):.1f} | {np.median(p):.1f} | "
             f"{np.percentile(p, 95):.1f} | {np.median(p) / np.median(f):.2f} | "
             f"{r['proxsuite_steps']} of {len(p)} ({r['solves']} solves) | {np.median(d):.0f}, {max(d)} | {seen} | "
-            f"{f.min():.1f} | {p.min():.1f} |")
+            f"{f.min():.1f} | {p.min():.1f} | {frame_steps(r, 'forces')} | {frame_steps(r, 'qp')} |")
+
+
+def frame_steps(r: dict, mode: str) -> str:
+    """The median and the largest time of the steps just after a frame (where a frame's own
+    work lands: its damper points, cones, look-ahead), us."""
+    t = np.array(r["times"][mode])[np.array(r["arrived"][mode], dtype=bool)] * 1e6
+    return f"{np.median(t):.0f}, {t.max():.0f}" if len(t) else "-"
 
 
 def main(argv=None) -> int:
@@ -235,8 +247,9 @@ def main(argv=None) -> int:
     # beside a baseline, this code steps in a child too (the module docstring)
     current = Worker(str(Path(mjca.__file__).resolve().parent.parent)) if baseline is not None else None
     print("| case | forces median us | forces p95 | qp median us | qp p95 | qp / forces | qp steps with proxsuite | "
-          "active dampers (median, max) | qp states | forces min | qp min |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
+          "active dampers (median, max) | qp states | forces min | qp min | forces after a frame (median, max) | "
+          "qp after a frame (median, max) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|")
     try:
         for case in args.cases.split(","):
             r, before = run_case(robot, case, args.steps, baseline=baseline, settings=settings, current=current)
@@ -245,7 +258,7 @@ def main(argv=None) -> int:
             print(row(case, r), flush=True)
             if before is not None:
                 ratio = np.median(before["times"]["qp"]) / np.median(r["times"]["qp"])
-                print(f"| {case}: qp median, baseline / this code | | | {ratio:.2f}x | | | | | | | |", flush=True)
+                print(f"| {case}: qp median, baseline / this code | | | {ratio:.2f}x | | | | | | | | | |", flush=True)
     finally:
         for child in (baseline, current):
             if child is not None:

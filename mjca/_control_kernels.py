@@ -190,6 +190,14 @@ def chain_points(q, joint_q, parents, placements, frame_parents, frame_points, o
 
 
 @njit(cache=True, nogil=True)
+def chain_points_many(qs, joint_q, parents, placements, frame_parents, frame_points, out):
+    """``chain_points`` of each of the (m, nq) configurations ``qs`` (rad) into (m, n+1, 3)
+    ``out``, m: Pinocchio's points to the bit, without m calls' argument boundaries."""
+    for j in range(qs.shape[0]):
+        chain_points(qs[j], joint_q, parents, placements, frame_parents, frame_points, out[j])
+
+
+@njit(cache=True, nogil=True)
 def monitor_numbers(point, segment, skeleton, jacobians, radii, qd, deceleration, speeds, numbers, out, row):
     """One step of ``mjca.control.ssm.SeparationMonitor`` (S_p of ``protective_separation``
     from ``stopping``'s T_s and B, the rate of ``speed_scale``), compiled: into ``out`` in the

@@ -46,6 +46,7 @@ __all__ = [
     "project_onto_segments",
     "project_near",
     "skeleton_distance",
+    "segment_minima",
     "distance_result",
     "check_points",
     "check_skeleton",
@@ -409,6 +410,53 @@ def skeleton_distance(
     if points.shape[0] == 0:
         return DistanceResult(np.inf, None, None, None, -1, np.empty(0))
     return distance_result(points, r, project_onto_segments(points, joints, r, c, depth, offsets, payloads))
+
+
+def segment_minima(
+    points_base: np.ndarray, skeletons: np.ndarray, radii: np.ndarray, *, offsets: np.ndarray | None = None,
+    reference: np.ndarray | None = None,
+) -> np.ndarray:
+    """(m, n) each segment's least envelope distance d_k to the points, for each of m skeletons, m:
+    ``skeleton_distance(points, skeletons[j][k:k + 2], radii[k:k + 1]).distance`` at [j, k],
+    to the bit, in one compiled call (``mjca._kernels.skeleton.segment_minima``); inf for every
+    entry without points. The controller's look-ahead and the approach speeds score many
+    configurations against one frame with it.
+
+    Args:
+        points_base: (N, 3) obstacle points, base frame, m.
+        skeletons: (m, n+1, 3) skeleton joints, base frame, m; radii: (n,) m.
+        offsets: (N, 3) point i stands for the segment O_i -> O_i + offsets[i], m (the
+            pipeline's ``FrameResult.segments``); None: the points themselves.
+        reference: (n+1, 3) a skeleton near all of them (default: the first), m: only the points
+            that can be nearest to a segment, given its ends' moves from the reference, are
+            measured. It changes the cost, never the result.
+    """
+    from ._kernels.skeleton import segment_minima as kernel
+
+    points = check_points(points_base, "points_base")
+    r = np.asarray(radii, dtype=np.float64)
+    stack = np.asarray(skeletons, dtype=np.float64)
+    if stack.ndim != 3 or stack.shape[1:] != (r.shape[0] + 1, 3) or r.ndim != 1:
+        raise ValueError(f"skeletons must have shape (m, {r.shape[0] + 1}, 3) for {r.shape[0]} radii, "
+                         f"got {stack.shape}")
+    if not np.isfinite(stack).all():
+        raise ValueError("skeletons must be finite")
+    if not np.isfinite(r).all() or (r < 0).any():
+        raise ValueError(f"radii must be finite and >= 0, got {r.tolist()}")
+    extended = offsets is not None
+    if extended:
+        offsets = check_points(offsets, "offsets")
+        if offsets.shape != points.shape:
+            raise ValueError(f"offsets must have shape {points.shape}, got {offsets.shape}")
+    out = np.empty((stack.shape[0], r.shape[0]))
+    if stack.shape[0] == 0:
+        return out
+    if reference is None:
+        reference = stack[0]
+    ref, _ = check_skeleton(reference, r)
+    kernel(np.ascontiguousarray(points), np.ascontiguousarray(offsets) if extended else np.zeros((1, 3)), extended,
+           np.ascontiguousarray(stack), np.ascontiguousarray(r), np.ascontiguousarray(ref), out)
+    return out
 
 
 def distance_result(points: np.ndarray, r: np.ndarray, proj: SegmentProjection) -> DistanceResult:

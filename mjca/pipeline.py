@@ -42,7 +42,7 @@ import numpy as np
 
 from .backends import TIMED_STAGES, FastStages, FrameState, ReferenceStages
 from .camera import CameraIntrinsics
-from .distance import DistanceResult, project_near, shadow_offsets
+from .distance import DistanceResult, project_near, segment_minima, shadow_offsets
 from .forces import JointForces, _check_parameters, _forces_result
 from .params import PipelineParams
 from .robot import Robot
@@ -117,6 +117,17 @@ class FrameResult:
             return skeleton_distance(self.distance_points, skeleton, radii, payloads=payloads)
         starts, offsets = self.segments
         return skeleton_distance(starts, skeleton, radii, offsets=offsets, payloads=payloads)
+
+    def segment_minima(self, skeletons: np.ndarray, radii: np.ndarray, reference: np.ndarray | None = None
+                       ) -> np.ndarray:
+        """(m, n) this frame's distance (``distance_at``'s points and segments) to each segment
+        of each of the (m, n+1, 3) skeletons, m: ``distance_at(skeletons[j][k:k + 2],
+        radii[k:k + 1]).distance`` at [j, k], in one call (``mjca.distance.segment_minima``;
+        ``reference``: an (n+1, 3) skeleton near them all, for its pruning)."""
+        if self.segments is None:
+            return segment_minima(self.distance_points, skeletons, radii, reference=reference)
+        starts, offsets = self.segments
+        return segment_minima(starts, skeletons, radii, offsets=offsets, reference=reference)
 
 
 class Pipeline:

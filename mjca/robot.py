@@ -529,6 +529,24 @@ class Robot:
         self._forward(q)
         return np.array([self._data.oMf[i].translation for i in self._skeleton_ids])
 
+    def skeleton_points_many(self, qs: np.ndarray) -> np.ndarray:
+        """(m, n+1, 3) ``skeleton_points`` of each of the (m, n_q) configurations, base frame, m:
+        compiled in one call where ``kinematic_chain`` has the tables (the same bits), else
+        Pinocchio's, one configuration at a time."""
+        qs = np.asarray(qs, dtype=np.float64)
+        if qs.ndim != 2 or qs.shape[1] != self.nq:
+            raise ValueError(f"qs must have shape (m, {self.nq}), got {qs.shape}")
+        if not np.isfinite(qs).all():
+            raise ValueError("qs must be finite")
+        chain = self.kinematic_chain
+        if chain is None:
+            return np.array([self.skeleton_points(q) for q in qs]).reshape(len(qs), -1, 3)
+        from ._control_kernels import chain_points_many
+
+        out = np.empty((len(qs), len(self._skeleton_ids), 3))
+        chain_points_many(np.ascontiguousarray(qs), *chain, out)
+        return out
+
     def end_effector(self, q: np.ndarray) -> np.ndarray:
         """(3,) the end-effector point (the last skeleton point), base frame, m."""
         return self.skeleton_points(q)[-1]

@@ -46,6 +46,11 @@ def test_the_candidates_move_the_point_along_each_axis_at_the_velocity_limit(rng
     assert np.allclose(directions, np.vstack([np.eye(3), -np.eye(3)]), atol=1e-6)
 
 
+def each(distances):
+    """``lookahead_escape``'s batched ``distances_of`` from a function of one configuration."""
+    return lambda qs: np.array([distances(q) for q in qs])
+
+
 def test_the_look_ahead_finds_a_way_out_that_has_no_gradient():
     """Segment 1 is squeezed: its distance is flat in q[1] at 0 (no first-order escape) and
     rises as q[1]^2 once the move is finite; segment 0, the worst, no move changes."""
@@ -54,16 +59,16 @@ def test_the_look_ahead_finds_a_way_out_that_has_no_gradient():
 
     candidates = np.vstack([np.eye(2), -np.eye(2)])
     lower, upper = np.full(2, -3.0), np.full(2, 3.0)
-    u = lookahead_escape(np.zeros(2), candidates, 0.3, lower, upper, distances, np.zeros(2))
+    u = lookahead_escape(np.zeros(2), candidates, 0.3, lower, upper, each(distances), np.zeros(2))
     assert u is not None and u[0] == 0.0 and abs(u[1]) == 1.0
     # a move that only makes things worse: standing still wins
     def worse(q):
         return np.array([0.1 - abs(q[0]) - abs(q[1]), 0.2])
 
-    assert lookahead_escape(np.zeros(2), candidates, 0.3, lower, upper, worse, np.zeros(2)) is None
+    assert lookahead_escape(np.zeros(2), candidates, 0.3, lower, upper, each(worse), np.zeros(2)) is None
     # the joint limit clips the move: at the upper limit, only the way down is a way out
     u = lookahead_escape(np.array([0.0, 3.0]), candidates, 0.3, lower, upper,
-                         lambda q: np.array([1.0, -(q[1] - 3.0)]), np.zeros(2))
+                         each(lambda q: np.array([1.0, -(q[1] - 3.0)])), np.zeros(2))
     assert np.allclose(u, [0.0, -1.0])
 
 
@@ -77,6 +82,6 @@ def test_the_look_ahead_counts_the_obstacles_closing_speed():
 
     candidates = np.array([[1.0], [-1.0]])
     lower, upper = np.array([-3.0]), np.array([3.0])
-    assert lookahead_escape(np.zeros(1), candidates, 0.3, lower, upper, distances, np.zeros(2)) is None
-    u = lookahead_escape(np.zeros(1), candidates, 0.3, lower, upper, distances, np.array([1.0, 0.0]))
+    assert lookahead_escape(np.zeros(1), candidates, 0.3, lower, upper, each(distances), np.zeros(2)) is None
+    u = lookahead_escape(np.zeros(1), candidates, 0.3, lower, upper, each(distances), np.array([1.0, 0.0]))
     assert np.allclose(u, [1.0])

@@ -240,6 +240,58 @@ def test_normal_cones_by_hand():
         pytest.approx([0.0])
 
 
+def _cones_by_loops(points, index, segments, skeleton, radii, window, link):
+    """``normal_cones``' definition point by point: the near points (within the largest
+    damper distance + window of the skeleton), their chains (points <= link apart, found by a
+    flood fill), and per damper the largest angle between its normal and the normals of its
+    chain's points within the window of its distance."""
+    def closest_on(k, p):
+        a, b = skeleton[k], skeleton[k + 1]
+        s = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        return a + s * (b - a)
+
+    env = np.array([[np.linalg.norm(p - closest_on(k, p)) - radii[k] for k in range(len(radii))] for p in points])
+    d_own = env[index, segments]
+    near = [i for i in range(len(points)) if env[i].min() <= d_own.max() + window]
+    label = {}
+    for start in near:
+        if start in label:
+            continue
+        label[start], todo = start, [start]
+        while todo:
+            i = todo.pop()
+            for j in near:
+                if j not in label and np.linalg.norm(points[i] - points[j]) <= link:
+                    label[j] = start
+                    todo.append(j)
+    theta = np.zeros(len(index))
+    for j, (i0, k) in enumerate(zip(index, segments)):
+        n_j = closest_on(k, points[i0]) - points[i0]
+        n_j /= np.linalg.norm(n_j)
+        for i in near:
+            if label[i] == label[i0] and env[i, k] <= d_own[j] + window:
+                n = closest_on(k, points[i]) - points[i]
+                theta[j] = max(theta[j], math.acos(min(max(n @ n_j / np.linalg.norm(n), -1.0), 1.0)))
+    return theta
+
+
+def test_normal_cones_against_loops_over_every_point(panda, rng):
+    """Random clouds round the Panda's skeleton, dampers on several segments, windows 0-6 cm:
+    ``normal_cones`` (vectorised over its dampers) against ``_cones_by_loops``, to the
+    rounding of an arccos near 1 (1e-7 rad)."""
+    skeleton = panda.skeleton_points(HOME)
+    radii = panda.radii
+    for trial in range(8):
+        points = skeleton[rng.integers(0, len(skeleton), 150)] + rng.normal(scale=0.15, size=(150, 3))
+        index = rng.choice(150, size=12, replace=False)
+        segments = rng.integers(0, len(radii), 12)
+        window = 0.06 * trial / 7
+        theta = normal_cones(points, points[index], segments, skeleton, radii, window, 0.05)
+        expected = _cones_by_loops(points, index, segments, skeleton, radii, window, 0.05)
+        np.testing.assert_allclose(theta, expected, atol=1e-7)
+        assert trial == 0 or expected.max() > 0.01  # wide cones among them
+
+
 def test_a_pincer_seen_from_one_side_is_not_closed_on_below_s_p(panda):
     """A sphere (radius 0.04 m) 0.17 m from the forearm's envelope on one side, seen from above
     (its upper half only: the perceived nearest point and normal are the visible side's), a

@@ -178,6 +178,51 @@ def _pair(points, offsets, extended, skeleton, i, k):
 
 
 @njit(**_JIT)
+def segment_minima(points, offsets, extended, skeletons, radii, reference, out):
+    """out[j, k] = min_i d_e(i, segment k of skeletons[j]): the (m, n) least envelope distance of
+    the points (or, with ``extended``, the obstacle segments O_i -> O_i + offsets[i]) to each
+    segment of each of the (m, n+1, 3) skeletons, ``_pair``'s formula (the same bits as
+    ``project``'s and ``project_extended``'s columns' minima); inf without points.
+
+    Exact pruning against the (n+1, 3) ``reference`` skeleton: moving a segment's ends by at
+    most delta moves each of its points by at most delta, so d_e changes by at most delta, and
+    in ascending order of the reference distances d0_i the search stops once d0_i - delta
+    exceeds the least found (1e-9 m of slack for the rounding): the minimum is the one of
+    every point, at the cost of the points that can be nearest."""
+    n = points.shape[0]
+    nseg = radii.shape[0]
+    m = skeletons.shape[0]
+    if n == 0:
+        for j in range(m):
+            for k in range(nseg):
+                out[j, k] = np.inf
+        return
+    d0 = np.empty((nseg, n))
+    for k in range(nseg):
+        for i in range(n):
+            d0[k, i] = _pair(points, offsets, extended, reference, i, k)[7] - radii[k]
+    for k in range(nseg):
+        order = np.argsort(d0[k])
+        for j in range(m):
+            skeleton = skeletons[j]
+            delta = 0.0
+            for e in range(k, k + 2):
+                w0 = skeleton[e, 0] - reference[e, 0]
+                w1 = skeleton[e, 1] - reference[e, 1]
+                w2 = skeleton[e, 2] - reference[e, 2]
+                delta = max(delta, math.sqrt(w0 * w0 + w1 * w1 + w2 * w2))
+            best = np.inf
+            for idx in range(n):
+                i = order[idx]
+                if d0[k, i] - delta > best + 1e-9:
+                    break
+                d = _pair(points, offsets, extended, skeleton, i, k)[7] - radii[k]
+                if d < best:
+                    best = d
+            out[j, k] = best
+
+
+@njit(**_JIT)
 def project_near(points, offsets, extended, skeleton, radii, bound, seen, i_start, m_start, distances, nearest,
                  pair_point, pair_column, sigma, closest, axis_distance, envelope, obstacle):
     """``project`` (or ``project_extended`` with ``extended``) without (N, n) arrays: per point

@@ -25,28 +25,56 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..distance import project_onto_segments
+from ..distance import segment_minima
 
-__all__ = ["ApproachEstimate", "ApproachEstimator", "segment_distances"]
+__all__ = ["ApproachEstimate", "ApproachEstimator", "frame_minima", "segment_distances", "segment_distances_many"]
+
+
+def frame_minima(frame_result, points_base: np.ndarray | None = None):
+    """The frame's per-segment distance for many skeletons at once: a function of (m, n+1, 3)
+    skeletons, (n,) radii and an optional (n+1, 3) reference skeleton (for the pruning) that
+    returns their (m, n) minimum envelope distances d_k, m. A ``FrameResult``'s own
+    (``segment_minima``: its shadows, reaches and held points, issue 13: one distance
+    everywhere); a frame with only a ``distance_at`` function: it, called once per segment and
+    skeleton; else the distance of the (M, 3) points ``points_base`` (the frame's validated
+    obstacles, base frame, m; None: none)."""
+    minima = getattr(frame_result, "segment_minima", None)
+    if callable(minima):
+        return minima
+    distance_at = getattr(frame_result, "distance_at", None)
+    if callable(distance_at):
+        def minima(skeletons, radii, reference=None):
+            radii = np.asarray(radii, dtype=np.float64)
+            return np.array([[distance_at(s[k:k + 2], radii[k:k + 1]).distance for k in range(len(radii))]
+                             for s in np.asarray(skeletons, dtype=np.float64)], dtype=np.float64
+                            ).reshape(-1, len(radii))
+        return minima
+    points = np.empty((0, 3)) if points_base is None else np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
+
+    def minima(skeletons, radii, reference=None):
+        return segment_minima(points, skeletons, radii, reference=reference)
+    return minima
 
 
 def segment_distances(points_base: np.ndarray, skeleton: np.ndarray, radii: np.ndarray,
-                      distance_at=None) -> np.ndarray:
+                      minima=None) -> np.ndarray:
     """(n,) minimum envelope distance d_k of the (M, 3) points to each of the n segments, m
     (inf for every segment when M = 0). skeleton: (n+1, 3) base frame, m; radii: (n,) m.
 
-    ``distance_at``: the frame's own distance function (``FrameResult.distance_at``: its
-    shadows, reaches and held points), called once per segment, so that the speeds are of the
-    distance the pipeline measures (issue 13: one distance everywhere); None: the points'."""
-    radii = np.asarray(radii, dtype=np.float64)
-    if distance_at is not None:
-        skeleton = np.asarray(skeleton, dtype=np.float64)
-        return np.array([distance_at(skeleton[k:k + 2], radii[k:k + 1]).distance for k in range(len(radii))],
-                        dtype=np.float64)
-    points = np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0:
-        return np.full(len(radii), np.inf)
-    return project_onto_segments(points, skeleton, radii).envelope_distance.min(axis=0)
+    ``minima``: the frame's own distance (``frame_minima``: its shadows, reaches and held
+    points), so that the speeds are of the distance the pipeline measures (issue 13: one
+    distance everywhere); None: the points'."""
+    return segment_distances_many(points_base, np.asarray(skeleton, dtype=np.float64)[None], radii, minima)[0]
+
+
+def segment_distances_many(points_base: np.ndarray, skeletons: np.ndarray, radii: np.ndarray,
+                           minima=None) -> np.ndarray:
+    """``segment_distances`` of each of the (m, n+1, 3) skeletons: (m, n), m (the first
+    skeleton is the reference of the pruning, ``mjca.distance.segment_minima``)."""
+    skeletons = np.asarray(skeletons, dtype=np.float64)
+    if minima is not None:
+        return np.asarray(minima(skeletons, radii), dtype=np.float64)
+    return segment_minima(np.asarray(points_base, dtype=np.float64).reshape(-1, 3), skeletons, radii)
 
 
 @dataclass(frozen=True)
@@ -103,16 +131,17 @@ class ApproachEstimator:
         self._speeds = np.full(n, np.nan)
 
     def update(self, points_base: np.ndarray, skeleton: np.ndarray, stamp: float,
-               distance_at=None) -> ApproachEstimate:
+               minima=None) -> ApproachEstimate:
         """Take a frame: its (M, 3) obstacle points and (n+1, 3) skeleton (base frame, m) at
         ``stamp`` (s, after the previous frame's; an older or equal stamp restarts the filter);
-        ``distance_at``: the frame's distance function (``segment_distances``)."""
+        ``minima``: the frame's distance (``frame_minima``; None: the points')."""
         skeleton = np.asarray(skeleton, dtype=np.float64)
-        distances = segment_distances(points_base, skeleton, self.radii, distance_at)
         speeds = np.full(len(self.radii), np.nan)
         if self._stamp is not None and stamp > self._stamp:
             dt = stamp - self._stamp
-            against_previous = segment_distances(points_base, self._skeleton, self.radii, distance_at)
+            # both skeletons in one call, the new one the reference of its pruning
+            distances, against_previous = segment_distances_many(points_base, np.stack([skeleton, self._skeleton]),
+                                                                 self.radii, minima)
             seen = np.isfinite(against_previous) & np.isfinite(self._distances)
             change = np.where(seen, against_previous - np.where(seen, self._distances, 0.0), 0.0)
             raw = np.clip(-change / dt, -self.max_speed, self.max_speed)
@@ -121,6 +150,8 @@ class ApproachEstimator:
             # a segment seen in both frames: filtered; seen for the first time: the raw speed
             filtered = np.where(np.isfinite(old), old + beta * (raw - old), raw)
             speeds = np.where(seen, filtered, np.nan)
+        else:
+            distances = segment_distances(points_base, skeleton, self.radii, minima)
         self._stamp = float(stamp)
         self._skeleton = skeleton.copy()
         self._distances = distances

@@ -132,6 +132,7 @@ class Controller(FrameIntake, StepCall, QPEscape, ProtectiveStop):
         self._blind_frames = 0  # frames without a valid depth pixel since the held one
         self._obstacles: np.ndarray | None = None
         self._distance_at = None  # a FrameResult's distance_at: the pipeline's distance function
+        self._minima = None  # the same distance, per segment, for many skeletons at once (approach.frame_minima)
         self.states = StateMachine(params)
         self._q_posture: np.ndarray | None = None
         self._return_path: ReturnPath | None = None  # the return state's reference

@@ -47,7 +47,8 @@ def lookahead_escape(q: np.ndarray, candidates: np.ndarray, horizon: float, lowe
                      distances_of, closing: np.ndarray) -> np.ndarray | None:
     """The best escape direction (n_q,) rad/s among (c, n_q) ``candidates``, or None.
 
-    ``distances_of(q)``: (n,) each segment's minimum envelope distance at configuration q, m;
+    ``distances_of(qs)``: (m, n) each segment's minimum envelope distance at each of the
+    (m, n_q) configurations qs, m (called once, with all of them: the still arm's q first);
     ``closing``: (n,) each segment's obstacle approach speed, m/s (>= 0; the obstacles are
     taken to close on each segment at it). A candidate u is scored by the predicted distances
     d_k(q + u tau) - closing_k tau of every segment k at tau = H/2 and H (q clipped to
@@ -57,19 +58,22 @@ def lookahead_escape(q: np.ndarray, candidates: np.ndarray, horizon: float, lowe
     """
     q = np.asarray(q, dtype=np.float64)
     closing = np.asarray(closing, dtype=np.float64)
+    candidates = np.asarray(candidates, dtype=np.float64).reshape(-1, q.shape[0])
     times = (0.5 * horizon, horizon)
-
-    def score(q_of) -> np.ndarray:
-        # every segment's predicted distance at both times, worst first: compared leximin, so
-        # that a segment the move does not change (its worst figure the same for every
-        # candidate) does not hide what the move does to the others
-        values = np.concatenate([np.asarray(distances_of(q_of(tau)), dtype=np.float64) - closing * tau
-                                 for tau in times])
-        return np.sort(values)
-
-    best, best_score = None, score(lambda tau: q)
-    for u in np.asarray(candidates, dtype=np.float64):
-        candidate = score(lambda tau, u=u: np.clip(q + u * tau, lower, upper))
+    moved = [np.clip(q + candidates * tau, lower, upper) for tau in times]  # each (c, n_q)
+    configurations = np.concatenate([q[None], moved[0], moved[1]])
+    distances = np.asarray(distances_of(configurations), dtype=np.float64)
+    if distances.shape != (len(configurations), closing.shape[0]):
+        raise ValueError(f"distances_of must return shape {(len(configurations), closing.shape[0])}, "
+                         f"got {distances.shape}")
+    c = len(candidates)
+    # every segment's predicted distance at both times, worst first: compared leximin, so that a
+    # segment the move does not change (its worst figure the same for every candidate) does not
+    # hide what the move does to the others
+    best, best_score = None, np.sort(np.concatenate([distances[0] - closing * tau for tau in times]))
+    scores = np.sort(np.concatenate([distances[1:1 + c] - closing * times[0],
+                                     distances[1 + c:] - closing * times[1]], axis=1), axis=1)
+    for u, candidate in zip(candidates, scores):
         if _leximin_better(candidate, best_score):
             best, best_score = u, candidate
     return best

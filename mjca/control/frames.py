@@ -13,6 +13,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from .command import _check_forces
+from .approach import frame_minima
 from .escape import obstacle_damper_points
 from .params import _number
 from .payload_dampers import payload_damper_points
@@ -87,6 +88,7 @@ class FrameIntake:
         self._obstacles = points
         # the pipeline's own distance function (held points, occlusion), for the way-back check
         self._distance_at = getattr(frame_result, "distance_at", None)
+        self._minima = frame_minima(frame_result, points)  # the same, per segment, for many skeletons at once
         self._frame_stamp = stamp
         self._frame_stamp_seen = stamp
         self._blind_frames = 0
@@ -125,7 +127,7 @@ class FrameIntake:
         skeleton = np.asarray(skeleton, dtype=np.float64)
         estimator = self._approach_filter
         estimator.reaction_time = self.reaction_time
-        self.approach = estimator.update(points, skeleton, stamp, getattr(frame_result, "distance_at", None))
+        self.approach = estimator.update(points, skeleton, stamp, self._minima)
         self._frame_speeds()
         if self._qp is not None:
             p = self.params

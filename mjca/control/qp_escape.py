@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .approach import segment_distances
 from .avoidance import SLACK_TOLERANCE, EscapeQP, QPSolution
 from .escape import LOOKAHEAD_HORIZON, escape_candidates, lookahead_escape
 from .ssm import CLOSING_WEIGHT, CONE_ROWS, MAX_CONE_ANGLE, OPENING_WEIGHT, damper_approach_speeds, normal_cones
@@ -515,13 +514,12 @@ class QPEscape:
         if pending is None or pending[0] != self._frame_stamp:
             # this frame's first pincer step: its inputs (copies: the caller's arrays are reused)
             pending = (self._frame_stamp, q.copy(), skeleton.copy(), jacobians.copy(), a.copy(), b.copy(),
-                       np.array(qd, dtype=np.float64), points[active], segments[active], self._obstacles,
-                       self._distance_at, self.approach)
+                       np.array(qd, dtype=np.float64), points[active], segments[active], self._minima, self.approach)
             self._lookahead_pending = pending
         if not needed:
             return None
         self._lookahead_pending = None
-        _, q, skeleton, jacobians, a, b, qd, points_active, segments_active, obstacles, distance_at, approach = pending
+        _, q, skeleton, jacobians, a, b, qd, points_active, segments_active, minima, approach = pending
         robot, radii = self.robot, self._radii
         worst = int(np.argmax(b - a @ qd))  # the damper furthest from being met: its point's Jacobian
         k = int(segments_active[worst])
@@ -532,9 +530,8 @@ class QPEscape:
         self._lookahead_jacobian = jacobian
         n = len(radii)
 
-        def distances_of(q_try):  # (n,) per segment: the pipeline's own distance (issue 13)
-            return segment_distances(obstacles, robot.skeleton_points(q_try), radii,
-                                     distance_at if callable(distance_at) else None)
+        def distances_of(qs):  # (m, n) per segment: the pipeline's own distance (issue 13)
+            return minima(robot.skeleton_points_many(qs), radii, skeleton)
 
         closing = np.zeros(n)
         if self.params.approach_prediction and approach is not None:

@@ -444,17 +444,29 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
         position[near] = np.arange(near.size)
         where = position[np.asarray(damper_index, dtype=np.int64)]
         gap = np.where(where >= 0, 0.0, np.inf)
-    for j, k in enumerate(damper_segments):
-        if gap[j] > 1e-9:  # not a point of this frame
-            continue
-        chosen = near[(label == label[where[j]]) & (proj.envelope_distance[near, k] <= d_own[j] + window)]
-        normals = proj.closest[chosen, k] - proj.obstacle[chosen, k]
-        length = np.linalg.norm(normals, axis=1)
-        normals, n_j = normals[length > 1e-12] / length[length > 1e-12, None], own.closest[j, k] - damper_points[j]
-        if len(normals) == 0 or np.linalg.norm(n_j) < 1e-12:
-            continue
-        n_j = n_j / np.linalg.norm(n_j)
-        theta[j] = float(np.arccos(np.clip(normals @ n_j, -1.0, 1.0)).max())
+    # every near point's unit normal to every segment, once (not once per damper)
+    normals = proj.closest[near] - proj.obstacle[near]  # (N, n, 3)
+    length = np.sqrt(np.add.reduce(normals * normals, axis=-1))  # as np.linalg.norm(axis=-1)
+    usable = length > 1e-12
+    normals = normals / np.where(usable, length, 1.0)[..., None]
+    envelope = proj.envelope_distance[near]  # (N, n)
+    rows = np.arange(len(damper_points))
+    own_normal = own.closest[rows, damper_segments] - damper_points  # (m, 3)
+    own_length = np.array([np.linalg.norm(v) for v in own_normal])
+    found = (gap <= 1e-9) & (own_length >= 1e-12)  # O_j a point of this frame, with a normal
+    if not found.any():
+        return theta
+    js = rows[found]
+    ks = damper_segments[js]
+    n_j = own_normal[js] / own_length[js, None]
+    # (m', N): whether each near point is a candidate of damper j (its obstacle, within the window)
+    chosen = ((label[None, :] == label[where[js]][:, None]) & (envelope[:, ks].T <= (d_own[js] + window)[:, None])
+              & usable[:, ks].T)
+    per_segment = [np.ascontiguousarray(normals[:, k]) for k in range(normals.shape[1])]
+    cosine = np.array([per_segment[k] @ n for k, n in zip(ks, n_j)]).reshape(len(js), -1)  # (m', N)
+    least = np.where(chosen, cosine, np.inf).min(axis=1)
+    has = np.isfinite(least)
+    theta[js[has]] = np.arccos(np.clip(least[has], -1.0, 1.0))  # arccos falls: the widest normal
     return theta
 
 
