@@ -83,6 +83,53 @@ def test_qp_matches_slsqp_on_random_instances(seed):
         np.testing.assert_allclose(sol.qd, qd_ref, atol=1e-6)
 
 
+#: A QP of squeeze's (session 11: its 3rd proxsuite solve, m = 2) on which proxsuite at 1e-9 took
+#: 3,683 iterations (36 ms): the velocity box 0.03-0.08 rad/s wide (one step's acceleration).
+SLOW_QP = dict(
+    qd_nom=[-0.004354611920488271, 0.007829410320846397, -0.018569473420339395, 0.003410170714295989,
+            0.00030303875950183127, 0.0005963706833755184, -2.6772246049884594e-19],
+    a=[[0.014321347406996785, -0.05684118543405965, -0.08109916880883014, -4.3657307256955836e-18, -0.0, -0.0, -0.0],
+       [-0.05363746950632417, 0.0030182641575715666, -0.14489988553148908, -0.008983010066720956,
+        0.004051670548578608, -0.0016383816677544355, 2.7677636121608414e-18]],
+    b=[-0.0581376373965955, 0.0068092096452829765],
+    lo=[-0.03417730596024748, -0.009085294839578689, -0.03128473671017113, -0.021449083883261406,
+        -0.02968445415046529, -0.039379015759458215, -0.040000000000004476],
+    hi=[0.025822694039759238, 0.02091470516042467, 0.008715263289833346, 0.02855091611674419,
+        0.030315545849541426, 0.04062098424055074, 0.040000000000004476],
+)
+
+
+def test_a_slow_qp_ends_within_its_iterations_and_is_still_the_minimiser():
+    """proxsuite's iterations are bounded (``MAX_ITERATIONS``), then one retry from no initial
+    guess: the slow QP is answered within twice the bound, and its answer is SLSQP's on the
+    same QP."""
+    import proxsuite
+
+    from mjca.control import avoidance
+
+    qp = EscapeQP(7)
+    args = [np.array(SLOW_QP[k], dtype=np.float64) for k in ("qd_nom", "a", "b", "lo", "hi")]
+    sol = qp._solve_proxsuite(*args)
+    solver = qp._qps[2]
+    assert sol.ok and solver.settings.max_iter == avoidance.MAX_ITERATIONS
+    assert solver.results.info.iter <= 2 * avoidance.MAX_ITERATIONS
+    assert solver.settings.initial_guess == proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+    qd_ref, s_ref = _slsqp(*args, qp, slack=False)
+    np.testing.assert_allclose(sol.qd, qd_ref, atol=1e-6)
+    assert _cost(sol.qd, sol.slack, args[0], qp) <= _cost(qd_ref, s_ref, args[0], qp) + 1e-9
+
+
+def test_a_qp_not_solved_within_its_iterations_is_no_answer(monkeypatch):
+    """With too few iterations for either try, the answer is not ok (the controller stops):
+    never the unconverged iterate."""
+    from mjca.control import avoidance
+
+    monkeypatch.setattr(avoidance, "MAX_ITERATIONS", 1)
+    qp = EscapeQP(7)
+    args = [np.array(SLOW_QP[k], dtype=np.float64) for k in ("qd_nom", "a", "b", "lo", "hi")]
+    assert not qp._solve_proxsuite(*args).ok
+
+
 def test_qp_without_dampers_is_the_box_projection():
     qp = EscapeQP(3, regularisation=0.0)
     sol = qp.solve(np.array([2.0, -3.0, 0.5]), np.empty((0, 3)), np.empty(0), -np.ones(3), np.ones(3))

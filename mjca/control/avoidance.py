@@ -78,6 +78,15 @@ CERTIFY_PRIMAL, CERTIFY_DUAL = 1e-12, 1e-10
 #: rad/s, m/s: how near a bound or a damper's equality proxsuite's answer (to eps_abs) counts
 #: as at it, for the next guess (a wrong guess only fails its certificate).
 ACTIVE_DELTA = 1e-7
+#: proxsuite's iterations a solve may take; where they run out, it tries once more from no
+#: initial guess (its default: the equality-constrained one), to the same tolerance. Why: a step
+#: must end within a few ms, every step. Measured on the QPs proxsuite solved in squeeze, pincer,
+#: intruder, pincer_board and elbow_behind (8 s each, session 11): 99th percentiles 24-57
+#: iterations, the largest that converged 61, at 20-45 us an iteration; and two outliers in
+#: squeeze: one converged after 3,683 (36 ms; from no initial guess in 66, to the same answer),
+#: one never did (10,025, 293 ms: its answer was a stop anyway). With 200, a step's slowest
+#: solve is about 9 ms, retry included; an answer found in neither try is a stop.
+MAX_ITERATIONS = 200
 
 
 def damper_points(
@@ -226,6 +235,7 @@ class EscapeQP:
             qp = dense.QP(self.nq + m, 0, m, True)  # box constraints on (qd, s)
             qp.settings.eps_abs = self.eps_abs
             qp.settings.eps_rel = 0.0
+            qp.settings.max_iter = MAX_ITERATIONS
             qp.settings.verbose = False
             qp.settings.initial_guess = self._proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
             self._qps[m] = qp
@@ -291,9 +301,19 @@ class EscapeQP:
         qp = self._qp(m)
         qp.init(hessian, gradient, None, None, c, b, upper, box_lo, box_hi)
         qp.solve()
+        outcome = self._proxsuite.proxqp.QPSolverOutput
+        if qp.results.info.status == outcome.PROXQP_MAX_ITER_REACHED:
+            # its iterations ran out (``MAX_ITERATIONS``): once more, from no initial guess
+            guess = self._proxsuite.proxqp.InitialGuess
+            qp.settings.initial_guess = guess.NO_INITIAL_GUESS
+            try:
+                qp.init(hessian, gradient, None, None, c, b, upper, box_lo, box_hi)
+                qp.solve()
+            finally:
+                qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
         x = np.array(qp.results.x)
         status = qp.results.info.status
-        ok = status == self._proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and bool(np.isfinite(x).all())
+        ok = status == outcome.PROXQP_SOLVED and bool(np.isfinite(x).all())
         qd = np.clip(x[:nq], lo, hi)  # the box to the last bit (the solver meets it to eps_abs)
         # the slack the command really needs: each damper's shortfall at the qd that is sent
         slack = np.maximum(b - a @ qd, 0.0)
