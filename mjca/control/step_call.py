@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..distance import segment_minima, skeleton_distance
 from .payload_dampers import payload_damper_rows
 
 __all__ = ["StepCall"]
@@ -65,6 +66,17 @@ class StepCall:
             if robot.payloads:
                 payload_damper_rows(robot, q, jac_world, skeleton[-1:].copy(), np.zeros(1, dtype=np.int64))
             self.warm_up_ssm()  # the speed cap's and the closing rows ahead's kernels
+            # a frame's first steps' kernels: the look-ahead's kinematics and distances, the
+            # way back's distance, the monitoring's step points (each 15-55 ms to load at a step)
+            point, radii = skeleton[-1:] + 1.0, self._radii
+            robot.skeleton_points_many(q[None])
+            for offsets in (None, np.ones((1, 3))):
+                skeleton_distance(point, skeleton, radii, offsets=offsets)
+                segment_minima(point, skeleton[None], radii, offsets=offsets)
+            if self._ssm_step_points:
+                one, index = np.zeros((1, 3)), np.zeros(1, dtype=np.int64)
+                kernels.monitor_rows_at(one, one, index, one, index, np.zeros((1, nq)), np.zeros(1), self._skeleton,
+                                        self._jacobians, radii, np.zeros((1, 3)), np.empty((1, nq)), np.empty(1))
 
     def _qp_arrays(self) -> tuple:
         """``control_step``'s arguments for the escape's first solve: the QP's numbers, its
