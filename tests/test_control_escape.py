@@ -1,6 +1,7 @@
 """The QP's dampers per obstacle and the finite look-ahead escape (mjca.control.escape)."""
 
 import numpy as np
+import pytest
 
 from mjca.control.escape import escape_candidates, lookahead_escape, obstacle_damper_points
 
@@ -85,3 +86,29 @@ def test_the_look_ahead_counts_the_obstacles_closing_speed():
     assert lookahead_escape(np.zeros(1), candidates, 0.3, lower, upper, each(distances), np.zeros(2)) is None
     u = lookahead_escape(np.zeros(1), candidates, 0.3, lower, upper, each(distances), np.array([1.0, 0.0]))
     assert np.allclose(u, [1.0])
+
+
+def test_point_chains_are_scipys_connected_components(rng):
+    """``point_chains`` against scipy: the connected components of ``cKDTree.query_pairs``'
+    pairs (|p - q| <= link), on clouds from sparse to dense (a few to dozens of neighbours),
+    as one partition, each chain labelled by its least index; a lone point is its own chain."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from mjca.control.avoidance import point_chains
+
+    for count, spread, link in ((1, 0.1, 0.05), (40, 0.5, 0.05), (400, 0.3, 0.05), (900, 0.15, 0.06),
+                                (300, 5.0, 0.3)):
+        points = rng.normal(scale=spread, size=(count, 3))
+        labels = point_chains(points, link)
+        pairs = cKDTree(points).query_pairs(link, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+        k, expected = connected_components(graph, directed=False)
+        assert len(np.unique(labels)) == k
+        # the same partition: each chain one component, labelled by its least index
+        for c in range(k):
+            members = np.flatnonzero(expected == c)
+            assert (labels[members] == members.min()).all()
+    with pytest.raises(ValueError, match="link must be > 0"):
+        point_chains(np.zeros((2, 3)), 0.0)

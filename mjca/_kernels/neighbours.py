@@ -1,5 +1,6 @@
-"""Compiled neighbour counting on a uniform grid (numba, ``cache=True``): the isolated-point
-stage of the fast path (``mjca.fastpath.FastFrame.isolated_mask``).
+"""Compiled neighbour searches on a uniform grid (numba, ``cache=True``): the isolated-point
+stage of the fast path (``mjca.fastpath.FastFrame.isolated_mask``) and the obstacles' chains
+of points (``mjca.control.avoidance.point_chains``: the controller's obstacles, its dampers' normal cones).
 
 The obstacle space of a bare cell holds a few dozen points, but one of a furnished room holds
 thousands (a table top, a shelf inside the workspace: about 7000 at a 2 cm voxel grid), where a
@@ -18,21 +19,13 @@ from . import JIT as _JIT
 
 
 @njit(**_JIT)
-def capped_neighbour_counts(points, radius, cap, out):
-    """out[i] = min(cap, the number of other points within ``radius`` of point i).
-
-    The points are binned by counting sort into cubes of edge ``radius`` (a margin cube on
-    each side of their bounding box, so that the 27-cube walk never wraps): per cube its
-    points, contiguous (``start``, ``order``). Each point looks at its own cube first (where
-    most of its neighbours are), then the 26 around it, and stops at ``cap``.
-
-    Args:
-        points: (N, 3) float64, m, finite. radius: m, > 0. cap: int >= 1.
-        out: (N,) int64, written.
-    """
+def _binned(points, radius):
+    """The points binned by counting sort into cubes of edge >= ``radius`` (a margin cube on
+    each side of their bounding box, so that the 27-cube walk never wraps): (cells (N,) each
+    point's cube, start (cubes + 1,) int32 each cube's first slot, order (N,) int32 the point
+    in each slot, sorted_points (N, 3) the points in slot order, d1, d2 the grid's strides).
+    N >= 1."""
     n = points.shape[0]
-    if n == 0:
-        return
     lo0, lo1, lo2 = points[0, 0], points[0, 1], points[0, 2]
     hi0, hi1, hi2 = lo0, lo1, lo2
     for i in range(n):
@@ -48,7 +41,7 @@ def capped_neighbour_counts(points, radius, cap, out):
     d2 = np.int64((hi2 - lo2) * inv) + 3
     if d0 * d1 * d2 > 8 * n + 4096:
         # a sparse cloud over a large box: fewer cubes than the box holds, by a coarser edge
-        # (the walk below needs cubes of edge >= radius only)
+        # (the walk needs cubes of edge >= radius only)
         scale = (d0 * d1 * d2 / (8.0 * n + 4096)) ** (1.0 / 3.0)
         inv = inv / scale
         d0 = np.int64((hi0 - lo0) * inv) + 3
@@ -74,6 +67,25 @@ def capped_neighbour_counts(points, radius, cap, out):
         sorted_points[s, 1] = points[i, 1]
         sorted_points[s, 2] = points[i, 2]
         fill[c] = s + 1
+    return cells, start, order, sorted_points, d1, d2
+
+
+@njit(**_JIT)
+def capped_neighbour_counts(points, radius, cap, out):
+    """out[i] = min(cap, the number of other points within ``radius`` of point i).
+
+    The points are binned into cubes of edge ``radius`` (``_binned``): per cube its points,
+    contiguous. Each point looks at its own cube first (where most of its neighbours are),
+    then the 26 around it, and stops at ``cap``.
+
+    Args:
+        points: (N, 3) float64, m, finite. radius: m, > 0. cap: int >= 1.
+        out: (N,) int64, written.
+    """
+    n = points.shape[0]
+    if n == 0:
+        return
+    cells, start, order, sorted_points, d1, d2 = _binned(points, radius)
     r2 = radius * radius
     stride0 = d1 * d2
     for s_i in range(n):
@@ -102,3 +114,52 @@ def capped_neighbour_counts(points, radius, cap, out):
             if count >= cap:
                 break
         out[i] = count
+
+
+@njit(**_JIT)
+def _root(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@njit(**_JIT)
+def chain_labels(points, link, labels):
+    """labels[i] = the chain of point i: points i and j are in one chain where a path of points,
+    each within ``link`` of the next (|p - q|^2 <= link^2), joins them (the connected components
+    of that graph, as scipy's ``connected_components`` of ``cKDTree.query_pairs``' pairs, without
+    listing the pairs: a dense obstacle has dozens within ``link`` of each point). Each chain's
+    label is the least index among its points. O(N) to bin (``_binned``), then each pair of
+    neighbouring cubes' points once.
+
+    Args:
+        points: (N, 3) float64, m, finite. link: m, > 0. labels: (N,) int64, written.
+    """
+    n = points.shape[0]
+    if n == 0:
+        return
+    cells, start, order, sorted_points, d1, d2 = _binned(points, link)
+    parent = np.arange(n)
+    r2 = link * link
+    stride0 = d1 * d2
+    for s_i in range(n):
+        i = order[s_i]
+        x, y, z = sorted_points[s_i, 0], sorted_points[s_i, 1], sorted_points[s_i, 2]
+        c = cells[i]
+        for a in range(27):
+            cc = c + (a // 9 - 1) * stride0 + ((a // 3) % 3 - 1) * d2 + (a % 3 - 1)
+            for s in range(max(start[cc], s_i + 1), start[cc + 1]):  # each pair once: the later slot
+                ex = x - sorted_points[s, 0]
+                ey = y - sorted_points[s, 1]
+                ez = z - sorted_points[s, 2]
+                if ex * ex + ey * ey + ez * ez <= r2:
+                    ri = _root(parent, i)
+                    rj = _root(parent, order[s])
+                    if ri != rj:
+                        if ri < rj:
+                            parent[rj] = ri
+                        else:
+                            parent[ri] = rj
+    for i in range(n):
+        labels[i] = _root(parent, i)

@@ -64,7 +64,8 @@ import numpy as np
 
 from ..distance import project_onto_segments
 
-__all__ = ["EscapeQP", "QPSolution", "damper_points", "separated_nearest", "velocity_box", "SLACK_TOLERANCE"]
+__all__ = ["EscapeQP", "QPSolution", "damper_points", "point_chains", "separated_nearest", "velocity_box",
+           "SLACK_TOLERANCE"]
 
 #: m/s: a total slack above this means a damper could not be met.
 SLACK_TOLERANCE = 1e-4
@@ -133,6 +134,26 @@ def separated_nearest(points: np.ndarray, distance: np.ndarray, reach: float, co
         offset = points - points[i]
         free[np.einsum("ij,ij->i", offset, offset) < sep2] = np.inf
     return np.array(chosen, dtype=np.int64)
+
+
+def point_chains(points: np.ndarray, link: float) -> np.ndarray:
+    """(N,) int64: each of the (N, 3) points' (m) chain, the least index among the points it is
+    chained to, where two points are chained when a path of points, each within ``link`` (m,
+    > 0) of the next, joins them: the connected components of the points' ``link`` graph, what
+    the controller calls one obstacle (``escape.obstacle_damper_points``, ``ssm.normal_cones``).
+    Compiled on a grid (``mjca._kernels.neighbours.chain_labels``) without listing the pairs: a
+    dense obstacle has dozens within ``link`` of each point, and scipy's ``query_pairs`` and
+    ``connected_components`` took 6 ms for 713 points (37,498 pairs) of squeeze's sphere."""
+    from .._kernels.neighbours import chain_labels
+
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if not (math.isfinite(link) and link > 0):
+        raise ValueError(f"link must be > 0 (m), got {link!r}")
+    if not np.isfinite(pts).all():
+        raise ValueError("points must be finite")
+    labels = np.empty(len(pts), dtype=np.int64)
+    chain_labels(pts, float(link), labels)
+    return labels
 
 
 def velocity_box(q, qd_previous, lower, upper, vmax, acceleration, margin: float, hold_time: float, h: float):

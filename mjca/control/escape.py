@@ -126,12 +126,8 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
         ((m, 3) points, (m,) their segments k), m <= n * per_segment; with ``return_index``
         ((m, 3), (m,), (m,) int64 the index i of each damper's O_i).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
     from ..distance import project_onto_segments
-    from .avoidance import separated_nearest
+    from .avoidance import point_chains, separated_nearest
 
     points = np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii, dtype=np.float64)
@@ -147,9 +143,7 @@ def obstacle_damper_points(points_base: np.ndarray, skeleton: np.ndarray, radii:
     near = np.flatnonzero(envelope.min(axis=1) < reach)
     if near.size == 0:
         return empty
-    pairs = cKDTree(points[near]).query_pairs(link, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(near.size, near.size))
-    _, label = connected_components(graph, directed=False)
+    label = point_chains(points[near], link)
     chosen, segments, index = [], [], []
     for k in range(len(radii)):
         d = envelope[near, k]

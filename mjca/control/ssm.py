@@ -412,11 +412,10 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
 
     Returns (m,) theta_j in [0, pi] (0 where O_j is not among ``points`` or has no neighbour in
     the window)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     from ..distance import project_onto_segments
+    from .avoidance import point_chains
 
     if not (math.isfinite(window) and window >= 0 and math.isfinite(link) and link > 0):
         raise ValueError(f"window must be >= 0 and link > 0 (m), got {window!r}, {link!r}")
@@ -433,12 +432,9 @@ def normal_cones(points: np.ndarray, damper_points: np.ndarray, damper_segments:
     near = np.flatnonzero(proj.envelope_distance.min(axis=1) <= d_own.max() + window)
     if near.size == 0:
         return theta
-    tree = cKDTree(points[near])
-    pairs = tree.query_pairs(link, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(near.size, near.size))
-    _, label = connected_components(graph, directed=False)
+    label = point_chains(points[near], link)
     if damper_index is None:
-        gap, where = tree.query(damper_points)
+        gap, where = cKDTree(points[near]).query(damper_points)
     else:  # each damper's own segment among the near ones (-1: not near)
         position = np.full(len(points), -1, dtype=np.int64)
         position[near] = np.arange(near.size)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..distance import segment_minima, skeleton_distance
+from .avoidance import point_chains
 from .payload_dampers import payload_damper_rows
 
 __all__ = ["StepCall"]
@@ -70,6 +71,7 @@ class StepCall:
             # way back's distance, the monitoring's step points (each 15-55 ms to load at a step)
             point, radii = skeleton[-1:] + 1.0, self._radii
             robot.skeleton_points_many(q[None])
+            point_chains(point, 0.05)  # the obstacles' chains (a frame's dampers, their cones)
             for offsets in (None, np.ones((1, 3))):
                 skeleton_distance(point, skeleton, radii, offsets=offsets)
                 segment_minima(point, skeleton[None], radii, offsets=offsets)
