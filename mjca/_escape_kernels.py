@@ -27,8 +27,10 @@ ESCAPE_NUMBERS = ("margin", "hold_time", "influence", "stop", "band", "gain", "e
 # the compiled rows are used, S_p is the step's ``monitor_numbers``' out[4]; step_points: 1.0
 # where they are the rows of each damper's point re-found at the step, ``ssm_points = "step"``;
 # axis_tie: 1.0 where the opening rows are also written at the axis points tied with each tied
-# damper's nearest one, ``ssm_axis_tie``: ``axis_tie_rows``).
-CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight", "step_points", "axis_tie")
+# damper's nearest one, ``ssm_axis_tie``: ``axis_tie_rows``; beyond_dampers: 1.0 where every
+# damper point within S_p + band is active for them, ``ssm_beyond_dampers``: ``escape_dampers``).
+CLOSING_NUMBERS = ("on", "band", "gain", "opening", "tie", "weight", "opening_weight", "step_points", "axis_tie",
+                   "beyond_dampers")
 
 
 @njit(cache=True, nogil=True)
@@ -208,7 +210,7 @@ def active_set(qd, a, b, lo, hi, delta):
 
 @njit(cache=True, nogil=True)
 def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, gain, escape_rate,
-                   a_floor, b_floor, b_floor_still, qd_nom, acceleration, brake_time):
+                   a_floor, b_floor, b_floor_still, qd_nom, acceleration, brake_time, ssm_reach):
     """The QP escape's active velocity dampers at this step (``mjca.control.avoidance``'s
     module docstring; ``Controller._escape``), the floor's after the obstacles'.
 
@@ -235,6 +237,12 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
     w_j); within d_i the linear law alone (tightening it there, measured on ``squeeze``, made
     both sides' rows infeasible together and their slack closed on one: 0.38 s of SSM
     violation against 0.10).
+
+    ``ssm_reach`` (m; -inf: none, ``ControlParams.ssm_beyond_dampers``): a row with d_j below
+    it (S_p + the closing rows' band) is active beyond d_i too, for speed and separation
+    monitoring's closing rows, which are written for the active dampers: its own bound is then
+    the linear law's without the approach speed, b = -xi (d_j - d_s) / band (or the braking
+    damper's rate), which lets the point approach faster than xi: the closing rows decide.
     """
     m, nq = a.shape
     nf = b_floor.shape[0]
@@ -243,6 +251,7 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
     speed = np.empty(m)
     distance = np.empty(m)
     braking = np.empty(m)
+    monitored = np.empty(m, dtype=np.bool_)  # active for the closing rows alone (``ssm_reach``)
     c = 0
     for j in range(m):
         v = 0.0
@@ -261,11 +270,12 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
         if brake_time >= 0.0:
             w = math.sqrt(2.0 * a_normal * max(d - stop, 0.0))
         on = d < influence or (brake_time >= 0.0 and d - v * brake_time < influence and v - command > w)
-        if on and row > 1e-9:
+        if (on or d < ssm_reach) and row > 1e-9:
             keep[c] = j
             speed[c] = v
             distance[c] = d
             braking[c] = w
+            monitored[c] = not on
             c += 1
     out_a = np.empty((c + nf, nq))
     b = np.empty(c + nf)
@@ -276,7 +286,7 @@ def escape_dampers(a, geometric, segments, speeds, age, influence, stop, band, g
         rate = gain * (distance[r] - stop) / band
         if distance[r] >= influence:  # beyond d_i: the braking damper's law alone acts
             rate = min(rate, braking[r])
-        b[r] = speed[r] - rate
+        b[r] = -rate if monitored[r] else speed[r] - rate
         b_still[r] = min(-gain * (geometric[j] - stop) / band, escape_rate)
     for r in range(nf):
         out_a[c + r] = a_floor[r]
@@ -343,7 +353,7 @@ def pincer(points, segments, skeleton):
 def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points, segments, skeleton, jacobians,
                 radii, extra_a, extra_distance, extra_segments, speeds, age, influence, stop, band, gain,
                 escape_rate, floor_on, bottom_radius, floor_height, floor_influence, floor_stop, floor_band,
-                qd_nom, acceleration, brake_time):
+                qd_nom, acceleration, brake_time, ssm_reach):
     """A QP step's geometry in one call (``Controller._escape``): the velocity box, the still
     world's box, the active dampers and the pincer test, each as its own kernel above.
 
@@ -356,7 +366,8 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
         speeds, age, influence, stop, band, gain, escape_rate: ``escape_dampers``'.
         floor_on: whether the floor has dampers; bottom_radius, floor_height, floor_influence,
             floor_stop, floor_band: ``floor_rows``' (the gain is ``gain``).
-        qd_nom, acceleration, brake_time: ``escape_dampers``' braking damper.
+        qd_nom, acceleration, brake_time: ``escape_dampers``' braking damper; ssm_reach: its
+            reach of the closing rows beyond d_i (m; -inf: none).
 
     Returns (lo, hi, lo_still, hi_still (nq,) rad/s; a (r, nq), b (r,), b_still (r,), active
     (c,) of ``escape_dampers``; the floor's row count; the pincer test of ``points``; the
@@ -388,7 +399,7 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
         segments_used = segments
     a, b, b_still, active, distance = escape_dampers(a, geometric, segments_used, speeds, age, influence, stop, band, gain,
                                            escape_rate, a_floor, b_floor, b_floor_still, qd_nom, acceleration,
-                                           brake_time)
+                                           brake_time, ssm_reach)
     squeezed = m >= 2 and pincer(points, segments, skeleton)
     return lo, hi, lo_still, hi_still, a, b, b_still, active, b_floor.shape[0], squeezed, distance
 
@@ -627,11 +638,13 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         out[4 * nq + 3 + k] = skeleton[nf - 1, k]
     if not ok or not qp:
         return ok, error, 0, 0, False, 0, -3, 0.0, -np.inf, -3, 0.0, 0
+    # ``ssm_beyond_dampers``: every damper point within S_p + the closing band is active
+    ssm_reach = ssm_out[4] + closing[1] if closing[0] > 0.0 and closing[9] > 0.0 else -np.inf
     lo, hi, lo_v, hi_v, a, b, b_still, active, n_floor, squeezed, distance = escape_rows(
         q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
         extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
         numbers[5], numbers[6], numbers[7] > 0.0, bottom_radius, numbers[8], numbers[9], numbers[10], numbers[11],
-        qd, acceleration, numbers[13],
+        qd, acceleration, numbers[13], ssm_reach,
     )
     box[0] = lo
     box[1] = hi

@@ -122,7 +122,7 @@ def test_a_wrong_active_set_is_not_certified():
 
 def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, skeleton, jacobians, radii, speeds,
                   age, influence, stop, gain, floor_height, floor_influence, floor_stop, qd_nom, acceleration,
-                  brake_time):
+                  brake_time, ssm_reach=-np.inf):
     """The controller's escape bookkeeping as it was written in numpy (before
     ``escape_rows``): the boxes, the floor's rows, the active dampers and the pincer test."""
     lo, hi = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold, h)
@@ -150,7 +150,10 @@ def _escape_numpy(q, qd_previous, bounds, margin, hold, h, points, segments, ske
     else:
         active = (distance < influence) & (np.abs(a).sum(axis=1) > 1e-9)
         rate = linear
-    b = speed[active] - rate[active]
+    # beyond d_i within ``ssm_reach``: active for the closing rows, its bound without the speed
+    monitored = (distance < ssm_reach) & ~active & (np.abs(a).sum(axis=1) > 1e-9)
+    active = active | monitored
+    b = np.where(monitored, 0.0, speed)[active] - rate[active]
     b_still = np.minimum(-gain * (geometric[active] - stop) / band, ESCAPE_RATE)
     pincer = False
     for k in np.unique(segments):
@@ -193,17 +196,18 @@ def test_compiled_escape_rows_match_the_numpy_code(seed, panda):
     qd_nom = rng.normal(0, 0.5, 7)
     acceleration = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
     brake_time = -1.0 if seed % 3 == 0 else float(rng.uniform(0.03, 0.1))
+    ssm_reach = -np.inf if seed % 2 else float(rng.uniform(0.3, 0.6))  # beyond d_i = 0.3 where given
     expected = _escape_numpy(q, qd_previous, bounds, args["margin"], args["hold"], args["h"], points, segments,
                              skeleton, jacobians, radii, speeds, args["age"], args["influence"], args["stop"],
                              args["gain"], floor_height, args["floor_influence"], args["floor_stop"], qd_nom,
-                             acceleration, brake_time)
+                             acceleration, brake_time, ssm_reach)
     r = np.maximum(np.concatenate([radii[:1], radii]), np.concatenate([radii, radii[-1:]]))
     got = kernels.escape_rows(
         q, qd_previous, bounds, np.full(7, np.inf), args["margin"], args["hold"], args["h"], points, segments,
         skeleton, jacobians, radii, np.empty((0, 7)), np.empty(0), np.empty(0, dtype=np.int64), speeds, args["age"],
         args["influence"], args["stop"], args["influence"] - args["stop"], args["gain"], ESCAPE_RATE, True, r,
         floor_height, args["floor_influence"], args["floor_stop"], args["floor_influence"] - args["floor_stop"],
-        qd_nom, acceleration, brake_time,
+        qd_nom, acceleration, brake_time, ssm_reach,
     )
     for e, g in zip(expected, got):
         np.testing.assert_allclose(g, e, rtol=0, atol=1e-12)  # the kernel's sums in its own order

@@ -134,6 +134,8 @@ class FrameIntake:
             # reach: the arm and the obstacle may both move until the next frame; with the braking
             # damper, an obstacle may also come within d_i in one reaction time at its speed
             reach = p.influence_distance + 0.1
+            if self._closing_on and p.ssm_beyond_dampers:  # the closing rows' reach too (S_p + band)
+                reach = max(reach, float(self._monitor.out[4]) + float(self._closing_vector[1]) + 0.1)
             if p.braking_damper and self.approach is not None:
                 speeds = self.approach.speeds[np.isfinite(self.approach.speeds)]
                 reach += max(float(speeds.max(initial=0.0)), 0.0) * self.reaction_time

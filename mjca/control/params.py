@@ -245,6 +245,7 @@ class ControlParams(TomlParams):
     ssm_speed_cap: bool = True
     ssm_points: str = "step"
     ssm_axis_tie: bool = True
+    ssm_beyond_dampers: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -274,7 +275,8 @@ class ControlParams(TomlParams):
             object.__setattr__(self, name, _number(name, getattr(self, name), nonnegative=True))
         if self.velocity_scale > 1.0:
             raise InputError(f"velocity_scale must be in (0, 1], got {self.velocity_scale!r}")
-        for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap", "ssm_axis_tie"):
+        for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap", "ssm_axis_tie",
+                     "ssm_beyond_dampers"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.damper_distance not in DAMPER_DISTANCES:

@@ -92,7 +92,7 @@ class QPEscape:
         # (``ssm_axis_tie``: the opening rows also at the axis points tied with each tied damper's
         # nearest one, ``_escape_kernels.axis_tie_rows``)
         self._closing_vector = np.array([float(on), *map(float, closing), float(self._ssm_step_points),
-                                         float(p.ssm_axis_tie)])
+                                         float(p.ssm_axis_tie), float(p.ssm_beyond_dampers)])
         self._closing_on = bool(on)
         # ``_separation_kernels.qp_step``'s flags and t (``SEPARATION_NUMBERS``; ``_separation_inputs``)
         self._separation = np.zeros(6)
