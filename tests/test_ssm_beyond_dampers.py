@@ -22,7 +22,7 @@ def _closing(panda, q, qd, points):
     return -(_clearance(panda, q + 1e-6 * qd, points) - _clearance(panda, q, points)) / 1e-6
 
 
-def _run(panda, side: float):
+def _run(panda, side: float, beyond: bool = False):
     """The hand moving to a hold target 0.25 m ahead (+x: side +1) or behind (side -1) with
     nothing near for 0.3 s; then a blob appears 0.42 m ahead of the hand's envelope: beyond d_i
     (0.35 m) but below S_p (a human speed of 3 m/s and a command latency of 0.1 s: S_p about
@@ -31,7 +31,7 @@ def _run(panda, side: float):
     q = HOME.copy()
     hand = panda.end_effector(q)
     ahead = np.array([1.0, 0.0, 0.0])
-    params = ControlParams(avoidance="qp", human_speed=3.0, command_latency=0.1)
+    params = ControlParams(avoidance="qp", human_speed=3.0, command_latency=0.1, ssm_beyond_dampers=beyond)
     ctl = Controller(panda, HoldTask(hand + side * 0.25 * ahead), params)
     far = hand + np.array([0.0, 0.0, 2.0])
     rng = np.random.default_rng(2)
@@ -54,7 +54,7 @@ def _run(panda, side: float):
 
 
 def test_below_s_p_beyond_the_dampers_an_approach_is_stopped(panda):
-    commands, qs, blob, params = _run(panda, side=1.0)
+    commands, qs, blob, params = _run(panda, side=1.0, beyond=False)
     clearance = np.array([_clearance(panda, q, blob) for q in qs])
     assert clearance.min() > params.influence_distance  # no obstacle damper could act
     assert all(c.protective_separation is not None and d < c.protective_separation
@@ -84,3 +84,22 @@ def test_below_s_p_beyond_the_dampers_a_retreat_goes_on(panda):
     turned = np.flatnonzero(states == "protective_stop")
     if len(turned):  # stopped only once its settling closes on the blob
         assert closing[turned[0] - 1:turned[0] + 1].max() > 0.0
+
+
+def test_with_ssm_beyond_dampers_the_closing_rows_act_beyond_d_i(panda):
+    """``ssm_beyond_dampers``: the blob beyond d_i but within S_p + the closing band is a damper
+    of every step, for the closing rows alone. The approach is braked by the QP within the
+    acceleration limits (no protective stop), the closing speed falls at every step, and once
+    it has reached 0 the arm closes on the blob no more while below S_p: it recedes at
+    ``opening_speed`` (the closing rows' opening row of the nearest damper)."""
+    commands, qs, blob, params = _run(panda, side=1.0, beyond=True)
+    clearance = np.array([_clearance(panda, q, blob) for q in qs])
+    assert clearance.min() > params.influence_distance
+    assert all(d < c.protective_separation for c, d in zip(commands, clearance))  # below S_p throughout
+    assert all(c.dampers >= 1 for c in commands) and not any(c.state == "protective_stop" for c in commands)
+    closing = np.array([_closing(panda, q, c.qd, blob) for c, q in zip(commands, qs)])
+    assert closing[0] > 0.2  # it came at the task's pace
+    stopped = int(np.argmax(closing <= 1e-6))
+    assert stopped > 0 and np.all(np.diff(closing[:stopped + 1]) < 0.0)
+    assert closing[stopped:].max() <= 1e-6
+    assert closing[-50:].max() <= -0.9 * params.opening_speed  # then opens

@@ -192,6 +192,21 @@ class ControlParams(TomlParams):
             axis_tie_rows``). On by default since session 10 (issue 17: ``squeeze``'s last
             0.020 s of SSM violation to 0, every other bundled scenario and seeds 1 and 2's
             families as without it; ``benchmarks/RESULTS.md``).
+        ssm_beyond_dampers: with the QP escape, every damper point within S_p + the closing
+            rows' band is active for the closing rows (``ssm.closing_rows``: no approach below
+            S_p, a slowed one above it), beyond ``influence_distance`` too; its own damper bound
+            there is the linear law's without the approach speed, which lets the point approach
+            faster than ``damper_gain``: the closing rows decide (``_escape_kernels.
+            escape_dampers``). Why: a person standing beyond d_i but within S_p had no closing
+            row, and a return lagging its reference closed on them at 0.22-0.24 m/s
+            (``scenario_family.py --bystander 0.4``'s bystander1_08: 0.102 s below S_p
+            closing); the protective stop of a command closing below S_p came after the true
+            separation had met S_p. On by default since session 11, judged on 54 runs (the 14
+            bundled scenarios, seed 1's family and its bystander family): bystander1_08 0.102 ->
+            0 s (no protective stop, back in task); ``squeeze`` 142.4 -> 135.6 mm and 0 ->
+            0.004 s (2 steps 0.4 mm below S_p closing at 10.2-10.3 mm/s, where the threshold is
+            10 mm/s: its perceived distance more than the tie above the true one); every other
+            run as without it (``benchmarks/RESULTS.md``).
     """
 
     TOML_TABLE = "control"
@@ -245,7 +260,7 @@ class ControlParams(TomlParams):
     ssm_speed_cap: bool = True
     ssm_points: str = "step"
     ssm_axis_tie: bool = True
-    ssm_beyond_dampers: bool = False
+    ssm_beyond_dampers: bool = True
 
     def __post_init__(self) -> None:
         positive = (
