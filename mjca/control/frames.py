@@ -12,8 +12,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .command import _check_forces
 from .approach import frame_minima
+from .command import _check_forces
 from .escape import obstacle_damper_points
 from .params import _number
 from .payload_dampers import payload_damper_points
