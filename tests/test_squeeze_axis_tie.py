@@ -12,7 +12,7 @@ from mjca._escape_kernels import axis_tie_rows
 from mjca.control import ControlParams, Controller, HoldTask
 from mjca.errors import InputError
 
-from test_ssm_step_points import _brute_pair, _closing_law, _foot, _frame, _row
+from test_ssm_step_points import _closing_law, _escape_steps, _foot, _frame, _step_point_rows
 
 
 def _sampled_axis_rows(points, segments, active, distance, skeleton, jacobians, protective, tie, opening, weight,
@@ -127,41 +127,13 @@ def test_the_closing_rows_end_with_the_tied_axis_rows(panda):
     checked = {}
     for on in (True, False):
         ctl = Controller(panda, HoldTask(target), ControlParams(avoidance="qp", ssm_axis_tie=on))
-        ctl._fast_escape = False
-        calls = []
-        escape = ctl._escape
-
-        def spy(t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed, n_closing=0,
-                *rest, _calls=calls, _ctl=ctl, _escape=escape, **kw):
-            out = _escape(t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed,
-                          n_closing, *rest, **kw)
-            _calls.append((q.copy(), qd_previous.copy(), n_obstacle, n_floor, n_closing,
-                           _ctl._active_rows[:n_obstacle].copy(),
-                           _ctl._distance_rows[:n_obstacle].copy(), _ctl._a_rows.copy(), _ctl._b_rows.copy(),
-                           list(_ctl._ssm_values)))
-            return out
-
-        ctl._escape = spy
-        ctl.update(frame, 0.0)
-        q = q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, -0.05, 0.0])
-        for i in range(1, 16):
-            q = q + ctl.step(0.002 * i, q).qd * 0.002
+        calls = _escape_steps(panda, ctl, frame, q0)
         assert calls
-        starts, offs, index = ctl._damper_frame
-        held, segments = ctl._damper_points, ctl._damper_segments
+        segments = ctl._damper_segments
         closing = ctl._closing_vector
         count = 0
         for q_step, qd_last, c, n_floor, n_closing, active, d_aged, a_rows, b_rows, values in calls:
-            skeleton = panda.skeleton_points(q_step)
-            jacobians = panda.skeleton_jacobians(q_step)
-            a_orc, d_orc, obstacles = np.empty((c, panda.nq)), np.empty(c), held.copy()
-            for r, j in enumerate(active):
-                k = segments[j]
-                gap, obstacle, foot = _brute_pair(starts[index[j]], offs[index[j]], skeleton[k], skeleton[k + 1])
-                held_gap = np.linalg.norm(held[j] - _foot(held[j], skeleton[k], skeleton[k + 1]))
-                a_orc[r] = _row(obstacle, foot, k, skeleton, jacobians)
-                d_orc[r] = d_aged[r] - held_gap + gap
-                obstacles[j] = obstacle
+            a_orc, d_orc, obstacles, skeleton, jacobians = _step_point_rows(panda, ctl, q_step, active, d_aged)
             rows, bounds = _closing_law(a_orc, d_orc, values[4], *closing[1:7])
             if on:
                 at_rest = values[4] - values[1] * values[2] - values[6] - values[3]

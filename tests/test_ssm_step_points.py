@@ -153,6 +153,52 @@ def _closing_law(a, d, protective, band, gain, opening, tie, weight, opening_wei
     return np.vstack(rows), np.concatenate(bounds)
 
 
+def _escape_steps(panda, ctl, frame, q0, steps=15):
+    """The controller's escape steps towards the frame's blob, from q0 moved since the frame,
+    through ``_escape`` (the Python sequence, ``_fast_escape = False``), whose buffers hold the
+    rows the step's kernel wrote (``_escape_kernels.control_step``): per escape step (q,
+    qd_previous, active damper count c, floor rows, closing rows, the active dampers' indices
+    and aged distances, the row buffers a and b, the monitor's values)."""
+    ctl._fast_escape = False
+    calls = []
+    escape = ctl._escape
+
+    def spy(t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed, n_closing=0,
+            *rest, **kw):
+        out = escape(t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, squeezed, n_closing,
+                     *rest, **kw)
+        calls.append((q.copy(), qd_previous.copy(), n_obstacle, n_floor, n_closing,
+                      ctl._active_rows[:n_obstacle].copy(), ctl._distance_rows[:n_obstacle].copy(),
+                      ctl._a_rows.copy(), ctl._b_rows.copy(), list(ctl._ssm_values)))
+        return out
+
+    ctl._escape = spy
+    ctl.update(frame, 0.0)
+    q = q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, -0.05, 0.0])
+    for i in range(1, steps + 1):
+        q = q + ctl.step(0.002 * i, q).qd * 0.002
+    return calls
+
+
+def _step_point_rows(panda, ctl, q_step, active, d_aged):
+    """The oracle of the step points: each active damper's point re-found on its obstacle
+    segment at q_step by brute force (``_brute_pair``), its row (m/rad) and its distance aged
+    as the QP's (m); and every held damper point with the active ones replaced (base frame, m)."""
+    starts, offs, index = ctl._damper_frame
+    held, segments = ctl._damper_points, ctl._damper_segments
+    skeleton = panda.skeleton_points(q_step)
+    jacobians = panda.skeleton_jacobians(q_step)
+    a_orc, d_orc, obstacles = np.empty((len(active), panda.nq)), np.empty(len(active)), held.copy()
+    for r, j in enumerate(active):
+        k = segments[j]
+        gap, obstacle, foot = _brute_pair(starts[index[j]], offs[index[j]], skeleton[k], skeleton[k + 1])
+        held_gap = np.linalg.norm(held[j] - _foot(held[j], skeleton[k], skeleton[k + 1]))
+        a_orc[r] = _row(obstacle, foot, k, skeleton, jacobians)
+        d_orc[r] = d_aged[r] - held_gap + gap
+        obstacles[j] = obstacle
+    return a_orc, d_orc, obstacles, skeleton, jacobians
+
+
 def test_the_closing_rows_read_the_step_points(panda):
     """Steps towards the blob with the arm moved since the frame: at every escape step the
     closing rows after the dampers (``_escape``'s buffers) are the closing law of the step
@@ -161,39 +207,12 @@ def test_the_closing_rows_read_the_step_points(panda):
     frame, blob, offsets = _frame(panda, q0)
     target = panda.end_effector(q0) + np.array([0.3, 0.0, 0.0])
     ctl = Controller(panda, HoldTask(target), ControlParams(avoidance="qp", ssm_points="step"))
-    # every escape step through ``_escape`` (the Python sequence), whose buffers hold the rows
-    # the step's kernel wrote (``_escape_kernels.control_step``)
-    ctl._fast_escape = False
-    calls = []
-    escape = ctl._escape
-
-    def spy(t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, *rest, **kw):
-        out = escape(t, q, h, skeleton, jacobians, qd_nom, qd_previous, n_obstacle, n_floor, *rest, **kw)
-        calls.append((q.copy(), n_obstacle, n_floor, ctl._active_rows[:n_obstacle].copy(),
-                      ctl._distance_rows[:n_obstacle].copy(), ctl._a_rows.copy(), ctl._b_rows.copy(),
-                      list(ctl._ssm_values)))
-        return out
-
-    ctl._escape = spy
-    ctl.update(frame, 0.0)
-    q = q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, -0.05, 0.0])
-    for i in range(1, 16):
-        q = q + ctl.step(0.002 * i, q).qd * 0.002
+    calls = _escape_steps(panda, ctl, frame, q0)
     assert calls
-    starts, offs, index = ctl._damper_frame
-    held, segments = ctl._damper_points, ctl._damper_segments
     closing = ctl._closing_vector
     checked, differ = 0, 0.0
-    for q_step, c, n_floor, active, d_aged, a_rows, b_rows, values in calls:
-        skeleton = panda.skeleton_points(q_step)
-        jacobians = panda.skeleton_jacobians(q_step)
-        a_orc, d_orc = np.empty((c, panda.nq)), np.empty(c)
-        for r, j in enumerate(active):
-            k = segments[j]
-            gap, obstacle, foot = _brute_pair(starts[index[j]], offs[index[j]], skeleton[k], skeleton[k + 1])
-            held_gap = np.linalg.norm(held[j] - _foot(held[j], skeleton[k], skeleton[k + 1]))
-            a_orc[r] = _row(obstacle, foot, k, skeleton, jacobians)
-            d_orc[r] = d_aged[r] - held_gap + gap
+    for q_step, _, c, n_floor, _, active, d_aged, a_rows, b_rows, values in calls:
+        a_orc, d_orc, _, _, _ = _step_point_rows(panda, ctl, q_step, active, d_aged)
         rows, bounds = _closing_law(a_orc, d_orc, values[4], *closing[1:7])
         m = c + n_floor
         k = len(bounds)

@@ -71,6 +71,13 @@ def _binned(points, radius):
 
 
 @njit(**_JIT)
+def _around(c, a, stride0, d2):
+    """Cube a (0-26; 13 is cube c itself) of the 3 x 3 x 3 around cube c of ``_binned``'s grid
+    (strides stride0 = d1 d2, d2)."""
+    return c + (a // 9 - 1) * stride0 + ((a // 3) % 3 - 1) * d2 + (a % 3 - 1)
+
+
+@njit(**_JIT)
 def capped_neighbour_counts(points, radius, cap, out):
     """out[i] = min(cap, the number of other points within ``radius`` of point i).
 
@@ -100,7 +107,7 @@ def capped_neighbour_counts(points, radius, cap, out):
             else:
                 if a == 13:
                     continue
-                cc = c + (a // 9 - 1) * stride0 + ((a // 3) % 3 - 1) * d2 + (a % 3 - 1)
+                cc = _around(c, a, stride0, d2)
             for s in range(start[cc], start[cc + 1]):
                 if s == s_i:
                     continue
@@ -148,7 +155,7 @@ def chain_labels(points, link, labels):
         x, y, z = sorted_points[s_i, 0], sorted_points[s_i, 1], sorted_points[s_i, 2]
         c = cells[i]
         for a in range(27):
-            cc = c + (a // 9 - 1) * stride0 + ((a // 3) % 3 - 1) * d2 + (a % 3 - 1)
+            cc = _around(c, a, stride0, d2)
             for s in range(max(start[cc], s_i + 1), start[cc + 1]):  # each pair once: the later slot
                 ex = x - sorted_points[s, 0]
                 ey = y - sorted_points[s, 1]
