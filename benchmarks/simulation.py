@@ -37,7 +37,8 @@ per simulated second, set-up excluded: what the loop costs whatever the machine'
 
 The real-time factor of a stage is simulated seconds over that stage's wall seconds (the total's
 is simulated over the whole loop's); ``setup`` (``ClosedLoop``: robot, pipeline, numba kernels
-from their cache) is reported apart. The two paths run one after the other in this process, each
+from their cache; on the fast path also the wait for the frames process's own set-up,
+``ProcessFrames.wait_ready``) is reported apart. The two paths run one after the other in this process, each
 on the same scenario and seed, and their recordings are compared (depth images and clearances).
 """
 
@@ -173,6 +174,23 @@ def timed_simulation(scenario, out_path: Path, *, path: str) -> dict:
         concurrent.futures.Future.result = clock.wrap("waiting", result, main_only=True)
         saved.append((loop_module.ClosedLoop, "__init__", init))
         loop_module.ClosedLoop.__init__ = timed_init
+        try:
+            import mjca.sim._frames as frames_module
+        except ImportError:  # a baseline before the frames process
+            frames_module = None
+        if frames_module is not None and hasattr(frames_module.ProcessFrames, "wait_ready"):
+            # the wait for the frames process's set-up is set-up (before it, the loop began
+            # beside that set-up and waited for it at its first frame)
+            ready = frames_module.ProcessFrames.wait_ready
+            saved.append((frames_module.ProcessFrames, "wait_ready", ready))
+
+            def timed_ready(self):
+                t0, c0 = time.perf_counter(), time.process_time()
+                ready(self)
+                setup[0] += time.perf_counter() - t0
+                setup[1] += time.process_time() - c0
+
+            frames_module.ProcessFrames.wait_ready = timed_ready
         stack.callback(lambda: [setattr(o, n, f) for o, n, f in saved])
         parameters = inspect.signature(loop_module.simulate).parameters
         kwargs = {}

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 import multiprocessing
 import sys
 import threading
@@ -205,3 +206,28 @@ def test_an_error_in_the_frames_process_reaches_the_caller():
     assert _children() == children
     with pytest.raises(RuntimeError, match="closed"):
         frames.submit(np.zeros(7), 0.2, 1.2)
+
+
+def test_the_frames_process_answers_in_order_with_a_frame_failing_between(panda):
+    """After ``wait_ready`` (the child's set-up done), a frame that fails (q of the wrong
+    length) is answered with its error, in its turn, and the frames around it are the thread
+    path's own (the child's pipeline on one thread, the thread path's on its default)."""
+    from mjca.sim._frames import ProcessFrames, ThreadFrames
+    from mjca.sim.loop import ClosedLoop
+
+    scenario = Scenario.from_dict(SHORT)
+    q = panda.home
+    with ProcessFrames(scenario) as frames:
+        frames.wait_ready()
+        futures = [frames.submit(q, 0.0, 1.0), frames.submit(np.zeros(3), 0.1, 1.1), frames.submit(q, 0.2, 1.2)]
+        with pytest.raises(ValueError):
+            futures[1].result(timeout=120)
+        answers = [futures[0].result(timeout=120), futures[2].result(timeout=120)]
+    loop = ClosedLoop(scenario)
+    with ThreadFrames(loop, overlap=False) as here:
+        expected = [here.submit(q, 0.0, 1.0).result(), here.submit(q, 0.2, 1.2).result()]
+    for (image, result), (image_here, result_here) in zip(answers, expected):
+        assert image == image_here
+        assert np.array_equal(result.obstacles, result_here.obstacles)
+        assert result.distance.distance == result_here.distance.distance or (
+            math.isinf(result.distance.distance) and math.isinf(result_here.distance.distance))

@@ -27,6 +27,8 @@ import numpy as np
 __all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "free_cores", "make_frame"]
 
 CAMERA_FRAME = "kinect2_ir_optical_frame"
+#: the frames process's pipeline threads a frame (``Pipeline``'s ``threads``)
+PIPELINE_THREADS = 1
 
 
 def make_frame(loop, encoder, q: np.ndarray, t: float, stamp: float, clock: dict | None = None):
@@ -82,6 +84,9 @@ class ThreadFrames:
             self._executor.shutdown(wait=True)
         return False
 
+    def wait_ready(self) -> None:
+        """Nothing to wait for (``ProcessFrames.wait_ready``'s counterpart)."""
+
     def _frame(self, q, t, stamp):
         return make_frame(self._loop, self._encoder, q, t, stamp)
 
@@ -121,9 +126,9 @@ def free_cores(samples: int = 5, interval_s: float = 0.01) -> float:
 
 
 def _child(conn, scenario) -> None:
-    """The frames process: a ``ClosedLoop`` of ``scenario``; each (q, t, stamp) received is
-    answered ("ok", (image, result)) or ("error", exception); None ends it, answered
-    ("stats", CPU seconds per stage)."""
+    """The frames process: a ``ClosedLoop`` of ``scenario``, then ("ready", None) sent; each
+    (q, t, stamp) received is answered ("ok", (image, result)) or ("error", exception); None
+    ends it, answered ("stats", CPU seconds per stage)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C, then ends this
@@ -133,14 +138,16 @@ def _child(conn, scenario) -> None:
         from ..io.ros2_write import Ros2Encoder
         from .loop import ClosedLoop
 
-        loop = ClosedLoop(scenario, frames_only=True)
-        loop._scene.nthreads = 1  # the parent's control steps keep the other core
+        # one thread a frame: the parent's control steps and the noise's draws keep the other core
+        loop = ClosedLoop(scenario, frames_only=True, pipeline_threads=PIPELINE_THREADS)
+        loop._scene.nthreads = 1
         encoder = Ros2Encoder()
     except BaseException as exc:  # noqa: BLE001 -- the parent raises it at each frame
         failed = exc
     else:
         failed = None
     clock = {"imports": imports, "setup": time.process_time() - c0, "idle": 0.0}
+    _send(conn, ("ready", None))  # (a failed set-up too: its error answers each frame)
     first = True
     while True:
         w0 = time.perf_counter()
@@ -216,6 +223,7 @@ class ProcessFrames:
         self._futures: deque[Future] = deque()
         self._lock = threading.Lock()
         self._closed = False
+        self._ready = threading.Event()
         self.stats: dict = {}
         self._receiver = threading.Thread(target=self._receive, name="mjca-frames-receiver", daemon=True)
         self._receiver.start()
@@ -226,6 +234,12 @@ class ProcessFrames:
     def __exit__(self, *exc) -> bool:
         self.close()
         return False
+
+    def wait_ready(self) -> None:
+        """Wait until the child's set-up is done (or the child ended). Its imports and
+        ``ClosedLoop`` take about twice the caller's set-up (3.7 s of CPU against 1.7 s, exp1):
+        a loop begun beside them shares the cores with them, then waits at its first frame."""
+        self._ready.wait()
 
     def submit(self, q: np.ndarray, t: float, stamp: float) -> Future:
         """The future (image bytes, ``FrameResult``) of the frame taken at (q, t), ``stamp`` s."""
@@ -250,6 +264,9 @@ class ProcessFrames:
             if kind == "stats":
                 self.stats = value
                 break
+            if kind == "ready":
+                self._ready.set()
+                continue
             with self._lock:
                 future = self._futures.popleft() if self._futures else None
             if future is None:
@@ -259,6 +276,7 @@ class ProcessFrames:
             else:
                 future.set_exception(value)
         # the child ended: the frames not answered never will be
+        self._ready.set()
         with self._lock:
             left, self._futures = list(self._futures), deque()
         for future in left:

@@ -133,10 +133,12 @@ class ClosedLoop:
             off: nothing is hidden.
         frames_only: only what ``render`` and ``pipeline`` need (no controller, task or
             ground truth): the frames process's loop (``mjca.sim._frames.ProcessFrames``).
+        pipeline_threads: the pipeline's threads a frame (``Pipeline``'s ``threads``; None:
+            its default). The same results whatever the count.
     """
 
     def __init__(self, scenario: Scenario, robot: Robot | None = None, *, reference: bool = False,
-                 oracle: bool = False, frames_only: bool = False):
+                 oracle: bool = False, frames_only: bool = False, pipeline_threads: int | None = None):
         self.scenario = scenario
         self.reference = bool(reference)
         self.oracle = None
@@ -160,7 +162,8 @@ class ClosedLoop:
             self.oracle = OracleSurfaces(scenario.obstacles)
             pipeline_params = dataclasses.replace(pipeline_params, occlusion="none", fill_margin=0.0,
                                                   hold_vanished=False)
-        self.pipeline = Pipeline(self.frame_robot, self.intrinsics, self.T_base_camera, pipeline_params)
+        self.pipeline = Pipeline(self.frame_robot, self.intrinsics, self.T_base_camera, pipeline_params,
+                                 threads=pipeline_threads)
         self.renderer = DepthRenderer(self.intrinsics)
         self.noise = KinectV2Noise.heavy(scenario.camera.noise_scale) if scenario.camera.noise == "kinect_v2" else None
         self.rng = np.random.default_rng(scenario.seed)
@@ -478,6 +481,7 @@ def simulate(
     ) as writer, _unarrived_frames(writer, pending):
         raw(writer, SIM_TOPICS["tf_static"], "tf2_msgs/msg/TFMessage",
             encoder.tf_message(SIM_EPOCH, [(base, CAMERA_FRAME, loop.T_base_camera)]), SIM_EPOCH)
+        made.wait_ready()  # the frames process's set-up (the first frame would wait for it anyway)
         for i in range(n_steps + 1):
             t = i * dt  # scenario time: the obstacles' paths
             stamp = SIM_EPOCH + t  # recording and controller time
