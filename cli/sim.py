@@ -39,8 +39,8 @@ Examples:
   mjca evaluate exp1.mcap --json
 
 With --live the session is also served to Foxglove as it is made, paced to real time (--speed;
-the simulator is slower than real time, so pacing only ever waits); the file is written all
-the same.
+pacing only ever waits: a simulation ahead of real time is held back to it, one behind goes
+out as it is made); the file is written all the same.
 
 With --oracle the controller is given the obstacles' true surfaces at once instead of the
 camera's view (the image is still rendered and recorded): what perfect perception reaches.
