@@ -67,7 +67,7 @@ scenario); the recording is the full run's up to there.
 def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Path, ...], duration: float | None,
                      oracle: bool, config: Path | None, control_rate: float | None, live: str | None, speed: float,
                      live_wait: float, quiet: bool, **pipeline) -> None:
-    from mjca.sim.loop import simulate
+    from mjca.sim._frames import frames_process
     from mjca.sim.scenario import load_scenario, with_parameters
 
     # an InputError (the scenario, --config or an option): exit 2 (main's handler)
@@ -79,8 +79,18 @@ def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Pa
             raise click.BadParameter(f"{duration!r}: must be > 0 and at most {spec.name}'s own {spec.duration:g} s",
                                      param_hint="--duration")
         spec = dataclasses.replace(spec, duration=duration)
-    robot = spec.load_robot() if spec.payloads else None
-    address = live_address(live, live_wait)
+    # the frames process (where simulate would start one) started before the simulator's own
+    # imports, so that its set-up runs beside them (about 1 s less of the whole command)
+    child = frames_process(spec, oracle=oracle)
+    try:
+        from mjca.sim.loop import simulate
+
+        robot = spec.load_robot() if spec.payloads else None
+        address = live_address(live, live_wait)
+    except BaseException:
+        if child is not None:
+            child.close()
+        raise
     out = output if output is not None else Path.cwd() / f"{spec.name}.mcap"
     shown = Progress("frames", quiet=quiet)
     frames = int(spec.duration / spec.camera.period) + 1  # the camera frames simulate takes
@@ -93,7 +103,7 @@ def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Pa
     try:
         with stop, live_server(address, speed, live_wait, stop.check) as server:
             shown.stage(f"simulate {spec.name}", frames)
-            summary = simulate(spec, out, robot=robot, progress=progress, live=server, oracle=oracle)
+            summary = simulate(spec, out, robot=robot, progress=progress, live=server, oracle=oracle, frames=child)
         shown.update(frames)
     except BaseException as exc:
         exit_if_interrupt(exc, f"\ninterrupted: the steps simulated so far are in {out} (complete = false)")
@@ -103,6 +113,8 @@ def simulate_command(scenario: str, output: Path | None, payload_files: tuple[Pa
         raise failure(exc, f"simulation of {spec.name} failed") from None
     finally:
         shown.close()
+        if child is not None:  # (simulate closed it; not where the live server failed to start)
+            child.close()
     clearance = "none" if not math.isfinite(summary.min_clearance_m) else f"{summary.min_clearance_m:.3f} m"
     click.echo(f"{out}: {summary.frames} frames, {summary.steps} control steps; closest true clearance "
                f"{clearance}, collision {'yes' if summary.collision else 'no'}, "

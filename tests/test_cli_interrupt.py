@@ -78,7 +78,7 @@ def test_sigint_stops_a_simulation_at_its_next_progress_report(tmp_path, monkeyp
     monkeypatch.setattr(mjca.sim.loop.ClosedLoop, "render", signalling)
     # the frames made in this process (the patched render): on a machine with a core idle the
     # default would make them in a child process, where the patch does not reach
-    monkeypatch.setattr(mjca.sim.loop, "free_cores", lambda *args, **kwargs: 0.0)
+    monkeypatch.setattr(mjca.sim._frames, "free_cores", lambda *args, **kwargs: 0.0)
     out = tmp_path / "tiny.mcap"
     result = CliRunner().invoke(main, ["simulate", str(scenario), "-o", str(out)])
     assert result.exit_code == 130, result.output

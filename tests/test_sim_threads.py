@@ -231,3 +231,42 @@ def test_the_frames_process_answers_in_order_with_a_frame_failing_between(panda)
         assert np.array_equal(result.obstacles, result_here.obstacles)
         assert result.distance.distance == result_here.distance.distance or (
             math.isinf(result.distance.distance) and math.isinf(result_here.distance.distance))
+
+
+def test_frames_process_is_started_where_simulate_would_start_one():
+    from mjca.sim._frames import PROCESS_MIN_DURATION_S, frames_process
+
+    scenario = Scenario.from_dict({**BUSY, "duration": PROCESS_MIN_DURATION_S})
+    short = Scenario.from_dict({**BUSY, "duration": 0.5 * PROCESS_MIN_DURATION_S})
+    assert frames_process(short) is None  # shorter than the child's start is worth
+    assert frames_process(scenario, process=False) is None
+    assert frames_process(scenario, process=True, oracle=True) is None
+    assert frames_process(scenario, process=True, reference=True) is None
+    assert frames_process(scenario, process=True, overlap=False) is None
+    children = _children()
+    child = frames_process(scenario, process=True)
+    try:
+        assert child is not None and child.scenario is scenario
+        assert _children() - children  # a new child process runs
+    finally:
+        child.close()
+    assert _children() == children
+
+
+def test_simulate_takes_a_frames_process_started_before_and_refuses_another_scenarios(tmp_path, panda):
+    from mjca.sim._frames import frames_process
+    from mjca.sim.loop import simulate
+
+    scenario = Scenario.from_dict(SHORT)
+    children = _children()
+    early = simulate(scenario, tmp_path / "early.mcap", robot=panda, frames=frames_process(scenario, process=True))
+    assert _children() == children  # closed by simulate
+    here = simulate(scenario, tmp_path / "here.mcap", robot=panda, process=False)
+    assert (early.frames, early.steps) == (here.frames, here.steps)
+    assert early.min_clearance_m == here.min_clearance_m
+    other = Scenario.from_dict(SHORT)  # equal, yet another object: its child may not be this one's
+    child = frames_process(other, process=True)
+    with pytest.raises(ValueError, match="frames"):
+        simulate(scenario, tmp_path / "other.mcap", robot=panda, frames=child)
+    assert _children() == children  # closed all the same
+    assert not (tmp_path / "other.mcap").exists()

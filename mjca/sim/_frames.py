@@ -24,11 +24,16 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-__all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "free_cores", "make_frame"]
+__all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "free_cores", "make_frame", "frames_process",
+           "PROCESS_MIN_DURATION_S"]
 
 CAMERA_FRAME = "kinect2_ir_optical_frame"
 #: the frames process's pipeline threads a frame (``Pipeline``'s ``threads``)
 PIPELINE_THREADS = 1
+#: ``simulate`` makes the frames in a child process (by default, where a core stands idle)
+#: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
+#: a few seconds of a core) outweighs what it saves.
+PROCESS_MIN_DURATION_S = 2.0
 
 
 def make_frame(loop, encoder, q: np.ndarray, t: float, stamp: float, clock: dict | None = None):
@@ -125,6 +130,22 @@ def free_cores(samples: int = 5, interval_s: float = 0.01) -> float:
     return usable_cores() - sum(running) / len(running)
 
 
+def frames_process(scenario, *, process: bool | None = None, overlap: bool = True, reference: bool = False,
+                   oracle: bool = False) -> "ProcessFrames | None":
+    """The ``ProcessFrames`` that ``simulate`` would start for ``scenario`` with these
+    arguments (its own), started now, or None where it makes the frames in a thread: an
+    oracle or reference run, no ``overlap``, a daemonic process (a ``dask`` worker), and with
+    ``process`` None (the default), a scenario shorter than ``PROCESS_MIN_DURATION_S`` or no
+    core standing idle (``free_cores``). Started before the caller's own heavy imports (this
+    module needs none), the child's set-up runs beside them: hand it to ``simulate(...,
+    frames=)``, which closes it."""
+    if reference or oracle or not overlap or not process_frames_possible():
+        return None
+    if process is None:
+        process = scenario.duration >= PROCESS_MIN_DURATION_S and free_cores() >= 1.0
+    return ProcessFrames(scenario) if process else None
+
+
 def _child(conn, scenario) -> None:
     """The frames process: a ``ClosedLoop`` of ``scenario``, then ("ready", None) sent; each
     (q, t, stamp) received is answered ("ok", (image, result)) or ("error", exception); None
@@ -215,6 +236,7 @@ class ProcessFrames:
         import multiprocessing
 
         context = multiprocessing.get_context("spawn")
+        self.scenario = scenario
         self._conn, child_conn = context.Pipe()
         self._process = context.Process(target=_child, args=(child_conn, scenario), name="mjca-frames",
                                         daemon=True)

@@ -53,7 +53,7 @@ from ..params import dataclass_from_table
 from ..pipeline import Pipeline
 from ..robot import Robot
 from ..transforms import look_at
-from ._frames import CAMERA_FRAME, ProcessFrames, ThreadFrames, free_cores, process_frames_possible
+from ._frames import PROCESS_MIN_DURATION_S, CAMERA_FRAME, ProcessFrames, ThreadFrames, frames_process
 from .noise import KinectV2Noise, NoiseDraws, NoiseTerms, to_millimetres
 from .render import DepthRenderer, MeshGroup, SceneRenderer, posed_vertices, robot_meshes_base
 from .scenario import ObstacleSpec, Scenario
@@ -66,10 +66,6 @@ SIM_EPOCH = 1.0
 
 # Mesh clearance is computed where the capsules are this close (m); farther, no contact.
 _MESH_CHECK_DISTANCE = 0.25
-#: ``simulate`` makes the frames in a child process (by default, where a core stands idle)
-#: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
-#: a few seconds of a core) outweighs what it saves.
-PROCESS_MIN_DURATION_S = 2.0
 #: The recording's chunk compression: LZ4 takes about 2.4x less CPU than zstd for a file
 #: about 1.6x larger (benchmarks/RESULTS.md, session 8); a simulation is a scratch artefact.
 RECORDING_COMPRESSION = "lz4"
@@ -392,6 +388,7 @@ def simulate(
     overlap: bool = True,
     oracle: bool = False,
     process: bool | None = None,
+    frames: ProcessFrames | None = None,
 ) -> SimulationSummary:
     """Run a scenario in closed loop and record it to ``out_path`` (an MCAP file).
 
@@ -419,16 +416,33 @@ def simulate(
             on a machine loaded beyond its cores the two processes wait for each other, and
             the thread is faster). A daemonic process (a
             ``dask`` worker) and an oracle run use the thread. The same recording.
+        frames: a frames process of this very ``Scenario`` object started beforehand
+            (``mjca.sim._frames.frames_process(scenario, ...)`` with these arguments: its
+            set-up then runs beside the caller's imports), used instead of starting one, and
+            closed; None: ``simulate`` starts its own where ``process`` says so.
+
+    Raises:
+        ValueError: ``frames`` made for another ``Scenario`` object.
     """
     from ..io.output import SessionWriter, check_output_path
     from ..io.ros2_write import ROS2_SCHEMAS, Ros2Encoder
 
-    out_path = check_output_path(out_path)
+    try:
+        out_path = check_output_path(out_path)
+    except BaseException:
+        if frames is not None:  # (handed over: closed whatever happens)
+            frames.close()
+        raise
     overlap = overlap and not reference
     # started first: the child's set-up (its own ClosedLoop) runs beside this one's
-    if process is None:
-        process = scenario.duration >= PROCESS_MIN_DURATION_S and free_cores() >= 1.0
-    child = ProcessFrames(scenario) if process and overlap and not oracle and process_frames_possible() else None
+    if frames is not None:
+        if frames.scenario is not scenario:
+            frames.close()
+            raise ValueError(f"frames: a frames process of scenario {frames.scenario.name!r}, not of this very "
+                             f"Scenario object ({scenario.name!r})")
+        child = frames
+    else:
+        child = frames_process(scenario, process=process, overlap=overlap, oracle=oracle)
     try:
         loop = ClosedLoop(scenario, robot, reference=reference, oracle=oracle)
     except BaseException:
