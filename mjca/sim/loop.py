@@ -53,7 +53,8 @@ from ..params import dataclass_from_table
 from ..pipeline import Pipeline
 from ..robot import Robot
 from ..transforms import look_at
-from ._frames import PROCESS_MIN_DURATION_S, CAMERA_FRAME, ProcessFrames, ThreadFrames, frames_process
+from ._frames import PROCESS_MIN_DURATION_S  # noqa: F401 -- its home before ``frames_process``
+from ._frames import CAMERA_FRAME, ProcessFrames, ThreadFrames, frames_process
 from .noise import KinectV2Noise, NoiseDraws, NoiseTerms, to_millimetres
 from .render import DepthRenderer, MeshGroup, SceneRenderer, posed_vertices, robot_meshes_base
 from .scenario import ObstacleSpec, Scenario
