@@ -21,6 +21,9 @@ the ratio of the medians, the minima (the least loaded steps), and how many QP s
 box projection meets every damper, or a recent active set is certified, ``EscapeQP.solve``),
 and the median and largest time of the steps just after a frame, where a frame's own work lands
 (its damper points, the cones of its normals, the look-ahead's escape): at 500 Hz a step has 2 ms.
+The table ends with the processor and the load average before and after: on this project's
+shared 2-core machines a whole run's pace, the forces step's too, moved by up to 2x with the
+load (benchmarks/RESULTS.md, "On a quiet machine (session 12)").
 
 ``--baseline DIR`` times an older mjca beside this one in the same run (``git archive COMMIT
 mjca | tar -x -C DIR``): a child process imports it, another child this code, and their blocks
@@ -242,6 +245,11 @@ def main(argv=None) -> int:
         return worker()
     import mjca
 
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from run import machine  # benchmarks/run.py's: the processor and its cores
+
+    info = machine()
+    load_before = os.getloadavg()
     robot = mjca.Robot.load("panda")
     baseline = Worker(args.baseline) if args.baseline else None
     # beside a baseline, this code steps in a child too (the module docstring)
@@ -263,6 +271,11 @@ def main(argv=None) -> int:
         for child in (baseline, current):
             if child is not None:
                 child.close()
+    # the whole run's pace moves with the machine's load (by up to 2x here, the forces step too)
+    load_after = os.getloadavg()
+    print(f"\n{info['cpu']}, {info['cores']} cores; load average (1, 5, 15 min) before "
+          f"{load_before[0]:.2f}, {load_before[1]:.2f}, {load_before[2]:.2f}, after "
+          f"{load_after[0]:.2f}, {load_after[1]:.2f}, {load_after[2]:.2f}")
     return 0
 
 
