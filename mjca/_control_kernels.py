@@ -19,7 +19,7 @@ from ._kernels.skeleton import _segment_segment
 __all__ = [
     "solve_spd", "damped_pinv", "limit_velocity", "skeleton_dynamics", "control_core", "damper_rows",
     "damper_points_at", "monitor_rows_at", "fastest_approach",
-    "segment_damper_rows", "payload_damper_rows", "velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
+    "segment_damper_rows", "payload_damper_rows", "velocity_box", "jerk_velocity_box", "box_projection", "chain_points", "monitor_numbers", "step_geometry",
     "GAINS", "BOUNDS", "SSM_NUMBERS", "SSM_OUT",
 ]
 
@@ -107,12 +107,19 @@ def limit_velocity(qd, q, lower, upper, vmax, margin, hold_time):
     out = np.empty(n)
     for i in range(n):
         v = min(max(qd[i], -vmax[i]), vmax[i])  # each joint to its own bound
-        up = max(upper[i] - q[i], 0.0)
-        down = max(q[i] - lower[i], 0.0)
-        cap_up = min(vmax[i] * min(up / margin, 1.0), up / hold_time)
-        cap_down = min(vmax[i] * min(down / margin, 1.0), down / hold_time)
+        cap_down, cap_up = _position_speeds(q[i], lower[i], upper[i], vmax[i], margin, hold_time)
         out[i] = max(min(v, cap_up), -cap_down)
     return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _position_speeds(q, lower, upper, vmax, margin, hold_time):
+    """One joint's fastest speeds toward its lower and its upper position limit (down, up),
+    rad/s, >= 0 (``limit_velocity``'s and the boxes' position limits; q, the limits rad)."""
+    up = max(upper - q, 0.0)
+    down = max(q - lower, 0.0)
+    return (min(vmax * min(down / margin, 1.0), down / hold_time),
+            min(vmax * min(up / margin, 1.0), up / hold_time))
 
 
 @njit(cache=True, nogil=True)
@@ -540,19 +547,46 @@ def velocity_box(q, qd_previous, lower, upper, vmax, acceleration, margin, hold_
     lo = np.empty(n)
     hi = np.empty(n)
     for i in range(n):
-        up = max(upper[i] - q[i], 0.0)
-        down = max(q[i] - lower[i], 0.0)
-        hi_v = min(min(vmax[i] * min(up / margin, 1.0), up / hold_time), vmax[i])
-        lo_v = -min(min(vmax[i] * min(down / margin, 1.0), down / hold_time), vmax[i])
-        reach = acceleration[i] * h
-        low = max(lo_v, qd_previous[i] - reach)
-        high = min(hi_v, qd_previous[i] + reach)
-        if low > high:  # moving fast towards a position limit: the limits win
-            low = min(max(qd_previous[i], lo_v), hi_v)
-            high = low
-        lo[i] = low
-        hi[i] = high
+        lo[i], hi[i] = _joint_box(q[i], qd_previous[i], -acceleration[i], acceleration[i], lower[i], upper[i],
+                                  vmax[i], margin, hold_time, h)
     return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def jerk_velocity_box(q, qd_previous, qdd_previous, lower, upper, vmax, acceleration, jerk, margin, hold_time, h):
+    """``velocity_box`` with each joint's acceleration also within its jerk limit of the last
+    command's, (lo, hi) (n,) rad/s each: qd_previous + h [max(-a, qdd_previous - jerk h),
+    min(a, qdd_previous + jerk h)] intersected with the velocity and position limits (the
+    limits win where they do not meet, as there). jerk may be inf (``velocity_box``'s bounds,
+    to the bit); qdd_previous (n,) rad/s^2, jerk (n,) rad/s^3."""
+    n = q.shape[0]
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for i in range(n):
+        change = jerk[i] * h
+        acc_lo = max(-acceleration[i], qdd_previous[i] - change)
+        acc_hi = min(acceleration[i], qdd_previous[i] + change)
+        if acc_lo > acc_hi:  # the last acceleration beyond the limit (not a command of this box's)
+            acc_lo, acc_hi = -acceleration[i], acceleration[i]
+        lo[i], hi[i] = _joint_box(q[i], qd_previous[i], acc_lo, acc_hi, lower[i], upper[i], vmax[i], margin,
+                                  hold_time, h)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _joint_box(q, qd_previous, acc_lo, acc_hi, lower, upper, vmax, margin, hold_time, h):
+    """One joint's (low, high) rad/s: qd_previous + h [acc_lo, acc_hi] (rad/s^2) within its
+    velocity and position limits; where the two do not meet (moving fast towards a position
+    limit), the nearest point of the limits' interval: the limits win."""
+    down, up = _position_speeds(q, lower, upper, vmax, margin, hold_time)
+    hi_v = min(up, vmax)
+    lo_v = -min(down, vmax)
+    low = max(lo_v, qd_previous + acc_lo * h)
+    high = min(hi_v, qd_previous + acc_hi * h)
+    if low > high:
+        low = min(max(qd_previous, lo_v), hi_v)
+        high = low
+    return low, high
 
 
 @njit(cache=True, nogil=True)

@@ -13,8 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ._control_kernels import (box_projection, control_core, damper_rows, fastest_approach, monitor_rows_at,
-                               velocity_box)
+from ._control_kernels import (box_projection, control_core, damper_rows, fastest_approach, jerk_velocity_box,
+                               monitor_rows_at, velocity_box)
 
 __all__ = ["certified_qp", "active_set", "escape_dampers", "floor_rows", "pincer", "escape_rows", "qp_shortcut",
            "closing_rows_into", "control_step", "axis_tie_rows", "ESCAPE_NUMBERS", "CLOSING_NUMBERS"]
@@ -353,13 +353,16 @@ def pincer(points, segments, skeleton):
 def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points, segments, skeleton, jacobians,
                 radii, extra_a, extra_distance, extra_segments, speeds, age, influence, stop, band, gain,
                 escape_rate, floor_on, bottom_radius, floor_height, floor_influence, floor_stop, floor_band,
-                qd_nom, acceleration, brake_time, ssm_reach):
+                qd_nom, acceleration, brake_time, ssm_reach, qdd_previous):
     """A QP step's geometry in one call (``Controller._escape``): the velocity box, the still
     world's box, the active dampers and the pincer test, each as its own kernel above.
 
     Args:
-        q, qd_previous: (nq,) rad, rad/s. bounds: (5, nq) ``control_core``'s bounds (``BOUNDS``);
-            unbounded: (nq,) inf (the still world's acceleration); margin rad, hold_time, h s.
+        q, qd_previous: (nq,) rad, rad/s. bounds: (5, nq) ``control_core``'s bounds (``BOUNDS``),
+            or (6, nq) with the QP's jerk limits last (rad/s^3: the box then also holds each
+            joint's acceleration within them of qdd_previous (nq,) rad/s^2, the last command's:
+            ``jerk_velocity_box``); unbounded: (nq,) inf (the still world's acceleration);
+            margin rad, hold_time, h s.
         points, segments: (m, 3) the held damper points and (m,) their segments; skeleton,
             jacobians, radii: this step's (``damper_rows``). extra_a, extra_distance,
             extra_segments: rows stacked after (the payloads': (p, nq), (p,), (p,)).
@@ -373,7 +376,11 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
     (c,) of ``escape_dampers``; the floor's row count; the pincer test of ``points``; the
     active dampers' distances (c,), m).
     """
-    lo, hi = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold_time, h)
+    if bounds.shape[0] > 5:
+        lo, hi = jerk_velocity_box(q, qd_previous, qdd_previous, bounds[0], bounds[1], bounds[2], bounds[3],
+                                   bounds[5], margin, hold_time, h)
+    else:
+        lo, hi = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold_time, h)
     lo_still, hi_still = velocity_box(q, qd_previous, bounds[0], bounds[1], bounds[2], unbounded, margin,
                                       hold_time, h)
     nq = q.shape[0]
@@ -622,8 +629,10 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     """
     nq = q.shape[0]
     nf = skeleton.shape[0]
+    qdd_previous = np.empty(nq)  # the last command's acceleration (control_core writes this step's)
     for i in range(nq):
         qd_previous[i] = qd_state[i]
+        qdd_previous[i] = qdd_state[i]
     ok, qd, qdd, f_att, tau_att, tau_rep, error = control_core(
         mass, jacobians, forces, skeleton[nf - 1], q, qd_state, qdd_state, q_posture, target, v_des, attract,
         feedforward, gains, sg_row, sg_buffer, sg_slot, bounds, h,
@@ -644,7 +653,7 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
         q, qd_previous, bounds, unbounded, numbers[0], numbers[1], h, points, segments, skeleton, jacobians, radii,
         extra_a, extra_distance, extra_segments, speeds, numbers[12], numbers[2], numbers[3], numbers[4],
         numbers[5], numbers[6], numbers[7] > 0.0, bottom_radius, numbers[8], numbers[9], numbers[10], numbers[11],
-        qd, acceleration, numbers[13], ssm_reach,
+        qd, acceleration, numbers[13], ssm_reach, qdd_previous,
     )
     box[0] = lo
     box[1] = hi

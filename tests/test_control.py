@@ -867,7 +867,8 @@ def test_compiled_control_core_equals_the_numpy_equations(panda, attract, feedfo
     coeffs = scipy.signal.savgol_coeffs(w, p.savgol_order, pos=w - 1, use="dot")
     bounds = np.stack([panda.lower, panda.upper, p.velocity_scale * panda.velocity_limits, PANDA_ACCELERATION,
                        np.minimum(PANDA_JERK, p.jerk_limit)])
-    np.testing.assert_array_equal(bounds, ctl._bounds)
+    np.testing.assert_array_equal(bounds, ctl._bounds[:5])
+    np.testing.assert_array_equal(ctl._bounds[5], PANDA_JERK)  # the QP's box: the Panda's own jerk limits
     limited = clipped = 0
     for trial in range(60):
         q = rng.uniform(panda.lower, panda.upper)

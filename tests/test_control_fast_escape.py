@@ -38,14 +38,17 @@ def _blobs(panda, t):
     return np.vstack([c + 0.02 * rng.normal(size=(25, 3)) for c in centres])
 
 
-@pytest.mark.parametrize("settings", [{}, {"ssm_speed_cap": False, "approach_prediction": False},
-                                      {"ssm_points": "step"}, {"ssm_points": "dampers"}],
-                         ids=["defaults", "no-cap-no-prediction", "ssm-step-points", "ssm-held-points"])
+@pytest.mark.parametrize("settings", [{}, {"ssm_speed_cap": False, "approach_prediction": False, "qp_jerk": False},
+                                      {"ssm_points": "step"}, {"ssm_points": "dampers"}, {"qp_jerk": False}],
+                         ids=["defaults", "no-cap-no-prediction", "ssm-step-points", "ssm-held-points", "no-jerk-bound"])
 def test_compiled_escape_gives_the_python_sequences_commands(panda, settings):
     """The defaults (SSM on: the closing rows join the dampers; the speed cap and the closing
     rows ahead: the kernel's answers go through ``_within_separation``'s sequence, compiled in
     ``_separation_kernels.qp_step``, or ``_fast_separation`` where it hands over) and without
-    those two (the kernel's answers are the commands)."""
+    those two (the kernel's answers are the commands). (Without the cap and the prediction the
+    jerk bound is off: its box follows the last command's acceleration, so one step's route
+    through proxsuite in one controller and a certified set in the other, 6e-10 rad/s apart,
+    carries on into every later box; this loop, unlike ``lockstep``, keeps each one's own.)"""
     params = ControlParams(avoidance="qp", **settings)
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
@@ -150,15 +153,18 @@ def _count_proxsuite(monkeypatch):
     return calls
 
 
+# (the capped scenes without the QP's jerk bound, ``qp_jerk``: laid out for the compiled sequence
+# to answer without it; with it, every first solve there needs proxsuite or slack, measured, so
+# the step goes to Python and the compiled sequence never runs)
 @pytest.mark.parametrize("scene, steps, closed, settings", [
     (_held_blobs, 120, False, {}),
     # the seen points' dampers (``damper_distance = "seen"``)
-    (_sphere_and_board, 250, True, {"human_speed": 4.0, "damper_distance": "seen"}),
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "damper_distance": "seen", "qp_jerk": False}),
     # the defaults' dampers (the pipeline's distance)
-    (_sphere_and_board, 250, True, {"human_speed": 4.0}),
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "qp_jerk": False}),
     # the monitoring at each damper's point re-found at the step (``ssm_points``), and at the held ones
-    (_sphere_and_board, 250, True, {"human_speed": 4.0, "ssm_points": "step"}),
-    (_sphere_and_board, 250, True, {"human_speed": 4.0, "ssm_points": "dampers"})],
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "ssm_points": "step", "qp_jerk": False}),
+    (_sphere_and_board, 250, True, {"human_speed": 4.0, "ssm_points": "dampers", "qp_jerk": False})],
     ids=["held", "capped-seen", "capped", "capped-step-points", "capped-held-points"])
 def test_compiled_separation_is_the_python_sequence_bit_for_bit(panda, monkeypatch, scene, steps, closed, settings):
     """``_separation_kernels.qp_step`` runs ``_within_separation``'s sequence (the rows ahead's

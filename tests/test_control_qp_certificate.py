@@ -207,7 +207,7 @@ def test_compiled_escape_rows_match_the_numpy_code(seed, panda):
         skeleton, jacobians, radii, np.empty((0, 7)), np.empty(0), np.empty(0, dtype=np.int64), speeds, args["age"],
         args["influence"], args["stop"], args["influence"] - args["stop"], args["gain"], ESCAPE_RATE, True, r,
         floor_height, args["floor_influence"], args["floor_stop"], args["floor_influence"] - args["floor_stop"],
-        qd_nom, acceleration, brake_time, ssm_reach,
+        qd_nom, acceleration, brake_time, ssm_reach, np.zeros(7),
     )
     for e, g in zip(expected, got):
         np.testing.assert_allclose(g, e, rtol=0, atol=1e-12)  # the kernel's sums in its own order

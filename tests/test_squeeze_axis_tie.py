@@ -161,7 +161,9 @@ def test_compiled_escape_with_the_axis_rows_is_the_python_sequence(panda, monkey
     from test_control_fast_escape import _count_proxsuite, _sphere_and_board, _spy_module
 
     calls = _count_proxsuite(monkeypatch)
-    params = ControlParams(avoidance="qp", human_speed=4.0, ssm_axis_tie=True)
+    # (``qp_jerk`` off: this scene was laid out for the compiled sequence to answer without the
+    # jerk bound; ``test_control_fast_escape`` holds the two paths together with it)
+    params = ControlParams(avoidance="qp", human_speed=4.0, ssm_axis_tie=True, qp_jerk=False)
     fast = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow = Controller(panda, HoldTask(panda.end_effector(HOME)), params)
     slow._fast_escape = False

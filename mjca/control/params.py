@@ -118,6 +118,13 @@ class ControlParams(TomlParams):
         influence_distance: d_i, a damper acts on an obstacle-segment pair nearer than this, m.
         stop_distance: d_s, the distance a damper holds (its approach rate is 0 there), m.
         damper_gain: xi, the approach rate a damper allows at d_i, m/s.
+        qp_jerk: with the QP escape, its box also holds each joint's acceleration within the
+            robot's own jerk limits (``Robot.jerk_limits``, rad/s^3: the Panda's controller
+            rejects a command beyond them) of the last command's: qd in qd_prev + h [qdd_prev -
+            j h, qdd_prev + j h] within the acceleration limits (``_control_kernels.
+            jerk_velocity_box``). False: velocity, position and acceleration limits only (the
+            escape's answers may then reverse a joint's full acceleration in one step: up to 2x
+            the Panda's jerk limits, measured; ``docs/control.md``, "Bounds").
         braking_damper: beyond d_i, where an obstacle can be within d_i in one reaction time,
             a damper already acts if the point could not shed the approach before d_s at the
             joints' acceleration limits: it allows no more than sqrt(2 |n^T J| a_max (d - d_s))
@@ -238,6 +245,7 @@ class ControlParams(TomlParams):
     influence_distance: float = 0.35
     stop_distance: float = 0.20
     damper_gain: float = 1.0
+    qp_jerk: bool = True
     braking_damper: bool = True
     damper_points: int = 4
     damper_separation: float = 0.10
@@ -291,7 +299,7 @@ class ControlParams(TomlParams):
         if self.velocity_scale > 1.0:
             raise InputError(f"velocity_scale must be in (0, 1], got {self.velocity_scale!r}")
         for name in ("feedforward", "approach_prediction", "no_escape_stop", "ssm", "ssm_speed_cap", "ssm_axis_tie",
-                     "ssm_beyond_dampers"):
+                     "ssm_beyond_dampers", "qp_jerk"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.damper_distance not in DAMPER_DISTANCES:
