@@ -366,9 +366,11 @@ def test_sigterm_closes_the_frames_done_and_exits_143(tmp_path, panda):
                                              (signal.SIGTERM, 143, "terminated (SIGTERM)")])
 def test_a_signal_while_the_libraries_import_is_one_line(tmp_path, sig, code, word):
     """The signal arrives while ``mjca`` imports (held there by a module on PYTHONPATH that
-    sleeps when imported, after mjca_cli's own first lines ran)."""
+    sleeps when imported, after mjca_cli's own first lines ran). It sleeps in 0.05 s naps, as
+    an import runs bytecode: a signal that lands between the write and one long sleep's system
+    call is handled only when that sleep ends (seen once in CI, at load, as a 30 s timeout)."""
     (tmp_path / "slow_import.py").write_text("import time, sys\nsys.stderr.write('importing\\n')\n"
-                                             "sys.stderr.flush()\ntime.sleep(30)\n")
+                                             "sys.stderr.flush()\nfor _ in range(600):\n    time.sleep(0.05)\n")
     (tmp_path / "sitecustomize.py").write_text(
         "import builtins\n_real = builtins.__import__\n"
         "def _imp(name, *a, **k):\n"
