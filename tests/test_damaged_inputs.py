@@ -325,11 +325,18 @@ def test_every_frame_impossible_is_exit_2_and_no_output(tmp_path, panda):
 # ----------------------------------------------------------------------------- 5: signals
 
 
+def _default_signals() -> None:
+    """In the child before it runs: SIGINT's default action. A suite run as a background job of
+    a shell without job control (``bash -c 'pytest ... &'``, some CI runners) inherits SIGINT
+    ignored, and Python then installs no handler: the start-up test's Ctrl-C would be lost."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _mjca(*args, env_extra=None):
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
     exe = Path(sys.executable).with_name("mjca")
     return subprocess.Popen([str(exe), *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+                            text=True, env=env, preexec_fn=_default_signals)
 
 
 def test_sigterm_closes_the_frames_done_and_exits_143(tmp_path, panda):
@@ -366,11 +373,9 @@ def test_sigterm_closes_the_frames_done_and_exits_143(tmp_path, panda):
                                              (signal.SIGTERM, 143, "terminated (SIGTERM)")])
 def test_a_signal_while_the_libraries_import_is_one_line(tmp_path, sig, code, word):
     """The signal arrives while ``mjca`` imports (held there by a module on PYTHONPATH that
-    sleeps when imported, after mjca_cli's own first lines ran). It sleeps in 0.05 s naps, as
-    an import runs bytecode: a signal that lands between the write and one long sleep's system
-    call is handled only when that sleep ends (seen once in CI, at load, as a 30 s timeout)."""
+    sleeps when imported, after mjca_cli's own first lines ran)."""
     (tmp_path / "slow_import.py").write_text("import time, sys\nsys.stderr.write('importing\\n')\n"
-                                             "sys.stderr.flush()\nfor _ in range(600):\n    time.sleep(0.05)\n")
+                                             "sys.stderr.flush()\ntime.sleep(30)\n")
     (tmp_path / "sitecustomize.py").write_text(
         "import builtins\n_real = builtins.__import__\n"
         "def _imp(name, *a, **k):\n"
