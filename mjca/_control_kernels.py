@@ -101,25 +101,35 @@ def damped_pinv(jac, mu2):
 
 
 @njit(cache=True, nogil=True)
-def limit_velocity(qd, q, lower, upper, vmax, margin, hold_time):
-    """``mjca.control.filters.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by the caller)."""
+def limit_velocity(qd, q, lower, upper, vmax, acceleration, margin, hold_time):
+    """``mjca.control.filters.limit_joint_velocity``, compiled: (n,) rad/s (inputs checked by
+    the caller; acceleration (n,) rad/s^2, inf: the hold alone)."""
     n = qd.shape[0]
     out = np.empty(n)
     for i in range(n):
         v = min(max(qd[i], -vmax[i]), vmax[i])  # each joint to its own bound
-        cap_down, cap_up = _position_speeds(q[i], lower[i], upper[i], vmax[i], margin, hold_time)
+        cap_down, cap_up = _position_speeds(q[i], lower[i], upper[i], vmax[i], acceleration[i], margin, hold_time)
         out[i] = max(min(v, cap_up), -cap_down)
     return out
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _position_speeds(q, lower, upper, vmax, margin, hold_time):
+def _position_speeds(q, lower, upper, vmax, acceleration, margin, hold_time):
     """One joint's fastest speeds toward its lower and its upper position limit (down, up),
-    rad/s, >= 0 (``limit_velocity``'s and the boxes' position limits; q, the limits rad)."""
-    up = max(upper - q, 0.0)
-    down = max(q - lower, 0.0)
-    return (min(vmax * min(down / margin, 1.0), down / hold_time),
-            min(vmax * min(up / margin, 1.0), up / hold_time))
+    rad/s, >= 0 (``limit_velocity``'s and the boxes' position limits; q, the limits rad):
+    within the ramp vmax min(s / margin, 1), and held for hold_time, then braked at the
+    acceleration limit a, still short of the limit: v T + v^2 / (2 a) <= s, so v <= 2 s /
+    (sqrt(T^2 + 2 s / a) + T) (s / T where a is inf; the same bits). Along that bound the
+    braking it asks for is a (1 - T / sqrt(T^2 + 2 s / a)) < a."""
+    return (_limit_speed(max(q - lower, 0.0), vmax, acceleration, margin, hold_time),
+            _limit_speed(max(upper - q, 0.0), vmax, acceleration, margin, hold_time))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _limit_speed(s, vmax, acceleration, margin, hold_time):
+    """``_position_speeds``' speed s rad from a limit, rad/s."""
+    return min(vmax * min(s / margin, 1.0), 2.0 * s / (math.sqrt(hold_time * hold_time + 2.0 * s / acceleration)
+                                                        + hold_time))
 
 
 @njit(cache=True, nogil=True)
@@ -341,7 +351,7 @@ def control_core(
         a = min(max(qdd[i], -a_max), a_max)
         step = bounds[4, i] * h
         qdd[i] = min(max(a, qdd_state[i] - step), qdd_state[i] + step)
-    qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], margin, hold_time)
+    qd = limit_velocity(qd_state + qdd * h, q, bounds[0], bounds[1], bounds[2], bounds[3], margin, hold_time)
     # One float check: a NaN or inf anywhere survives the sum (inf - inf is NaN).
     total = qd.sum() + qdd.sum() + f_att.sum() + tau_att.sum() + tau_rep.sum() + ee.sum()
     if not math.isfinite(total):
@@ -548,7 +558,7 @@ def velocity_box(q, qd_previous, lower, upper, vmax, acceleration, margin, hold_
     hi = np.empty(n)
     for i in range(n):
         lo[i], hi[i] = _joint_box(q[i], qd_previous[i], -acceleration[i], acceleration[i], lower[i], upper[i],
-                                  vmax[i], margin, hold_time, h)
+                                  vmax[i], acceleration[i], margin, hold_time, h, math.inf)
     return lo, hi
 
 
@@ -568,23 +578,58 @@ def jerk_velocity_box(q, qd_previous, qdd_previous, lower, upper, vmax, accelera
         acc_hi = min(acceleration[i], qdd_previous[i] + change)
         if acc_lo > acc_hi:  # the last acceleration beyond the limit (not a command of this box's)
             acc_lo, acc_hi = -acceleration[i], acceleration[i]
-        lo[i], hi[i] = _joint_box(q[i], qd_previous[i], acc_lo, acc_hi, lower[i], upper[i], vmax[i], margin,
-                                  hold_time, h)
+        lo[i], hi[i] = _joint_box(q[i], qd_previous[i], acc_lo, acc_hi, lower[i], upper[i], vmax[i],
+                                  acceleration[i], margin, hold_time, h, change * h)
     return lo, hi
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _joint_box(q, qd_previous, acc_lo, acc_hi, lower, upper, vmax, margin, hold_time, h):
+def _joint_box(q, qd_previous, acc_lo, acc_hi, lower, upper, vmax, acceleration, margin, hold_time, h, turn):
     """One joint's (low, high) rad/s: qd_previous + h [acc_lo, acc_hi] (rad/s^2) within its
-    velocity and position limits; where the two do not meet (moving fast towards a position
-    limit), the nearest point of the limits' interval: the limits win."""
-    down, up = _position_speeds(q, lower, upper, vmax, margin, hold_time)
+    velocity and position limits (``_position_speeds``, braking at its acceleration limit,
+    rad/s^2); where the two do not meet (moving fast towards a position limit), the reach's
+    nearest speed if from it the joint can still stop short of the limit braking at once, else
+    the nearest point of the limits' interval: the limits win.
+
+    turn = j h^2, rad/s (inf: none): with a jerk limit j the next step's acceleration is
+    within j h of this one's, so this step may approach a position limit only as fast as lets
+    the next step still come back within that limit's speed there: qd_next's fastest opening,
+    2 qd - qd_previous + turn, at least -B(s + h qd) (B: the limit's speed s rad away), so
+    qd >= (qd_previous - turn - B(s + h qd)) / 2 (four fixed-point passes: B's slope is at
+    most max(1 / hold_time, vmax / margin), so each pass shrinks the error by h / 2 times
+    that, 0.026 for the Panda's defaults: 1e-10 rad/s after four). Without it
+    the QP's answer could speed a joint up to that speed and leave the next box empty (a
+    wrist joint 0.25 rad from its limit: 13.5e3 rad/s^3 against its 10e3)."""
+    down, up = _position_speeds(q, lower, upper, vmax, acceleration, margin, hold_time)
     hi_v = min(up, vmax)
     lo_v = -min(down, vmax)
-    low = max(lo_v, qd_previous + acc_lo * h)
-    high = min(hi_v, qd_previous + acc_hi * h)
+    if turn < math.inf:
+        s_down, s_up = max(q - lower, 0.0), max(upper - q, 0.0)
+        v_down, v_up = lo_v, hi_v
+        for _ in range(4):
+            v_down = 0.5 * (qd_previous - turn - min(_limit_speed(max(s_down + h * v_down, 0.0), vmax, acceleration,
+                                                                   margin, hold_time), vmax))
+            v_up = 0.5 * (qd_previous + turn + min(_limit_speed(max(s_up - h * v_up, 0.0), vmax, acceleration, margin,
+                                                                hold_time), vmax))
+        lo_v = max(lo_v, min(v_down, 0.0))
+        hi_v = min(hi_v, max(v_up, 0.0))
+    reach_lo = qd_previous + acc_lo * h
+    reach_hi = qd_previous + acc_hi * h
+    low = max(lo_v, reach_lo)
+    high = min(hi_v, reach_hi)
     if low > high:
-        low = min(max(qd_previous, lo_v), hi_v)
+        # the acceleration's reach and the limits' speeds do not meet: the reach's nearest point
+        # where the joint, braked at its acceleration limit, still stops short of the position
+        # limit without the hold (v^2 <= 2 a s: the hold is the margin for a late command, the
+        # braking the hardware's; the measured q runs ahead of the model's when the arm lags
+        # a braking command); else the limits' nearest speed: the limits win
+        near = reach_hi if reach_hi < lo_v else reach_lo
+        hard_down = min(math.sqrt(2.0 * acceleration * max(q - lower, 0.0)), vmax)
+        hard_up = min(math.sqrt(2.0 * acceleration * max(upper - q, 0.0)), vmax)
+        if -hard_down <= near <= hard_up:
+            low = near
+        else:
+            low = min(max(qd_previous, lo_v), hi_v)
         high = low
     return low, high
 

@@ -375,6 +375,17 @@ def test_limit_joint_velocity_by_hand():
     out = limit_joint_velocity(np.array([2.0, 0.0]), np.array([0.98, 0.0]), lower, upper, np.array([2.0, 2.0]),
                                0.1, 0.1)
     np.testing.assert_allclose(out, [0.2, 0.0])
+    # Held for 0.1 s, then braked at 12.5 rad/s^2 (the Panda's joint 4), 0.19 rad from the limit
+    # (beyond the margin): v = 12.5 (sqrt(0.1^2 + 2 0.19 / 12.5) - 0.1) = 1.2624... rad/s, at
+    # which the hold's 0.1 v and the braking's v^2 / 25 cover the 0.19 rad exactly
+    out = limit_joint_velocity(np.array([-2.0, 2.0]), np.array([-0.81, 0.0]), lower, upper, np.array([2.35, 2.35]),
+                               0.1, 0.1, acceleration=np.array([12.5, 12.5]))
+    assert 1.2624 < -out[0] < 1.2625 and out[1] == 2.0
+    assert abs(0.1 * -out[0] + out[0] ** 2 / 25.0 - 0.19) < 1e-12
+    # no acceleration limit: the hold alone, 0.19 / 0.1
+    out = limit_joint_velocity(np.array([-2.0]), np.array([-0.81]), lower[:1], upper[:1], np.array([2.35]), 0.1, 0.1,
+                               acceleration=np.array([np.inf]))
+    np.testing.assert_allclose(out, [-1.9], rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize(
@@ -388,6 +399,8 @@ def test_limit_joint_velocity_by_hand():
         (dict(margin=0.0), "margin"),
         (dict(hold_time=0.0), "hold_time"),
         (dict(hold_time=float("nan")), "hold_time"),
+        (dict(acceleration=[0.0, 1.0]), "acceleration"),
+        (dict(acceleration=[1.0]), "acceleration"),
     ],
 )
 def test_limit_joint_velocity_rejects_bad_input(change, name):
@@ -797,11 +810,12 @@ def test_compiled_step_kernels_equal_their_numpy_forms(panda):
         qd = rng.normal(size=panda.nq) * 3
         near = np.where(rng.random(panda.nq) < 0.3, panda.upper - rng.uniform(0, 0.15, panda.nq), q)
         vmax = 0.9 * panda.velocity_limits
-        np.testing.assert_allclose(
-            ck.limit_velocity(qd, near, panda.lower, panda.upper, vmax, 0.1, 0.002),
-            limit_joint_velocity(qd, near, panda.lower, panda.upper, vmax, 0.1, 0.002),
-            rtol=0, atol=1e-15,
-        )
+        for acceleration in (panda.acceleration_limits, np.full(panda.nq, np.inf)):
+            np.testing.assert_allclose(
+                ck.limit_velocity(qd, near, panda.lower, panda.upper, vmax, acceleration, 0.1, 0.002),
+                limit_joint_velocity(qd, near, panda.lower, panda.upper, vmax, 0.1, 0.002, acceleration),
+                rtol=0, atol=1e-15,
+            )
     assert np.isnan(ck.solve_spd(-np.eye(3), np.ones(3))).all()  # not positive definite
 
 
@@ -852,7 +866,8 @@ def _core_numpy(p, robot, mass, jacobians, forces, ee, q, qd, qdd_prev, q_postur
     qdd = np.minimum(np.maximum(qdd, qdd_prev - jmax * h), qdd_prev + jmax * h)
     vmax = p.velocity_scale * robot.velocity_limits
     qd_new = np.minimum(np.maximum(qd + qdd * h, -vmax), vmax)
-    qd_new = limit_joint_velocity(qd_new, q, robot.lower, robot.upper, vmax, p.position_margin, p.watchdog_timeout)
+    qd_new = limit_joint_velocity(qd_new, q, robot.lower, robot.upper, vmax, p.position_margin, p.watchdog_timeout,
+                                  amax)
     return qd_new, qdd, f_att, tau_att, tau_rep, error, qdd_raw
 
 

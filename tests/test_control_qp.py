@@ -137,17 +137,22 @@ def test_qp_without_dampers_is_the_box_projection():
 
 
 def test_velocity_box_hand_worked():
-    q = np.array([0.0, 0.95, -0.95])
-    lower, upper = -np.ones(3), np.ones(3)
-    vmax, acc = np.full(3, 2.0), np.full(3, 10.0)
-    lo, hi = velocity_box(q, np.array([0.0, 1.5, 0.0]), lower, upper, vmax, acc, 0.1, 0.1, 0.002)
+    q = np.array([0.0, 0.95, -0.95, 0.95])
+    lower, upper = -np.ones(4), np.ones(4)
+    vmax, acc = np.full(4, 2.0), np.full(4, 10.0)
+    lo, hi = velocity_box(q, np.array([0.0, 1.5, 0.0, 0.6]), lower, upper, vmax, acc, 0.1, 0.1, 0.002)
     # joint 0: acceleration reach 0.02 rad/s each way
     np.testing.assert_allclose([lo[0], hi[0]], [-0.02, 0.02])
-    # joint 1: 0.05 rad from its upper limit: at most min(2 * 0.5, 0.05 / 0.1) = 0.5 rad/s; moving
-    # at 1.5 it cannot get there in one step: the position limit wins
-    np.testing.assert_allclose([lo[1], hi[1]], [0.5, 0.5])
-    # joint 2: 0.05 rad above its lower limit: down at most 0.5 rad/s, up as the acceleration allows
+    # joint 1: 0.05 rad from its upper limit: at most min(2 * 0.5, v) with 0.1 v + v^2 / 20 = 0.05
+    # (held 0.1 s, then braked at 10 rad/s^2): v = sqrt(2) - 1 = 0.4142 rad/s. Moving at 1.5 it
+    # cannot get there in one step, and braking at once from 1.48 it would pass the limit
+    # (1.48^2 / 20 > 0.05): the position limit wins
+    np.testing.assert_allclose([lo[1], hi[1]], [np.sqrt(2) - 1, np.sqrt(2) - 1], rtol=0, atol=1e-15)
+    # joint 2: 0.05 rad above its lower limit: down at most 0.4142 rad/s, up as the acceleration allows
     np.testing.assert_allclose([lo[2], hi[2]], [-0.02, 0.02])
+    # joint 3: as joint 1 at 0.6 rad/s: braked at once from 0.58 it stops in 0.0168 rad, short of
+    # the limit: the acceleration's reach wins (the hold's margin is given up for that step)
+    np.testing.assert_allclose([lo[3], hi[3]], [0.58, 0.58], rtol=0, atol=1e-15)
 
 
 def test_damper_rows_are_the_distance_rate(panda):

@@ -82,14 +82,28 @@ def test_random_instances_give_the_formulations_command(seed):
 
 
 def _velocity_box_numpy(q, qd_previous, lower, upper, vmax, acceleration, margin, hold_time, h):
+    """The box written out: the position limits' speeds (the margin's ramp, and held for
+    hold_time then braked at the acceleration limit, v T + v^2 / 2a <= s), the acceleration's
+    reach; where they do not meet, the reach's nearest speed if braking at once from it stops
+    short of the limit (v^2 <= 2 a s), else the limits' nearest speed."""
     up = np.maximum(upper - q, 0.0)
     down = np.maximum(q - lower, 0.0)
-    hi_v = np.minimum(np.minimum(vmax * np.minimum(up / margin, 1.0), up / hold_time), vmax)
-    lo_v = -np.minimum(np.minimum(vmax * np.minimum(down / margin, 1.0), down / hold_time), vmax)
-    lo = np.maximum(lo_v, qd_previous - acceleration * h)
-    hi = np.minimum(hi_v, qd_previous + acceleration * h)
+    with np.errstate(invalid="ignore"):  # inf acceleration: the hold alone, s / hold_time
+        def stop(s):
+            return np.where(np.isinf(acceleration), s / hold_time,
+                            acceleration * (np.sqrt(hold_time**2 + 2.0 * s / acceleration) - hold_time))
+
+        hi_v = np.minimum(np.minimum(vmax * np.minimum(up / margin, 1.0), stop(up)), vmax)
+        lo_v = -np.minimum(np.minimum(vmax * np.minimum(down / margin, 1.0), stop(down)), vmax)
+    reach_lo, reach_hi = qd_previous - acceleration * h, qd_previous + acceleration * h
+    lo = np.maximum(lo_v, reach_lo)
+    hi = np.minimum(hi_v, reach_hi)
     empty = lo > hi
-    point = np.clip(qd_previous, lo_v, hi_v)
+    near = np.where(reach_hi < lo_v, reach_hi, reach_lo)
+    with np.errstate(invalid="ignore"):  # (inf x 0 at a limit: nan, not stoppable, as the kernel's)
+        stoppable = (near >= -np.minimum(np.sqrt(2 * acceleration * down), vmax)) & (
+            near <= np.minimum(np.sqrt(2 * acceleration * up), vmax))
+    point = np.where(stoppable, near, np.clip(qd_previous, lo_v, hi_v))
     return np.where(empty, point, lo), np.where(empty, point, hi)
 
 
@@ -108,6 +122,6 @@ def test_compiled_velocity_box_matches_numpy(seed):
     args = (q, qd_previous, lower, upper, vmax, acceleration, 0.1, 0.1, 0.002)
     lo, hi = velocity_box(*args)
     lo_ref, hi_ref = _velocity_box_numpy(*args)
-    np.testing.assert_allclose(lo, lo_ref, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(hi, hi_ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(lo, lo_ref, rtol=0, atol=1e-13)  # (the kernel's stable form of the braking)
+    np.testing.assert_allclose(hi, hi_ref, rtol=0, atol=1e-13)
     assert (lo <= hi).all()

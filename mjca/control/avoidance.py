@@ -160,15 +160,17 @@ def velocity_box(q, qd_previous, lower, upper, vmax, acceleration, margin: float
     """Per-joint bounds (lo, hi) on the next command, (n_q,) rad/s each.
 
     The velocity and position limits of ``filters.limit_joint_velocity`` (each joint within
-    its velocity limit, braking linearly within ``margin`` rad of a position limit and never
-    reaching it within ``hold_time``), intersected with qd_previous +- acceleration h (what the
-    acceleration limit allows in one step of h s). Where the two do not meet (a joint moving
-    fast towards its position limit), the position and velocity limits win: the bound is the
-    nearest point of their interval. Per joint i, with s_up = max(upper - q, 0) and s_down =
-    max(q - lower, 0):
+    its velocity limit, braking within ``margin`` rad of a position limit and, held for
+    ``hold_time`` then braked at its acceleration limit, never reaching it), intersected with
+    qd_previous +- acceleration h (what the acceleration limit allows in one step of h s).
+    Where the two do not meet (a joint moving fast towards its position limit), the bound is
+    the acceleration's nearest reach if from it the joint can still stop short of the limit
+    braking at once (v^2 <= 2 a s), else the nearest point of the limits' interval. Per joint i,
+    with s_up = max(upper - q, 0), s_down = max(q - lower, 0), T = hold_time, a = acceleration
+    and stop(s) = 2 s / (sqrt(T^2 + 2 s / a) + T) (s / T where a is inf):
 
-        hi_v = min(vmax min(s_up / margin, 1), s_up / hold_time, vmax)
-        lo_v = -min(vmax min(s_down / margin, 1), s_down / hold_time, vmax)
+        hi_v = min(vmax min(s_up / margin, 1), stop(s_up), vmax)
+        lo_v = -min(vmax min(s_down / margin, 1), stop(s_down), vmax)
         lo = max(lo_v, qd_previous - acceleration h),  hi = min(hi_v, qd_previous + acceleration h)
 
     Computed by the compiled ``mjca._control_kernels.velocity_box`` (a step's numpy calls cost

@@ -102,16 +102,24 @@ class SavitzkyGolay:
 
 
 
-def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, hold_time: float) -> np.ndarray:
+def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, hold_time: float,
+                         acceleration=None) -> np.ndarray:
     """Velocity and position limits on a joint velocity command, (n_q,) rad/s.
 
     1. Each joint is clipped to its own bound, |qd_i| <= velocity_limits_i (the others are
        not slowed).
     2. Per joint, the velocity towards a position limit is at most
-       velocity_limits_i * clip(s / margin, 0, 1) and s / hold_time, s being the distance to
-       that limit (rad): full speed outside the margin, linear braking inside it, zero at (or
-       past) the limit. So q + qd t never passes a limit for any t <= hold_time, and a joint at
-       a limit is never pushed further; motion away from a limit is not restricted.
+       velocity_limits_i * clip(s / margin, 0, 1) and the speed v that, held for hold_time
+       and then braked at the joint's acceleration limit a, stops short of the limit:
+       v hold_time + v^2 / (2 a) <= s, so v <= 2 s / (sqrt(hold_time^2 + 2 s / a) + hold_time),
+       s being the distance to that limit (rad); s / hold_time without an acceleration limit.
+       Full speed outside the margin, braking inside it, zero at (or past) the limit. So a
+       command held until the watchdog would stop, then braked, never takes a joint past a
+       limit; a joint at a limit is never pushed further; motion away from a limit is not
+       restricted. Along that bound a joint nearing its limit brakes at a (1 - hold_time /
+       sqrt(hold_time^2 + 2 s / a)), within its acceleration limit (with s / hold_time alone a
+       joint at speed v must brake at v / hold_time: 19.6 rad/s^2 for the Panda's joint 4 at
+       1.96 rad/s, its limit 12.5).
 
     Args:
         qd, q, lower, upper: (n_q,) the command (rad/s), the joint positions and their limits
@@ -121,6 +129,8 @@ def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, ho
         hold_time: the longest the command may be held, s, > 0. ``Controller`` uses its
             ``watchdog_timeout``: a command held until the watchdog would stop never takes a
             joint past a limit, even when the next step comes late.
+        acceleration: (n_q,) each joint's acceleration limit, rad/s^2, > 0 (inf allowed), or
+            None (inf: the hold alone, as before session 13). ``Controller`` passes its limits'.
 
     Raises:
         ValueError: a shape, a non-finite value, lower > upper, or a limit, margin or
@@ -142,11 +152,18 @@ def limit_joint_velocity(qd, q, lower, upper, velocity_limits, margin: float, ho
     for name, value in (("margin", margin), ("hold_time", hold_time)):
         if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    if acceleration is None:
+        acceleration = np.full(qd.shape, math.inf)
+    acceleration = np.asarray(acceleration, dtype=np.float64)
+    if acceleration.shape != qd.shape or np.isnan(acceleration).any() or (acceleration <= 0).any():
+        raise ValueError(f"acceleration must be {qd.shape} values > 0 (inf allowed), got {acceleration.tolist()}")
     out = np.clip(qd, -vmax, vmax)
     up = np.maximum(upper - q, 0.0)
     down = np.maximum(q - lower, 0.0)
-    cap_up = np.minimum(vmax * np.minimum(up / margin, 1.0), up / hold_time)
-    cap_down = np.minimum(vmax * np.minimum(down / margin, 1.0), down / hold_time)
+    cap_up = np.minimum(vmax * np.minimum(up / margin, 1.0),
+                        2.0 * up / (np.sqrt(hold_time * hold_time + 2.0 * up / acceleration) + hold_time))
+    cap_down = np.minimum(vmax * np.minimum(down / margin, 1.0),
+                          2.0 * down / (np.sqrt(hold_time * hold_time + 2.0 * down / acceleration) + hold_time))
     np.minimum(out, cap_up, out=out)
     np.maximum(out, -cap_down, out=out)
     return out
