@@ -108,26 +108,20 @@ def limit_velocity(qd, q, lower, upper, vmax, acceleration, margin, hold_time):
     out = np.empty(n)
     for i in range(n):
         v = min(max(qd[i], -vmax[i]), vmax[i])  # each joint to its own bound
-        cap_down, cap_up = _position_speeds(q[i], lower[i], upper[i], vmax[i], acceleration[i], margin, hold_time)
+        cap_down = _limit_speed(max(q[i] - lower[i], 0.0), vmax[i], acceleration[i], margin, hold_time)
+        cap_up = _limit_speed(max(upper[i] - q[i], 0.0), vmax[i], acceleration[i], margin, hold_time)
         out[i] = max(min(v, cap_up), -cap_down)
     return out
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _position_speeds(q, lower, upper, vmax, acceleration, margin, hold_time):
-    """One joint's fastest speeds toward its lower and its upper position limit (down, up),
-    rad/s, >= 0 (``limit_velocity``'s and the boxes' position limits; q, the limits rad):
-    within the ramp vmax min(s / margin, 1), and held for hold_time, then braked at the
-    acceleration limit a, still short of the limit: v T + v^2 / (2 a) <= s, so v <= 2 s /
-    (sqrt(T^2 + 2 s / a) + T) (s / T where a is inf; the same bits). Along that bound the
-    braking it asks for is a (1 - T / sqrt(T^2 + 2 s / a)) < a."""
-    return (_limit_speed(max(q - lower, 0.0), vmax, acceleration, margin, hold_time),
-            _limit_speed(max(upper - q, 0.0), vmax, acceleration, margin, hold_time))
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _limit_speed(s, vmax, acceleration, margin, hold_time):
-    """``_position_speeds``' speed s rad from a limit, rad/s."""
+    """A joint's fastest speed toward a position limit s rad away (>= 0), rad/s: within the
+    ramp vmax min(s / margin, 1) (vmax rad/s, margin rad), and held for hold_time s, then
+    braked at its acceleration limit a (rad/s^2), still short of the limit: v T + v^2 / (2 a)
+    <= s, so v <= 2 s / (sqrt(T^2 + 2 s / a) + T) (s / T where a is inf; the same bits). Along
+    that bound the braking it asks for is a (1 - T / sqrt(T^2 + 2 s / a)) < a. The position
+    limits of ``limit_velocity`` and of both boxes (``_joint_box``)."""
     return min(vmax * min(s / margin, 1.0), 2.0 * s / (math.sqrt(hold_time * hold_time + 2.0 * s / acceleration)
                                                         + hold_time))
 
@@ -586,7 +580,7 @@ def jerk_velocity_box(q, qd_previous, qdd_previous, lower, upper, vmax, accelera
 @njit(cache=True, nogil=True, inline="always")
 def _joint_box(q, qd_previous, acc_lo, acc_hi, lower, upper, vmax, acceleration, margin, hold_time, h, turn):
     """One joint's (low, high) rad/s: qd_previous + h [acc_lo, acc_hi] (rad/s^2) within its
-    velocity and position limits (``_position_speeds``, braking at its acceleration limit,
+    velocity and position limits (``_limit_speed``, braking at its acceleration limit,
     rad/s^2); where the two do not meet (moving fast towards a position limit), the reach's
     nearest speed if from it the joint can still stop short of the limit braking at once, else
     the nearest point of the limits' interval: the limits win.
@@ -600,11 +594,10 @@ def _joint_box(q, qd_previous, acc_lo, acc_hi, lower, upper, vmax, acceleration,
     that, 0.026 for the Panda's defaults: 1e-10 rad/s after four). Without it
     the QP's answer could speed a joint up to that speed and leave the next box empty (a
     wrist joint 0.25 rad from its limit: 13.5e3 rad/s^3 against its 10e3)."""
-    down, up = _position_speeds(q, lower, upper, vmax, acceleration, margin, hold_time)
-    hi_v = min(up, vmax)
-    lo_v = -min(down, vmax)
+    s_down, s_up = max(q - lower, 0.0), max(upper - q, 0.0)
+    hi_v = min(_limit_speed(s_up, vmax, acceleration, margin, hold_time), vmax)
+    lo_v = -min(_limit_speed(s_down, vmax, acceleration, margin, hold_time), vmax)
     if turn < math.inf:
-        s_down, s_up = max(q - lower, 0.0), max(upper - q, 0.0)
         v_down, v_up = lo_v, hi_v
         for _ in range(4):
             v_down = 0.5 * (qd_previous - turn - min(_limit_speed(max(s_down + h * v_down, 0.0), vmax, acceleration,
@@ -624,8 +617,8 @@ def _joint_box(q, qd_previous, acc_lo, acc_hi, lower, upper, vmax, acceleration,
         # braking the hardware's; the measured q runs ahead of the model's when the arm lags
         # a braking command); else the limits' nearest speed: the limits win
         near = reach_hi if reach_hi < lo_v else reach_lo
-        hard_down = min(math.sqrt(2.0 * acceleration * max(q - lower, 0.0)), vmax)
-        hard_up = min(math.sqrt(2.0 * acceleration * max(upper - q, 0.0)), vmax)
+        hard_down = min(math.sqrt(2.0 * acceleration * s_down), vmax)
+        hard_up = min(math.sqrt(2.0 * acceleration * s_up), vmax)
         if -hard_down <= near <= hard_up:
             low = near
         else:

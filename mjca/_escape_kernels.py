@@ -361,8 +361,8 @@ def escape_rows(q, qd_previous, bounds, unbounded, margin, hold_time, h, points,
         q, qd_previous: (nq,) rad, rad/s. bounds: (5, nq) ``control_core``'s bounds (``BOUNDS``),
             or (6, nq) with the QP's jerk limits last (rad/s^3: the box then also holds each
             joint's acceleration within them of qdd_previous (nq,) rad/s^2, the last command's:
-            ``jerk_velocity_box``); unbounded: (nq,) inf (the still world's acceleration);
-            margin rad, hold_time, h s.
+            ``jerk_velocity_box``; (0,) otherwise); unbounded: (nq,) inf (the still world's
+            acceleration); margin rad, hold_time, h s.
         points, segments: (m, 3) the held damper points and (m,) their segments; skeleton,
             jacobians, radii: this step's (``damper_rows``). extra_a, extra_distance,
             extra_segments: rows stacked after (the payloads': (p, nq), (p,), (p,)).
@@ -629,9 +629,11 @@ def control_step(mass, jacobians, forces, skeleton, q, qd_state, qdd_state, qd_p
     """
     nq = q.shape[0]
     nf = skeleton.shape[0]
-    qdd_previous = np.empty(nq)  # the last command's acceleration (control_core writes this step's)
+    # the last command's acceleration, for the QP's jerk box (control_core writes this step's)
+    qdd_previous = np.empty(nq if qp and bounds.shape[0] > 5 else 0)
     for i in range(nq):
         qd_previous[i] = qd_state[i]
+    for i in range(qdd_previous.shape[0]):
         qdd_previous[i] = qdd_state[i]
     ok, qd, qdd, f_att, tau_att, tau_rep, error = control_core(
         mass, jacobians, forces, skeleton[nf - 1], q, qd_state, qdd_state, q_posture, target, v_des, attract,

@@ -12,7 +12,7 @@ import scipy.optimize
 
 from mjca import _control_kernels as kernels
 from mjca.control import ControlParams, Controller, HoldTask
-from mjca.control.filters import qp_jerk_limits
+from mjca.control.filters import joint_limits
 
 from control_fixtures import HOME, scripted_frame
 from test_control_fast_escape import _blobs
@@ -112,7 +112,7 @@ def test_an_infinite_jerk_limit_is_the_acceleration_box_bit_for_bit(panda):
 
 
 def test_the_qp_jerk_limits_are_the_robots_own(panda):
-    np.testing.assert_array_equal(qp_jerk_limits(panda), PANDA_JERK)
+    np.testing.assert_array_equal(joint_limits(panda, ControlParams()).hardware_jerk, PANDA_JERK)
     ctl = Controller(panda, HoldTask(panda.end_effector(HOME)), ControlParams(avoidance="qp"))
     np.testing.assert_array_equal(ctl._bounds[5], PANDA_JERK)
     off = Controller(panda, HoldTask(panda.end_effector(HOME)), ControlParams(avoidance="qp", qp_jerk=False))

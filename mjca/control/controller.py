@@ -43,7 +43,7 @@ from ..distance import skeleton_distance
 from .approach import ApproachEstimate, ApproachEstimator
 from .avoidance import EscapeQP
 from .command import Command, repulsive_torque
-from .filters import SavitzkyGolay, joint_limits, qp_jerk_limits
+from .filters import SavitzkyGolay, joint_limits
 from .frames import FrameIntake
 from .params import ControlParams, _number
 from .payload_dampers import payload_damper_rows
@@ -109,12 +109,11 @@ class Controller(FrameIntake, StepCall, QPEscape, ProtectiveStop):
         self.limits = joint_limits(robot, params)
         self._filter = SavitzkyGolay(params.savgol_window, params.savgol_order, nq)
         limits = self.limits
-        # ``BOUNDS``' five rows, then (``qp_jerk``) the QP's jerk limits: the robot's own (its
-        # controller rejects more; ``limits.jerk`` also holds ``jerk_limit``, the smoothing of
-        # qd_nom), inf where it gives none (``_escape_kernels.escape_rows``)
+        # ``BOUNDS``' five rows, then (``qp_jerk``) the QP box's jerk limits, the robot's own
+        # (``JointLimits.hardware_jerk``; ``_escape_kernels.escape_rows``)
         rows = [robot.lower, robot.upper, limits.velocity, limits.acceleration, limits.jerk]
         if params.qp_jerk:
-            rows.append(qp_jerk_limits(robot))
+            rows.append(limits.hardware_jerk)
         self._bounds = np.ascontiguousarray(np.stack(rows), dtype=np.float64)
         gains = {
             "inertia_scale": params.inertia_scale, "v_att": params.v_att, "rho_att": params.rho_att,

@@ -13,7 +13,7 @@ from ..errors import InputError
 from .params import ControlParams, _integer
 
 __all__ = [
-    "savgol_coefficients", "SavitzkyGolay", "JointLimits", "joint_limits", "qp_jerk_limits", "limit_joint_acceleration",
+    "savgol_coefficients", "SavitzkyGolay", "JointLimits", "joint_limits", "limit_joint_acceleration",
     "limit_joint_velocity", "DEFAULT_ACCELERATION_LIMIT",
 ]
 
@@ -177,11 +177,17 @@ class JointLimits:
     Attributes:
         velocity: rad/s (``velocity_scale`` times the robot's).
         acceleration: rad/s^2. jerk: rad/s^3 (inf where nothing bounds it).
+        hardware_jerk: rad/s^3, the robot's own jerk limits alone (inf where it gives none):
+            the QP escape's box holds these (``ControlParams.qp_jerk``; the Panda's controller
+            rejects a command beyond them). ``jerk`` (the smaller ``jerk_limit`` too) smooths
+            the nominal command only: the escape keeps the hardware's reach (the Panda's joint
+            2 reverses its full acceleration in 2 steps of 2 ms at 3750 rad/s^3).
     """
 
     velocity: np.ndarray
     acceleration: np.ndarray
     jerk: np.ndarray
+    hardware_jerk: np.ndarray
 
 
 def joint_limits(robot, params: ControlParams) -> JointLimits:
@@ -216,27 +222,9 @@ def joint_limits(robot, params: ControlParams) -> JointLimits:
         vector("acceleration_limits", getattr(robot, "acceleration_limits", None)),
         params.acceleration_limit, DEFAULT_ACCELERATION_LIMIT,
     )
-    jerk = capped(vector("jerk_limits", getattr(robot, "jerk_limits", None)), params.jerk_limit, math.inf)
-    return JointLimits(velocity, acceleration, jerk)
-
-
-def qp_jerk_limits(robot) -> np.ndarray:
-    """(n_q,) the jerk limits the QP escape's velocity box holds, rad/s^3: the robot's own
-    (``robot.jerk_limits``, its controller's: the Panda's rejects a command whose joint jerk
-    exceeds them), inf where it gives none. ``joint_limits``' jerk (the smaller
-    ``jerk_limit``) smooths the nominal command only: the escape keeps the hardware's reach
-    (the Panda's joint 2 reverses its full acceleration in 2 steps of 2 ms at 3750 rad/s^3).
-
-    Raises:
-        ValueError: a robot jerk limit that is not (n_q,) finite values > 0.
-    """
-    own = getattr(robot, "jerk_limits", None)
-    if own is None:
-        return np.full(robot.nq, math.inf)
-    arr = np.asarray(own, dtype=np.float64)
-    if arr.shape != (robot.nq,) or not np.isfinite(arr).all() or (arr <= 0).any():
-        raise InputError(f"robot.jerk_limits must be {robot.nq} finite values > 0, got {own!r}")
-    return arr.copy()
+    own_jerk = vector("jerk_limits", getattr(robot, "jerk_limits", None))
+    jerk = capped(own_jerk, params.jerk_limit, math.inf)
+    return JointLimits(velocity, acceleration, jerk, capped(own_jerk, None, math.inf))
 
 
 def limit_joint_acceleration(qdd, qdd_previous, acceleration, jerk, h: float) -> np.ndarray:
