@@ -103,3 +103,53 @@ def test_envelope_clearance_of_shapes():
     assert envelope_clearance(box, 0.0, skeleton, radii)[0] == pytest.approx(0.5 - 0.1, abs=1e-9)
     moving = ObstacleSpec("sphere", np.array([[0.0, 0.5, 1.0, 0.0], [1.0, 0.5, 0.2, 0.0]]), radius=0.05)
     assert moving.center(-1.0)[1] == 1.0 and moving.center(0.5)[1] == pytest.approx(0.6) and moving.center(9.0)[1] == 0.2
+
+
+def test_scattered_hits_are_the_reference_formulas(rng):
+    """The compiled scatter of the rays' hits: numpy's formulas (float64 product rounded to
+    float32, einsum's dot of float32 normals and float64 directions), bit for bit."""
+    from mjca.sim._sim_kernels import gather_rays, scatter_hits
+
+    n_pixels, n_cast = 5000, 3000
+    directions = rng.normal(size=(n_pixels, 3))
+    directions /= np.linalg.norm(directions, axis=1)[:, None]
+    z_per_range = rng.uniform(0.6, 1.0, n_pixels)
+    index = np.sort(rng.choice(n_pixels, n_cast, replace=False))
+    t_hit = rng.uniform(0.1, 5.0, n_cast).astype(np.float32)
+    t_hit[::7] = np.inf  # misses
+    normals = rng.normal(size=(n_cast, 3)).astype(np.float32)
+    depth, cosine = np.full(n_pixels, -1.0, np.float32), np.full(n_pixels, -1.0, np.float32)
+    scatter_hits(t_hit, normals, index, directions, z_per_range, depth, cosine)
+    t64 = t_hit.astype(np.float64)
+    hit = np.isfinite(t64)
+    expected_depth = np.where(hit, t64 * z_per_range[index], 0.0).astype(np.float32)
+    expected_cos = np.where(hit, np.abs(np.einsum("ij,ij->i", normals, directions[index])), 0.0).astype(np.float32)
+    np.testing.assert_array_equal(depth[index], expected_depth)
+    np.testing.assert_array_equal(cosine[index], expected_cos)
+    untouched = np.setdiff1d(np.arange(n_pixels), index)
+    assert (depth[untouched] == -1.0).all() and (cosine[untouched] == -1.0).all()
+    rays = rng.random((n_pixels, 6)).astype(np.float32)
+    out = np.zeros((n_pixels, 6), np.float32)
+    gather_rays(rays, index, out)
+    np.testing.assert_array_equal(out[:n_cast], rays[index])
+
+
+@pytest.mark.parametrize("nthreads", [1, 2, None])
+def test_scene_renderer_casts_the_same_image_on_any_thread_count(nthreads):
+    """Each ray's hit does not depend on the threads casting it: a sphere before a wall, with
+    one, two or the adaptive count (two where a core stands idle), against the reference."""
+    from mjca.sim.render import MeshGroup, SceneRenderer
+
+    intrinsics = mjca.CameraIntrinsics.kinect_v2()
+    T = np.eye(4)
+    wall = trimesh.creation.box(extents=(8.0, 8.0, 0.01))
+    wall.apply_translation((0.0, 0.0, 3.0))
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    sphere.apply_translation((0.1, -0.05, 1.5))
+    depth, cosine = DepthRenderer(intrinsics).render([sphere, wall], T, with_incidence=True)
+    renderer = SceneRenderer(intrinsics, T, [wall], static_index=1, nthreads=nthreads)
+    fast_depth, fast_cosine = renderer.render([MeshGroup([np.asarray(sphere.vertices)], [np.asarray(sphere.faces)])])
+    assert 0 < renderer.cast.size < intrinsics.width * intrinsics.height
+    assert (fast_depth > 0).all() and ((fast_depth > 1.0) & (fast_depth < 1.5)).sum() > 1000
+    np.testing.assert_array_equal(fast_depth, depth)
+    np.testing.assert_array_equal(fast_cosine, cosine)

@@ -30,6 +30,8 @@ __all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "free_cor
 CAMERA_FRAME = "kinect2_ir_optical_frame"
 #: the frames process's pipeline threads a frame (``Pipeline``'s ``threads``)
 PIPELINE_THREADS = 1
+#: the frames process's threads casting a frame's rays (``SceneRenderer``'s ``nthreads``)
+CAST_THREADS = None
 #: ``simulate`` makes the frames in a child process (by default, where a core stands idle)
 #: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
 #: a few seconds of a core) outweighs what it saves.
@@ -161,7 +163,7 @@ def _child(conn, scenario) -> None:
 
         # one thread a frame: the parent's control steps and the noise's draws keep the other core
         loop = ClosedLoop(scenario, frames_only=True, pipeline_threads=PIPELINE_THREADS)
-        loop._scene.nthreads = 1
+        loop._scene.nthreads = CAST_THREADS
         encoder = Ros2Encoder()
     except BaseException as exc:  # noqa: BLE001 -- the parent raises it at each frame
         failed = exc

@@ -4,6 +4,9 @@
   in one pass. The random draws and the transcendental functions (arccos, z^1.5) stay with
   numpy, in the reference's calls, so that every number is the reference's: the kernel only
   adds, multiplies, compares and rounds, in the reference's order (IEEE, no fast-math).
+- ``gather_pixels`` and ``put_terms``: ``NoiseTerms.of``'s moves of a frame's changed pixels.
+- ``gather_rays`` and ``scatter_hits``: ``SceneRenderer.render``'s rays cast and their hits
+  written into the images, ``SceneRenderer._finish``'s formulas in its order of operations.
 - ``envelope_clearances``: ``truth.envelope_clearance`` of every obstacle, for the moving
   robot and for the robot held at q0, with ``np.interp``'s formula for the obstacles' paths.
 - ``mesh_candidates``: the (part, probe) pairs of ``truth.mesh_clearance`` that can hold its
@@ -86,6 +89,70 @@ def noisy_millimetres(z, cos_incidence, theta, z15, normal, fly_draw, mix, drop_
                 continue
             mm = np.rint(noisy * 1000.0)
             out[v, u] = np.uint16(mm) if mm <= 65535 else 0
+
+
+@njit(**_JIT)
+def gather_pixels(depth, cosine, index, depth_out, cosine_out):
+    """depth_out[:N], cosine_out[:N] = depth[index], cosine[index] (flat images, (N,) indices)."""
+    for i in range(index.shape[0]):
+        depth_out[i] = depth[index[i]]
+        cosine_out[i] = cosine[index[i]]
+
+
+@njit(**_JIT)
+def put_terms(theta, z15, theta_static, z15_static, last, index, theta_new, z15_new):
+    """The flat terms back to the static ones at ``last``, then ``theta_new``, ``z15_new`` at
+    ``index`` (``NoiseTerms.of``: the last frame's pixels first, as numpy's two assignments)."""
+    for i in range(last.shape[0]):
+        p = last[i]
+        theta[p] = theta_static[p]
+        z15[p] = z15_static[p]
+    for i in range(index.shape[0]):
+        p = index[i]
+        theta[p] = theta_new[i]
+        z15[p] = z15_new[i]
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+@njit(**_JIT)
+def gather_rays(rays, index, out):
+    """out[:N] = rays[index] ((P, 6) float32 origins and directions, (N,) pixel indices)."""
+    for i in range(index.shape[0]):
+        p = index[i]
+        for c in range(6):
+            out[i, c] = rays[p, c]
+
+
+@njit(**_JIT)
+def scatter_hits(t_hit, normals, index, directions, z_per_range, depth, cosine):
+    """The hits of the rays cast, into the flat images: ``SceneRenderer._finish``'s formulas.
+
+    depth[p] = float32(float64(t) * z_per_range[p]) (0 where t is not finite) and
+    cosine[p] = float32(|n . d|), the dot in float64 summed in numpy's einsum order, 0 where
+    nothing is hit, for p = index[i].
+
+    Args:
+        t_hit: (N,) float32 ray parameter of each hit (inf: none), m.
+        normals: (N, 3) float32 normals of the triangles hit.
+        index: (N,) flat pixel index of each ray cast.
+        directions: (P, 3) float64 unit ray directions, base frame. z_per_range: (P,) float64.
+        depth, cosine: (P,) float32, written at ``index`` only.
+    """
+    for i in range(index.shape[0]):
+        p = index[i]
+        t = np.float64(t_hit[i])
+        if math.isfinite(t):
+            depth[p] = np.float32(t * z_per_range[p])
+            dot = 0.0
+            dot += np.float64(normals[i, 0]) * directions[p, 0]
+            dot += np.float64(normals[i, 1]) * directions[p, 1]
+            dot += np.float64(normals[i, 2]) * directions[p, 2]
+            cosine[p] = np.float32(abs(dot))
+        else:
+            depth[p] = 0.0
+            cosine[p] = 0.0
 
 
 # --------------------------------------------------------------------------- ground truth

@@ -220,16 +220,21 @@ class NoiseTerms:
     def of(self, depth_m: np.ndarray, cos_incidence: np.ndarray, changed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(theta, z^1.5) of a frame that equals the static image except at the flat pixel
         indices ``changed`` (ascending); arrays of this object's own, valid until its next call."""
+        from ._sim_kernels import gather_pixels, put_terms
+
         theta, z15 = self._out
-        flat_theta, flat_z15 = theta.reshape(-1), z15.reshape(-1)
-        last = self._last
-        flat_theta[last] = self._theta.reshape(-1)[last]
-        flat_z15[last] = self._z15.reshape(-1)[last]
         changed = np.array(changed, dtype=np.intp)
+        depth = np.ascontiguousarray(depth_m).reshape(-1)
+        cosine = np.ascontiguousarray(cos_incidence).reshape(-1)
+        if depth.shape != theta.reshape(-1).shape or cosine.shape != depth.shape:
+            raise ValueError(f"images of shape {theta.shape} expected, got {np.shape(depth_m)} and "
+                             f"{np.shape(cos_incidence)}")
+        if len(changed) and (changed.min() < 0 or changed.max() >= depth.size):
+            raise ValueError(f"changed pixels must lie in 0..{depth.size - 1}, got {changed.min()}..{changed.max()}")
+        d, c = np.empty(len(changed), depth.dtype), np.empty(len(changed), cosine.dtype)
+        gather_pixels(depth, cosine, changed, d, c)
+        t, z = self.noise.transcendentals(d, c)
+        put_terms(theta.reshape(-1), z15.reshape(-1), self._theta.reshape(-1), self._z15.reshape(-1), self._last,
+                  changed, np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(z, dtype=np.float64))
         self._last = changed
-        if len(changed):
-            t, z = self.noise.transcendentals(np.ascontiguousarray(np.asarray(depth_m).reshape(-1)[changed]),
-                                              np.ascontiguousarray(np.asarray(cos_incidence).reshape(-1)[changed]))
-            flat_theta[changed] = t
-            flat_z15[changed] = z
         return theta, z15

@@ -30,6 +30,7 @@ from trimesh import util as _tm_util
 from ..camera import CameraIntrinsics
 from ..robot import Robot
 from ..transforms import check_transform
+from ._sim_kernels import gather_rays, scatter_hits
 
 __all__ = ["DepthRenderer", "SceneRenderer", "MeshGroup", "robot_meshes_base", "posed_vertices"]
 
@@ -135,25 +136,28 @@ class SceneRenderer:
         static_meshes: trimesh meshes that never move (floor, walls), base frame, m.
         static_index: where the static meshes come among the groups in the scene.
         margin_px: pixels added on each side of a group's projected bounding box.
-        nthreads: threads casting a frame's rays (0: Open3D's choice, every core). Each ray's
-            hit is the same whatever the count.
+        nthreads: threads casting a frame's rays (0: Open3D's choice, every core; None: two
+            where a core stands idle as the cast begins, ``mjca._cores.CoreWatch``, else one).
+            Each ray's hit is the same whatever the count.
     """
 
     def __init__(self, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
                  static_meshes: list[trimesh.Trimesh] = (), *, static_index: int = 0, margin_px: int = 3,
-                 nthreads: int = 0):
+                 nthreads: int | None = 0):
         T = check_transform(T_base_camera, "T_base_camera")
         self.intrinsics = intrinsics
         self.T_base_camera = T
         self.static_index = int(static_index)
         self.margin_px = int(margin_px)
-        self.nthreads = int(nthreads)
+        self.nthreads = nthreads
+        self._cores = None  # CoreWatch, made at the first adaptive cast
         reference = DepthRenderer(intrinsics)
         self._z_per_range = reference._z_per_range
         # the rays exactly as DepthRenderer.render forms them
         origins = np.broadcast_to(T[:3, 3], reference._directions_camera.shape)
         self._directions = reference._directions_camera @ T[:3, :3].T
         self._rays = np.ascontiguousarray(np.hstack([origins, self._directions]).astype(np.float32))
+        self._ray_buffer = np.empty_like(self._rays)  # a frame's rays cast, handed to Open3D uncopied
         self._R_camera_base = T[:3, :3].T
         self._t_base_camera = T[:3, 3].copy()
         rays = intrinsics.rays
@@ -282,6 +286,15 @@ class SceneRenderer:
             self._faces[(i, k)] = o3d.core.Tensor(array)
         return self._faces[(i, k)]
 
+    def _threads(self) -> int:
+        if self.nthreads is not None:
+            return int(self.nthreads)
+        if self._cores is None:
+            from .._cores import CoreWatch
+
+            self._cores = CoreWatch()
+        return 2 if self._cores.cores > 1 and self._cores.idle() else 1
+
     def render(self, groups: list[MeshGroup]) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) float32 z-depth (m, 0 where nothing is hit) and (H, W) float32 |cos| of the
         incidence angle (0 where nothing is hit) of the static meshes and the groups."""
@@ -300,10 +313,10 @@ class SceneRenderer:
         if self.static_index >= len(groups):
             for vertices, faces in self._static:
                 scene.add_triangles(vertices, faces)
-        hits = scene.cast_rays(o3d.core.Tensor(self._rays[rays]), nthreads=self.nthreads)
+        cast = self._ray_buffer[:rays.size]
+        gather_rays(self._rays, rays, cast)
+        hits = scene.cast_rays(o3d.core.Tensor.from_numpy(cast), nthreads=self._threads())
         self.rays_cast += int(rays.size)
-        d, c = self._finish(hits["t_hit"].numpy(), hits["primitive_normals"].numpy(), self._directions[rays],
-                            self._z_per_range[rays])
-        depth.reshape(-1)[rays] = d
-        cosine.reshape(-1)[rays] = c
+        scatter_hits(hits["t_hit"].numpy(), hits["primitive_normals"].numpy(), rays, self._directions,
+                     self._z_per_range, depth.reshape(-1), cosine.reshape(-1))
         return depth, cosine
