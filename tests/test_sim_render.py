@@ -134,10 +134,10 @@ def test_scattered_hits_are_the_reference_formulas(rng):
     np.testing.assert_array_equal(out[:n_cast], rays[index])
 
 
-@pytest.mark.parametrize("nthreads", [1, 2, None])
+@pytest.mark.parametrize("nthreads", [1, 2, 0])
 def test_scene_renderer_casts_the_same_image_on_any_thread_count(nthreads):
     """Each ray's hit does not depend on the threads casting it: a sphere before a wall, with
-    one, two or the adaptive count (two where a core stands idle), against the reference."""
+    one, two or every core, against the reference."""
     from mjca.sim.render import MeshGroup, SceneRenderer
 
     intrinsics = mjca.CameraIntrinsics.kinect_v2()

@@ -30,8 +30,10 @@ __all__ = ["ThreadFrames", "ProcessFrames", "process_frames_possible", "free_cor
 CAMERA_FRAME = "kinect2_ir_optical_frame"
 #: the frames process's pipeline threads a frame (``Pipeline``'s ``threads``)
 PIPELINE_THREADS = 1
-#: the frames process's threads casting a frame's rays (``SceneRenderer``'s ``nthreads``)
-CAST_THREADS = None
+#: the frames process's threads casting a frame's rays (``SceneRenderer``'s ``nthreads``), at
+#: most the cores it may use: the cast is most of a frame, and the parent waits for the frame
+#: (``benchmarks/RESULTS.md``, "Two threads casting a frame's rays")
+CAST_THREADS = 2
 #: ``simulate`` makes the frames in a child process (by default, where a core stands idle)
 #: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
 #: a few seconds of a core) outweighs what it saves.
@@ -158,12 +160,13 @@ def _child(conn, scenario) -> None:
     imports = time.process_time()  # spawn's: the modules of this one's arguments
     c0 = time.process_time()
     try:
+        from .._cores import usable_cores
         from ..io.ros2_write import Ros2Encoder
         from .loop import ClosedLoop
 
-        # one thread a frame: the parent's control steps and the noise's draws keep the other core
+        # the pipeline on one thread: the parent's control steps and the noise's draws keep the other core
         loop = ClosedLoop(scenario, frames_only=True, pipeline_threads=PIPELINE_THREADS)
-        loop._scene.nthreads = CAST_THREADS
+        loop._scene.nthreads = min(CAST_THREADS, usable_cores())
         encoder = Ros2Encoder()
     except BaseException as exc:  # noqa: BLE001 -- the parent raises it at each frame
         failed = exc

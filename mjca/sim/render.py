@@ -136,21 +136,19 @@ class SceneRenderer:
         static_meshes: trimesh meshes that never move (floor, walls), base frame, m.
         static_index: where the static meshes come among the groups in the scene.
         margin_px: pixels added on each side of a group's projected bounding box.
-        nthreads: threads casting a frame's rays (0: Open3D's choice, every core; None: two
-            where a core stands idle as the cast begins, ``mjca._cores.CoreWatch``, else one).
-            Each ray's hit is the same whatever the count.
+        nthreads: threads casting a frame's rays (0: Open3D's choice, every core). Each ray's
+            hit is the same whatever the count.
     """
 
     def __init__(self, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
                  static_meshes: list[trimesh.Trimesh] = (), *, static_index: int = 0, margin_px: int = 3,
-                 nthreads: int | None = 0):
+                 nthreads: int = 0):
         T = check_transform(T_base_camera, "T_base_camera")
         self.intrinsics = intrinsics
         self.T_base_camera = T
         self.static_index = int(static_index)
         self.margin_px = int(margin_px)
-        self.nthreads = nthreads
-        self._cores = None  # CoreWatch, made at the first adaptive cast
+        self.nthreads = int(nthreads)
         reference = DepthRenderer(intrinsics)
         self._z_per_range = reference._z_per_range
         # the rays exactly as DepthRenderer.render forms them
@@ -286,15 +284,6 @@ class SceneRenderer:
             self._faces[(i, k)] = o3d.core.Tensor(array)
         return self._faces[(i, k)]
 
-    def _threads(self) -> int:
-        if self.nthreads is not None:
-            return int(self.nthreads)
-        if self._cores is None:
-            from .._cores import CoreWatch
-
-            self._cores = CoreWatch()
-        return 2 if self._cores.cores > 1 and self._cores.idle() else 1
-
     def render(self, groups: list[MeshGroup]) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) float32 z-depth (m, 0 where nothing is hit) and (H, W) float32 |cos| of the
         incidence angle (0 where nothing is hit) of the static meshes and the groups."""
@@ -315,7 +304,7 @@ class SceneRenderer:
                 scene.add_triangles(vertices, faces)
         cast = self._ray_buffer[:rays.size]
         gather_rays(self._rays, rays, cast)
-        hits = scene.cast_rays(o3d.core.Tensor.from_numpy(cast), nthreads=self._threads())
+        hits = scene.cast_rays(o3d.core.Tensor.from_numpy(cast), nthreads=self.nthreads)
         self.rays_cast += int(rays.size)
         scatter_hits(hits["t_hit"].numpy(), hits["primitive_normals"].numpy(), rays, self._directions,
                      self._z_per_range, depth.reshape(-1), cosine.reshape(-1))
