@@ -153,3 +153,41 @@ def test_scene_renderer_casts_the_same_image_on_any_thread_count(nthreads):
     assert (fast_depth > 0).all() and ((fast_depth > 1.0) & (fast_depth < 1.5)).sum() > 1000
     np.testing.assert_array_equal(fast_depth, depth)
     np.testing.assert_array_equal(fast_cosine, cosine)
+
+
+def test_meshes_across_or_behind_the_camera_plane_cast_only_the_rays_that_can_reach_them(rng):
+    """A mesh that crosses the camera plane (a person walking past the camera) or lies behind
+    it: the image is the reference's, every ray cast, and a mesh off to one side or behind
+    casts only part of the image's rays (before, every ray)."""
+    from mjca.sim.render import MeshGroup, SceneRenderer
+
+    intrinsics = mjca.CameraIntrinsics.kinect_v2()
+    T = np.eye(4)
+    wall = trimesh.creation.box(extents=(8.0, 8.0, 0.01))
+    wall.apply_translation((0.0, 0.0, 3.0))
+    renderer = SceneRenderer(intrinsics, T, [wall], static_index=1, nthreads=1)
+    reference = DepthRenderer(intrinsics)
+    n_pixels = intrinsics.width * intrinsics.height
+    behind = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    behind.apply_translation((0.2, -0.1, -0.8))
+    partial = crossing = 0
+    for k in range(12):
+        shape = (trimesh.creation.capsule(height=float(rng.uniform(0.3, 0.8)), radius=float(rng.uniform(0.05, 0.2)))
+                 if k % 2 else trimesh.creation.box(extents=rng.uniform(0.1, 0.6, 3)))
+        shape.apply_transform(trimesh.transformations.random_rotation_matrix(rng.random(3)))
+        shape.apply_translation((rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(-0.3, 0.3)))
+        crossing += shape.vertices[:, 2].min() < 0.0 < shape.vertices[:, 2].max()
+        depth, cosine = reference.render([wall, shape, behind], T, with_incidence=True)
+        groups = [MeshGroup([np.asarray(shape.vertices)], [np.asarray(shape.faces)]),
+                  MeshGroup([np.asarray(behind.vertices)], [np.asarray(behind.faces)])]
+        groups = [MeshGroup([], [])] + groups  # the static wall comes second, as in the reference
+        fast_depth, fast_cosine = renderer.render(groups)
+        np.testing.assert_array_equal(fast_depth, depth)
+        np.testing.assert_array_equal(fast_cosine, cosine)
+        partial += renderer.cast.size < n_pixels
+    assert crossing >= 8  # most of them across the camera plane
+    assert partial >= 6  # and off to a side: part of the image left alone
+    # wholly behind the camera: no ray at all
+    only_behind = renderer.render([MeshGroup([], []), MeshGroup([np.asarray(behind.vertices)], [np.asarray(behind.faces)])])
+    assert renderer.cast.size == 0
+    np.testing.assert_array_equal(only_behind[0], reference.render([wall, behind], T))

@@ -11,7 +11,9 @@ Two renderers give the same image:
   robot, each obstacle). The rays are formed once, and the static meshes' hits are cast once.
   Each frame builds the reference's scene (the same meshes, added in the same order) but casts
   only the rays that can reach a moving group: those through the bounding box of its
-  vertices' projections, a few pixels wider; every other ray can only hit the static meshes.
+  vertices' projections, a few pixels wider (a mesh across the camera plane: stretched to the
+  image's edge on the sides its crossing can run to; one behind the camera: none); every
+  other ray can only hit the static meshes.
   Embree's answer for a ray does not depend on which other rays are cast with it, so each
   cast ray gets the reference's hit, ties between triangles included (the triangle a ray
   through a shared edge reports depends on the scene's BVH: hence the whole scene).
@@ -208,33 +210,59 @@ class SceneRenderer:
         return self._pixel_boxes([vertices])[0]
 
     def _pixel_boxes(self, meshes: list) -> list:
-        """``_pixel_box`` of each (V_i, 3) vertex array, all projected in one pass."""
+        """``_pixel_box`` of each (V_i, 3) vertex array, all projected in one pass.
+
+        A mesh's rays are those through the projection of its vertices' convex hull (which
+        holds the mesh). Its part in front of the camera (z > 0) projects inside the box of its
+        front vertices' projections, stretched to the image's edge on a side where the hull
+        crosses the camera plane (z = 0): near a crossing point c, x/z runs to +inf if c_x > 0,
+        -inf if c_x < 0 (either, c_x = 0). A crossing is a mix of a vertex in front and one
+        behind with positive weights, so c_x > 0 only if some vertex has x > 0, c_x < 0 only if
+        some has x < 0: the box is stretched toward +x where a vertex has x >= 0, toward -x
+        where one has x <= 0 (and alike in y). A mesh wholly behind the camera (z < 0) casts no
+        ray; None (every ray) only where one touches the camera plane from behind.
+        """
         if not meshes:
             return []
         sizes = np.array([len(v) for v in meshes])
-        vertices = np.concatenate([np.asarray(v, dtype=np.float64) for v in meshes])
-        p = (vertices - self._t_base_camera) @ self._R_camera_base.T
-        z = p[:, 2]
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        empty = sizes == 0
-        starts = np.minimum(starts, max(len(z) - 1, 0))
-        in_front = ~empty & (np.minimum.reduceat(z, starts) > 1e-6) if len(z) else np.zeros(len(meshes), bool)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x, y = p[:, 0] / z, p[:, 1] / z
         out: list = [None] * len(meshes)
-        if not in_front.any():
+        full = np.flatnonzero(sizes > 0)
+        for i in np.flatnonzero(sizes == 0):
+            out[i] = (0, 0, 0, 0)
+        if not full.size:
             return out
-        x_lo, x_hi = np.minimum.reduceat(x, starts)[in_front], np.maximum.reduceat(x, starts)[in_front]
-        y_lo, y_hi = np.minimum.reduceat(y, starts)[in_front], np.maximum.reduceat(y, starts)[in_front]
+        vertices = np.concatenate([np.asarray(meshes[i], dtype=np.float64) for i in full])
+        sizes = sizes[full]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        p = (vertices - self._t_base_camera) @ self._R_camera_base.T
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        front = z > 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px, py = np.where(front, x / z, np.nan), np.where(front, y / z, np.nan)
+        any_front = np.logical_or.reduceat(front, starts)
+        any_back = np.logical_or.reduceat(~front, starts)
+        z_max = np.maximum.reduceat(z, starts)
+        # the front vertices' box (NaN behind: fmin/fmax skip them)
+        x_lo, x_hi = np.fmin.reduceat(px, starts), np.fmax.reduceat(px, starts)
+        y_lo, y_hi = np.fmin.reduceat(py, starts), np.fmax.reduceat(py, starts)
+        # across the camera plane: stretched toward each side a crossing may run to
+        x_hi = np.where(any_back & np.logical_or.reduceat(x >= 0.0, starts), np.inf, x_hi)
+        x_lo = np.where(any_back & np.logical_or.reduceat(x <= 0.0, starts), -np.inf, x_lo)
+        y_hi = np.where(any_back & np.logical_or.reduceat(y >= 0.0, starts), np.inf, y_hi)
+        y_lo = np.where(any_back & np.logical_or.reduceat(y <= 0.0, starts), -np.inf, y_lo)
         cols = (self._col_x[1] >= x_lo[:, None]) & (self._col_x[0] <= x_hi[:, None])  # (M, W)
         rows = (self._row_y[1] >= y_lo[:, None]) & (self._row_y[0] <= y_hi[:, None])  # (M, H)
         m, h, w = self.margin_px, self.intrinsics.height, self.intrinsics.width
-        seen = cols.any(axis=1) & rows.any(axis=1)
+        seen = any_front & cols.any(axis=1) & rows.any(axis=1)
         c0, c1 = cols.argmax(axis=1), w - cols[:, ::-1].argmax(axis=1)
         r0, r1 = rows.argmax(axis=1), h - rows[:, ::-1].argmax(axis=1)
-        for j, i in enumerate(np.flatnonzero(in_front)):
-            out[i] = ((max(0, int(r0[j]) - m), min(h, int(r1[j]) + m), max(0, int(c0[j]) - m), min(w, int(c1[j]) + m))
-                      if seen[j] else (0, 0, 0, 0))
+        for j, i in enumerate(full):
+            if not any_front[j] and z_max[j] >= 0.0:
+                out[i] = None  # on the camera plane, nothing in front: every ray
+            elif seen[j]:
+                out[i] = (max(0, int(r0[j]) - m), min(h, int(r1[j]) + m), max(0, int(c0[j]) - m), min(w, int(c1[j]) + m))
+            else:
+                out[i] = (0, 0, 0, 0)
         return out
 
     def _known(self, i: int, k: int, vertices) -> list | None:
