@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["usable_cores", "runnable_threads", "CoreWatch", "lower_thread_priority"]
+__all__ = ["usable_cores", "runnable_threads", "CoreWatch"]
 
 
 def usable_cores() -> int:
@@ -60,20 +60,3 @@ class CoreWatch:
         if getattr(self, "_fd", None) is not None:
             os.close(self._fd)
             self._fd = None
-
-
-def lower_thread_priority(increment: int = 10) -> bool:
-    """Give the calling thread (Linux: the thread alone) ``increment`` more niceness, so that
-    it runs where a core would otherwise stand idle: for work made ahead of its use (the next
-    frame's noise draws, the recording's chunks), off the path that a frame waits on. Whether
-    it was lowered (False where the system has no per-thread priority, or refuses)."""
-    import threading
-
-    if increment <= 0:
-        raise ValueError(f"increment must be positive, got {increment!r}")
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(increment)))
-    except (AttributeError, OSError):
-        return False
-    return True

@@ -63,27 +63,3 @@ def test_free_cores_takes_this_thread_off(monkeypatch):
     assert _frames.free_cores(samples=4, interval_s=0.0) == pytest.approx(2.5)
     monkeypatch.setattr(_cores, "runnable_threads", lambda fd=None: None)
     assert _frames.free_cores(samples=2, interval_s=0.0) == 0.0
-
-
-@pytest.mark.skipif(not hasattr(os, "setpriority") or not hasattr(os, "sched_getaffinity"),
-                    reason="per-thread priorities are Linux's")
-def test_lower_thread_priority_lowers_the_calling_thread_alone():
-    import threading
-
-    before = os.getpriority(os.PRIO_PROCESS, 0)
-    seen = []
-
-    def worker():
-        tid = threading.get_native_id()
-        start = os.getpriority(os.PRIO_PROCESS, tid)
-        seen.append((start, _cores.lower_thread_priority(), os.getpriority(os.PRIO_PROCESS, tid)))
-
-    thread = threading.Thread(target=worker)
-    thread.start()
-    thread.join()
-    (start, lowered, after), = seen
-    assert start == before and lowered
-    assert after == min(19, before + 10)
-    assert os.getpriority(os.PRIO_PROCESS, 0) == before  # the main thread's is untouched
-    with pytest.raises(ValueError, match="increment"):
-        _cores.lower_thread_priority(0)

@@ -112,11 +112,6 @@ class BackgroundWriter:
     # -- the thread -------------------------------------------------------------------------
 
     def _run(self) -> None:
-        from .._cores import lower_thread_priority
-
-        # the file is written behind the caller's work (its queue bounds how far): a simulation's
-        # frames and steps, which wait on each other, go first where the cores are short
-        lower_thread_priority()
         add = self._writer.add_message
         while True:
             batch = self._queue.get()

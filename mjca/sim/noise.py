@@ -179,15 +179,8 @@ class NoiseDraws:
     def _start(self) -> None:
         import threading
 
-        from .._cores import lower_thread_priority
-
         result = self._result = []
-
-        def draw():
-            lower_thread_priority()  # made a frame ahead: the frame being made goes first
-            result.append(self._draw())
-
-        self._thread = threading.Thread(target=draw, daemon=True)
+        self._thread = threading.Thread(target=lambda: result.append(self._draw()), daemon=True)
         self._thread.start()
 
     def next(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
