@@ -377,6 +377,73 @@ def test_no_escape_stops_or_keeps_the_least_violation(panda, stop):
         assert np.isfinite(cmd.qd).all()
 
 
+def _closed_tube(panda, q, gap=0.05):
+    """Obstacle points gap m from every capsule of the envelope at q (the capsules inflated,
+    their points 2 cm apart): every move, of any length, brings some point nearer."""
+    from mjca.distance import project_onto_segments
+    from mjca.sim.oracle import surface_points
+    from mjca.sim.scenario import ObstacleSpec
+
+    skeleton = panda.skeleton_points(q)
+    tubes = []
+    for k, radius in enumerate(panda.radii):
+        a, b = skeleton[k], skeleton[k + 1]
+        length = float(np.linalg.norm(b - a))
+        tube = ObstacleSpec("capsule", np.zeros((1, 4)), radius=radius + gap, length=length, axis=(b - a) / length)
+        tubes.append(surface_points(tube, 0.02) + 0.5 * (a + b))
+    points = np.vstack(tubes)
+    envelope = project_onto_segments(points, skeleton, panda.radii).envelope_distance.min(axis=1)
+    return points[envelope >= gap - 1e-9]
+
+
+@pytest.mark.parametrize("reason", ["no escape: the dampers need 0.01 m/s of slack in a still world",
+                                    "the escape QP found no solution"])
+def test_a_stop_without_an_escape_brakes_within_the_limits(panda, reason):
+    """The arm moving at its pace is closed in by a tube of points, and the escape has no
+    answer at that step (no escape, or the solver failed; set here at the escape's call, which
+    the step makes as the first solve needs slack): the command is "stopped" with the reason,
+    braking from the last command within every joint's deceleration limit (a zero command at
+    once is more than the limit allows from this speed), and the steps after it go on from it
+    within the same limit until the arm is still."""
+    params = ControlParams(ssm=False)
+    q = HOME.copy()
+    ctl = Controller(panda, HoldTask(panda.end_effector(q) + np.array([0.15, 0.1, -0.1])), params)
+    far = np.array([[5.0, 5.0, 5.0]])
+    dt, t = params.dt, 0.0
+    limits = joint_limits(panda, params)
+    for i in range(150):  # under way (the return to the hold point first): the hand speeds up
+        t = i * dt
+        if i % 16 == 0:
+            ctl.update(_frame(panda, q, far, t), t)
+        cmd = ctl.step(t, q)
+        q = q + cmd.qd * dt
+    previous = cmd.qd.copy()
+    assert cmd.state in ("task", "return") and (np.abs(previous) > limits.acceleration * dt * 2).any()
+    t += dt
+    tube = _closed_tube(panda, q)
+    ctl.update(_frame(panda, q, tube, t), t)
+    asked = []
+    ctl._escape = lambda *args, **kwargs: asked.append(1) or reason
+    cmd = ctl.step(t, q)
+    assert asked and cmd.state == "stopped" and cmd.reason == reason
+    assert np.isfinite(cmd.qd).all() and cmd.qd.any()  # braking, not zero at once
+    assert np.all(np.abs(cmd.qd - previous) <= limits.acceleration * dt * (1 + 1e-9))
+    np.testing.assert_allclose(cmd.qdd, (cmd.qd - previous) / dt, atol=1e-9)
+    assert float(np.abs(cmd.qd).max()) < float(np.abs(previous).max())
+    for k in range(1, 200):
+        previous = cmd.qd.copy()
+        q = q + cmd.qd * dt
+        t += dt
+        if k % 16 == 0:  # the tube, seen frame after frame
+            ctl.update(_frame(panda, q, tube, t), t)
+        cmd = ctl.step(t, q)
+        assert cmd.state == "stopped" and np.isfinite(cmd.qd).all()
+        assert np.all(np.abs(cmd.qd - previous) <= limits.acceleration * dt * (1 + 1e-9))
+        if not cmd.qd.any():
+            break
+    assert not cmd.qd.any()  # still within 0.4 s
+
+
 def test_the_floor_damper_keeps_every_capsule_above_the_floor(panda):
     """A hold target 0.6 m below the floor (the base's plane, z = 0), nothing else in view:
     the task pulls the hand down, the floor's dampers stop it. Every capsule's lowest point

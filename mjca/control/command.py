@@ -48,7 +48,9 @@ class Command:
     a frozen one took six); its arrays are this step's own (the controller keeps none of them).
 
     Attributes:
-        qd: (n_q,) joint velocity command, rad/s (exactly zero when ``state`` is "stopped").
+        qd: (n_q,) joint velocity command, rad/s. "stopped" by the watchdog or an error inside:
+            exactly zero; stopped because the escape has no answer (no escape, or the solver
+            failed): braking from the last command within the limits (the protective stop's ramp).
         state: "task", "avoid", "return", "protective_stop" or "stopped".
         t: the step's time, s.
         task_time: the task's time, s (frozen outside the task state).

@@ -341,6 +341,19 @@ class Controller(FrameIntake, StepCall, QPEscape, ProtectiveStop):
             speed_scale=0.0 if self.params.ssm else 1.0,
         )
 
+    def _brake(self, t: float, q: np.ndarray, h: float, skeleton, jacobians, qd_previous: np.ndarray,
+               reason: str) -> Command:
+        """The "stopped" command of a step whose escape has no answer (``reason``): the protective
+        stop's ramp from the last command (every joint within its deceleration and the position
+        limits' box, bent where it must be so that no active damper point is closed on), not a
+        zero command at once; the next step goes on from it. The task pauses as at any stop."""
+        command = self._stop_protective(t, q, h, skeleton, jacobians, qd_previous)
+        self._return_path = None
+        self.states.stop()
+        command.state, command.reason = "stopped", reason
+        command.speed_scale = 0.0 if self.params.ssm else 1.0
+        return command
+
     def _min_distance(self) -> float | None:
         return self._distance if math.isfinite(self._distance) else None
 
@@ -495,7 +508,10 @@ class Controller(FrameIntake, StepCall, QPEscape, ProtectiveStop):
                         # below S_p and no velocity opens the dampers even in a still world
                         states.protective_stop(q)
                         return self._stop_protective(t, q, h, skeleton, jacobians, qd_previous.copy())
-                    return self._stop(t, q, escape)
+                    # no escape, or the solver failed: the arm stops, braking from the last
+                    # command within its limits (a zero command at once broke the acceleration
+                    # limit 3x, squeeze at noise seeds 4 and 6)
+                    return self._brake(t, q, h, skeleton, jacobians, qd_previous.copy(), escape)
                 qd, dampers, slack = escape
                 qdd = (qd - qd_previous) / h
                 self._qd[:] = qd
