@@ -1,5 +1,4 @@
-"""A stop where the QP escape has no answer, under injected solver failures: braking against a
-zero command.
+"""Braking against a zero command where the QP escape has no answer, under injected failures.
 
     .venv/bin/python benchmarks/escape_failures.py [SCENARIO ...] [--every 20]
 
