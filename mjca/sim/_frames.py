@@ -32,7 +32,7 @@ CAMERA_FRAME = "kinect2_ir_optical_frame"
 PIPELINE_THREADS = 1
 #: the frames process's threads casting a frame's rays (``SceneRenderer``'s ``nthreads``), at
 #: most the cores it may use: the cast is most of a frame, and the parent waits for the frame
-#: (``benchmarks/RESULTS.md``, "Two threads casting a frame's rays")
+#: (``benchmarks/RESULTS.md``, "mjca simulate faster than real time on every bundled scenario")
 CAST_THREADS = 2
 #: ``simulate`` makes the frames in a child process (by default, where a core stands idle)
 #: where a scenario lasts this long, s: shorter, the child's start (imports, its own set-up:
