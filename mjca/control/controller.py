@@ -346,7 +346,11 @@ class Controller(FrameIntake, StepCall, QPEscape, ProtectiveStop):
         """The "stopped" command of a step whose escape has no answer (``reason``): the protective
         stop's ramp from the last command (every joint within its deceleration and the position
         limits' box, bent where it must be so that no active damper point is closed on), not a
-        zero command at once; the next step goes on from it. The task pauses as at any stop."""
+        zero command at once; the next step goes on from it. The task pauses as at any stop.
+
+        Args: t: the step's time, s. q: (n_q,) configuration, rad. h: the step, s. skeleton:
+        (n_s, 3) the step's skeleton points, base frame, m; jacobians: their (n_s, 3, n_q)
+        Jacobians. qd_previous: (n_q,) the last command, rad/s. reason: the escape's answer."""
         command = self._stop_protective(t, q, h, skeleton, jacobians, qd_previous)
         self._return_path = None
         self.states.stop()

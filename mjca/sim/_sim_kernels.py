@@ -93,7 +93,12 @@ def noisy_millimetres(z, cos_incidence, theta, z15, normal, fly_draw, mix, drop_
 
 @njit(**_JIT)
 def gather_pixels(depth, cosine, index, depth_out, cosine_out):
-    """depth_out[:N], cosine_out[:N] = depth[index], cosine[index] (flat images, (N,) indices)."""
+    """depth_out[:N], cosine_out[:N] = depth[index], cosine[index].
+
+    Args:
+        depth: (P,) float32 flat z-depth image, m. cosine: (P,) float32 flat |cos| of incidence.
+        index: (N,) flat pixel indices in 0..P-1. depth_out, cosine_out: (>= N,) of their dtypes.
+    """
     for i in range(index.shape[0]):
         depth_out[i] = depth[index[i]]
         cosine_out[i] = cosine[index[i]]
@@ -102,7 +107,13 @@ def gather_pixels(depth, cosine, index, depth_out, cosine_out):
 @njit(**_JIT)
 def put_terms(theta, z15, theta_static, z15_static, last, index, theta_new, z15_new):
     """The flat terms back to the static ones at ``last``, then ``theta_new``, ``z15_new`` at
-    ``index`` (``NoiseTerms.of``: the last frame's pixels first, as numpy's two assignments)."""
+    ``index`` (``NoiseTerms.of``: the last frame's pixels first, as numpy's two assignments).
+
+    Args:
+        theta, z15: (P,) float64 flat incidence angle (rad) and depth^1.5 (m^1.5), written.
+        theta_static, z15_static: (P,) float64, the static image's. last, index: flat pixel
+            indices in 0..P-1. theta_new, z15_new: (len(index),) float64, the frame's at index.
+    """
     for i in range(last.shape[0]):
         p = last[i]
         theta[p] = theta_static[p]
@@ -118,7 +129,8 @@ def put_terms(theta, z15, theta_static, z15_static, last, index, theta_new, z15_
 
 @njit(**_JIT)
 def gather_rays(rays, index, out):
-    """out[:N] = rays[index] ((P, 6) float32 origins and directions, (N,) pixel indices)."""
+    """out[:N] = rays[index]: (P, 6) float32 rays (origin, m, and unit direction, base frame),
+    (N,) flat pixel indices in 0..P-1, out (>= N, 6) float32."""
     for i in range(index.shape[0]):
         p = index[i]
         for c in range(6):

@@ -210,7 +210,8 @@ class SceneRenderer:
         return self._pixel_boxes([vertices])[0]
 
     def _pixel_boxes(self, meshes: list) -> list:
-        """``_pixel_box`` of each (V_i, 3) vertex array, all projected in one pass.
+        """``_pixel_box`` of each (V_i, 3) vertex array (base frame, m), all projected in one
+        pass: (v0, v1, u0, u1) pixel rows and columns (end exclusive), (0, 0, 0, 0) for none.
 
         A mesh's rays are those through the projection of its vertices' convex hull (which
         holds the mesh). Its part in front of the camera (z > 0) projects inside the box of its
