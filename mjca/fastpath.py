@@ -52,25 +52,33 @@ on disk):
   (segments n + p, ``mjca._kernels.payload.project_payloads``).
 
 Every per-frame buffer is allocated once (the per-voxel ones grow to the largest cloud seen;
-what is per pixel is the crop intervals' 8 bytes, and the ray table's 16 with distortion)
+what is per pixel is the crop intervals' 8 bytes, the ray table's 16 with distortion, and
+with two threads the split pass's mask, 1)
 and reused, so a ``FastFrame`` (and a ``Pipeline``) must not process two frames at once from
 two threads. The arrays a ``FrameResult`` holds are its own.
 
 **Two threads** (``threads``; by default on the frames that start with a core idle beside
 the caller's thread, ``/proc/loadavg``'s running count, since a hand-over to a thread that
-must wait for a core costs more than it saves): a thread of the ``FastFrame``'s own takes
-each chunk of the image pass's points into the voxel grid while the pass fills the next chunk
-(two chunks of 16384 points, in order, so the sums are the same), and decides the self-filter
-for every voxel, then searches the kNN of the sorted points from some position on, while the
-calling thread searches those before it (the share balanced from the last frame's timings).
+must wait for a core costs more than it saves). The image pass is split at a row: above it
+the calling thread runs the whole pass, while the other thread tests the pixels of the rows
+below (``mjca._kernels.image.keep_rows``, into a mask of one byte a pixel), whose kept pixels
+the calling thread then deprojects (``deproject_kept``); the other thread takes every chunk of
+points into the voxel grid as it comes (four chunks of 16384 points, in order, so the sums are
+the same). The split row follows, frame by frame, the two threads' busy times: near the
+image's end where the voxel grid is the larger work (a furnished room, many points in the crop
+box), near its middle where the pixels are (a bare room). The other thread then decides the
+self-filter for every voxel, and from 2048 voxels on searches the kNN of the sorted points
+from some position on, while the calling thread searches those before it (the share balanced
+from the last frame's timings; below 2048 the calling thread searches them all).
 The results are the one thread's bit for bit: a point's d_i is summed in one form whatever its
-search radius or range (``mjca._kernels.knn``), and each point's self-filter answer is its own.
+search radius or range (``mjca._kernels.knn``), each point's self-filter answer is its own,
+and the split pass keeps the pixels and the points' order of the whole pass.
 """
 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 import open3d as o3d
@@ -116,6 +124,9 @@ _KNN_ZCELL_VOXELS = 1.0
 # chunks overlap more, for about 50 us a hand-over).
 _CHUNK_POINTS = 1 << 16
 _CHUNK_POINTS_THREADED = 1 << 14
+# ... of which this many (a fixed 1.5 MB): the pass goes on while the voxel grid has not yet
+# taken the chunks handed over (it starts on them once the other thread's pixel tests are done)
+_CHUNKS_THREADED = 4
 
 
 def crop_intervals(rays, rotation, translation, lower, upper, block_pixels: int = 8192) -> tuple[np.ndarray, np.ndarray]:
@@ -284,8 +295,16 @@ class FastFrame:
         # the image pass's output, a chunk of rows at a time, voxelised before the next one, or
         # with two threads while the pass fills the other chunk
         chunk = _CHUNK_POINTS if self.threads == 1 else _CHUNK_POINTS_THREADED
-        self._chunks = [np.empty((max(chunk, w), 3)) for _ in range(self.threads)]
+        self._chunks = [np.empty((max(chunk, w), 3)) for _ in range(1 if self.threads == 1 else _CHUNKS_THREADED)]
         self._cloud = self._chunks[0]  # image_to_cloud's whole cloud, grown to the largest seen
+        if self.threads > 1:
+            # with two threads the pass is split in two: each thread tests half of the rows'
+            # pixels into this mask (1 byte a pixel), then the kept ones are deprojected in order
+            self._keep = np.zeros((h, 8 * ((w + 7) // 8)), dtype=np.uint8)
+            self._ring_other = np.zeros((3, w + 2))
+            self._column_other = np.zeros(w + 2, dtype=np.int64)
+            self._split_row = h // 2  # the first row the other thread tests (balanced frame by frame)
+            self._row_cost = 0.0  # s a row's pixel tests, the last measured
         self._grid = _VoxelGrid(params.voxel_size, 16384)
         self._scratch = _Scratch(16384)
         self._knn = _KnnGrid(self._lower, self._upper, _KNN_CELL_VOXELS * params.voxel_size,
@@ -356,38 +375,152 @@ class FastFrame:
         arr, scale = self._depth_scale(depth)
         if self._adaptive and self._pool is not None:  # a new frame: is the other core idle now?
             self.pool_now = self._pool if self._cores_watch.idle() else None
+        if self.pool_now is not None:
+            return self._image_to_voxels_two(arr, scale, depth)
         grid = self._grid
         grid.begin(self._anchor)
         valid = kept = n = v = 0
         ok = True
         h = self.intrinsics.height
-        pending = None  # the voxel grid taking the previous chunk in the other thread
-        turn = 0
-        try:
-            while v < h:
-                chunk = self._chunks[turn % len(self._chunks)]
-                turn += 1
-                dv, dk, dn, v = self._image_pass(arr, scale, chunk, v)
-                valid, kept, n = valid + dv, kept + dk, n + dn
-                if self.pool_now is None:
-                    ok = ok and grid.add(chunk, dn)
-                    continue
-                if pending is not None:
-                    ok = pending.result() and ok
-                # in order: a chunk goes to the grid only after the one before it is added
-                pending = self.pool_now.submit(grid.add, chunk, dn) if ok else None
-        finally:
-            if pending is not None:
-                ok = pending.result() and ok
+        while v < h:
+            dv, dk, dn, v = self._image_pass(arr, scale, self._chunks[0], v)
+            valid, kept, n = valid + dv, kept + dk, n + dn
+            ok = ok and grid.add(self._chunks[0], dn)
         if not ok:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         return valid, kept, n, grid.finish()
 
-    def _image_pass(self, arr, scale, out, v_start: int = 0, rows: int | None = None, cols: int | None = None):
-        """The compiled pass into ``out`` from row ``v_start`` (the kernel's (valid, kept,
-        cropped, next row)); ``rows``, ``cols``: on the image's top-left corner only, with
-        buffers of its own (``warm_up``: the same compiled code, a small image)."""
+    def _image_to_voxels_two(self, arr, scale, depth) -> tuple[int, int, int, np.ndarray]:
+        """``image_to_voxels`` in two threads. This one runs the whole pass on the rows above
+        ``_split_row`` while the other tests the pixels of the rows from there on
+        (``keep_rows``), then deprojects the pixels that one kept (``deproject_kept``); the
+        other thread takes every chunk of points into the voxel grid, in order, as they come
+        (so the sums are the one thread's). ``_split_row`` moves, frame by frame, to where
+        both threads are busy alike: towards the image's end where the voxel grid is the
+        larger work (a furnished room), towards its middle where the pixels are (a bare room)."""
+        grid, pool = self._grid, self.pool_now
+        grid.begin(self._anchor)
+        h = self.intrinsics.height
+        split = int(np.clip(self._split_row, 0, h))
+        perf = time.perf_counter
+        other = {"ok": True, "busy": 0.0, "mask": 0.0}
+
+        def mask():
+            tick = perf()
+            counts = self._keep_rows(arr, scale, split, h)
+            other["mask"] = perf() - tick
+            other["busy"] += other["mask"]
+            return counts
+
+        def add(chunk, dn):
+            if not other["ok"]:  # an index out of range: the grid is done with
+                return False
+            tick = perf()
+            other["ok"] = grid.add(chunk, dn)
+            other["busy"] += perf() - tick
+            return other["ok"]
+
+        start = perf()
+        masked = pool.submit(mask) if split < h else None
+        pending: list = []  # (future, chunk) of the grid's adds, in order
+        free = list(self._chunks)
+        waited = 0.0
+        valid = kept = n = v = 0
+
+        def take():
+            nonlocal waited
+            if not free:  # the oldest chunk handed over is free once the grid has it
+                tick = perf()
+                future, chunk = pending.pop(0)
+                future.result()
+                waited += perf() - tick
+                free.append(chunk)
+            return free.pop()
+
+        try:
+            while v < split:
+                chunk = take()
+                dv, dk, dn, v = self._image_pass(arr, scale, chunk, v, v_end=split)
+                valid, kept, n = valid + dv, kept + dk, n + dn
+                pending.append((pool.submit(add, chunk, dn), chunk))
+            if masked is not None:
+                tick = perf()
+                dv, dk = masked.result()
+                waited += perf() - tick
+                valid, kept = valid + dv, kept + dk
+                while v < h:
+                    chunk = take()
+                    dn, v = self._deproject_kept(arr, scale, chunk, v)
+                    n += dn
+                    pending.append((pool.submit(add, chunk, dn), chunk))
+        finally:
+            tick = perf()
+            futures = [f for f, _ in pending] + ([masked] if masked is not None else [])
+            wait(futures)  # nothing of this frame's is left running, whatever happened
+            waited += perf() - tick
+        ok = all(f.result() for f, _ in pending)
+        total = perf() - start
+        self._balance_split(split, total - waited, other["busy"], other["mask"], total)
+        if not ok:
+            valid, kept, cloud = self.image_to_cloud(depth)
+            return valid, kept, len(cloud), self.voxelize(cloud)
+        return valid, kept, n, grid.finish()
+
+    def _balance_split(self, split: int, mine: float, others: float, mask: float, total: float) -> None:
+        """The next frame's ``_split_row``: moved by half the rows that would even the two
+        threads' busy times (this thread's ``mine``, the other's ``others``, s), at the cost of
+        a row's pixel tests (from the other thread's ``mask`` of rows split..H, else this
+        thread's whole pass as an upper bound). The results do not depend on it."""
+        h = self.intrinsics.height
+        if split < h and mask > 0.0:
+            self._row_cost = mask / (h - split)
+        elif split > 0:
+            self._row_cost = min(self._row_cost, mine / split) if self._row_cost > 0.0 else mine / split
+        if self._row_cost <= 0.0:
+            return
+        shift = 0.5 * (others - mine) / self._row_cost
+        self._split_row = int(np.clip(round(split + shift), 0, h))
+
+    def _keep_rows(self, arr, scale, v_begin: int, v_end: int) -> tuple[int, int]:
+        """(valid, kept) of rows v_begin..v_end: their pixel tests into ``self._keep``
+        (``keep_rows``, with ring and column buffers of the other thread's own)."""
+        p, intr = self.params, self.intrinsics
+        return image_kernels.keep_rows(
+            arr, scale, intr.min_depth, intr.max_depth, self._z_lower, self._z_upper, p.flying_pixels,
+            p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction, self._ring_other,
+            self._column_other, self._keep, v_begin, v_end,
+        )
+
+    def _deproject_kept(self, arr, scale, out, v_start: int) -> tuple[int, int]:
+        """(cropped, next row): the points of the pixels ``_keep_rows`` kept, from row
+        ``v_start`` on, as far as ``out`` holds (``deproject_kept``)."""
+        return image_kernels.deproject_kept(
+            arr, scale, self._keep, self._ray_x, self._ray_y, self._rays, self._separable, self._rotation,
+            self._translation, self._lower, self._upper, out, v_start,
+        )
+
+    def _split_pass_corner(self, depth, scale, out) -> None:
+        """The split pass's kernels on the image's top-left corner the size of ``depth``, with
+        buffers of their own (``warm_up``)."""
+        p, intr = self.params, self.intrinsics
+        h, w = depth.shape
+        ray_x, ray_y = self._ray_x[:w].copy(), self._ray_y[:h].copy()
+        rays = self._rays if self._separable else np.ascontiguousarray(self._rays[:h, :w])
+        keep = np.zeros((h, 8 * ((w + 7) // 8)), dtype=np.uint8)
+        image_kernels.keep_rows(
+            depth, scale, intr.min_depth, intr.max_depth, self._z_lower[:h, :w].copy(), self._z_upper[:h, :w].copy(),
+            p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
+            np.zeros((3, w + 2)), np.zeros(w + 2, dtype=np.int64), keep, 0, h,
+        )
+        image_kernels.deproject_kept(depth, scale, keep, ray_x, ray_y, rays, self._separable, self._rotation,
+                                     self._translation, self._lower, self._upper, out, 0)
+
+    def _image_pass(self, arr, scale, out, v_start: int = 0, rows: int | None = None, cols: int | None = None,
+                    v_end: int | None = None):
+        """The compiled pass into ``out`` from row ``v_start`` to ``v_end`` (None: the last; the
+        kernel's (valid, kept, cropped, next row)); ``rows``, ``cols``: on the image's top-left
+        corner only, with buffers of its own (``warm_up``: the same compiled code, a small image)."""
         p, intr = self.params, self.intrinsics
         ray_x, ray_y, rays = self._ray_x, self._ray_y, self._rays
         z_lower, z_upper, ring, keep_row, column = self._z_lower, self._z_upper, self._ring, self._keep_row, self._column
@@ -402,7 +535,7 @@ class FastFrame:
             arr, scale, intr.min_depth, intr.max_depth, ray_x, ray_y, rays, self._separable, self._rotation,
             self._translation, self._lower, self._upper, z_lower, z_upper,
             p.flying_pixels, p.flying_abs_threshold, p.flying_rel_threshold, p.flying_max_fraction,
-            ring, keep_row, column, out, v_start,
+            ring, keep_row, column, out, v_start, z_lower.shape[0] if v_end is None else v_end,
         )
 
     def voxelize(self, cloud: np.ndarray) -> np.ndarray:
@@ -432,9 +565,17 @@ class FastFrame:
         n = points.shape[0]
         skeleton, poses = self.kinematics(q)
         pts = np.ascontiguousarray(points)
-        if self.pool_now is None or n < max(self._knn_split_from, 2):
+        if self.pool_now is None or n < 2:
             keep = self.outlier_mask(pts)
             return keep, self.robot_mask(pts, skeleton, poses).copy(), skeleton, poses
+        if n < self._knn_split_from:  # a search too small to split: the self-filter beside it
+            self._scratch.ensure(n)  # both use it: grown here, before either runs
+            later = self.pool_now.submit(lambda: self.robot_mask(pts, skeleton, poses).copy())
+            try:
+                keep = self.outlier_mask(pts)
+            finally:
+                robot = later.result()
+            return keep, robot, skeleton, poses
         sc = self._scratch
         sc.ensure(n)
         out = sc.d[:n]
@@ -571,7 +712,10 @@ class FastFrame:
         z[rng.random((h, w)) < 0.01] = 0.0
         out = np.empty((h * w, 3))
         for depth in (z, z.astype(np.float32), np.round(z * 1000).astype(np.uint16)):
-            self._image_pass(depth, 1e-3 if depth.dtype == np.uint16 else 1.0, out, 0, h, w)
+            scale = 1e-3 if depth.dtype == np.uint16 else 1.0
+            self._image_pass(depth, scale, out, 0, h, w)
+            if self.threads > 1:  # the pass split in two (``_keep_rows``, ``_deproject_kept``)
+                self._split_pass_corner(depth, scale, out)
         # the other kernels on points of their own (the plane may lie outside the crop box)
         pts = self._lower + rng.random((200, 3)) * (self._upper - self._lower)
         self.voxelize(pts)

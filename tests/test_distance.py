@@ -88,3 +88,44 @@ def test_empty_cloud():
 def test_bad_input(points, skeleton, radii, match):
     with pytest.raises(ValueError, match=match):
         skeleton_distance(points, skeleton, radii)
+
+
+@pytest.mark.parametrize("seen", [False, True])
+def test_pruned_projection_is_the_dense_one(seen):
+    """``project_near`` skips an obstacle segment's skeleton segments that its point's
+    distance bound rules out; the result must be the dense projection's (every point against
+    every segment) bit for bit: each point's least d_e and nearest segment (the first on
+    ties, here exact ties of points at a segment's midpoint), and every pair nearer than the
+    bound in the same order, at bounds from below every distance to beyond all of them, for
+    zero-length skeleton segments and zero offsets too."""
+    from mjca.distance import NearPairs, project_near, project_onto_segments
+
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        n_seg = int(rng.integers(1, 8))
+        skeleton = np.cumsum(rng.normal(0.0, 0.2, (n_seg + 1, 3)), axis=0)
+        if trial % 4 == 0 and n_seg > 1:
+            skeleton[2] = skeleton[1]
+        radii = rng.uniform(0.0, 0.12, n_seg)
+        n = int(rng.integers(1, 300))
+        points = skeleton[rng.integers(0, n_seg + 1, n)] + rng.normal(0.0, rng.choice([0.05, 0.3, 1.0]), (n, 3))
+        if trial % 5 == 0:
+            points[: n // 3] = 0.5 * (skeleton[0] + skeleton[1])
+        offsets = rng.normal(0.0, 0.06, (n, 3))
+        offsets[::7] = 0.0
+        bound = float(rng.choice([-1.0, 0.1, 0.3, 5.0]))
+        dense = project_onto_segments(points, skeleton, radii, offsets=offsets)
+        result, pairs = project_near(points, skeleton, radii, bound, offsets=offsets, seen=seen)
+        envelope = dense.envelope_distance
+        np.testing.assert_array_equal(result.distances, envelope.min(axis=1))
+        assert result.distance == envelope.min()
+        assert result.segment == np.argmin(envelope[np.argmin(envelope.min(axis=1))])
+        expected = NearPairs.from_projection(dense, bound)
+        np.testing.assert_array_equal(pairs.point, expected.point)
+        np.testing.assert_array_equal(pairs.column, expected.column)
+        np.testing.assert_array_equal(pairs.envelope_distance, expected.envelope_distance)
+        np.testing.assert_array_equal(pairs.sigma, expected.sigma)
+        np.testing.assert_array_equal(pairs.closest, expected.closest)
+        if not seen:
+            np.testing.assert_array_equal(pairs.obstacle, expected.obstacle)
+            np.testing.assert_array_equal(pairs.axis_distance, expected.axis_distance)

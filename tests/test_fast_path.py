@@ -183,8 +183,8 @@ def test_image_pass_in_chunks_and_a_growing_voxel_grid(loop, frames, threads):
     f = fast._fast
     small = fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, f.padding,
                                threads=threads)
-    assert small.threads == threads and len(small._chunks) == threads
-    small._chunks = [np.empty((loop.intrinsics.width + 7, 3)) for _ in range(threads)]  # one row a call
+    assert small.threads == threads and len(small._chunks) == (1 if threads == 1 else fastpath._CHUNKS_THREADED)
+    small._chunks = [np.empty((loop.intrinsics.width + 7, 3)) for _ in small._chunks]  # one row a call
     small._grid = fastpath._VoxelGrid(fast.params.voxel_size, 2)
     for depth, _, _ in frames[:2]:
         keep = mjca.flying_pixel_mask(depth, loop.intrinsics)
@@ -197,6 +197,36 @@ def test_image_pass_in_chunks_and_a_growing_voxel_grid(loop, frames, threads):
         assert whole[:3] == (valid, kept, cropped)
         np.testing.assert_array_equal(whole[3], voxels)
     assert len(small._grid.table_keys) >= 2 * len(voxels) > 4  # grown from 4 entries
+
+
+@pytest.mark.parametrize("where", ["first", "second", "third", "last-but-one", "after-last"])
+def test_image_pass_split_between_two_threads_at_any_row(loop, frames, where):
+    """With two threads the rows above the split run the whole pass in the calling thread,
+    those from it on have their pixels tested in the other (``keep_rows``) and are then
+    deprojected (``deproject_kept``): wherever the split lies (the image's first row, a third
+    of the way, its last row, past it), and with the chunks handed to the voxel grid a row at
+    a time, the counts and the voxels are the one-thread pass's bit for bit, which the
+    reference's Open3D grid checks; float depth too."""
+    ref, fast = pipelines(loop)
+    one = fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, fast._fast.padding,
+                             threads=1)
+    two = fastpath.FastFrame(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, fast._fast.padding,
+                             threads=2)
+    two._chunks = [np.empty((loop.intrinsics.width + 7, 3)) for _ in two._chunks]  # one row a call
+    h = loop.intrinsics.height
+    split = {"first": 0, "second": 1, "third": h // 3, "last-but-one": h - 1, "after-last": h}[where]
+    for depth, _, _ in frames[:2]:
+        for image in (depth.astype(np.float32) * np.float32(1e-3), depth):  # the uint16 one checked below
+            two._split_row = split
+            expected = one.image_to_voxels(image)
+            valid, kept, cropped, voxels = two.image_to_voxels(image)
+            assert (valid, kept, cropped) == expected[:3]
+            np.testing.assert_array_equal(voxels, expected[3])
+        keep = mjca.flying_pixel_mask(depth, loop.intrinsics)
+        pts = mjca.depth_to_points(depth, loop.intrinsics, keep) @ ref._rotation.T + ref._translation
+        pts = pts[mjca.crop_mask(pts, ref._crop_lower, ref._crop_upper)]
+        matching(voxel_downsample(pts, ref.params.voxel_size, ref._anchor), voxels, 1e-12)
+    assert 0 <= two._split_row <= h  # balanced for the next frame, within the image
 
 
 @pytest.mark.parametrize(

@@ -233,21 +233,55 @@ def project_near(points, offsets, extended, skeleton, radii, bound, seen, i_star
 
     From point ``i_start`` on, the pairs from ``m_start`` on, as far as the pair arrays (M) hold
     a point's n pairs. Returns (the next point, N where done; the number of pairs).
+
+    Exact pruning of the obstacle segments (``extended``): every point of O_i -> O_i +
+    offsets[i] lies within |offsets[i]| of O_i, so d_e >= lb_k = |O_i - P_k| - |offsets[i]| -
+    R_k (P_k the point of segment k nearest O_i, ``_segment_point``; 1e-9 m less for the
+    rounding). A segment with lb_k >= ``bound`` and lb_k above the d_e of the segment of least
+    lb_k (computed first) has no pair and cannot be the point's nearest, nor tie with it: its
+    d_e is not computed. The others are, in order, so the results are every segment's.
     """
     n = points.shape[0]
     nseg = radii.shape[0]
     capacity = pair_point.shape[0]
     m = m_start
+    lb = np.empty(nseg)
     for i in range(i_start, n):
         if capacity - m < nseg:
             return i, m
+        if nseg == 0:
+            distances[i] = np.inf
+            nearest[i] = 0
+            continue
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        k_first = 0
+        if extended:
+            own = math.sqrt(offsets[i, 0] ** 2 + offsets[i, 1] ** 2 + offsets[i, 2] ** 2) + 1e-9
+            for k in range(nseg):
+                a0, a1, a2 = skeleton[k, 0], skeleton[k, 1], skeleton[k, 2]
+                b0 = skeleton[k + 1, 0] - a0
+                b1 = skeleton[k + 1, 1] - a1
+                b2 = skeleton[k + 1, 2] - a2
+                lb[k] = _segment_point(x, y, z, a0, a1, a2, b0, b1, b2, b0 * b0 + b1 * b1 + b2 * b2)[4] \
+                    - radii[k] - own
+                if lb[k] < lb[k_first]:
+                    k_first = k
+        else:
+            for k in range(nseg):
+                lb[k] = -np.inf  # the point's own distances: nothing cheaper bounds them
+        f_s, f_p0, f_p1, f_p2, f_q0, f_q1, f_q2, f_dist = _pair(points, offsets, extended, skeleton, i, k_first)
+        d_first = f_dist - radii[k_first]
         d_min = np.inf
-        k_min = 0
+        k_min = -1
         for k in range(nseg):
-            s, p0, p1, p2, q0, q1, q2, dist = _pair(points, offsets, extended, skeleton, i, k)
+            if k == k_first:
+                s, p0, p1, p2, q0, q1, q2, dist = f_s, f_p0, f_p1, f_p2, f_q0, f_q1, f_q2, f_dist
+            elif lb[k] >= bound and lb[k] > d_first:
+                continue
+            else:
+                s, p0, p1, p2, q0, q1, q2, dist = _pair(points, offsets, extended, skeleton, i, k)
             d = dist - radii[k]
-            if k == 0 or d < d_min:
+            if k_min < 0 or d < d_min:
                 d_min = d
                 k_min = k
             if d < bound:
