@@ -80,7 +80,7 @@ def time_sensor(sensor: str, cluttered: bool, n_frames: int, reps: int, threads:
     for d, q in frames:  # warm-up
         fast.process(d, q)
     paper.process(*frames[0])
-    fast_t, paper_t, stages, obstacles = [], [], {}, []
+    fast_t, paper_t, stages, obstacles, two = [], [], {}, [], []
     perf = time.perf_counter
     for _ in range(reps):
         for d, q in frames:
@@ -88,6 +88,7 @@ def time_sensor(sensor: str, cluttered: bool, n_frames: int, reps: int, threads:
             r = fast.process(d, q)
             fast_t.append(perf() - t0)
             obstacles.append(len(r.obstacles))
+            two.append(getattr(fast._fast, "pool_now", None) is not None)  # this frame found a core idle
             for k, v in r.timings.items():
                 stages.setdefault(k, []).append(v)
         for d, q in frames:
@@ -98,7 +99,8 @@ def time_sensor(sensor: str, cluttered: bool, n_frames: int, reps: int, threads:
     return {"sensor": sensor, "cluttered": cluttered, "size": f"{loop.intrinsics.width}x{loop.intrinsics.height}",
             "pixels": pixels, "fast": stats(fast_t), "paper": stats(paper_t),
             "stages": {k: float(np.median(v)) for k, v in stages.items()},
-            "obstacle_points": float(np.median(obstacles)), "threads": getattr(fast._fast, "threads", 1)}
+            "obstacle_points": float(np.median(obstacles)), "threads": getattr(fast._fast, "threads", 1),
+            "two_threads": float(np.mean(two))}
 
 
 _MEMORY_CHILD = """
@@ -147,7 +149,8 @@ def report(rows: list[dict], mem: list[dict], load: tuple, command: str = "") ->
         f"`.venv/bin/python benchmarks/sensors.py{command}` ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC) on "
         f"{info.get('cpu', platform.processor())}, "
         f"{info.get('cores', '?')} cores; load average {load[0]:.1f} before, {load[1]:.1f} after. Fast path "
-        f"(default parameters, {rows[0].get('threads', 1)} thread(s) a frame) and the paper-literal Open3D "
+        f"(default parameters: up to {rows[0].get('threads', 1)} thread(s) a frame, two on the frames that find "
+        "a core idle, `2 threads` below) and the paper-literal Open3D "
         "pipeline in alternating blocks on the same rendered frames; medians.",
         "",
         "| sensor | size | scene | obstacle points | fast, ms | ns/pixel | per pixel vs Kinect V2 | paper-literal, ms | ratio |",
@@ -163,11 +166,12 @@ def report(rows: list[dict], mem: list[dict], load: tuple, command: str = "") ->
     keys = sorted({k for r in rows for k in r["stages"]}, key=lambda k: list(rows[0]["stages"]).index(k)
                   if k in rows[0]["stages"] else 99)
     lines += ["", "The fast path's stages (medians, ms; `FrameResult.timings`):", "",
-              "| sensor | scene | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
+              "| sensor | scene | " + " | ".join(keys) + " | 2 threads |", "|---|---|" + "---|" * (len(keys) + 1)]
     for r in rows:
         lines.append(f"| {r['sensor']} | {'furnished' if r['cluttered'] else 'room'} | "
-                     + " | ".join(f"{r['stages'].get(k, float('nan')) * 1e3:.2f}" for k in keys) + " |")
-    lines += [""] + memory_lines(mem)
+                     + " | ".join(f"{r['stages'].get(k, float('nan')) * 1e3:.2f}" for k in keys)
+                     + f" | {100 * r.get('two_threads', float('nan')):.0f} % |")
+    lines += [""] + (memory_lines(mem) if mem else [])
     return "\n".join(lines)
 
 
@@ -223,8 +227,6 @@ def main(argv=None) -> int:
             print(f"{sensor} {'furnished' if cluttered else 'room'}: fast {rows[-1]['fast']['median'] * 1e3:.2f} ms, "
                   f"paper-literal {rows[-1]['paper']['median'] * 1e3:.1f} ms", file=sys.stderr, flush=True)
     mem = [] if args.no_memory else memory()
-    if not mem:
-        mem = [{"width": w, "height": h, "peak_bytes": float("nan")} for w, h in MEMORY_SIZES]
     command = "".join(" " + a for a in (sys.argv[1:] if argv is None else argv))
     print(report(rows, mem, (load0, os.getloadavg()[0]), command))
     return 0

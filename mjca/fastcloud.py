@@ -44,10 +44,8 @@ class _Scratch:
         self.cells = np.empty(n, dtype=np.int64)
         self.order = np.empty(n, dtype=np.int64)
         self.sorted_points = np.empty((3, n))
-        self.buf = np.empty(n)
         self.near = np.empty(n)
-        self.buf1 = np.empty(n)  # the second thread's (``_mean_knn`` with a pool)
-        self.near1 = np.empty(n)
+        self.near1 = np.empty(n)  # the second thread's (``_mean_knn`` with a pool)
         self.inside = np.empty(n, dtype=np.bool_)
         self.amb_part = np.empty(n, dtype=np.int64)
         self.amb_index = np.empty(n, dtype=np.int64)
@@ -189,10 +187,10 @@ def _mean_knn(points: np.ndarray, neighbors: int, grid: _KnnGrid, scratch: _Scra
     half = n if pool is None or n < max(split_from, 2) else n // 2
     later = None
     if half < n:
-        later = pool.submit(knn_kernels.knn_search, *args, half, n, scratch.buf1, scratch.near1,
+        later = pool.submit(knn_kernels.knn_search, *args, half, n, scratch.near1,
                             np.empty(max(k, 16)), out)
     try:
-        knn_kernels.knn_search(*args, 0, half, scratch.buf, scratch.near, np.empty(max(k, 16)), out)
+        knn_kernels.knn_search(*args, 0, half, scratch.near, np.empty(max(k, 16)), out)
     finally:
         if later is not None:
             later.result()

@@ -587,13 +587,13 @@ class FastFrame:
             tick = time.perf_counter()
             robot = self.robot_mask(pts, skeleton, poses).copy()
             robot_s = time.perf_counter() - tick
-            knn_kernels.knn_search(*args, x, n, sc.buf1, sc.near1, np.empty(work), out)
+            knn_kernels.knn_search(*args, x, n, sc.near1, np.empty(work), out)
             return robot, robot_s
 
         later = self.pool_now.submit(other)
         try:
             tick = time.perf_counter()
-            knn_kernels.knn_search(*args, 0, x, sc.buf, sc.near, np.empty(work), out)
+            knn_kernels.knn_search(*args, 0, x, sc.near, np.empty(work), out)
             per_point = (time.perf_counter() - tick) / x
         finally:
             robot, robot_s = later.result()

@@ -106,48 +106,9 @@ def _sum_k_smallest_near(buf, m, k, tau, work):
 
 
 @njit(**_JIT)
-def mean_knn_distances(points, k, origin, cell, zcell, dims, start, cells, order, sorted_points, buf, near, work,
-                       out):
-    """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
-
-    The points are counting-sorted into a uniform grid of cells ``cell`` x ``cell`` x ``zcell``
-    from ``origin`` (``dims`` cells per axis, z the fastest; every point must lie inside it;
-    ``knn_sort``): ``start`` holds each cell's first position in the sorted order (CSR, one
-    int32 per cell and one more, rebuilt by each call), ``sorted_points`` their coordinates
-    (3, N), axis by axis, so that the cells of a column from z = a to z = b are one contiguous
-    run. The points are searched in that order (``knn_search``; a point's predecessor is then a
-    neighbour): every candidate within a radius r (the previous point's k-th distance, grown by
-    10 %) is gathered from the columns of the (2s+1)^2 columns around its cell (s = floor(r /
-    cell) + 1) that the ball of radius r touches, each from the cell to the cell its chord
-    through the column reaches, their squared distances computed run by run (no branch, no
-    list to follow) and those within r kept; with at least k of them, the k nearest of all
-    points are the k nearest of those (picked with the predecessor's k-th distance as a first
-    threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is searched again;
-    where the ball would cover more cells than four times the points, the search is brute
-    force. d_i is the sum of the k smallest distances over k (k = min(m, N)): those below the
-    k-th in the sorted order, then the k-th's once for each of the rest, the same whatever r
-    was (so that ranges of points may be searched apart); Open3D sums them in ascending order:
-    the two differ by rounding, about 1e-17 m.
-
-    Args:
-        points: (N, 3). k: neighbours (1 <= k <= N). origin: (3,). cell, zcell: m. dims: (3,)
-        int64. start: int32 (prod(dims) + 1,). cells, order: int64 (N,). sorted_points: float64
-        (3, >= N). buf, near: float64 (N,). work: float64 (max(k, 13),). out: float64 (N,)
-        receives d_i.
-
-    Returns False (and does nothing else) where a point lies outside the grid.
-    """
-    if not knn_sort(points, origin, cell, zcell, dims, start, cells, order, sorted_points):
-        return False
-    knn_search(points.shape[0], k, origin, cell, zcell, dims, start, cells, order, sorted_points, 0, points.shape[0],
-               buf, near, work, out)
-    return True
-
-
-@njit(**_JIT)
 def knn_sort(points, origin, cell, zcell, dims, start, cells, order, sorted_points):
-    """The counting sort of ``mean_knn_distances``: cells, the CSR starts, the order and the
-    sorted coordinates. Returns False (and does nothing else) where a point lies outside the grid."""
+    """The counting sort that ``knn_search`` starts from: cells, the CSR starts, the order and
+    the sorted coordinates. Returns False (and does nothing else) where a point lies outside the grid."""
     n = points.shape[0]
     o0, o1, o2 = origin[0], origin[1], origin[2]
     nx, ny, nz = dims[0], dims[1], dims[2]
@@ -184,13 +145,39 @@ def knn_sort(points, origin, cell, zcell, dims, start, cells, order, sorted_poin
 
 
 @njit(**_JIT)
-def knn_search(n, k, origin, cell, zcell, dims, start, cells, order, sorted_points, q_begin, q_end, buf, near, work,
-               out):
-    """The search of ``mean_knn_distances`` for the points at sorted positions q_begin to
-    q_end (of n, sorted by ``knn_sort``): out[order[q]] = d_i. The result of a point does not
-    depend on where its range starts (nor on the radius its predecessor suggests), so that
-    ranges may be searched apart (in threads, each with its own buf, near and work) and give
-    what one call over all gives."""
+def knn_search(n, k, origin, cell, zcell, dims, start, cells, order, sorted_points, q_begin, q_end, near, work, out):
+    """d_i of SPEC 2.2: the mean distance to the k nearest points (itself included), exact.
+
+    The points are counting-sorted into a uniform grid of cells ``cell`` x ``cell`` x ``zcell``
+    from ``origin`` (``dims`` cells per axis, z the fastest; every point must lie inside it;
+    ``knn_sort``): ``start`` holds each cell's first position in the sorted order (CSR, one
+    int32 per cell and one more, rebuilt by each call), ``sorted_points`` their coordinates
+    (3, N), axis by axis, so that the cells of a column from z = a to z = b are one contiguous
+    run. The points are searched in that order (a point's predecessor is then a neighbour):
+    every candidate within a radius r (the previous point's k-th distance, grown by 10 %) is
+    gathered from the columns of the (2s+1)^2 columns around its cell (s = floor(r /
+    cell) + 1) that the ball of radius r touches, each from the cell to the cell its chord
+    through the column reaches, their squared distances computed run by run and those within
+    r kept as they come (branch-free, no list to follow); with at least k of them, the k nearest of all
+    points are the k nearest of those (picked with the predecessor's k-th distance as a first
+    threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is searched again;
+    where the ball would cover more cells than four times the points, the search is brute
+    force. d_i is the sum of the k smallest distances over k (k = min(m, N)): those below the
+    k-th in the sorted order, then the k-th's once for each of the rest, the same whatever r
+    was (so that ranges of points may be searched apart); Open3D sums them in ascending order:
+    the two differ by rounding, about 1e-17 m.
+
+    This call searches the points at sorted positions q_begin to q_end (of n, sorted by
+    ``knn_sort``): out[order[q]] = d_i. The result of a point does not depend on where its
+    range starts (nor on the radius its predecessor suggests), so that ranges may be searched
+    apart (in threads, each with its own near and work) and give what one call over all gives.
+
+    Args:
+        n: the points sorted. k: neighbours (1 <= k <= n). origin: (3,). cell, zcell: m.
+        dims: (3,) int64. start: int32 (prod(dims) + 1,). cells, order: int64 (n,), and
+        sorted_points: float64 (3, >= n), ``knn_sort``'s. near: float64 (n,) scratch. work:
+        float64 (max(k, 13),) scratch. out: float64 (n,) receives d_i.
+    """
     o0, o1, o2 = origin[0], origin[1], origin[2]
     nx, ny, nz = dims[0], dims[1], dims[2]
     xs = sorted_points[0]
@@ -258,18 +245,13 @@ def knn_search(n, k, origin, cell, zcell, dims, start, cells, order, sorted_poin
                     b = start[base + zb + 1]
                     if b <= a:
                         continue
-                    for j in range(a, b):  # one run: vectorised
+                    for j in range(a, b):  # those within r, kept as they come (branch-free)
                         ex = px - xs[j]
                         ey = py - ys[j]
                         ez = pz - zs[j]
-                        buf[m + j - a] = ex * ex + ey * ey + ez * ez
-                    m += b - a
-            kept = 0
-            for j in range(m):  # those within r, branch-free
-                d2 = buf[j]
-                near[kept] = d2
-                kept += d2 <= r2
-            m = kept
+                        d2 = ex * ex + ey * ey + ez * ez
+                        near[m] = d2
+                        m += d2 <= r2
             if m >= k:
                 break
             r *= 1.3
