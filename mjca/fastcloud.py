@@ -62,6 +62,7 @@ class _VoxelGrid:
 
     def __init__(self, voxel_size: float, slots: int = 4096):
         self.voxel_size = float(voxel_size)
+        self._keys = np.empty(voxel_kernels.KEY_BLOCK, dtype=np.int64)  # a block's keys, scratch
         self._allocate(_pow2_at_least(2 * slots))
         self.m = 0
 
@@ -95,7 +96,7 @@ class _VoxelGrid:
         while start < n:
             used, self.m = voxel_kernels.voxel_accumulate(
                 points[start:n], n - start, self.anchor, self.voxel_size, self.table_keys, self.table_slots,
-                self.slot_keys, self.slot_pos, self.sums, self.counts, self.m,
+                self.slot_keys, self.slot_pos, self.sums, self.counts, self.m, self._keys,
             )
             if used < 0:
                 return False

@@ -318,6 +318,17 @@ def test_voxel_grid_runs_are_open3d(rng):
     matching(expected, grid.finish().copy(), 0.0)
     far = np.concatenate([pts[:50], [[1e5, 0.0, 0.0]], pts[50:80]])
     matching(voxel_downsample(far, 0.02, anchor), fastpath.voxel_downsample_fast(far, 0.02, anchor), 1e-12)
+    # more points than a block of keys (``KEY_BLOCK``), the table growing within a block, in one add
+    from mjca._kernels.voxel import KEY_BLOCK
+
+    big = np.concatenate([pts] * (2 * KEY_BLOCK // len(pts) + 2))
+    assert len(big) > 2 * KEY_BLOCK
+    grid = fastpath._VoxelGrid(0.02, 2)
+    grid.begin(anchor)
+    assert grid.add(big, len(big))
+    matching(voxel_downsample(big, 0.02, anchor), grid.finish().copy(), 0.0)
+    far = np.concatenate([big[: KEY_BLOCK + 10], [[1e5, 0.0, 0.0]], pts[:30]])  # out of range in the second block
+    matching(voxel_downsample(far, 0.02, anchor), fastpath.voxel_downsample_fast(far, 0.02, anchor), 1e-12)
 
 
 @pytest.mark.parametrize("n", [2, 3, 19, 20, 21, 300, 3000])

@@ -20,8 +20,29 @@ def _hash(key, shift, mask):
     return ((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift) & mask
 
 
+#: points whose voxel keys are computed at once (a fixed 32 KB of the caller's, ``keys``)
+KEY_BLOCK = 4096
+
+
 @njit(**_JIT)
-def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slot_keys, slot_pos, sums, counts, m):
+def _voxel_keys(points, b0, b1, anchor, voxel_size, keys):
+    """keys[:b1 - b0] = the voxel keys of points[b0:b1] (index floor((p - anchor) / voxel_size)
+    per axis, offset by 2^20, 21 bits each); False where an index does not fit. No branch, so
+    that the compiler vectorises the divisions."""
+    a0, a1, a2 = anchor[0], anchor[1], anchor[2]
+    bad = False
+    for i in range(b0, b1):
+        ix = np.int64(math.floor((points[i, 0] - a0) / voxel_size)) + _OFFSET
+        iy = np.int64(math.floor((points[i, 1] - a1) / voxel_size)) + _OFFSET
+        iz = np.int64(math.floor((points[i, 2] - a2) / voxel_size)) + _OFFSET
+        bad |= (ix < 0) | (iy < 0) | (iz < 0) | (ix > _MASK21) | (iy > _MASK21) | (iz > _MASK21)
+        keys[i - b0] = (ix << 42) | (iy << 21) | iz
+    return not bad
+
+
+@njit(**_JIT)
+def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slot_keys, slot_pos, sums, counts, m,
+                     keys):
     """Add the first n points to a voxel grid of m voxels so far: Open3D's voxel grid exactly,
     fed in pieces (the image pass's chunks) or at once.
 
@@ -31,7 +52,8 @@ def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slo
     the order of their first point. An open-addressing hash table (``table_keys`` int64, -1
     where empty, and ``table_slots`` int32, a power-of-two length S) maps voxel keys to slots;
     per slot its key and table position (``slot_keys``, ``slot_pos``), sum and count, room for
-    S / 2 slots.
+    S / 2 slots. The keys are computed ``KEY_BLOCK`` points at a time into ``keys`` (int64, at
+    least that long), a loop the compiler vectorises.
 
     Consecutive points mostly fall into one voxel (a row of pixels crosses a voxel in a few):
     the current voxel's sum and count are held in registers while its run lasts and stored
@@ -40,7 +62,8 @@ def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slo
 
     Returns (points used, m): fewer points than n where the table is half full (the caller
     grows it with ``voxel_rehash`` and goes on from there), or (-1, m) where a voxel index
-    does not fit 21 bits (the caller falls back to numpy).
+    does not fit 21 bits (the caller falls back to numpy; the grid is then unusable until
+    emptied).
     """
     size = table_keys.shape[0]
     bits = 0
@@ -49,49 +72,47 @@ def voxel_accumulate(points, n, anchor, voxel_size, table_keys, table_slots, slo
     mask = np.uint64(size - 1)
     shift = np.uint64(64 - bits)
     limit = size // 2
-    a0, a1, a2 = anchor[0], anchor[1], anchor[2]
     last = _EMPTY  # the key of the voxel whose running sum is held (no voxel yet)
     slot = 0
     sx = sy = sz = 0.0
     count = np.int64(0)
-    for i in range(n):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        ix = np.int64(math.floor((x - a0) / voxel_size)) + _OFFSET
-        iy = np.int64(math.floor((y - a1) / voxel_size)) + _OFFSET
-        iz = np.int64(math.floor((z - a2) / voxel_size)) + _OFFSET
-        if ix < 0 or iy < 0 or iz < 0 or ix > _MASK21 or iy > _MASK21 or iz > _MASK21:
+    block = keys.shape[0]
+    for b0 in range(0, n, block):
+        b1 = min(b0 + block, n)
+        if not _voxel_keys(points, b0, b1, anchor, voxel_size, keys):
             _store(sums, counts, slot, last, sx, sy, sz, count)
             return -1, m
-        key = (ix << 42) | (iy << 21) | iz
-        if key != last:
-            _store(sums, counts, slot, last, sx, sy, sz, count)
-            h = _hash(key, shift, mask)
-            while True:
-                k = table_keys[h]
-                if k == key:
-                    slot = table_slots[h]
-                    break
-                if k == _EMPTY:
-                    if m >= limit:
-                        return i, m
-                    table_keys[h] = key
-                    table_slots[h] = m
-                    slot_keys[m] = key
-                    slot_pos[m] = h
-                    slot = m
-                    sums[m, 0] = 0.0
-                    sums[m, 1] = 0.0
-                    sums[m, 2] = 0.0
-                    counts[m] = 0
-                    m += 1
-                    break
-                h = (h + np.uint64(1)) & mask
-            last = key
-            sx, sy, sz, count = sums[slot, 0], sums[slot, 1], sums[slot, 2], counts[slot]
-        sx += x
-        sy += y
-        sz += z
-        count += 1
+        for i in range(b0, b1):
+            key = keys[i - b0]
+            if key != last:
+                _store(sums, counts, slot, last, sx, sy, sz, count)
+                h = _hash(key, shift, mask)
+                while True:
+                    k = table_keys[h]
+                    if k == key:
+                        slot = table_slots[h]
+                        break
+                    if k == _EMPTY:
+                        if m >= limit:
+                            return i, m
+                        table_keys[h] = key
+                        table_slots[h] = m
+                        slot_keys[m] = key
+                        slot_pos[m] = h
+                        slot = m
+                        sums[m, 0] = 0.0
+                        sums[m, 1] = 0.0
+                        sums[m, 2] = 0.0
+                        counts[m] = 0
+                        m += 1
+                        break
+                    h = (h + np.uint64(1)) & mask
+                last = key
+                sx, sy, sz, count = sums[slot, 0], sums[slot, 1], sums[slot, 2], counts[slot]
+            sx += points[i, 0]
+            sy += points[i, 1]
+            sz += points[i, 2]
+            count += 1
     _store(sums, counts, slot, last, sx, sy, sz, count)
     return n, m
 
