@@ -159,8 +159,9 @@ def knn_search(n, k, origin, cell, zcell, dims, start, cells, order, sorted_poin
     cell) + 1) that the ball of radius r touches, each from the cell to the cell its chord
     through the column reaches, their squared distances computed run by run and those within
     r kept as they come (branch-free, no list to follow); with at least k of them, the k nearest of all
-    points are the k nearest of those (picked with the predecessor's k-th distance as a first
-    threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is searched again;
+    points are the k nearest of those (at most 12 more than k, the usual case: the smallest of
+    the m - k + 1 largest by a min/max chain, ``_sum_k_smallest``; more: with the predecessor's
+    k-th distance as a first threshold, ``_sum_k_smallest_near``). Otherwise r grows and the point is searched again;
     where the ball would cover more cells than four times the points, the search is brute
     force. d_i is the sum of the k smallest distances over k (k = min(m, N)): those below the
     k-th in the sorted order, then the k-th's once for each of the rest, the same whatever r
@@ -255,7 +256,10 @@ def knn_search(n, k, origin, cell, zcell, dims, start, cells, order, sorted_poin
             if m >= k:
                 break
             r *= 1.3
-        total, tau = _sum_k_smallest_near(near, m, k, tau, work)
+        if m - k <= 12:  # the usual case: a min/max chain over the m - k + 1 largest
+            total, tau = _sum_k_smallest(near, m, k, work)
+        else:
+            total, tau = _sum_k_smallest_near(near, m, k, tau, work)
         out[i] = total / k
         # the next point is usually a neighbour: its k-th distance is about this one's
         r = math.sqrt(tau) * 1.1 + slack
