@@ -1,4 +1,7 @@
-"""The fast frame path: SPEC 1-6 with the reference path's results, in about 1.5 ms a frame.
+"""The fast frame path: SPEC 1-6 with the reference path's results, in a few milliseconds a frame.
+
+(2.4 ms median for the benchmark's Kinect V2 frames of a bare room on this project's 2-core
+machines, 7-10 ms in a furnished room of 7,000 obstacle points: ``benchmarks/RESULTS.md``.)
 
 ``Pipeline`` uses it with ``PipelineParams.backend = "fast"`` (the default); ``"reference"``
 runs the stage functions of ``mjca.camera``, ``mjca.cloud`` (Open3D), ``mjca.selffilter``,

@@ -191,7 +191,7 @@ class PipelineParams(TomlParams):
     Forces (SPEC 5-6): ``v_max`` (N), ``rho`` (m), ``alpha``, ``force_mode`` ("all" or
     "nearest").
     Implementation: ``backend`` = "fast" (the default: ``mjca.fastpath``, compiled single-pass
-    kernels, about 1.5 ms a frame on two cores) or "reference" (the stage functions one by one, with
+    kernels, 2-3 ms a bare room's Kinect V2 frame on two cores) or "reference" (the stage functions one by one, with
     Open3D's voxel grid and outlier removal). Both give the same obstacle points, counts,
     distances and forces (tested); "reference" is the yardstick.
     """

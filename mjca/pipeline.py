@@ -23,7 +23,7 @@ Two implementations of the same stages, chosen by ``PipelineParams.backend`` and
 stage loop over a backend object (``mjca.backends``: the same stage names, counts and timing
 keys): ``"fast"`` (the default, ``mjca.fastpath``: one compiled pass over the image for the
 flying-pixel test, deprojection and crop, then compiled voxel grid, exact kNN outlier removal,
-self-filter and isolated-point count; about 1.5 ms a frame on two cores) and ``"reference"``
+self-filter and isolated-point count; 2-3 ms a bare room's Kinect V2 frame on two cores) and ``"reference"``
 (the stage functions of ``mjca.camera``, ``mjca.cloud`` with Open3D and ``mjca.selffilter``,
 one after the other). The held points, distance and forces after them are one code for both
 (``mjca.distance`` and ``mjca.forces``). The two give the same obstacle points, counts,
