@@ -10,8 +10,11 @@ thread that must wait for a core costs more than it saves."""
 from __future__ import annotations
 
 import os
+from collections import deque
 
-__all__ = ["usable_cores", "runnable_threads", "CoreWatch"]
+import numpy as np
+
+__all__ = ["usable_cores", "runnable_threads", "CoreWatch", "ThreadChoice"]
 
 
 def usable_cores() -> int:
@@ -60,3 +63,45 @@ class CoreWatch:
         if getattr(self, "_fd", None) is not None:
             os.close(self._fd)
             self._fd = None
+
+
+class ThreadChoice:
+    """One thread or two for the next frame: the count whose recent frames were faster.
+
+    A second thread pays only where handing work to it costs less than it saves, which the
+    machine decides, not the code: on this project's 2-core virtual machines two threads took
+    25-30 % off a frame when frames came back to back (``mjca filter``), and added 5-30 % when
+    they came at a camera's 30 Hz, where the second core sleeps between frames and is slow to
+    wake (RESULTS.md, "Two threads on the image's pixels (session 15)"). So each count keeps
+    the times of its last ``window`` frames, and the one with the lower median runs; every
+    ``explore_every``-th frame the other runs, so that its times stay current. Until both have
+    ``window // 2`` times the two alternate. A frame that finds no core idle runs on one thread
+    (``CoreWatch``) and is not counted: its time says how busy the machine was, not how well
+    one thread does. The frames' results do not depend on the choice.
+    """
+
+    def __init__(self, window: int = 8, explore_every: int = 16):
+        if window < 2 or explore_every < 2:
+            raise ValueError(f"window and explore_every must be >= 2, got {window!r}, {explore_every!r}")
+        self.times = {1: deque(maxlen=window), 2: deque(maxlen=window)}
+        self.explore_every = explore_every
+        self.frames = 0
+        self._counted = False
+
+    def pick(self, idle: bool) -> int:
+        """The thread count for the next frame (1 or 2); ``idle``: a core stands idle now."""
+        self._counted = bool(idle)
+        if not idle:
+            return 1
+        self.frames += 1
+        warm = self.times[1].maxlen // 2
+        if len(self.times[1]) < warm or len(self.times[2]) < warm:
+            return 1 if len(self.times[1]) <= len(self.times[2]) else 2
+        best = 1 if np.median(self.times[1]) <= np.median(self.times[2]) else 2
+        return 3 - best if self.frames % self.explore_every == 0 else best
+
+    def record(self, threads: int, seconds: float) -> None:
+        """The time of the frame just picked for, s (not counted where it found no idle core)."""
+        if self._counted and threads in self.times and np.isfinite(seconds):
+            self.times[threads].append(float(seconds))
+        self._counted = False

@@ -155,4 +155,5 @@ class FastStages:
     def isolated(self, frame: FrameState) -> dict[str, int]:
         p = self.params
         frame.points = frame.points[self.fast.isolated_mask(frame.points, p.isolated_radius, p.isolated_min_neighbors)]
+        self.fast.end_frame()  # the stages that may use two threads are done
         return {"isolated": len(frame.points)}

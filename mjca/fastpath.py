@@ -62,7 +62,9 @@ two threads. The arrays a ``FrameResult`` holds are its own.
 
 **Two threads** (``threads``; by default on the frames that start with a core idle beside
 the caller's thread, ``/proc/loadavg``'s running count, since a hand-over to a thread that
-must wait for a core costs more than it saves). The image pass is split at a row: above it
+must wait for a core costs more than it saves, and where two threads have made the recent
+frames faster than one, ``mjca._cores.ThreadChoice``: on a virtual machine whose second core
+sleeps between a camera's frames, waking it may cost more than it saves). The image pass is split at a row: above it
 the calling thread runs the whole pass, while the other thread tests the pixels of the rows
 below (``mjca._kernels.image.keep_rows``, into a mask of one byte a pixel), whose kept pixels
 the calling thread then deprojects (``deproject_kept``); the other thread takes every chunk of
@@ -86,7 +88,7 @@ from concurrent.futures import ThreadPoolExecutor, wait
 import numpy as np
 import open3d as o3d
 
-from ._cores import CoreWatch, usable_cores
+from ._cores import CoreWatch, ThreadChoice, usable_cores
 from ._kernels import image as image_kernels
 from ._kernels import knn as knn_kernels
 from ._kernels import selffilter as selffilter_kernels
@@ -244,8 +246,9 @@ class FastFrame:
         robot, intrinsics, T_base_camera, params: as for ``Pipeline``.
         padding: the self-filter's padding, m (``SelfFilter.padding``).
         threads: threads a frame may use, 1 or 2 (None, the default: 2 where this process may
-            run on two cores, on the frames that find one of them idle when they start, else 1);
-            the results do not depend on it.
+            run on two cores, on the frames that find one of them idle when they start and
+            where two threads have made the recent frames faster than one
+            (``mjca._cores.ThreadChoice``), else 1); the results do not depend on it.
     """
 
     def __init__(
@@ -286,11 +289,14 @@ class FastFrame:
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads!r}")
         #: None: two threads on the frames that find a core idle when they start (``mjca._cores.CoreWatch``)
+        #: where two have made the recent frames faster than one (``mjca._cores.ThreadChoice``)
         self._adaptive = threads is None
         self._cores_watch = CoreWatch() if self._adaptive else None
         self.threads = min(usable_cores(), 2) if threads is None else min(int(threads), 2)
         # a second thread for the stages that split their work (their kernels release the GIL)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mjca-fastpath") if self.threads > 1 else None
+        self.thread_choice = ThreadChoice() if self._adaptive and self._pool is not None else None
+        self._frame_start: float | None = None
         self._knn_split_from = _KNN_SPLIT_POINTS  # the kNN search in two threads from this many points
         #: the other thread's executor for this frame (None: this frame runs in one thread)
         self.pool_now = self._pool
@@ -372,12 +378,11 @@ class FastFrame:
         the same), so that no buffer holds the whole cloud. With ``voxel_anchor = "cloud"`` (the
         grid needs the whole cloud's bounds first) or a voxel index out of range: the pass,
         then the grid."""
+        self.begin_frame()
         if self._anchor is None:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         arr, scale = self._depth_scale(depth)
-        if self._adaptive and self._pool is not None:  # a new frame: is the other core idle now?
-            self.pool_now = self._pool if self._cores_watch.idle() else None
         if self.pool_now is not None:
             return self._image_to_voxels_two(arr, scale, depth)
         grid = self._grid
@@ -393,6 +398,23 @@ class FastFrame:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         return valid, kept, n, grid.finish()
+
+    def begin_frame(self) -> None:
+        """A new frame (``image_to_voxels`` starts one): with ``threads=None``, its thread count
+        (``thread_choice``), timed until ``end_frame``."""
+        if self.thread_choice is None:
+            return
+        two = self.thread_choice.pick(self._cores_watch.idle()) == 2
+        self.pool_now = self._pool if two else None
+        self._frame_start = time.perf_counter()
+
+    def end_frame(self) -> None:
+        """The frame's stages that may use two threads are done (``mjca.backends.FastStages``
+        calls it after the isolated points): its time goes to ``thread_choice``."""
+        if self.thread_choice is None or self._frame_start is None:
+            return
+        self.thread_choice.record(1 if self.pool_now is None else 2, time.perf_counter() - self._frame_start)
+        self._frame_start = None
 
     def _image_to_voxels_two(self, arr, scale, depth) -> tuple[int, int, int, np.ndarray]:
         """``image_to_voxels`` in two threads. This one runs the whole pass on the rows above

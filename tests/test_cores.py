@@ -3,6 +3,7 @@ second thread and the simulator's frames process (hand-written loadavg lines as 
 
 import os
 
+import numpy as np
 import pytest
 
 from mjca import _cores
@@ -63,3 +64,61 @@ def test_free_cores_takes_this_thread_off(monkeypatch):
     assert _frames.free_cores(samples=4, interval_s=0.0) == pytest.approx(2.5)
     monkeypatch.setattr(_cores, "runnable_threads", lambda fd=None: None)
     assert _frames.free_cores(samples=2, interval_s=0.0) == 0.0
+
+
+def test_thread_choice_runs_the_count_whose_recent_frames_were_faster():
+    """``ThreadChoice``: the counts alternate until each has half a window of times; then the
+    one with the lower median runs and every ``explore_every``-th frame the other; when the
+    times turn (two threads getting slower, as where the second core sleeps between a camera's
+    frames), the choice follows within a window; a frame without an idle core runs on one
+    thread and its time is not counted."""
+    choice = _cores.ThreadChoice(window=8, explore_every=4)
+    times = {1: 0.004, 2: 0.002}
+    picks = []
+    for _ in range(40):
+        threads = choice.pick(True)
+        picks.append(threads)
+        choice.record(threads, times[threads])
+    assert picks[:8] == [1, 2, 1, 2, 1, 2, 1, 2]  # four of each before choosing
+    later = picks[8:]
+    assert later.count(1) == sum(1 for f in range(9, 41) if f % 4 == 0)  # the exploring frames only
+    assert all(t == 1 for f, t in zip(range(9, 41), later) if f % 4 == 0)
+    times = {1: 0.004, 2: 0.006}  # two threads now the slower
+    for _ in range(40):
+        threads = choice.pick(True)
+        picks.append(threads)
+        choice.record(threads, times[threads])
+    assert picks[-16:].count(2) == 4 and picks[-16:].count(1) == 12
+    before = {k: list(v) for k, v in choice.times.items()}
+    assert choice.pick(False) == 1  # no idle core: one thread, not counted
+    choice.record(1, 1.0)
+    assert {k: list(v) for k, v in choice.times.items()} == before
+    choice.record(2, float("nan"))  # nothing picked since: ignored
+    assert {k: list(v) for k, v in choice.times.items()} == before
+    with pytest.raises(ValueError, match="window"):
+        _cores.ThreadChoice(window=1)
+
+
+def test_default_pipeline_learns_its_thread_count_and_keeps_its_results(panda):
+    """A default ``Pipeline`` (threads=None) on two cores times its frames per thread count and
+    runs the faster; whatever it picks, each frame's result is the one-thread pipeline's."""
+    import mjca
+    from mjca.camera import CameraIntrinsics
+
+    if _cores.usable_cores() < 2:
+        pytest.skip("one core: the default never runs a second thread")
+    intr = CameraIntrinsics(96, 80, 70.0, 70.0, 47.5, 39.5)
+    T = mjca.look_at((1.8, 0.0, 0.9), (0.4, 0.0, 0.4))
+    default = mjca.Pipeline(panda, intr, T, mjca.PipelineParams())
+    one = mjca.Pipeline(panda, intr, T, mjca.PipelineParams(), threads=1)
+    rng = np.random.default_rng(3)
+    for i in range(24):
+        depth = np.full((80, 96), 1500, np.uint16)
+        depth[20 + i % 7: 50, 30: 60 + i % 5] = 900 + rng.integers(0, 30, (30 - i % 7, 30 + i % 5))
+        a, b = default.process(depth, panda.home), one.process(depth, panda.home)
+        assert a.counts == b.counts
+        np.testing.assert_array_equal(a.obstacles, b.obstacles)
+        assert a.distance.distance == b.distance.distance
+    choice = default._fast.thread_choice
+    if choice.frames >= 8:  # frames with a core idle: both counts tried and timed (the frames' ends recorded)
+        assert len(choice.times[1]) >= 4 and len(choice.times[2]) >= 4
