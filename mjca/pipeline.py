@@ -139,8 +139,9 @@ class Pipeline:
         T_base_camera: (4, 4) pose of the camera's optical frame in the robot's base frame.
         params: ``PipelineParams`` (default: the paper's numbers).
         threads: threads the fast path's frame may use, 1 or 2 (``mjca.fastpath.FastFrame``;
-            default: two on the frames that find a second core idle); the results do not
-            depend on it.
+            default: two on the frames that find a second core idle, where two have made
+            the recent frames faster than one, ``mjca._cores.ThreadChoice``); the results do
+            not depend on it.
     """
 
     def __init__(
