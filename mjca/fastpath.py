@@ -302,13 +302,14 @@ class FastFrame:
         self.pool_now = self._pool
         self._knn_share = 0.5  # the kNN's share this thread searches beside the self-filter
         # the image pass's output, a chunk of rows at a time, voxelised before the next one, or
-        # with two threads while the pass fills the other chunk
+        # with two threads by the other thread while the pass fills the next chunks
         chunk = _CHUNK_POINTS if self.threads == 1 else _CHUNK_POINTS_THREADED
         self._chunks = [np.empty((max(chunk, w), 3)) for _ in range(1 if self.threads == 1 else _CHUNKS_THREADED)]
         self._cloud = self._chunks[0]  # image_to_cloud's whole cloud, grown to the largest seen
         if self.threads > 1:
-            # with two threads the pass is split in two: each thread tests half of the rows'
-            # pixels into this mask (1 byte a pixel), then the kept ones are deprojected in order
+            # with two threads the pass is split at a row: the other thread tests the pixels of
+            # the rows below it into this mask (1 byte a pixel), whose kept ones this thread
+            # deprojects after its own rows, in order
             self._keep = np.zeros((h, 8 * ((w + 7) // 8)), dtype=np.uint8)
             self._ring_other = np.zeros((3, w + 2))
             self._column_other = np.zeros(w + 2, dtype=np.int64)
@@ -486,13 +487,13 @@ class FastFrame:
             waited += perf() - tick
         ok = all(f.result() for f, _ in pending)
         total = perf() - start
-        self._balance_split(split, total - waited, other["busy"], other["mask"], total)
+        self._balance_split(split, total - waited, other["busy"], other["mask"])
         if not ok:
             valid, kept, cloud = self.image_to_cloud(depth)
             return valid, kept, len(cloud), self.voxelize(cloud)
         return valid, kept, n, grid.finish()
 
-    def _balance_split(self, split: int, mine: float, others: float, mask: float, total: float) -> None:
+    def _balance_split(self, split: int, mine: float, others: float, mask: float) -> None:
         """The next frame's ``_split_row``: moved by half the rows that would even the two
         threads' busy times (this thread's ``mine``, the other's ``others``, s), at the cost of
         a row's pixel tests (from the other thread's ``mask`` of rows split..H, else this
