@@ -5,7 +5,8 @@ run (the fast path's second thread, ``mjca.fastpath``; the simulator's frames pr
 
 Why the running count and not the load average: a run just finished by this very process
 (``mjca demo``'s first scenario) must not count against the next, and a frame's hand-over to a
-thread that must wait for a core costs more than it saves."""
+thread that must wait for a core costs more than it saves. Where a core is idle, whether a
+second thread pays is measured on the frames themselves (``ThreadChoice``)."""
 
 from __future__ import annotations
 
@@ -70,9 +71,10 @@ class ThreadChoice:
 
     A second thread pays only where handing work to it costs less than it saves, which the
     machine decides, not the code: on this project's 2-core virtual machines two threads took
-    25-30 % off a frame when frames came back to back (``mjca filter``), and added 5-30 % when
+    23-29 % off a frame when frames came back to back (``mjca filter``), and added 5-15 % when
     they came at a camera's 30 Hz, where the second core sleeps between frames and is slow to
-    wake (RESULTS.md, "Two threads on the image's pixels (session 15)"). So each count keeps
+    wake (``benchmarks/camera_rate.py``; RESULTS.md, "One thread or two, at a camera's rate").
+    So each count keeps
     the times of its last ``window`` frames, and the one with the lower median runs; every
     ``explore_every``-th frame the other runs, so that its times stay current. Until both have
     ``window // 2`` times the two alternate. A frame that finds no core idle runs on one thread
