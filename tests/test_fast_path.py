@@ -1,7 +1,8 @@
 """The fast frame path (``PipelineParams.backend = "fast"``) against the reference (Open3D).
 
-On rendered Kinect V2 frames of the Panda moving in a room with two hands, with sensor noise,
-the two paths must give the same counts after every stage, the same obstacle points (the same
+On rendered Kinect V2 frames of the Panda moving in a room with two hands, with sensor noise
+(and on frames of the same room at every common depth camera's size, ``SIZES``), the two paths
+must give the same counts after every stage, the same obstacle points (the same
 voxel grid: equal to 1e-6 m as sets), and the same distances and forces to 1e-9. Each fast
 stage is also checked on its own against the reference function, on clouds made to hit the
 edge cases (voxel boundaries, duplicates, tiny clouds, points at the self-filter's padding).
@@ -249,6 +250,45 @@ def test_parameter_variants(loop, frames, changes):
     ref, fast = pipelines(loop, **changes)
     for depth, q, t in (frames[1], frames[3]):
         assert_same_result(ref.process(depth, q, t), fast.process(depth, q, t))
+
+
+#: The common depth cameras' sizes (issue 15), each rendered with its preset's intrinsics.
+SIZES = ("kinect_v2", "realsense_d435", "realsense_d435_1280x720", "azure_kinect_nfov", "azure_kinect_wfov")
+
+
+@pytest.mark.parametrize("sensor", SIZES)
+def test_every_sensor_size_gives_the_reference_result(panda, sensor):
+    """At every common camera's size (issue 15), on frames of the room and its two hands
+    rendered with that sensor's intrinsics, and with Azure Kinect's rational_polynomial
+    distortion on its NFOV frame (the rays a table, not two vectors): the fast path on one
+    thread and on two (the split pass at the middle row and at a third) gives the reference's
+    counts, points, distances and forces, and the two the same bits."""
+    from mjca.camera import CameraIntrinsics
+    from mjca.sim.loop import ClosedLoop
+    from mjca.sim.scenario import load_scenario
+
+    intrinsics = CameraIntrinsics.sensor(sensor)
+    if sensor == "azure_kinect_nfov":
+        intrinsics = dataclasses.replace(intrinsics, distortion=(0.51, -2.66, 5e-4, -2e-4, 1.55, 0.39, -2.49, 1.48))
+        assert intrinsics.has_distortion
+    scenario = dataclasses.replace(load_scenario("exp1"), walls=True)
+    scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, intrinsics=intrinsics))
+    loop = ClosedLoop(scenario, panda)
+    ref, fast = pipelines(loop)
+    one = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, threads=1)
+    two = mjca.Pipeline(loop.robot, loop.intrinsics, loop.T_base_camera, fast.params, threads=2)
+    for (t, phase), split in zip(FRAMES[1:4:2], (2, 3)):
+        q = np.clip(loop.q0 + 0.25 * np.sin(np.arange(7) + phase), loop.robot.lower, loop.robot.upper)
+        depth = loop.render(q, t)
+        assert depth.shape == (intrinsics.height, intrinsics.width)
+        two._fast._split_row = intrinsics.height // split
+        expected = ref.process(depth, q, t)
+        a, b = one.process(depth, q, t), two.process(depth, q, t)
+        assert_same_result(expected, a)
+        assert a.counts == b.counts and a.counts["crop"] > 1000
+        np.testing.assert_array_equal(b.obstacles, a.obstacles)
+        np.testing.assert_array_equal(b.distance.distances, a.distance.distances)
+        np.testing.assert_array_equal(b.forces.forces, a.forces.forces)
 
 
 def test_float_depth_and_distortion(loop, frames):
