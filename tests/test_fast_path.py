@@ -579,3 +579,26 @@ def test_shadow_offsets_are_numpys(rng):
     want = np.divide(0.1 * rays, norm, out=np.zeros_like(rays), where=norm > 0)
     np.testing.assert_array_equal(shadow_offsets(points, c, 0.1), want)
     assert not shadow_offsets(points, c, 0.1)[500].any()
+
+
+@pytest.mark.parametrize("k", [1, 5, 20])
+def test_k_smallest_selection_is_the_sorted_order(rng, k):
+    """The kNN's selection (``_sum_k_smallest``, and ``_sum_k_smallest_near`` from any first
+    threshold) against numpy's sort: the k-th smallest exactly, and the sum of the k smallest
+    roots (ties included), at every count beyond k that picks another path (the register chains
+    of 4 and 8, the chain in ``work``, the sorted k), with repeated values."""
+    from mjca._kernels.knn import _sum_k_smallest, _sum_k_smallest_near
+
+    work = np.empty(max(k, 16))
+    for drop in list(range(0, 16)) + [20, 40]:
+        for trial in range(4):
+            m = k + drop
+            buf = rng.choice(rng.uniform(0.0, 0.01, max(2, m // 2)), m) if trial % 2 else rng.uniform(0.0, 0.01, m)
+            kth = np.sort(buf)[k - 1]
+            expected = np.sqrt(np.sort(buf)[:k]).sum()
+            total, threshold = _sum_k_smallest(buf, m, k, work)
+            assert threshold == kth
+            assert total == pytest.approx(expected, rel=1e-12)
+            for tau in (0.0, kth, np.sort(buf)[min(m - 1, k + 2)], np.inf):
+                near_total, near_threshold = _sum_k_smallest_near(buf, m, k, tau, work)
+                assert (near_total, near_threshold) == (total, threshold)  # one form whatever tau
