@@ -28,28 +28,9 @@ def _sum_below(buf, m, k, threshold):
 
 
 @njit(**_JIT)
-def _largest4(buf, m):
-    """The four largest of buf[:m], largest first (-1 for those beyond m): a min/max chain in
-    registers, branch-free."""
-    w0 = w1 = w2 = w3 = -1.0
-    for a in range(m):
-        x = buf[a]
-        hi = max(w0, x)
-        x = min(w0, x)
-        w0 = hi
-        hi = max(w1, x)
-        x = min(w1, x)
-        w1 = hi
-        hi = max(w2, x)
-        x = min(w2, x)
-        w2 = hi
-        w3 = max(w3, x)
-    return w0, w1, w2, w3
-
-
-@njit(**_JIT)
 def _largest8(buf, m):
-    """The eight largest of buf[:m], largest first (-1 for those beyond m), as ``_largest4``."""
+    """The eight largest of buf[:m], largest first (-1 for those beyond m): a min/max chain in
+    registers, branch-free."""
     w0 = w1 = w2 = w3 = w4 = w5 = w6 = w7 = -1.0
     for a in range(m):
         x = buf[a]
@@ -85,17 +66,12 @@ def _sum_k_smallest(buf, m, k, work):
 
     Few more than k (the usual case, the search radius being a good guess): the k-th smallest
     is the smallest of the m - k + 1 largest, tracked by a min/max chain, in registers up to 8
-    of them (``_largest4``, ``_largest8``), else in ``work`` up to 13. Many more: keep the k
+    of them (``_largest8``), else in ``work`` up to 13. Many more: keep the k
     smallest sorted with a min/max chain. Then ``_sum_below``.
     """
     drop = m - k
-    if drop <= 3:
-        w = _largest4(buf, m)
-        threshold = w[0] if drop == 0 else (w[1] if drop == 1 else (w[2] if drop == 2 else w[3]))
-        return _sum_below(buf, m, k, threshold), threshold
     if drop <= 7:
-        w = _largest8(buf, m)
-        threshold = w[4] if drop == 4 else (w[5] if drop == 5 else (w[6] if drop == 6 else w[7]))
+        threshold = _largest8(buf, m)[drop]
         return _sum_below(buf, m, k, threshold), threshold
     if drop <= 12:
         for j in range(drop + 1):
