@@ -10,10 +10,10 @@ second thread pays is measured on the frames themselves (``ThreadChoice``)."""
 
 from __future__ import annotations
 
+import math
 import os
+import statistics
 from collections import deque
-
-import numpy as np
 
 __all__ = ["usable_cores", "runnable_threads", "CoreWatch", "ThreadChoice"]
 
@@ -99,11 +99,12 @@ class ThreadChoice:
         warm = self.times[1].maxlen // 2
         if len(self.times[1]) < warm or len(self.times[2]) < warm:
             return 1 if len(self.times[1]) <= len(self.times[2]) else 2
-        best = 1 if np.median(self.times[1]) <= np.median(self.times[2]) else 2
+        # statistics' median of 8 floats: about 1 us, numpy's 35 us (twice a frame, in its hot path)
+        best = 1 if statistics.median(self.times[1]) <= statistics.median(self.times[2]) else 2
         return 3 - best if self.frames % self.explore_every == 0 else best
 
     def record(self, threads: int, seconds: float) -> None:
-        """The time of the frame just picked for, s (not counted where it found no idle core)."""
-        if self._counted and threads in self.times and np.isfinite(seconds):
+        """The wall time of the frame just picked for (``threads``: the count it ran on), s (not counted where it found no idle core)."""
+        if self._counted and threads in self.times and math.isfinite(seconds):
             self.times[threads].append(float(seconds))
         self._counted = False

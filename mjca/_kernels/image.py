@@ -92,7 +92,11 @@ def _deproject_row(zs, offset, scale, keep_words, keep_row, words, w, v, ray_x, 
     """Deprojects row v's pixels with keep_row[u] != 0 (z = zs[u + offset] * scale, m: the
     converted ring row with scale 1, or the depth image's row as ``_convert_row`` converts it),
     moves them into the base frame and appends those in [lower, upper] (inclusive, the
-    reference's crop test) to out from n on. Returns the new n."""
+    reference's crop test) to out from n on. Returns the new n.
+
+    Shapes as ``image_to_cloud``'s: zs (W + offset,), keep_row uint8 (8 * words,) and
+    keep_words its uint64 view (words,), out (M, 3) base-frame points, m; v the row.
+    """
     r00, r01, r02 = rotation[0, 0], rotation[0, 1], rotation[0, 2]
     r10, r11, r12 = rotation[1, 0], rotation[1, 1], rotation[1, 2]
     r20, r21, r22 = rotation[2, 0], rotation[2, 1], rotation[2, 2]

@@ -29,8 +29,8 @@ def _sum_below(buf, m, k, threshold):
 
 @njit(**_JIT)
 def _largest8(buf, m):
-    """The eight largest of buf[:m], largest first (-1 for those beyond m): a min/max chain in
-    registers, branch-free."""
+    """The eight largest of buf[:m] (float64, the candidates' squared distances, m^2; all >= 0),
+    largest first (-1 for those beyond m): a min/max chain in registers, branch-free."""
     w0 = w1 = w2 = w3 = w4 = w5 = w6 = w7 = -1.0
     for a in range(m):
         x = buf[a]
